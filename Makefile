@@ -1,0 +1,29 @@
+# The two commands of the README: `make reproduce` (the main job) and `make test`.
+# Each sets up the virtual environment on first use.
+PY ?= python3.11
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+$(STAMP): pyproject.toml
+	$(PY) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	$(BIN)/pip install --quiet -e '.[dev]'
+	touch $(STAMP)
+
+.PHONY: setup reproduce test lint bench check
+setup: $(STAMP)
+
+reproduce: $(STAMP)
+	$(BIN)/llpl reproduce --out results
+
+test: $(STAMP)
+	$(BIN)/ruff check src tests
+	$(BIN)/ruff format --check src tests
+	$(BIN)/python -m pytest -q -n 2
+
+bench: $(STAMP)
+	$(BIN)/llpl bench --json results/bench.json
+
+check: $(STAMP)
+	$(BIN)/llpl check

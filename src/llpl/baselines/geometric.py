@@ -1,0 +1,75 @@
+"""Classical geometric path trackers: pure pursuit and Stanley.
+
+Both are `Controller`s (obs -> steering angle [rad]) and use the vehicle's geometry only.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from llpl.types import Observation
+from llpl.vehicle.params import Vehicle
+
+
+@dataclass(frozen=True)
+class StanleyConfig:
+    k: float = 1.5  # cross-track gain [1/s]
+    k_soft: float = 1.0  # softening speed [m/s], keeps the gain finite at standstill
+    k_yaw_rate: float = 0.05  # yaw-rate damping [s] (Hoffmann et al. 2007, sec. IV)
+    feedforward: bool = True  # add the curvature feed-forward atan(L kappa)
+
+
+class Stanley:
+    """Stanley controller (Hoffmann et al., 2007): heading error plus atan(k e_fa / v) at the front axle."""
+
+    def __init__(self, vehicle: Vehicle, config: StanleyConfig = StanleyConfig()):
+        self.c = config
+        self.lf = vehicle.p.a  # CoG to front axle [m]
+        self.wheelbase = vehicle.wheelbase
+        self.limit = vehicle.steer_max
+        self._hint = -1
+
+    def reset(self) -> None:
+        self._hint = -1
+
+    def __call__(self, obs: Observation) -> float:
+        fx = obs.x + self.lf * math.cos(obs.yaw)
+        fy = obs.y + self.lf * math.sin(obs.yaw)
+        pr = obs.path.project(fx, fy, obs.yaw, self._hint if self._hint >= 0 else obs.index)
+        self._hint = pr.index
+        v = max(obs.speed, 0.0)
+        delta = -pr.e_psi - math.atan2(self.c.k * pr.e_lat, self.c.k_soft + v)
+        if self.c.feedforward:
+            delta += math.atan(self.wheelbase * pr.kappa)
+        # damp the yaw rate towards the path's (v * kappa)
+        delta -= self.c.k_yaw_rate * (obs.yaw_rate - v * pr.kappa)
+        return max(-self.limit, min(self.limit, delta))
+
+
+@dataclass(frozen=True)
+class PurePursuitConfig:
+    k_lookahead: float = 0.8  # look-ahead time gain: L_d = k v + L_min [s]
+    min_lookahead: float = 4.0  # [m]
+
+
+class PurePursuit:
+    """Pure pursuit from the rear axle with a speed-dependent look-ahead distance."""
+
+    def __init__(self, vehicle: Vehicle, config: PurePursuitConfig = PurePursuitConfig()):
+        self.c = config
+        self.lr = vehicle.p.b  # CoG to rear axle [m]
+        self.wheelbase = vehicle.wheelbase
+        self.limit = vehicle.steer_max
+
+    def __call__(self, obs: Observation) -> float:
+        rx = obs.x - self.lr * math.cos(obs.yaw)
+        ry = obs.y - self.lr * math.sin(obs.yaw)
+        ld = self.c.k_lookahead * max(obs.speed, 0.0) + self.c.min_lookahead
+        # the point at distance ~ld ahead along the path (from the projection of the rear axle)
+        gx, gy, _ = obs.path.pose_at(obs.s - self.lr + ld)
+        dx, dy = gx - rx, gy - ry
+        alpha = math.atan2(dy, dx) - obs.yaw
+        dist = math.hypot(dx, dy)
+        delta = math.atan2(2.0 * self.wheelbase * math.sin(alpha), max(dist, 1e-3))
+        return max(-self.limit, min(self.limit, delta))

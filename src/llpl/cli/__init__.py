@@ -1,0 +1,74 @@
+"""The command line: `llpl ...`. Each command parses, loads settings, calls one library function and saves.
+
+One module per command group; this one holds the app and the shared pieces (progress bar, tables, errors).
+"""
+
+from __future__ import annotations
+
+from enum import StrEnum
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.table import Table
+
+app = typer.Typer(
+    add_completion=False, no_args_is_help=True, help="Life-long policy learning for path tracking."
+)
+console = Console()
+
+
+class VehicleName(StrEnum):
+    ford_escort = "ford_escort"
+    bmw_320i = "bmw_320i"
+    vw_vanagon = "vw_vanagon"
+
+
+class ModelName(StrEnum):
+    ks = "ks"
+    st = "st"
+    std = "std"
+    mb = "mb"
+
+
+def progress_bar() -> Progress:
+    return Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        TextColumn("{task.percentage:>3.0f}%"),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+        console=console,
+        transient=False,
+    )
+
+
+def metrics_table(metrics: dict[str, dict], title: str = "") -> Table:
+    table = Table(title=title)
+    cols = [
+        ("section", None),
+        ("lat RMSE [m]", "lateral_rmse"),
+        ("lat max [m]", "lateral_max_abs"),
+        ("head RMSE [rad]", "heading_rmse"),
+        ("steer rate RMS [rad/s]", "steer_rate_rms"),
+        ("a_y max [m/s²]", "lateral_accel_max"),
+        ("left lane", "left_lane"),
+    ]
+    for name, _ in cols:
+        table.add_column(name, justify="right")
+    for section, m in metrics.items():
+        row = [section]
+        for _, key in cols[1:]:
+            v = m[key]
+            row.append(("[red]yes" if v else "no") if isinstance(v, bool) else f"{v:.4f}")
+        table.add_row(*row)
+    return table
+
+
+def _fail(message: str) -> None:
+    console.print(f"[red]error:[/red] {message}")
+    raise typer.Exit(2)
+
+
+# Command groups register themselves on import. One line each; keep them sorted.
+from llpl.cli import sim  # noqa: E402,F401

@@ -1,0 +1,75 @@
+"""`llpl simulate` and (for now) `llpl reproduce`."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path as FsPath
+
+import typer
+
+from llpl.cli import ModelName, VehicleName, _fail, app, console, metrics_table, progress_bar
+
+
+@app.command()
+def simulate(
+    track: str = typer.Option("curved-road", help="dlc, curved-road, or a CSV file (x, y[, speed, section])"),
+    vehicle: VehicleName = typer.Option(VehicleName.bmw_320i, help="CommonRoad parameter set"),
+    model: ModelName = typer.Option(ModelName.mb, help="vehicle model: ks, st, std, mb (multi-body)"),
+    controller: str = typer.Option("stanley", help="stanley, pure-pursuit, mpc, or a policy folder/store"),
+    speed: float = typer.Option(None, help="constant speed [m/s] instead of the track's profile"),
+    seed: int = typer.Option(0),
+    out: FsPath = typer.Option(FsPath("out/simulate"), help="output folder"),
+):
+    """Drive one controller along a track in closed loop; write log.parquet, metrics.json and a plot."""
+    from llpl.controllers import make_controller
+    from llpl.data.logs import write_log
+    from llpl.report.figures import rollout_figure, save
+    from llpl.sim.rollout import SimConfig, rollout
+    from llpl.track import load_track
+    from llpl.vehicle import load_vehicle
+
+    try:
+        path = load_track(track, speed)
+        veh = load_vehicle(vehicle.value)
+        ctrl = make_controller(controller, veh, path)
+    except (ValueError, FileNotFoundError) as exc:
+        _fail(str(exc))
+    config = SimConfig(model=model.value)
+    with progress_bar() as bar:
+        task = bar.add_task(f"{controller} on {path.name}", total=1.0)
+        result = rollout(path, veh, ctrl, config, seed=seed, progress=lambda f: bar.update(task, completed=f))
+        bar.update(task, completed=1.0)
+    out.mkdir(parents=True, exist_ok=True)
+    write_log(result.log, out / "log.parquet")
+    summary = {
+        "track": path.name,
+        "vehicle": veh.name,
+        "model": model.value,
+        "controller": controller,
+        "completed": result.completed,
+        "real_time_factor": result.real_time_factor,
+        "metrics": result.metrics,
+    }
+    (out / "metrics.json").write_text(json.dumps(summary, indent=2))
+    save(rollout_figure(path, {controller: result.log}, f"{controller} on {path.name}"), out / "rollout.png")
+    console.print(metrics_table(result.metrics, f"{controller} on {path.name} ({veh.name}, {model.value})"))
+    status = "completed" if result.completed else "[red]LOST the path"
+    console.print(f"{status}; real-time factor {result.real_time_factor:.0f}x; wrote {out}/")
+
+
+@app.command()
+def reproduce(
+    out: FsPath = typer.Option(FsPath("results"), help="output folder"),
+    quick: bool = typer.Option(False, help="a short version of every experiment"),
+    seeds: int = typer.Option(3, help="number of seeds"),
+):
+    """The main job. For now: Stanley on the 7 km curved road on the multi-body plant."""
+    simulate(
+        track="curved-road",
+        vehicle=VehicleName.bmw_320i,
+        model=ModelName.mb,
+        controller="stanley",
+        speed=None,
+        seed=0,
+        out=out / "simulate",
+    )

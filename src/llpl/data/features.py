@@ -1,0 +1,155 @@
+"""The policy's features (paper eq. 4-6): s_k = (x_k, dx*_k) and the label delta_k.
+
+x_k  = (speed v [m/s], yaw rate r [rad/s]) from the wheel-speed sensor and the IMU.
+dx*_k = (d_lat [m], d_yaw [rad]): where the vehicle went within the window dt, expressed in the vehicle
+        frame at k: lateral displacement of the rear axle and heading change.
+
+Why the rear axle: with only IMU and speed there is no measurement of side slip, and dead reckoning must
+assume the measured point moves along the heading. That holds well at the rear axle (its slip angle is
+the rear tyres' slip angle, small at normal lateral accelerations) and badly at the centre of gravity. The
+same point is used when driving: the target is the reference path's pose `window` seconds ahead at the
+current speed, seen from the rear axle (`target_from_path`). Training (from logs) and driving (from the
+path) share `window_displacement`, so they cannot drift apart.
+
+The longitudinal displacement (about v * dt) is left out: it repeats the speed. The lateral acceleration is
+left out of x_k: it responds to the steering within a few tens of milliseconds and so leaks the label
+(the copycat problem of behaviour cloning).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from llpl.types import Log
+
+FEATURES = ("speed", "yaw_rate", "d_lat", "d_yaw")
+DEFAULT_WINDOW = 0.3  # dt [s]; see docs/architecture.md for the experiment behind it
+DEFAULT_RATE = 100.0  # resampling clock [Hz]
+# a stream gap longer than this many nominal periods is not bridged by interpolation
+GAP_PERIODS = 3.5
+
+
+@dataclass
+class Samples:
+    """Training samples: s (N, 4) in FEATURES order, delta (N,) [rad], t (N,) [s]."""
+
+    s: np.ndarray
+    delta: np.ndarray
+    t: np.ndarray
+    meta: dict = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.delta)
+
+    def subset(self, idx) -> Samples:
+        return Samples(self.s[idx], self.delta[idx], self.t[idx], dict(self.meta))
+
+    @staticmethod
+    def concat(parts: list[Samples]) -> Samples:
+        parts = [p for p in parts if len(p)]
+        if not parts:
+            return Samples(np.zeros((0, len(FEATURES))), np.zeros(0), np.zeros(0))
+        return Samples(
+            np.concatenate([p.s for p in parts]),
+            np.concatenate([p.delta for p in parts]),
+            np.concatenate([p.t for p in parts]),
+            dict(parts[0].meta),
+        )
+
+
+def _valid_support(t_stream: np.ndarray, t_query: np.ndarray, max_gap: float) -> np.ndarray:
+    """True where t_query lies within the stream's span and not inside a gap longer than max_gap."""
+    if len(t_stream) < 2:
+        return np.zeros(len(t_query), dtype=bool)
+    i = np.searchsorted(t_stream, t_query, side="right")
+    inside = (i > 0) & (i < len(t_stream))
+    i = np.clip(i, 1, len(t_stream) - 1)
+    ok = (t_stream[i] - t_stream[i - 1]) <= max_gap
+    return inside & ok | (t_query == t_stream[-1])
+
+
+def _nominal_period(t: np.ndarray) -> float:
+    d = np.diff(t)
+    return float(np.median(d)) if len(d) else 1.0
+
+
+@dataclass
+class Resampled:
+    t: np.ndarray  # (M,) common clock [s]
+    speed: np.ndarray
+    yaw_rate: np.ndarray
+    delta: np.ndarray
+    valid: np.ndarray  # (M,) bool: every stream has real support here
+
+
+def resample(log: Log, rate: float = DEFAULT_RATE) -> Resampled:
+    """Put speed, yaw rate and steering on one clock at `rate`, linear interpolation, gaps not bridged."""
+    imu, spd, steer = log["imu"], log["speed"], log["steering"]
+    t0 = max(imu["t"][0], spd["t"][0], steer["t"][0])
+    t1 = min(imu["t"][-1], spd["t"][-1], steer["t"][-1])
+    if not t1 > t0:
+        raise ValueError("the IMU, speed and steering streams do not overlap in time")
+    t = np.arange(t0, t1 + 1e-9, 1.0 / rate)
+    valid = np.ones(len(t), dtype=bool)
+    for stream in (imu, spd, steer):
+        valid &= _valid_support(stream["t"], t, GAP_PERIODS * _nominal_period(stream["t"]))
+    return Resampled(
+        t,
+        np.interp(t, spd["t"], spd["speed"]),
+        np.interp(t, imu["t"], imu["yaw_rate"]),
+        np.interp(t, steer["t"], steer["angle"]),
+        valid,
+    )
+
+
+def dead_reckon(t: np.ndarray, speed: np.ndarray, yaw_rate: np.ndarray):
+    """Rear-axle trajectory (x, y, psi) from speed and yaw rate, trapezoidal integration from (0, 0, 0)."""
+    dt = np.diff(t)
+    psi = np.concatenate([[0.0], np.cumsum(0.5 * (yaw_rate[1:] + yaw_rate[:-1]) * dt)])
+    vx, vy = speed * np.cos(psi), speed * np.sin(psi)
+    x = np.concatenate([[0.0], np.cumsum(0.5 * (vx[1:] + vx[:-1]) * dt)])
+    y = np.concatenate([[0.0], np.cumsum(0.5 * (vy[1:] + vy[:-1]) * dt)])
+    return x, y, psi
+
+
+def window_displacement(x0, y0, psi0, x1, y1, psi1):
+    """(d_lat, d_yaw): pose 1 seen from pose 0's frame (lateral left positive); works on arrays too."""
+    dx, dy = x1 - x0, y1 - y0
+    d_lat = -np.sin(psi0) * dx + np.cos(psi0) * dy
+    d_yaw = (psi1 - psi0 + np.pi) % (2.0 * np.pi) - np.pi
+    return d_lat, d_yaw
+
+
+def samples_from_log(log: Log, window: float = DEFAULT_WINDOW, rate: float = DEFAULT_RATE) -> Samples:
+    """Eq. (4)-(6): samples (x_k, dx*_k, delta_k) from a log's IMU, speed and steering streams.
+
+    A sample k is kept only if every stream has real support over [t_k, t_k + window] (no gap is bridged).
+    """
+    r = resample(log, rate)
+    n = int(round(window * rate))
+    if n < 1:
+        raise ValueError(f"window {window} s is shorter than one sample at {rate} Hz")
+    if len(r.t) <= n:
+        return Samples(np.zeros((0, len(FEATURES))), np.zeros(0), np.zeros(0), {"window": window})
+    x, y, psi = dead_reckon(r.t, r.speed, r.yaw_rate)
+    k = np.arange(len(r.t) - n)
+    d_lat, d_yaw = window_displacement(x[k], y[k], psi[k], x[k + n], y[k + n], psi[k + n])
+    # valid if no invalid resampled point falls in [k, k + n]
+    bad = np.concatenate([[0], np.cumsum(~r.valid)])
+    ok = (bad[k + n + 1] - bad[k]) == 0
+    s = np.column_stack([r.speed[k], r.yaw_rate[k], d_lat, d_yaw])[ok]
+    meta = {"window": window, "rate": rate, "source": log.meta.get("source", "")}
+    return Samples(s, r.delta[k][ok], r.t[k][ok], meta)
+
+
+def target_from_path(path, x, y, yaw, s, speed, yaw_rate, rear_offset, window=DEFAULT_WINDOW):
+    """The policy input when driving: (v, r) now, and the reference pose `window` ahead at the current
+    speed seen from the rear axle. x, y: centre of gravity [m]; rear_offset: CoG to rear axle [m]."""
+    rx = x - rear_offset * math.cos(yaw)
+    ry = y - rear_offset * math.sin(yaw)
+    gx, gy, gpsi = path.pose_ahead(s - rear_offset, speed, window)
+    d_lat, d_yaw = window_displacement(rx, ry, yaw, gx, gy, gpsi)
+    return np.array([speed, yaw_rate, d_lat, d_yaw])

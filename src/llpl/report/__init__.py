@@ -1,0 +1,1 @@
+"""Reports: figures (the only matplotlib import), tables and HTML/Markdown assembly."""

@@ -1,0 +1,18 @@
+"""Reference paths: arc length, heading, curvature, projection, and the paper's roads."""
+
+from llpl.track.builders import curved_road, double_lane_change
+from llpl.track.io import read_track_csv
+from llpl.track.path import Path, Projection
+
+__all__ = ["Path", "Projection", "curved_road", "double_lane_change", "read_track_csv", "load_track"]
+
+
+def load_track(name: str, speed: float | None = None) -> Path:
+    """A track by name (`dlc`, `curved-road`) or from a CSV file; `speed` overrides the speed profile."""
+    if name == "dlc":
+        path = double_lane_change(speed=speed or 12.0)
+    elif name == "curved-road":
+        path = curved_road()
+    else:
+        path = read_track_csv(name)
+    return path.with_speed(speed) if speed is not None else path

@@ -1,0 +1,71 @@
+"""Fixed-step RK4 integration of the compiled models, with the steering servo inside the step.
+
+`advance` is the only place where vehicle state moves forward in time. The steering servo (see
+`llpl.vehicle.actuator`) is evaluated at every RK4 sub-step, because it is part of the continuous plant:
+its output, the steering velocity, is the model's first input.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numba
+import numpy as np
+
+from llpl.vehicle.models import outputs, rhs
+from llpl.vehicle.params import ParamsNT
+
+
+@numba.njit(cache=True)
+def rk4(model: int, x, u, p, h: float):
+    """One classical Runge-Kutta step of size h [s]. CommonRoad's MB and STD functions clip negative wheel
+    speeds in their argument, so each stage gets its own array."""
+    k1 = rhs(model, x.copy(), u, p)
+    k2 = rhs(model, x + 0.5 * h * k1, u, p)
+    k3 = rhs(model, x + 0.5 * h * k2, u, p)
+    k4 = rhs(model, x + h * k3, u, p)
+    return x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+
+@numba.njit(cache=True)
+def servo_rate(delta_cmd: float, delta: float, tau: float, h: float, p) -> float:
+    """Steering velocity [rad/s] of a first-order servo towards the commanded angle, within the vehicle's
+    angle and rate limits (CommonRoad's steering_constraints applies the same limits inside the model)."""
+    target = min(max(delta_cmd, p.steering.min), p.steering.max)
+    rate = (target - delta) / max(tau, h)
+    return min(max(rate, p.steering.v_min), p.steering.v_max)
+
+
+@numba.njit(cache=True)
+def advance(model: int, x, delta_cmd: float, accel: float, p, dt: float, n_sub: int, tau: float, out):
+    """Advance the state by dt [s] in n_sub RK4 steps; write the outputs (see models.outputs) into `out`."""
+    h = dt / n_sub
+    u = np.empty(2)
+    u[1] = accel
+    for _ in range(n_sub):
+        u[0] = servo_rate(delta_cmd, x[2], tau, h, p)
+        x = rk4(model, x, u, p, h)
+    u[0] = servo_rate(delta_cmd, x[2], tau, h, p)
+    xdot = rhs(model, x.copy(), u, p)
+    outputs(model, x, xdot, p, out)
+    return x
+
+
+@lru_cache(maxsize=32)
+def plant_step(p: ParamsNT):
+    """A step function with the vehicle's parameters baked in as compile-time constants.
+
+    Passing the ~100-field parameter tuple from Python on every call costs about 15 us of unboxing; a
+    closure freezes it instead (about 1 s to compile once per vehicle and process).
+    """
+
+    @numba.njit
+    def step(model, x, delta_cmd, accel, dt, n_sub, tau, out):
+        return advance(model, x, delta_cmd, accel, p, dt, n_sub, tau, out)
+
+    return step
+
+
+def substeps(dt: float, max_dt: float) -> int:
+    """Number of RK4 sub-steps so that each is at most max_dt."""
+    return max(1, int(np.ceil(dt / max_dt - 1e-9)))
