@@ -35,7 +35,7 @@ class Observation(NamedTuple):
     v_ref: float  # reference speed at s [m/s]
     section: int  # index into path.sections
     index: int  # projection index (hint for further projections)
-    path: Path  # the reference path
+    path: Path | None  # the reference path (None when driving in an open area)
 
 
 @runtime_checkable

@@ -42,11 +42,17 @@ class SimConfig:
 
 
 class Simulation:
-    """A vehicle on a path. `reset()` returns the first observation, `step(cmd)` the next."""
+    """A vehicle on a path. `reset()` returns the first observation, `step(cmd)` the next.
+
+    With `path=None` the vehicle drives in an open area (the demonstrator's case): path-relative fields of
+    the observation are zero, the speed reference comes from `speed_profile(t)`, and the run ends after
+    `duration` seconds. `disturbance(t, x, rng) -> x` may perturb the plant state after each step (rough
+    terrain); `lost` is the lateral error [m] at which a run is abandoned (None: never).
+    """
 
     def __init__(
         self,
-        path: Path,
+        path: Path | None,
         vehicle: Vehicle,
         config: SimConfig = SimConfig(),
         seed: int = 0,
@@ -54,14 +60,27 @@ class Simulation:
         s_end: float | None = None,
         lateral_offset: float = 0.0,
         disturbance: Callable[[float, np.ndarray, np.random.Generator], np.ndarray] | None = None,
+        duration: float | None = None,
+        speed_profile: Callable[[float], float] | None = None,
+        lost: float | None = LOST,
+        initial_speed: float | None = None,
     ):
+        if path is None and duration is None:
+            raise ValueError("open-area driving (path=None) needs a duration")
+        if path is None and speed_profile is None:
+            raise ValueError("open-area driving (path=None) needs a speed_profile")
         self.path, self.vehicle, self.config = path, vehicle, config
         self.model = get_model(config.model)
         self.seed = seed
         self.s_start = s_start
-        self.s_end = min(s_end if s_end is not None else path.length, path.length) - 0.5
+        length = path.length if path is not None else np.inf
+        self.s_end = min(s_end if s_end is not None else length, length) - 0.5
         self.lateral_offset = lateral_offset
         self.disturbance = disturbance
+        self.duration = duration
+        self.speed_profile = speed_profile
+        self.lost_limit = lost
+        self.initial_speed = initial_speed
         self._step = plant_step(vehicle.p)
         self._n_sub = substeps(config.dt, config.max_sub_dt or self.model.max_dt)
         self._dead_steps = int(round(config.actuator.dead_time / config.dt))
@@ -71,10 +90,15 @@ class Simulation:
         p, path = self.vehicle.p, self.path
         self.rng = np.random.default_rng(self.seed)
         self.t = 0.0
-        x0, y0, psi0 = path.pose_at(self.s_start)
+        x0, y0, psi0 = path.pose_at(self.s_start) if path is not None else (0.0, 0.0, 0.0)
         x0 -= self.lateral_offset * np.sin(psi0)
         y0 += self.lateral_offset * np.cos(psi0)
-        v0 = float(path.speed[path.index_at(self.s_start)])
+        if self.initial_speed is not None:
+            v0 = float(self.initial_speed)
+        elif self.speed_profile is not None:
+            v0 = float(self.speed_profile(0.0))
+        else:
+            v0 = float(path.speed[path.index_at(self.s_start)])
         self.x = self.model.initial_state(p, x=x0, y=y0, yaw=psi0, speed=v0)
         self.out = np.zeros(9)
         self._step(self.model.id, self.x.copy(), 0.0, 0.0, 1e-6, 1, 0.1, self.out)  # outputs at t = 0
@@ -87,7 +111,7 @@ class Simulation:
         self.lost = False
         self._rows: list[tuple] = []
         self._truth: list[np.ndarray] = []
-        return self._observe(command=0.0, record=False)
+        return self._observe()
 
     def step(self, command: float) -> Observation:
         if self.done:
@@ -105,26 +129,29 @@ class Simulation:
         self.t += c.dt
         if not np.isfinite(self.out).all():
             raise FloatingPointError(f"plant state became non-finite at t = {self.t:.2f} s")
-        return self._observe(command)
+        return self._observe()
 
     # ------------------------------------------------------------------ internals
-    def _observe(self, command: float, record: bool = True) -> Observation:
+    def _observe(self) -> Observation:
         o = self.out
-        truth = {"imu": o[5:8], "speed": o[3:4], "steering": o[8:9]}
-        self.sensors.sample(self.t, truth, self.config.dt)
-        pr = self.path.project(o[0], o[1], o[2], self.hint)
-        self.hint = pr.index
-        imu, spd, steer = (
-            self.sensors.latest["imu"],
-            self.sensors.latest["speed"],
-            self.sensors.latest["steering"],
-        )
-        self.lost = abs(pr.e_lat) > LOST
-        self.done = pr.s >= self.s_end or self.lost
-        i = pr.index
+        sensors = self.sensors
+        sensors.sample(self.t, {"imu": o[5:8], "speed": o[3:4], "steering": o[8:9]}, self.config.dt)
+        imu, spd, steer = sensors.latest["imu"], sensors.latest["speed"], sensors.latest["steering"]
+        if self.path is not None:
+            pr = self.path.project(o[0], o[1], o[2], self.hint)
+            self.hint = i = pr.index
+            s, e_lat, e_psi, kappa = pr.s, pr.e_lat, pr.e_psi, pr.kappa
+            v_ref, section = float(self.path.speed[i]), int(self.path.section[i])
+        else:
+            i, s, e_lat, e_psi, kappa, v_ref, section = 0, 0.0, 0.0, 0.0, 0.0, 0.0, 0
+        if self.speed_profile is not None:
+            v_ref = float(self.speed_profile(self.t))
+        self.lost = self.lost_limit is not None and abs(e_lat) > self.lost_limit
+        timeout = self.duration is not None and self.t >= self.duration - 1e-9
+        self.done = s >= self.s_end or self.lost or timeout
         self._obs = Observation(
-            self.t, o[0], o[1], o[2], spd[0], imu[0], imu[1], imu[2], steer[0], pr.s, pr.e_lat, pr.e_psi,
-            pr.kappa, float(self.path.speed[i]), int(self.path.section[i]), i, self.path,
+            self.t, o[0], o[1], o[2], spd[0], imu[0], imu[1], imu[2], steer[0], s, e_lat, e_psi,
+            kappa, v_ref, section, i, self.path,
         )  # fmt: skip
         return self._obs
 
@@ -148,8 +175,8 @@ class Simulation:
             "vehicle": self.vehicle.name,
             "model": self.config.model,
             "dt": self.config.dt,
-            "track": self.path.name,
-            "sections": list(self.path.sections),
+            "track": self.path.name if self.path is not None else "open-area",
+            "sections": list(self.path.sections) if self.path is not None else [],
             "seed": self.seed,
             "wheelbase": self.vehicle.wheelbase,
             "steer_max": self.vehicle.steer_max,
