@@ -199,7 +199,7 @@ class RolloutResult:
 
 
 def rollout(
-    path: Path,
+    path: Path | None,
     vehicle: Vehicle,
     controller: Controller,
     config: SimConfig = SimConfig(),
@@ -208,19 +208,20 @@ def rollout(
     s_start: float = 0.0,
     s_end: float | None = None,
     lateral_offset: float = 0.0,
-    disturbance=None,
     progress: Callable[[float], None] | None = None,
     on_step: Callable[[Observation, float], None] | None = None,
+    **options,
 ) -> RolloutResult:
     """Drive `controller` along `path` from s_start to s_end; returns the log and the metrics.
 
     `progress(fraction)` is called about every simulated second; `on_step(obs, command)` after every
-    control step (the lifelong controller uses it to collect data)."""
-    sim = Simulation(path, vehicle, config, seed, s_start, s_end, lateral_offset, disturbance)
+    control step (the lifelong controller uses it to collect data). Other keyword `options` go to
+    `Simulation` (disturbance, duration, speed_profile, lost, initial_speed)."""
+    sim = Simulation(path, vehicle, config, seed, s_start, s_end, lateral_offset, **options)
     obs = sim.reset()
     if hasattr(controller, "reset"):
         controller.reset()
-    span = max(sim.s_end - s_start, 1e-9)
+    span = max(sim.s_end - s_start, 1e-9) if path is not None else sim.duration
     every = max(1, int(round(1.0 / config.dt)))
     steps = 0
     t0 = time.perf_counter()
@@ -231,7 +232,9 @@ def rollout(
         if on_step is not None:
             on_step(obs, command)
         if progress is not None and steps % every == 0:
-            progress(min((obs.s - s_start) / span, 1.0))
+            done = obs.s - s_start if path is not None else obs.t
+            progress(min(done / span, 1.0))
     wall = time.perf_counter() - t0
     log = sim.log()
-    return RolloutResult(log, tracking_metrics(log, path, vehicle), not sim.lost, wall, steps)
+    metrics = tracking_metrics(log, path, vehicle) if path is not None else {}
+    return RolloutResult(log, metrics, not sim.lost, wall, steps)
