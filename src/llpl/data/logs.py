@@ -3,6 +3,9 @@
 Columns: `stream` (dictionary-encoded name), `t` [s], and one column per channel named `stream.channel`,
 null in rows of other streams. The log's metadata is stored as JSON under the schema metadata key `llpl`.
 See docs/log-format.md.
+
+`read_log` validates on every read (llpl.data.schema) and attaches the validation report under
+`meta["validation"]`; `write_log` drops that key again, since it is recomputed on each read.
 """
 
 from __future__ import annotations
@@ -14,10 +17,10 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from llpl.data.schema import FORMAT_VERSION, Issue, LogValidationError, validate_log
 from llpl.types import Log
 
 META_KEY = b"llpl"
-FORMAT_VERSION = 1
 
 
 def write_log(log: Log, filename: str | FsPath) -> None:
@@ -47,7 +50,7 @@ def write_log(log: Log, filename: str | FsPath) -> None:
     }
     for key, (values, mask) in columns.items():
         arrays[key] = pa.array(values, mask=mask)
-    meta = {"format_version": FORMAT_VERSION, **log.meta}
+    meta = {"format_version": FORMAT_VERSION, **{k: v for k, v in log.meta.items() if k != "validation"}}
     table = pa.table(arrays).replace_schema_metadata({META_KEY: json.dumps(meta).encode()})
     tmp = fn.with_name(fn.name + ".tmp")
     pq.write_table(table, tmp, compression="zstd")
@@ -69,3 +72,61 @@ def read_log_unvalidated(filename: str | FsPath) -> Log:
                 cols[key[len(name) + 1 :]] = table.column(key).to_numpy(zero_copy_only=False)[mask]
         streams[name] = cols
     return Log(streams, meta)
+
+
+def _fail(fn, message, stream=None, fld=None, row=None):
+    raise LogValidationError(str(fn), [Issue(stream, fld, row, message)])
+
+
+def read_log(filename: str | FsPath, repair: bool = False) -> Log:
+    """Read and validate a log. Raises LogValidationError (a ValueError) naming the file, the stream.field
+    and the row of every problem. With `repair=True` exact repairs (dropping exactly duplicated rows) are
+    made and listed in `log.meta["validation"]["repairs"]`; nothing is ever changed silently."""
+    fn = FsPath(filename)
+    if not fn.exists():
+        _fail(fn, "no such file")
+    if fn.stat().st_size == 0:
+        _fail(fn, "empty file (0 bytes)")
+    try:
+        table = pq.read_table(fn)
+    except Exception as exc:  # pyarrow raises several types for truncated or foreign files
+        _fail(fn, f"not a readable Parquet log (truncated or another format?): {exc}")
+    try:
+        meta = json.loads((table.schema.metadata or {}).get(META_KEY, b"{}"))
+    except (ValueError, UnicodeDecodeError) as exc:
+        _fail(fn, f"metadata under key 'llpl' is not valid JSON: {exc}", fld="llpl")
+    if not isinstance(meta, dict):
+        _fail(fn, "metadata under key 'llpl' must be a JSON object", fld="llpl")
+    for col in ("stream", "t"):
+        if col not in table.column_names:
+            _fail(fn, f"column '{col}' missing; a log has columns stream, t and stream.channel", fld=col)
+    if table.num_rows == 0:
+        _fail(fn, "the file holds no rows")
+    stream_col = table.column("stream")
+    if stream_col.null_count:
+        row = int(np.flatnonzero(stream_col.is_null().to_numpy(zero_copy_only=False))[0])
+        _fail(fn, "stream name is null", fld="stream", row=row)
+    names = stream_col.cast(pa.string()).to_numpy(zero_copy_only=False).astype(str)
+    issues = []
+    t_col = table.column("t")
+    streams, rows = {}, {}
+    for name in dict.fromkeys(names.tolist()):
+        mask = names == name
+        idx = np.flatnonzero(mask)
+        rows[name] = idx
+        cols = {}
+        for key in ["t"] + [k for k in table.column_names if k.startswith(name + ".")]:
+            ch = "t" if key == "t" else key[len(name) + 1 :]
+            col = (t_col if key == "t" else table.column(key)).take(pa.array(idx))
+            if col.null_count:
+                null = col.is_null().to_numpy(zero_copy_only=False)
+                i = int(np.flatnonzero(null)[0])
+                issues.append(Issue(name, ch, i, f"null value ({int(null.sum())} such rows)", int(idx[i])))
+                continue
+            cols[ch] = col.to_numpy(zero_copy_only=False)
+        streams[name] = cols
+    if issues:
+        raise LogValidationError(str(fn), issues)
+    log, report = validate_log(Log(streams, meta), str(fn), repair, rows)
+    log.meta["validation"] = report.to_dict()
+    return log
