@@ -1,0 +1,156 @@
+"""Average Gradient Episodic Memory (A-GEM, Chaudhry et al. 2019), paper eq. (9)-(11).
+
+Eq. (9): learn the new data D_t without increasing the loss on the episodic memory M. A-GEM turns the loss
+constraint into a constraint on the step direction, eq. (10):
+
+    min_g~ ||g~ - g||^2   s.t.   g~ . g_ref >= 0,
+
+with g the gradient of the loss on a batch of new data and g_ref the gradient on a random memory batch. Its
+closed-form solution, eq. (11), projects g onto the half-space where it does not oppose g_ref:
+
+    g~ = g - (g . g_ref) / (g_ref . g_ref) g_ref     only when g . g_ref < 0 (else g~ = g).
+
+`project_gradient` is that formula on flat tensors; `agem_fit` is a thin loop around it.
+
+Optimiser: the paper's A-GEM is a projected *gradient* step. Here the projected gradient g~ is written into
+the parameters' .grad and handed to the configured optimiser. With "sgd" that is exactly A-GEM; with "adam"
+(the default, as in the feasibility runs recorded in docs/architecture.md) Adam rescales g~ per parameter with
+its moment estimates, so the step actually taken is not guaranteed to satisfy g~ . g_ref >= 0 - only its
+input is. Adam was kept because plain SGD on this small tanh network needed many more epochs.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import torch
+
+OPTIMISERS = ("adam", "sgd")
+
+
+def project_gradient(g: torch.Tensor, g_ref: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
+    """Eq. (11): g~ for flat gradients g, g_ref (P,). Returns g itself when no projection is needed.
+
+    Guard: when |g_ref|^2 < eps the memory is already fitted (or the batch is degenerate) and there is no
+    direction to protect; dividing by ~0 would blow g~ up, so g is returned unchanged.
+    """
+    dot = torch.dot(g, g_ref)
+    ref_sq = torch.dot(g_ref, g_ref)
+    if ref_sq < eps or dot >= 0:
+        return g
+    return g - (dot / ref_sq) * g_ref
+
+
+@dataclass(frozen=True)
+class AgemConfig:
+    epochs: int = 30  # passes over the new data D_t
+    batch_size: int = 256  # new-data minibatch [samples]
+    memory_batch_size: int = 256  # memory batch for g_ref, drawn afresh every step [samples]
+    lr: float = 3e-4  # optimiser step size
+    optimiser: str = "adam"  # "adam" (projected gradient fed to Adam; see module doc) or "sgd" (exact A-GEM)
+    weight_decay: float = 0.0
+
+    def __post_init__(self):
+        if self.optimiser not in OPTIMISERS:
+            raise ValueError(f"optimiser must be one of {OPTIMISERS}, got {self.optimiser!r}")
+        if self.epochs < 0 or self.batch_size < 1 or self.memory_batch_size < 1:
+            raise ValueError("epochs must be >= 0 and batch sizes >= 1")
+        if not self.lr > 0 or self.weight_decay < 0:
+            raise ValueError(f"lr must be > 0 and weight_decay >= 0, got {self.lr}, {self.weight_decay}")
+
+
+def _flat_grad(loss: torch.Tensor, params: list[torch.Tensor]) -> torch.Tensor:
+    grads = torch.autograd.grad(loss, params, allow_unused=True)
+    return torch.cat(
+        [(torch.zeros_like(p) if g is None else g).reshape(-1) for p, g in zip(params, grads, strict=True)]
+    )
+
+
+def _mse(net: torch.nn.Module, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    return ((net(x).reshape(-1) - y.reshape(-1)) ** 2).mean()  # eq. (15)
+
+
+def _as_tensor(a, dtype) -> torch.Tensor:
+    return torch.as_tensor(a, dtype=dtype)
+
+
+def agem_fit(
+    net: torch.nn.Module,
+    X_new,
+    y_new,
+    X_mem,
+    y_mem,
+    config: AgemConfig = AgemConfig(),
+    generator: torch.Generator | None = None,
+) -> dict:
+    """Update `net` in place on the new data with A-GEM against the memory (eq. 9-11, MSE loss eq. 15).
+
+    X_new (N, d), y_new (N,), X_mem (M, d), y_mem (M,): *standardised* inputs (tensors or arrays) and steering
+    labels [rad]. An empty memory means nothing to protect: plain fine-tuning (stats["projections"] == 0).
+    Returns stats: steps, projections (steps where g . g_ref < 0), loss_new / loss_mem (mean batch loss per
+    epoch), seconds.
+    """
+    g_rng = generator if generator is not None else torch.Generator().manual_seed(0)
+    params = [p for p in net.parameters() if p.requires_grad]
+    dtype = params[0].dtype
+    X_new, y_new = _as_tensor(X_new, dtype), _as_tensor(y_new, dtype).reshape(-1)
+    X_mem, y_mem = _as_tensor(X_mem, dtype), _as_tensor(y_mem, dtype).reshape(-1)
+    if len(X_new) != len(y_new) or len(X_mem) != len(y_mem):
+        raise ValueError(
+            f"inputs and labels differ in length: new {len(X_new)} vs {len(y_new)}, "
+            f"memory {len(X_mem)} vs {len(y_mem)}"
+        )
+    if config.optimiser == "adam":
+        opt = torch.optim.Adam(params, lr=config.lr, weight_decay=config.weight_decay)
+    else:
+        opt = torch.optim.SGD(params, lr=config.lr, weight_decay=config.weight_decay)
+    n, m = len(y_new), len(y_mem)
+    steps = projections = 0
+    loss_new_curve: list[float] = []
+    loss_mem_curve: list[float] = []
+    t0 = time.perf_counter()
+    was_training = net.training
+    net.train()
+    for _ in range(config.epochs if n else 0):
+        perm = torch.randperm(n, generator=g_rng)
+        sum_new = sum_mem = 0.0
+        batches = 0
+        for i in range(0, n, config.batch_size):
+            b = perm[i : i + config.batch_size]
+            loss = _mse(net, X_new[b], y_new[b])
+            g = _flat_grad(loss, params)  # dl(f_theta, D_t)/dtheta
+            if m:
+                # a fresh random memory batch every step (A-GEM's M in eq. 9), drawn with replacement (cheap
+                # on a 50k memory); the whole memory when it is no larger than one batch
+                if m <= config.memory_batch_size:
+                    mb = slice(None)
+                else:
+                    mb = torch.randint(0, m, (config.memory_batch_size,), generator=g_rng)
+                loss_ref = _mse(net, X_mem[mb], y_mem[mb])
+                g_ref = _flat_grad(loss_ref, params)  # dl(f_theta, M)/dtheta
+                g_tilde = project_gradient(g, g_ref)  # eq. (10)-(11)
+                projections += int(g_tilde is not g)
+                sum_mem += float(loss_ref.detach())
+            else:
+                g_tilde = g
+            offset = 0
+            for p in params:  # write g~ back as the parameters' gradient
+                k = p.numel()
+                p.grad = g_tilde[offset : offset + k].view_as(p).clone()
+                offset += k
+            opt.step()
+            steps += 1
+            batches += 1
+            sum_new += float(loss.detach())
+        loss_new_curve.append(sum_new / batches)
+        if m:
+            loss_mem_curve.append(sum_mem / batches)
+    net.train(was_training)
+    return {
+        "steps": steps,
+        "projections": projections,
+        "loss_new": loss_new_curve,
+        "loss_mem": loss_mem_curve,
+        "seconds": time.perf_counter() - t0,
+    }
