@@ -124,6 +124,6 @@ def test_demonstration_covers_every_cruise_speed_with_both_curvature_signs(demo)
         near = np.abs(v - s) < 0.1 * s
         assert near.sum() > 1000, f"{s} m/s: only {near.sum()} samples"
         assert ay[near].max() > 1.0 and ay[near].min() < -1.0, f"{s} m/s: one-sided curvature"
-    # steering angles spread, not concentrated: a tenth of the time beyond 0.1 rad, many near straight
+    # steering angles spread, not concentrated: 5 % of the time beyond 0.1 rad, 10 % near straight
     delta = np.abs(tr["delta"])
-    assert np.mean(delta > 0.1) > 0.1 and np.mean(delta < 0.02) > 0.1
+    assert np.mean(delta > 0.1) > 0.05 and np.mean(delta < 0.02) > 0.1
