@@ -1,0 +1,163 @@
+"""The update gate: a candidate policy replaces the incumbent only if it is demonstrably no worse.
+
+A-GEM (eq. 9-11) keeps the loss on a memory *batch* from rising within a step; it does not promise that the
+finished update is better where it matters. The gate checks that, on data the candidate did not train on:
+
+1. outputs are finite and within +-steer_max on every evaluation input;
+2. overall: MSE against delta (eq. 15) on the held-out incremental data and, separately, on the memory is
+   no worse than the incumbent's, up to a small tolerance (relative and absolute);
+3. per slice: no speed bin x curvature bin (curvature ~ yaw_rate / speed [1/m]) with enough samples is
+   markedly worse (a larger tolerance: a slice is a small sample, but a candidate that trades one regime
+   for the average must not pass);
+4. when a closed-loop check is given (a short drive in simulation: `closed_loop() -> (ok, details)`), it
+   passes. It runs only after the offline checks pass, since it is the expensive one.
+
+Which memory: pass the memory the candidate was constrained by (M_{i-1}), not the one updated with the new
+data. Its labels, demonstration ones included, are true inverse-dynamics examples (eq. 5-6), so a better
+inverse model fits them too. Any failure rejects with the reasons; the incumbent stays.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from llpl.data.features import FEATURES, Samples
+from llpl.learn.knowledge import Memory
+
+SPEED, YAW_RATE = FEATURES.index("speed"), FEATURES.index("yaw_rate")
+Predict = Callable[[np.ndarray], np.ndarray]
+ClosedLoop = Callable[[], tuple[bool, dict]]
+
+
+@dataclass(frozen=True)
+class GateConfig:
+    overall_rel_tol: float = 0.005  # candidate MSE <= incumbent MSE * (1 + this) + overall_abs_tol
+    overall_abs_tol: float = (
+        1e-8  # [rad^2]: (0.1 mrad)^2, so two near-perfect policies are not split by noise
+    )
+    slice_rel_tol: float = 0.25  # "markedly worse" on one slice: more than 25 % ...
+    slice_abs_tol: float = 1e-6  # ... and more than (1 mrad)^2 [rad^2]
+    min_slice_samples: int = 50  # slices with fewer samples (in the set being checked) are skipped
+    speed_edges: tuple[float, ...] = (0.0, 7.5, 12.5, 17.5, math.inf)  # [m/s]
+    curvature_edges: tuple[float, ...] = (-math.inf, -0.02, -0.005, 0.005, 0.02, math.inf)  # [1/m]
+    min_speed: float = 1.0  # speed floor for curvature = yaw_rate / speed [m/s]
+    steer_margin: float = 1e-6  # outputs up to steer_max + this [rad] count as within limits
+
+    def __post_init__(self):
+        for name in ("overall_rel_tol", "overall_abs_tol", "slice_rel_tol", "slice_abs_tol"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        for name in ("speed_edges", "curvature_edges"):
+            e = getattr(self, name)
+            if len(e) < 2 or any(b <= a for a, b in zip(e, e[1:], strict=False)):
+                raise ValueError(f"{name} must be increasing with at least two edges, got {e}")
+
+
+@dataclass(frozen=True)
+class GateDecision:
+    accepted: bool
+    reasons: tuple[str, ...]  # why it was rejected (empty when accepted)
+    stats: dict = field(default_factory=dict)
+
+
+def slice_ids(s: np.ndarray, config: GateConfig) -> np.ndarray:
+    """Slice index of each sample: speed bin * n_curvature_bins + curvature bin."""
+    v = s[:, SPEED]
+    kappa = s[:, YAW_RATE] / np.maximum(np.abs(v), config.min_speed)  # path curvature ~ r / v [1/m]
+    iv = np.clip(np.searchsorted(config.speed_edges, v, side="right") - 1, 0, len(config.speed_edges) - 2)
+    ik = np.clip(
+        np.searchsorted(config.curvature_edges, kappa, side="right") - 1, 0, len(config.curvature_edges) - 2
+    )
+    return iv * (len(config.curvature_edges) - 1) + ik
+
+
+def slice_name(i: int, config: GateConfig) -> str:
+    nk = len(config.curvature_edges) - 1
+    iv, ik = divmod(int(i), nk)
+    ve, ke = config.speed_edges, config.curvature_edges
+    return f"speed [{ve[iv]:g}, {ve[iv + 1]:g}) m/s x curvature [{ke[ik]:g}, {ke[ik + 1]:g}) 1/m"
+
+
+def _mse(pred: np.ndarray, delta: np.ndarray) -> float:
+    return float(np.mean((pred - delta) ** 2)) if len(delta) else math.nan
+
+
+def _worse(cand: float, inc: float, rel: float, abs_: float) -> bool:
+    if not math.isfinite(inc):
+        return not math.isfinite(cand)  # anything finite beats a broken incumbent
+    return cand > inc * (1.0 + rel) + abs_
+
+
+def _check_set(name, s, delta, cand, inc, config: GateConfig, reasons: list, stats: dict) -> None:
+    mc, mi = _mse(cand, delta), _mse(inc, delta)
+    stats[name] = {"n": len(delta), "mse_candidate": mc, "mse_incumbent": mi, "slices": {}}
+    if _worse(mc, mi, config.overall_rel_tol, config.overall_abs_tol):
+        reasons.append(
+            f"{name}: MSE {mc:.4g} rad^2 vs incumbent {mi:.4g} rad^2 ({100 * (mc / mi - 1):+.1f} %, "
+            f"tolerance {100 * config.overall_rel_tol:.1f} %)"
+        )
+    ids = slice_ids(s, config)
+    for i in np.unique(ids):
+        m = ids == i
+        n = int(m.sum())
+        if n < config.min_slice_samples:
+            continue
+        sc, si = _mse(cand[m], delta[m]), _mse(inc[m], delta[m])
+        stats[name]["slices"][slice_name(i, config)] = {"n": n, "mse_candidate": sc, "mse_incumbent": si}
+        if _worse(sc, si, config.slice_rel_tol, config.slice_abs_tol):
+            reasons.append(
+                f"{name}, slice {slice_name(i, config)} ({n} samples): MSE {sc:.4g} vs incumbent {si:.4g} "
+                f"rad^2 ({100 * (sc / si - 1):+.1f} %, tolerance {100 * config.slice_rel_tol:.0f} %)"
+            )
+
+
+def evaluate_gate(
+    candidate_predict: Predict,
+    incumbent_predict: Predict,
+    heldout: Samples,
+    memory: Memory,
+    steer_max: float,
+    closed_loop: ClosedLoop | None = None,
+    config: GateConfig = GateConfig(),
+) -> GateDecision:
+    """Accept the candidate only if every check in the module doc passes; otherwise reject with reasons.
+
+    candidate_predict / incumbent_predict: raw features s (N, 4) -> delta (N,) [rad] (Policy.predict).
+    heldout: incremental samples the candidate did not train on; memory: M_{i-1}; steer_max [rad].
+    """
+    sets = [(name, np.asarray(s, float), np.asarray(d, float).reshape(-1))
+            for name, s, d in (("held-out", heldout.s, heldout.delta), ("memory", memory.s, memory.delta))
+            if len(d)]  # fmt: skip
+    reasons: list[str] = []
+    stats: dict = {"steer_max": float(steer_max)}
+    if not sets:
+        return GateDecision(False, ("no held-out data or memory to judge the candidate on",), stats)
+    for name, s, d in sets:
+        cand = np.asarray(candidate_predict(s), dtype=float).reshape(-1)
+        inc = np.asarray(incumbent_predict(s), dtype=float).reshape(-1)
+        if len(cand) != len(d):
+            reasons.append(f"{name}: candidate returned {len(cand)} outputs for {len(d)} inputs")
+            continue
+        bad = ~np.isfinite(cand)
+        if bad.any():
+            reasons.append(
+                f"{name}: {int(bad.sum())} non-finite candidate outputs (first at row {int(np.argmax(bad))})"
+            )
+            continue
+        over = np.abs(cand) > steer_max + config.steer_margin
+        if over.any():
+            reasons.append(
+                f"{name}: {int(over.sum())} candidate outputs beyond +-{steer_max:.4g} rad "
+                f"(largest {float(np.abs(cand).max()):.4g} rad)"
+            )
+        _check_set(name, s, d, cand, inc, config, reasons, stats)
+    if not reasons and closed_loop is not None:
+        ok, details = closed_loop()
+        stats["closed_loop"] = details
+        if not ok:
+            reasons.append(f"closed-loop check failed: {details}")
+    return GateDecision(not reasons, tuple(reasons), stats)
