@@ -91,6 +91,36 @@ def test_memory_changes_are_written_as_a_difference(tmp_path, rng):
     assert removed == rec["removed"]
 
 
+def test_callers_memory_gets_the_store_ids_after_a_commit(tmp_path, rng):
+    """The lifelong loop keeps its own Memory object: after init and each commit it matches the store's,
+    ids included, so the next commit again writes only the difference."""
+    store = KnowledgeStore(tmp_path / "lineage", create=True)
+    demo = _samples(rng, 1000)
+    mem = Memory.from_samples(demo.s[:300], demo.delta[:300])
+    v1 = store.init_lineage(b"p0", {}, mem, demo)
+    assert (mem.ids >= 0).all() and (mem.version == v1).all()
+    np.testing.assert_array_equal(mem.ids, store.memory().ids)
+    for i in range(2):
+        data = _samples(rng, 200)
+        mem, st = update_memory(mem, data.s, data.delta, Z4, O4, 0.5)
+        rows_before = store._conn.execute("SELECT COUNT(*) FROM memory").fetchone()[0]
+        v = store.commit_update(b"p%d" % (i + 1), {}, mem, data, st)
+        rows_after = store._conn.execute("SELECT COUNT(*) FROM memory").fetchone()[0]
+        assert rows_after - rows_before == st["added"] + st["replaced"]
+        stored = store.memory()
+        order = np.argsort(mem.ids)
+        np.testing.assert_array_equal(mem.ids[order], stored.ids)
+        np.testing.assert_array_equal(mem.s[order], stored.s)
+        assert (mem.version == v).sum() == st["added"] + st["replaced"]
+
+
+def test_history_reads_the_lifelong_loops_record_names(tmp_path, rng):
+    store, _, _ = _new_store(tmp_path, rng)
+    store.record_rejection({"gate_reasons": ["memory: MSE worse"], "train_seconds": 0.4, "screened": 10})
+    last = store.updates()[-1]
+    assert last["reasons"] == ["memory: MSE worse"] and last["update_time"] == 0.4 and last["screened"] == 10
+
+
 def test_exception_in_the_middle_of_commit_update_changes_nothing(tmp_path, rng, monkeypatch):
     store, _, _ = _new_store(tmp_path, rng)
     new, data, rec = _update(store, rng)

@@ -290,12 +290,8 @@ class KnowledgeStore:
         )
         return int(c.lastrowid)
 
-    @staticmethod
-    def _memory_rows(mem: Memory, idx: np.ndarray, version: int):
-        s, d, sc = mem.s[idx], mem.delta[idx], mem.score[idx]
-        return [(version, *map(float, s[i]), float(d[i]), float(sc[i])) for i in range(len(idx))]
-
-    def _insert_memory(self, c, mem: Memory, idx: np.ndarray, version: int) -> None:
+    def _insert_memory(self, c, mem: Memory, idx: np.ndarray, version: int) -> np.ndarray:
+        """Insert mem[idx] as rows added by `version`; returns their row ids (explicit, consecutive)."""
         if mem.s.shape[1] != len(FEATURES):
             raise StoreError(
                 f"memory features have {mem.s.shape[1]} columns, the store keeps {len(FEATURES)}"
@@ -307,13 +303,18 @@ class KnowledgeStore:
             raise StoreError(
                 f"memory sample {int(idx[np.flatnonzero(bad)[0]])} is not finite; nothing written"
             )
+        first = int(c.execute("SELECT COALESCE(MAX(id), 0) FROM memory").fetchone()[0]) + 1
+        row_ids = np.arange(first, first + len(idx), dtype=np.int64)
+        s, d, sc = mem.s[idx].tolist(), mem.delta[idx].tolist(), mem.score[idx].tolist()
         c.executemany(
-            f"INSERT INTO memory (added_in, {_FEATURE_COLS}, delta, score) VALUES (?,?,?,?,?,?,?)",
-            self._memory_rows(mem, idx, version),
+            f"INSERT INTO memory (id, added_in, {_FEATURE_COLS}, delta, score) VALUES (?,?,?,?,?,?,?,?)",
+            [(int(r), version, *s[i], d[i], sc[i]) for i, r in enumerate(row_ids.tolist())],
         )
+        return row_ids
 
-    def _write_memory(self, c, version: int, parent: int, mem: Memory) -> None:
-        """Write the difference between the parent's memory and `mem` as of `version`."""
+    def _write_memory(self, c, version: int, parent: int, mem: Memory):
+        """Write the difference between the parent's memory and `mem` as of `version`; returns the
+        (positions, row ids) of the rows inserted."""
         live = np.array([r[0] for r in c.execute(_LIVE_IDS, (parent,)).fetchall()], dtype=np.int64)
         ids = mem.ids
         known = (ids >= 0) & np.isin(ids, live)
@@ -326,7 +327,14 @@ class KnowledgeStore:
         c.executemany(
             "INSERT INTO memory_removed (row, version) VALUES (?, ?)", [(int(r), version) for r in removed]
         )
-        self._insert_memory(c, mem, new_pos, version)
+        return new_pos, self._insert_memory(c, mem, new_pos, version)
+
+    @staticmethod
+    def _adopt(mem: Memory, pos: np.ndarray, row_ids: np.ndarray, version: int) -> None:
+        """After a commit: give the caller's Memory the row ids and version of the rows just written, so
+        its next update is written as a difference too (the only in-place change made to an argument)."""
+        mem.ids[pos] = row_ids
+        mem.version[pos] = version
 
     def _write_data(self, c, update_id: int, version, kind: str, samples: Samples | None) -> None:
         if samples is None:
@@ -366,8 +374,9 @@ class KnowledgeStore:
                 record.get("screened"),
                 record.get("kept"),
                 memory_size,
-                record.get("update_time"),
-                _json(list(record.get("reasons", []))),
+                # the lifelong loop names these gate_reasons and train_seconds
+                record.get("update_time", record.get("train_seconds", record.get("seconds"))),
+                _json(list(record.get("reasons", record.get("gate_reasons", [])))),
                 _json(record),
             ),
         )
@@ -382,9 +391,11 @@ class KnowledgeStore:
             if c.execute("SELECT COUNT(*) FROM versions").fetchone()[0]:
                 raise StoreError(f"{self.path} already holds a lineage; open it instead of initialising it")
             vid = self._insert_version(c, None, "incumbent", policy_bytes, meta, metrics)
-            self._insert_memory(c, memory, np.arange(len(memory)), vid)
+            pos = np.arange(len(memory))
+            row_ids = self._insert_memory(c, memory, pos, vid)
             uid = self._write_history(c, "init", vid, None, "init", {}, len(memory))
             self._write_data(c, uid, vid, "demo", demo_samples)
+        self._adopt(memory, pos, row_ids, vid)
         return vid
 
     def commit_update(
@@ -397,16 +408,18 @@ class KnowledgeStore:
         metrics: dict | None = None,
     ) -> int:
         """One accepted update, ONE transaction: the candidate becomes incumbent (the old one 'accepted'),
-        the memory becomes `new_memory`, the data it learned from and the history row are written."""
+        the memory becomes `new_memory`, the data it learned from and the history row are written. On success
+        new_memory.ids / .version of the new rows are filled in."""
         with self._lock, self._txn() as c:
             parent = self._incumbent_id(c)
             c.execute("UPDATE versions SET status = 'accepted' WHERE id = ?", (parent,))
             vid = self._insert_version(
                 c, parent, "incumbent", candidate_bytes, meta, metrics or record.get("metrics")
             )
-            self._write_memory(c, vid, parent, new_memory)
+            pos, row_ids = self._write_memory(c, vid, parent, new_memory)
             uid = self._write_history(c, "update", vid, parent, "accepted", record, len(new_memory))
             self._write_data(c, uid, vid, "update", data_samples)
+        self._adopt(new_memory, pos, row_ids, vid)
         return vid
 
     def record_rejection(
