@@ -30,9 +30,14 @@ def rk4(model: int, x, u, p, h: float):
 @numba.njit(cache=True)
 def servo_rate(delta_cmd: float, delta: float, tau: float, h: float, p) -> float:
     """Steering velocity [rad/s] of a first-order servo towards the commanded angle, within the vehicle's
-    angle and rate limits (CommonRoad's steering_constraints applies the same limits inside the model)."""
+    angle and rate limits (CommonRoad's steering_constraints applies the same limits inside the model).
+
+    The rate is the exact zero-order-hold discretisation of d(delta)/dt = (target - delta) / tau over the
+    sub-step h, so the step response is exp(-t / tau) whatever h; tau = 0 means "as fast as the rate limit".
+    """
     target = min(max(delta_cmd, p.steering.min), p.steering.max)
-    rate = (target - delta) / max(tau, h)
+    gain = (1.0 - np.exp(-h / tau)) / h if tau > 0.0 else 1.0 / h
+    rate = (target - delta) * gain
     return min(max(rate, p.steering.v_min), p.steering.v_max)
 
 

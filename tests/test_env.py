@@ -1,0 +1,21 @@
+import gymnasium as gym
+import numpy as np
+from gymnasium.utils.env_checker import check_env
+
+import llpl.sim.env  # noqa: F401  (registers llpl/PathTracking-v0)
+
+
+def test_path_tracking_env_passes_gymnasiums_checker():
+    env = gym.make("llpl/PathTracking-v0", track="dlc", max_steps=300)
+    check_env(env.unwrapped, skip_render_check=True)
+
+
+def test_env_reward_is_the_papers_and_zero_action_on_a_straight_keeps_zero_error():
+    env = gym.make("llpl/PathTracking-v0", track="dlc", max_steps=200).unwrapped
+    obs, _ = env.reset(seed=3)
+    total = 0.0
+    for _ in range(100):  # the first 50 m of the DLC are straight
+        obs, r, term, trunc, info = env.step(np.zeros(1, dtype=np.float32))
+        total += r
+    assert abs(obs[0]) < 1e-3 and abs(obs[1]) < 1e-3
+    assert -1e-4 < total <= 0.0

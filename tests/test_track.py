@@ -1,0 +1,111 @@
+"""Track geometry: ISO 3888-1 numbers, the curved road's sections, projection, CSV tracks."""
+
+import numpy as np
+import pytest
+
+from llpl.track import curved_road, double_lane_change, load_track, read_track_csv
+from llpl.track.builders import DLC_LENGTHS, DLC_OFFSET, dlc_lane_widths
+from llpl.track.io import TrackFileError, write_track_csv
+from llpl.track.path import Path
+
+
+def test_dlc_geometry_matches_iso_3888_1(bmw):
+    path = double_lane_change(speed=12.0, vehicle_width=bmw.width, lead_in=50.0)
+    assert DLC_LENGTHS == (15.0, 30.0, 25.0, 25.0, 15.0, 15.0) and DLC_OFFSET == 3.5
+    w1, w3, w5 = dlc_lane_widths(bmw.width)
+    assert (w1, w3, w5) == pytest.approx((1.1 * 1.61 + 0.25, 1.2 * 1.61 + 0.25, 1.3 * 1.61 + 0.25))
+    gates = 50.0 + np.cumsum([0.0, 15.0, 30.0, 25.0, 25.0, 30.0])
+    x_of = lambda s: np.interp(s, path.s, path.x)  # noqa: E731
+    for s_lo, s_hi, y_expected, width in [
+        (gates[0], gates[1], 0.0, w1),  # section 1, entry lane
+        (gates[2] + 0.5, gates[3] - 0.5, 3.5, w3),  # section 3, offset lane
+        (gates[4] + 0.5, gates[5], 0.0, w5),  # sections 5 and 6, exit lane
+    ]:
+        idx = (path.x >= s_lo) & (path.x <= s_hi)
+        assert np.allclose(path.y[idx], y_expected, atol=1e-3)
+        assert np.allclose(2 * path.half_width[idx], width, atol=1e-6)
+    assert x_of(path.length) > gates[-1]
+    # continuous curvature: no jumps between samples
+    assert np.max(np.abs(np.diff(path.kappa))) < 2e-3
+
+
+def test_curved_road_has_seven_sections_of_about_a_kilometre_at_the_papers_speeds():
+    road = curved_road()
+    assert road.sections == ("S1", "S2", "S3", "S4", "S5", "S6", "S7")
+    assert road.length > 7000.0
+    lengths, speeds, kmax = {}, {}, {}
+    for label in road.sections:
+        s0, s1 = road.section_range(label)
+        lengths[label] = s1 - s0
+        mid = road.index_at(0.5 * (s0 + s1))
+        speeds[label] = road.speed[mid]
+        idx = road.section == road.sections.index(label)
+        kmax[label] = np.max(np.abs(road.kappa[idx]))
+    assert all(900.0 <= v <= 1200.0 for v in lengths.values())
+    assert [speeds[s] for s in ("S1", "S2", "S3")] == [12.0, 12.0, 12.0]
+    assert [speeds[s] for s in ("S4", "S5", "S6")] == [20.0, 20.0, 20.0]
+    assert speeds["S7"] < 12.0
+    assert min(kmax[s] for s in ("S1", "S2", "S3", "S7")) > 4 * max(kmax[s] for s in ("S4", "S5", "S6"))
+    # speed changes are ramps (|dv/dt| <= 1 m/s^2), curvature is continuous
+    dv_dt = np.diff(road.speed) / 0.1 * road.speed[:-1]
+    assert np.max(np.abs(dv_dt)) <= 1.0 + 1e-3  # forward-difference estimate of dv/dt = v dv/ds
+    assert np.max(np.abs(np.diff(road.kappa))) < 1e-3
+    # the road is the same every time
+    again = curved_road()
+    assert np.array_equal(road.x, again.x) and np.array_equal(road.y, again.y)
+
+
+def test_projection_gives_signed_errors_and_is_incremental():
+    s = np.linspace(0, 100, 101)
+    path = Path.from_points(s, np.zeros_like(s))
+    left = path.project(30.0, 0.7, 0.1)
+    assert left.s == pytest.approx(30.0, abs=1e-6)
+    assert left.e_lat == pytest.approx(0.7) and left.e_psi == pytest.approx(0.1)
+    right = path.project(31.0, -0.4, -0.2, hint=left.index)
+    assert right.e_lat == pytest.approx(-0.4) and right.e_psi == pytest.approx(-0.2)
+    assert right.index == left.index + 10
+
+
+def test_circle_curvature_and_pose_ahead():
+    th = np.linspace(0, np.pi, 200)
+    path = Path.from_points(50 * np.sin(th), 50 * (1 - np.cos(th)))
+    mid = slice(20, -20)
+    assert np.allclose(path.kappa[mid], 1 / 50, rtol=1e-3)
+    x, y, psi = path.pose_ahead(10.0, speed=10.0, horizon=0.5)  # 5 m further
+    assert psi == pytest.approx(15.0 / 50, abs=2e-3)
+
+
+def test_csv_track_roundtrip(tmp_path):
+    road = double_lane_change()
+    fn = tmp_path / "dlc.csv"
+    write_track_csv(road, fn, every=5)
+    back = read_track_csv(fn)
+    assert back.sections == road.sections
+    assert back.length == pytest.approx(road.length, abs=0.5)
+    assert np.allclose(np.interp(back.s, road.s, road.y), back.y, atol=0.02)
+    assert load_track(str(fn)).name == "dlc"
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("a,b\n1,2\n3,4\n", "missing column 'x'"),
+        ("x,y\n0,0\n", "at least 2 rows"),
+        ("x,y\n0,0\n1,zz\n2,0\n", "row 3, column 'y': 'zz' is not a number"),
+        ("x,y\n0,0\n1,nan\n", "row 3, column 'y'"),
+        ("x,y,speed\n0,0,10\n1,0,-3\n", "row 3, column 'speed'"),
+        ("x,y\n0,0\n0,0\n1,0\n", "row 3 repeats the previous waypoint"),
+        ("x,y\n0,0\n100,0\n", "row 3 is 100.0 m from the previous waypoint"),
+        ("x,y,half_width\n0,0,1\n1,0,0\n", "row 3, column 'half_width'"),
+    ],
+)
+def test_malformed_track_csv_is_rejected_naming_the_row(tmp_path, text, message):
+    fn = tmp_path / "bad.csv"
+    fn.write_text(text)
+    with pytest.raises(TrackFileError, match=message):
+        read_track_csv(fn)
+
+
+def test_missing_track_file_is_a_clear_error(tmp_path):
+    with pytest.raises(TrackFileError, match="no such track file"):
+        load_track(str(tmp_path / "nope.csv"))
