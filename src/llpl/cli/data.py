@@ -6,17 +6,23 @@ import time
 from pathlib import Path as FsPath
 
 import typer
+from rich.markup import escape
 
 from llpl.cli import ModelName, VehicleName, _fail, app, console, progress_bar
+
+
+def _err(message: str) -> None:
+    """_fail with the message taken literally (units like [m] are not rich markup)."""
+    _fail(escape(message))
 
 
 def _parse_speeds(text: str) -> tuple[float, ...]:
     try:
         speeds = tuple(float(s) for s in text.split(",") if s.strip())
     except ValueError:
-        _fail(f"--speeds must be comma-separated numbers [m/s], got {text!r}")
+        _err(f"--speeds must be comma-separated numbers [m/s], got {text!r}")
     if not speeds or min(speeds) <= 0:
-        _fail(f"--speeds must be positive [m/s], got {text!r}")
+        _err(f"--speeds must be positive [m/s], got {text!r}")
     return speeds
 
 
@@ -37,7 +43,7 @@ def demo_data(
     from llpl.vehicle import load_vehicle
 
     if not minutes > 0:
-        _fail(f"--minutes must be positive, got {minutes}")
+        _err(f"--minutes must be positive, got {minutes}")
     cruise = _parse_speeds(speeds)
     veh = load_vehicle(vehicle.value)
     sensors = SensorConfig.field_grade() if noise else SensorConfig()
@@ -59,3 +65,95 @@ def demo_data(
     wall = time.perf_counter() - t0
     n = len(log["imu"]["t"])
     console.print(f"wrote {out}: {log.duration:.0f} s of driving, {n} IMU samples, in {wall:.1f} s wall time")
+
+
+import_app = typer.Typer(no_args_is_help=True, help="Import CSV files or ROS bags into the llpl log format.")
+app.add_typer(import_app, name="import")
+
+
+def _vehicle_meta(vehicle: str | None, name: str | None, wheelbase: float | None, steer_max: float | None):
+    if vehicle:
+        return {"preset": vehicle}
+    if wheelbase is None or steer_max is None:
+        _err(
+            "give --vehicle PRESET (ford_escort, bmw_320i, vw_vanagon) or --wheelbase [m] and "
+            "--steer-max [rad]"
+        )
+    return {"vehicle": name or "unknown", "wheelbase": wheelbase, "steer_max": steer_max}
+
+
+def _save_import(log, out: FsPath) -> None:
+    from llpl.data import write_log
+
+    write_log(log, out)
+    for w in log.meta.get("import", {}).get("warnings", []) + log.meta["validation"]["warnings"]:
+        console.print(f"[yellow]warning:[/yellow] {escape(w)}")
+    rates = ", ".join(f"{k} {v:.0f} Hz" for k, v in log.meta["validation"]["rates"].items())
+    console.print(f"wrote {out}: {log.duration:.1f} s ({rates})")
+
+
+_VEHICLE = typer.Option(None, "--vehicle", help="CommonRoad preset for wheelbase and steer_max")
+_NAME = typer.Option(None, "--vehicle-name", help="vehicle name when giving --wheelbase/--steer-max")
+_WB = typer.Option(None, "--wheelbase", help="wheelbase [m]")
+_SMAX = typer.Option(None, "--steer-max", help="front-wheel steering limit [rad]")
+
+
+@import_app.command("csv")
+def import_csv_cmd(
+    file: FsPath = typer.Argument(..., help="CSV file"),
+    mapping: FsPath = typer.Option(..., help="JSON column mapping (docs/log-format.md)"),
+    out: FsPath = typer.Option(FsPath("log.parquet"), help="output log (Parquet)"),
+    repair: bool = typer.Option(False, help="drop exactly duplicated rows (reported)"),
+    vehicle: str = _VEHICLE,
+    vehicle_name: str = _NAME,
+    wheelbase: float = _WB,
+    steer_max: float = _SMAX,
+):
+    """Import a CSV log with a declared column mapping (units are converted as declared)."""
+    from llpl.data.importers import import_csv
+
+    meta = _vehicle_meta(vehicle, vehicle_name, wheelbase, steer_max)
+    try:
+        log = import_csv(file, mapping, meta, repair=repair)
+    except ValueError as exc:
+        _err(str(exc))
+    _save_import(log, out)
+
+
+@import_app.command("rosbag")
+def import_rosbag_cmd(
+    bag: FsPath = typer.Argument(..., help="ROS 1 .bag file or ROS 2 bag folder"),
+    imu_topic: str = typer.Option(..., help="sensor_msgs/Imu topic"),
+    steering_topic: str = typer.Option(..., help="topic with the front-wheel steering angle [rad]"),
+    speed_topic: str = typer.Option(..., help="topic with the vehicle speed [m/s]"),
+    steering_field: str = typer.Option(None, help="dotted field of the steering message (default by type)"),
+    speed_field: str = typer.Option(None, help="dotted field of the speed message (default by type)"),
+    steering_scale: float = typer.Option(1.0, help="multiplies the steering (1 / steering ratio)"),
+    max_stamp_offset: float = typer.Option(0.1, help="warn when header and record time differ more [s]"),
+    out: FsPath = typer.Option(FsPath("log.parquet"), help="output log (Parquet)"),
+    repair: bool = typer.Option(False, help="drop exactly duplicated rows (reported)"),
+    vehicle: str = _VEHICLE,
+    vehicle_name: str = _NAME,
+    wheelbase: float = _WB,
+    steer_max: float = _SMAX,
+):
+    """Import a ROS 1 or ROS 2 bag (header stamps; offsets to record time reported)."""
+    from llpl.data.importers import import_rosbag
+
+    meta = _vehicle_meta(vehicle, vehicle_name, wheelbase, steer_max)
+    try:
+        log = import_rosbag(
+            bag,
+            imu_topic,
+            steering_topic,
+            speed_topic,
+            steering_field,
+            speed_field,
+            meta,
+            steering_scale,
+            max_stamp_offset,
+            repair,
+        )
+    except ValueError as exc:
+        _err(str(exc))
+    _save_import(log, out)

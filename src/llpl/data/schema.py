@@ -61,13 +61,14 @@ class Issue:
     row: int | None
     message: str
     file_row: int | None = None
+    scope: str = "metadata"  # what `field` names when there is no stream (metadata key, CSV column)
 
     def where(self) -> str:
         parts = []
         if self.stream is not None:
             parts.append(f"{self.stream}.{self.field}" if self.field else f"stream '{self.stream}'")
         elif self.field is not None:
-            parts.append(f"metadata '{self.field}'")
+            parts.append(f"{self.scope} '{self.field}'")
         if self.row is not None:
             parts.append(
                 f"row {self.row}" + (f" (file row {self.file_row})" if self.file_row is not None else "")
