@@ -23,7 +23,7 @@ def _both(vehicle, model, h, seconds=5.0, speed=15.0):
     for k in range(int(round(seconds / SEGMENT))):
         u = _inputs(k * SEGMENT)
         sol = solve_ivp(
-            lambda t, x: m.reference(list(x), list(u), p), (0.0, SEGMENT), x_ref,
+            lambda t, x, u=u: m.reference(list(x), list(u), p), (0.0, SEGMENT), x_ref,
             method="LSODA", rtol=1e-9, atol=1e-9,
         )  # fmt: skip
         x_ref = sol.y[:, -1]

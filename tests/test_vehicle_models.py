@@ -2,11 +2,11 @@
 
 import numpy as np
 import pytest
+from vehiclemodels.vehicle_parameters import setup_vehicle_parameters
 
 from llpl.vehicle import MODELS, VEHICLES, load_vehicle
 from llpl.vehicle.models import rhs
 from llpl.vehicle.params import to_namedtuple
-from vehiclemodels.vehicle_parameters import setup_vehicle_parameters
 
 
 def _states(model, p, rng, n=25):
