@@ -1,0 +1,120 @@
+"""The policy as a `Controller` for the one rollout loop: reference path -> target -> policy -> safety.
+
+Per control step:
+1. s = target_from_path(...): speed and yaw rate now, and the reference pose `window` seconds ahead at the
+   current speed seen from the rear axle. This is `llpl.data.features`' own code, the one that made the
+   training samples from logs, so training and driving cannot drift apart.
+2. Far off the path. With a large tracking error the reference pose `window` ahead is unreachable within the
+   window, and the target (d_lat, d_yaw) lies far outside anything the demonstration contains; what an MLP
+   outputs there is an accident of extrapolation (it can saturate the wrong way). The design: standardise
+   z = (s - mean) / std and clip every feature to the range the policy was trained on, [z_lo, z_hi]
+   (the normaliser stores it). The policy then sees the most extreme *demonstrated* request in the right
+   direction, steers as hard as it ever saw a human steer for it, and the error shrinks until the target is
+   reachable again and the clip no longer acts. The unclipped z is what the out-of-distribution flag
+   looks at (beyond the range by more than `SafetyConfig.ood_margin`).
+3. delta = policy.act_z(z_clipped)  (numpy copy of the weights, microseconds).
+4. Out of distribution with a `fallback` controller (e.g. Stanley): the fallback's command is used instead.
+5. The safety filter (angle, rate, NaN hold) always has the last word.
+
+`set_policy` swaps the policy for the next control step: one reference assignment, atomic under the GIL, so
+a background updater can publish a new policy while the loop drives and a step never sees half of one.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path as FsPath
+
+import numpy as np
+
+from llpl.data.features import target_from_path
+from llpl.policy.mlp import Policy
+from llpl.policy.safety import SafetyConfig, SafetyFilter, out_of_distribution
+from llpl.types import Controller, Observation
+from llpl.vehicle.params import Vehicle
+
+
+class PolicyController:
+    """A learned policy driving along `obs.path`. Statistics of the safety layer in `self.safety.counts`."""
+
+    def __init__(
+        self,
+        policy: Policy,
+        vehicle: Vehicle,
+        safety: SafetyConfig | None = None,
+        fallback: Controller | None = None,
+        clip_to_training_range: bool = True,
+    ):
+        self.vehicle = vehicle
+        self.rear_offset = vehicle.p.b  # CoG to rear axle [m]: the point the features describe
+        self.safety = SafetyFilter(safety or SafetyConfig.for_vehicle(vehicle))
+        self.fallback = fallback
+        self.clip = clip_to_training_range
+        self._policy = policy
+        self._first = True
+        self.last_z = np.zeros(4)  # standardised input of the last step (unclipped), for inspection
+        self.last_ood = False
+
+    @property
+    def policy(self) -> Policy:
+        return self._policy
+
+    def set_policy(self, policy: Policy) -> None:
+        """Publish a new policy; takes effect at the next control step (a single reference swap)."""
+        self._policy = policy
+
+    def reset(self) -> None:
+        self._first = True
+        self.safety.reset(0.0)
+        if self.fallback is not None and hasattr(self.fallback, "reset"):
+            self.fallback.reset()
+
+    def features(self, obs: Observation, policy: Policy | None = None) -> np.ndarray:
+        """Step 1: the raw policy input s (4,) for this observation."""
+        p = policy or self._policy
+        return target_from_path(
+            obs.path, obs.x, obs.y, obs.yaw, obs.s, obs.speed, obs.yaw_rate, self.rear_offset, p.window
+        )
+
+    def __call__(self, obs: Observation) -> float:
+        if obs.path is None:
+            raise ValueError("PolicyController needs a reference path (obs.path is None)")
+        policy = self._policy  # read the reference once: the whole step uses one policy
+        if self._first:  # start the rate limiter from the measured wheel angle, not from zero
+            self.safety.reset(obs.steer)
+            self._first = False
+        s = self.features(obs, policy)
+        n = policy.normaliser
+        z = (s - policy._mean) * policy._inv_std
+        self.last_z = z
+        ood = out_of_distribution(z, n.z_lo, n.z_hi, self.safety.config.ood_margin)
+        self.last_ood = ood
+        self.safety.counts["ood"] += ood
+        if ood and self.fallback is not None:
+            self.safety.counts["fallback"] += 1
+            raw = float(self.fallback(obs))
+        else:
+            zc = np.minimum(np.maximum(z, n.z_lo), n.z_hi) if self.clip else z
+            raw = policy.act_z(zc)
+        return self.safety(raw).command
+
+
+def load_policy_controller(path: str | FsPath, vehicle: Vehicle, **options) -> PolicyController:
+    """A policy file (safetensors), or a knowledge store folder (its incumbent version)."""
+    return PolicyController(load_policy(path), vehicle, **options)
+
+
+def load_policy(path: str | FsPath) -> Policy:
+    """A policy from a file, or the incumbent of a knowledge store folder."""
+    p = FsPath(path)
+    if p.is_dir():
+        from llpl.learn.store import KnowledgeStore
+
+        store = KnowledgeStore(p)
+        try:
+            _, data, _ = store.incumbent()
+        finally:
+            close = getattr(store, "close", None)
+            if close is not None:
+                close()
+        return Policy.from_bytes(data, f"{p} (incumbent)")
+    return Policy.load(p)

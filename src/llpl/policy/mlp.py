@@ -1,0 +1,266 @@
+"""The steering policy pi_theta(s) of eq. (8): a 2x64 tanh MLP on standardised features.
+
+Three pieces:
+- `PolicyNet` (torch): trained and updated (imitation, A-GEM). It sees *standardised* inputs
+  z = (s - mean) / std and outputs steer_max * tanh(.), so its output can never leave the steering range.
+- `Normaliser`: mean and std of the training features (stored with the weights, so a policy file is
+  self-contained), plus the training range [lo, hi] of each feature, used to limit targets far off the path
+  and to flag out-of-distribution inputs.
+- `Policy`: net + normaliser + settings. `predict` (batches, torch) and `act` (one sample, numpy copy of the
+  weights: a control step must cost microseconds; a torch call costs ~90 us, see docs/architecture.md).
+
+Files are safetensors (never pickle): the tensors, and in the header metadata the settings, the free-form
+meta and a sha256 of the tensors, checked on load. `save` writes a temp file and renames it (atomic).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import struct
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path as FsPath
+
+import numpy as np
+import torch
+from safetensors.numpy import load as st_load
+from safetensors.numpy import save as st_save
+
+from llpl.data.features import DEFAULT_WINDOW, FEATURES
+
+FORMAT = "llpl-policy"
+FORMAT_VERSION = "1"
+MAX_HEADER_BYTES = 1 << 20  # a 2x64 policy's header is ~2 kB; anything near this is not a policy file
+HIDDEN = (64, 64)  # the paper's network: two hidden layers of 64 units
+
+
+class PolicyFileError(ValueError):
+    """A policy file (or bytes) that is truncated, tampered with, oversized or not a policy."""
+
+
+class PolicyNet(torch.nn.Module):
+    """z (N, 4) standardised features -> delta (N,) [rad], |delta| < steer_max by construction."""
+
+    def __init__(self, steer_max: float, n_in: int = len(FEATURES), hidden: tuple[int, ...] = HIDDEN):
+        super().__init__()
+        layers: list[torch.nn.Module] = []
+        width = n_in
+        for h in hidden:
+            layers += [torch.nn.Linear(width, h), torch.nn.Tanh()]
+            width = h
+        layers.append(torch.nn.Linear(width, 1))
+        self.body = torch.nn.Sequential(*layers)
+        self.steer_max = float(steer_max)
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        return self.steer_max * torch.tanh(self.body(z).squeeze(-1))
+
+
+@dataclass(frozen=True)
+class Normaliser:
+    """Feature standardisation z = (s - mean) / std and the training range [lo, hi] (raw units)."""
+
+    mean: np.ndarray  # (4,) in FEATURES order [m/s, rad/s, m, rad]
+    std: np.ndarray  # (4,), > 0
+    lo: np.ndarray  # (4,) smallest training value of each feature
+    hi: np.ndarray  # (4,) largest
+
+    @staticmethod
+    def fit(s: np.ndarray, min_std: float = 1e-6) -> Normaliser:
+        s = np.asarray(s, dtype=float)
+        if s.ndim != 2 or s.shape[1] != len(FEATURES) or len(s) < 2:
+            raise ValueError(f"need samples of shape (N >= 2, {len(FEATURES)}), got {s.shape}")
+        if not np.isfinite(s).all():
+            row = int(np.argwhere(~np.isfinite(s))[0, 0])
+            raise ValueError(f"non-finite feature value in row {row}")
+        # a constant feature (e.g. one speed only) gets a unit-ish scale instead of a division by zero
+        std = np.maximum(s.std(axis=0), min_std)
+        return Normaliser(s.mean(axis=0), std, s.min(axis=0), s.max(axis=0))
+
+    def __call__(self, s: np.ndarray) -> np.ndarray:
+        return (np.asarray(s, dtype=float) - self.mean) / self.std
+
+    @property
+    def z_lo(self) -> np.ndarray:  # training range in standardised units
+        return (self.lo - self.mean) / self.std
+
+    @property
+    def z_hi(self) -> np.ndarray:
+        return (self.hi - self.mean) / self.std
+
+
+class Policy:
+    """A trained steering policy: `predict(s (N, 4)) -> (N,)`, `act(s (4,)) -> float` [rad]."""
+
+    def __init__(
+        self,
+        net: PolicyNet,
+        normaliser: Normaliser,
+        window: float = DEFAULT_WINDOW,
+        meta: dict | None = None,
+    ):
+        self.net = net.eval()
+        self.normaliser = normaliser
+        self.steer_max = net.steer_max
+        self.window = float(window)  # dt of eq. (5) [s]: the features' window
+        self.meta = dict(meta or {})
+        self.refresh()
+
+    def refresh(self) -> None:
+        """Copy the torch weights into the numpy fast path (call after the net was trained in place)."""
+        lin = [m for m in self.net.body if isinstance(m, torch.nn.Linear)]
+        with torch.no_grad():
+            self._w = [m.weight.detach().double().numpy().copy() for m in lin]
+            self._b = [m.bias.detach().double().numpy().copy() for m in lin]
+        n = self.normaliser
+        self._mean, self._inv_std = n.mean.astype(float), 1.0 / n.std.astype(float)
+
+    # ------------------------------------------------------------------ inference
+    def predict(self, s: np.ndarray) -> np.ndarray:
+        """delta* = pi_theta(s), eq. (8), for a batch s (N, 4) -> (N,) [rad]."""
+        z = torch.as_tensor(self.normaliser(np.atleast_2d(s)), dtype=torch.float32)
+        with torch.no_grad():
+            return self.net(z).double().numpy()
+
+    def act(self, s: np.ndarray) -> float:
+        """One sample through the numpy copy of the weights (float64; agrees with predict to ~1e-6)."""
+        h = (s - self._mean) * self._inv_std
+        last = len(self._w) - 1
+        for i, (w, b) in enumerate(zip(self._w, self._b, strict=True)):
+            h = w @ h + b
+            if i < last:
+                h = np.tanh(h)
+        return float(self.steer_max * np.tanh(h[0]))
+
+    def act_z(self, z: np.ndarray) -> float:
+        """Like `act`, for an input already standardised (the controller clips in standardised units)."""
+        h = z
+        last = len(self._w) - 1
+        for i, (w, b) in enumerate(zip(self._w, self._b, strict=True)):
+            h = w @ h + b
+            if i < last:
+                h = np.tanh(h)
+        return float(self.steer_max * np.tanh(h[0]))
+
+    def copy(self) -> Policy:
+        return Policy.from_bytes(self.to_bytes())
+
+    # ------------------------------------------------------------------ files
+    def settings(self) -> dict:
+        hidden = [m.out_features for m in self.net.body if isinstance(m, torch.nn.Linear)][:-1]
+        return {
+            "features": list(FEATURES),
+            "hidden": hidden,
+            "activation": "tanh",
+            "output": "steer_max * tanh",
+            "steer_max": self.steer_max,
+            "window": self.window,
+        }
+
+    def tensors(self) -> dict[str, np.ndarray]:
+        out = {f"net.{k}": v.detach().cpu().numpy().copy() for k, v in self.net.state_dict().items()}
+        n = self.normaliser
+        out.update({"norm.mean": n.mean, "norm.std": n.std, "norm.lo": n.lo, "norm.hi": n.hi})
+        return {k: np.ascontiguousarray(v) for k, v in out.items()}
+
+    def to_bytes(self) -> bytes:
+        tensors = self.tensors()
+        metadata = {
+            "format": FORMAT,
+            "format_version": FORMAT_VERSION,
+            "settings": json.dumps(self.settings()),
+            "meta": json.dumps(self.meta, default=str),
+            "sha256": tensors_sha256(tensors),
+        }
+        return st_save(tensors, metadata)
+
+    @staticmethod
+    def from_bytes(data: bytes, source: str = "<bytes>") -> Policy:
+        metadata = _checked_metadata(data, source)
+        try:
+            tensors = st_load(bytes(data))
+        except Exception as exc:  # safetensors raises its own error types
+            raise PolicyFileError(f"{source}: unreadable safetensors data ({exc})") from exc
+        if tensors_sha256(tensors) != metadata.get("sha256"):
+            raise PolicyFileError(f"{source}: sha256 of the tensors does not match the header (corrupted?)")
+        try:
+            settings = json.loads(metadata["settings"])
+            meta = json.loads(metadata.get("meta", "{}"))
+        except (KeyError, json.JSONDecodeError) as exc:
+            raise PolicyFileError(f"{source}: header field 'settings'/'meta' is not valid JSON") from exc
+        if list(settings.get("features", [])) != list(FEATURES):
+            raise PolicyFileError(
+                f"{source}: field 'features' is {settings.get('features')}, expected {list(FEATURES)}"
+            )
+        net = PolicyNet(float(settings["steer_max"]), hidden=tuple(settings["hidden"]))
+        state = {k[4:]: torch.from_numpy(v.copy()) for k, v in tensors.items() if k.startswith("net.")}
+        try:
+            net.load_state_dict(state)
+        except RuntimeError as exc:
+            raise PolicyFileError(f"{source}: weights do not fit the network in 'settings' ({exc})") from exc
+        norm = Normaliser(*(tensors[f"norm.{k}"].astype(float) for k in ("mean", "std", "lo", "hi")))
+        return Policy(net, norm, float(settings["window"]), meta)
+
+    def save(self, filename: str | FsPath) -> FsPath:
+        """Atomic write: a temp file in the same folder, fsync, rename."""
+        fn = FsPath(filename)
+        fn.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write(fn, self.to_bytes())
+        return fn
+
+    @staticmethod
+    def load(filename: str | FsPath) -> Policy:
+        fn = FsPath(filename)
+        if not fn.is_file():
+            raise FileNotFoundError(f"no policy file at {fn}")
+        return Policy.from_bytes(fn.read_bytes(), str(fn))
+
+
+def atomic_write(fn: FsPath, data: bytes) -> None:
+    fd, tmp = tempfile.mkstemp(dir=fn.parent, prefix=f".{fn.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, fn)
+    except BaseException:
+        FsPath(tmp).unlink(missing_ok=True)
+        raise
+
+
+def tensors_sha256(tensors: dict[str, np.ndarray]) -> str:
+    """sha256 over name, dtype, shape and bytes of every tensor, in sorted name order."""
+    h = hashlib.sha256()
+    for name in sorted(tensors):
+        a = np.ascontiguousarray(tensors[name])
+        h.update(f"{name}|{a.dtype.str}|{a.shape}|".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def _checked_metadata(data: bytes, source: str) -> dict:
+    """Parse the safetensors header ourselves first: refuse truncated data and oversized headers before
+    handing anything to the parser. Layout: u64 little-endian header length, JSON header, tensor bytes."""
+    if len(data) < 8:
+        raise PolicyFileError(f"{source}: {len(data)} bytes, too short for a safetensors file (truncated?)")
+    (n,) = struct.unpack("<Q", data[:8])
+    if n > MAX_HEADER_BYTES:
+        raise PolicyFileError(f"{source}: header of {n} bytes exceeds the limit of {MAX_HEADER_BYTES}")
+    if 8 + n > len(data):
+        raise PolicyFileError(f"{source}: header says {n} bytes but the file ends first (truncated)")
+    try:
+        header = json.loads(data[8 : 8 + n])
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise PolicyFileError(f"{source}: header is not valid JSON ({exc})") from exc
+    ends = [int(v["data_offsets"][1]) for k, v in header.items() if k != "__metadata__"]
+    need = 8 + n + (max(ends) if ends else 0)
+    if len(data) != need:
+        kind = "truncated" if len(data) < need else "has trailing bytes"
+        raise PolicyFileError(f"{source}: {len(data)} bytes, expected {need}: file {kind}")
+    metadata = header.get("__metadata__") or {}
+    if metadata.get("format") != FORMAT:
+        raise PolicyFileError(f"{source}: field 'format' is {metadata.get('format')!r}, not {FORMAT!r}")
+    return metadata
