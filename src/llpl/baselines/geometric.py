@@ -28,22 +28,18 @@ class Stanley:
         self.lf = vehicle.p.a  # CoG to front axle [m]
         self.wheelbase = vehicle.wheelbase
         self.limit = vehicle.steer_max
-        self._hint = -1
-
-    def reset(self) -> None:
-        self._hint = -1
 
     def __call__(self, obs: Observation) -> float:
-        fx = obs.x + self.lf * math.cos(obs.yaw)
-        fy = obs.y + self.lf * math.sin(obs.yaw)
-        pr = obs.path.project(fx, fy, obs.yaw, self._hint if self._hint >= 0 else obs.index)
-        self._hint = pr.index
+        # cross-track error of the front axle from the CoG's projection: e_fa = e + l_f sin(e_psi), exact
+        # on a straight and within l_f^2 kappa / 2 (a few mm here) on the curves of our tracks
+        e_fa = obs.e_lat + self.lf * math.sin(obs.e_psi)
+        kappa = obs.path.kappa[min(obs.index + int(self.lf / 0.1), len(obs.path.kappa) - 1)]
         v = max(obs.speed, 0.0)
-        delta = -pr.e_psi - math.atan2(self.c.k * pr.e_lat, self.c.k_soft + v)
+        delta = -obs.e_psi - math.atan2(self.c.k * e_fa, self.c.k_soft + v)
         if self.c.feedforward:
-            delta += math.atan(self.wheelbase * pr.kappa)
+            delta += math.atan(self.wheelbase * kappa)
         # damp the yaw rate towards the path's (v * kappa)
-        delta -= self.c.k_yaw_rate * (obs.yaw_rate - v * pr.kappa)
+        delta -= self.c.k_yaw_rate * (obs.yaw_rate - v * kappa)
         return max(-self.limit, min(self.limit, delta))
 
 

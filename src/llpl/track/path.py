@@ -50,6 +50,16 @@ def _project(xs, ys, px, py, hint, window):
     return best_i, best_t, e if cross >= 0 else -e
 
 
+@numba.njit(cache=True)
+def _project_pose(xs, ys, ss, psis, px, py, yaw, hint, window):
+    """`_project` plus arc length, path heading and the wrapped heading error."""
+    i, t, e = _project(xs, ys, px, py, hint, window)
+    s = ss[i] + t * (ss[i + 1] - ss[i])
+    psi = psis[i] + t * (psis[i + 1] - psis[i])
+    e_psi = (yaw - psi + np.pi) % (2.0 * np.pi) - np.pi
+    return i, s, e, e_psi, psi
+
+
 class Projection(NamedTuple):
     index: int  # segment index (use as the next hint)
     s: float  # arc length of the foot point [m]
@@ -163,11 +173,8 @@ class Path:
         """Project a pose. With hint < 0 the whole path is searched (use once, at the start)."""
         if hint < 0:
             hint, window = len(self.s) // 2, len(self.s)
-        i, t, e = _project(self.x, self.y, px, py, hint, window)
-        s = self.s[i] + t * (self.s[i + 1] - self.s[i])
-        psi = self.psi[i] + t * (self.psi[i + 1] - self.psi[i])
-        e_psi = (yaw - psi + np.pi) % (2.0 * np.pi) - np.pi
-        return Projection(int(i), float(s), float(e), float(e_psi), float(self.kappa[i]), float(psi))
+        i, s, e, e_psi, psi = _project_pose(self.x, self.y, self.s, self.psi, px, py, yaw, hint, window)
+        return Projection(i, s, e, e_psi, float(self.kappa[i]), psi)
 
     def index_at(self, s: float) -> int:
         return int(min(max(s / DS, 0), len(self.s) - 1))

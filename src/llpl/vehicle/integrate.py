@@ -17,14 +17,21 @@ from llpl.vehicle.params import ParamsNT
 
 
 @numba.njit(cache=True)
-def rk4(model: int, x, u, p, h: float):
-    """One classical Runge-Kutta step of size h [s]. CommonRoad's MB and STD functions clip negative wheel
-    speeds in their argument, so each stage gets its own array."""
+def rk4_increment(model: int, x, u, p, h: float):
+    """The classical Runge-Kutta slope (k1 + 2 k2 + 2 k3 + k4) / 6 over a step of size h [s]: the mean
+    derivative over the step. CommonRoad's MB and STD functions clip negative wheel speeds in their
+    argument, so each stage gets its own array."""
     k1 = rhs(model, x.copy(), u, p)
     k2 = rhs(model, x + 0.5 * h * k1, u, p)
     k3 = rhs(model, x + 0.5 * h * k2, u, p)
     k4 = rhs(model, x + h * k3, u, p)
-    return x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    return (k1 + 2.0 * k2 + 2.0 * k3 + k4) / 6.0
+
+
+@numba.njit(cache=True)
+def rk4(model: int, x, u, p, h: float):
+    """One classical Runge-Kutta step of size h [s]."""
+    return x + h * rk4_increment(model, x, u, p, h)
 
 
 @numba.njit(cache=True)
@@ -43,16 +50,21 @@ def servo_rate(delta_cmd: float, delta: float, tau: float, h: float, p) -> float
 
 @numba.njit(cache=True)
 def advance(model: int, x, delta_cmd: float, accel: float, p, dt: float, n_sub: int, tau: float, out):
-    """Advance the state by dt [s] in n_sub RK4 steps; write the outputs (see models.outputs) into `out`."""
+    """Advance the state by dt [s] in n_sub RK4 steps; write the outputs (see models.outputs) into `out`.
+
+    The accelerations in `out` use the mean derivative over the step (the RK4 slopes, free of extra cost):
+    the IMU reports the mean specific force over its sample interval, as a delta-velocity MEMS IMU does.
+    """
     h = dt / n_sub
     u = np.empty(2)
     u[1] = accel
+    mean_xdot = np.zeros_like(x)
     for _ in range(n_sub):
         u[0] = servo_rate(delta_cmd, x[2], tau, h, p)
-        x = rk4(model, x, u, p, h)
-    u[0] = servo_rate(delta_cmd, x[2], tau, h, p)
-    xdot = rhs(model, x.copy(), u, p)
-    outputs(model, x, xdot, p, out)
+        slope = rk4_increment(model, x, u, p, h)
+        x = x + h * slope
+        mean_xdot += slope / n_sub
+    outputs(model, x, mean_xdot, p, out)
     return x
 
 
