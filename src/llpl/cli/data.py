@@ -5,6 +5,7 @@ from __future__ import annotations
 import time
 from pathlib import Path as FsPath
 
+import numpy as np
 import typer
 from rich.markup import escape
 
@@ -157,3 +158,63 @@ def import_rosbag_cmd(
     except ValueError as exc:
         _err(str(exc))
     _save_import(log, out)
+
+
+@app.command()
+def inspect(
+    log_file: FsPath = typer.Argument(..., help="log (Parquet)"),
+    out: FsPath = typer.Option(None, help="coverage plot (PNG); default: next to the log"),
+    repair: bool = typer.Option(False, help="drop exactly duplicated rows (reported)"),
+):
+    """Validate a log and show what it covers: streams, rates, gaps, speed x curvature, steering."""
+    from rich.table import Table
+
+    from llpl.data import read_log
+    from llpl.data.dataset import coverage
+    from llpl.report.figures import coverage_figure, save
+
+    try:
+        log = read_log(log_file, repair=repair)
+    except ValueError as exc:
+        _err(str(exc))
+    v = log.meta["validation"]
+    streams = Table(title=f"{log_file} ({log.meta.get('source', '?')}, vehicle {log.meta.get('vehicle')})")
+    for col in ("stream", "rows", "rate [Hz]", "from [s]", "to [s]", "channels"):
+        streams.add_column(col, justify="right" if col not in ("stream", "channels") else "left")
+    for name, s in log.streams.items():
+        t0, t1 = v["spans"].get(name, (float("nan"), float("nan")))
+        chans = ", ".join(c for c in s if c != "t")
+        streams.add_row(
+            name, str(len(s["t"])), f"{v['rates'].get(name, 0):.1f}", f"{t0:.2f}", f"{t1:.2f}", chans
+        )
+    console.print(streams)
+    for w in v["warnings"] + v["repairs"]:
+        console.print(f"[yellow]note:[/yellow] {escape(w)}")
+    cov = coverage(log)
+    table = Table(
+        title=escape("coverage: time [s] per speed [m/s] (rows) x curvature r/v (columns: bin from, 1/km)"),
+        padding=(0, 1),
+    )
+    table.add_column("v from")
+    k = cov.curvature_edges
+    for j in range(len(k) - 1):
+        table.add_column(f"{1000 * k[j]:g}", justify="right")
+    for i in range(len(cov.speed_edges) - 1):
+        row = cov.speed_curvature[i]
+        if row.sum() == 0:
+            continue
+        cells = [f"{x:.0f}" if x >= 0.5 else ("·" if x > 0 else "") for x in row]
+        table.add_row(f"{cov.speed_edges[i]:g}", *cells)
+    console.print(table)
+    d = np.abs(np.repeat(0.5 * (cov.steering_edges[1:] + cov.steering_edges[:-1]), 1))
+    steer = ", ".join(
+        f"|δ|<{hi:g}: {100 * cov.steering[d < hi].sum() / max(cov.steering.sum(), 1e-9):.0f}%"
+        for hi in (0.05, 0.1, 0.2)
+    )
+    console.print(
+        f"{cov.duration:.1f} s in all, {cov.usable:.1f} s usable (gaps excluded), {cov.moving:.1f} s moving; "
+        f"{100 * cov.occupied:.0f}% of speed x curvature bins have >= 1 s; steering {steer}"
+    )
+    png = out or log_file.with_suffix(".coverage.png")
+    save(coverage_figure(cov, log_file.name), png)
+    console.print(f"wrote {png}")

@@ -1,0 +1,119 @@
+"""Datasets: time-block splits that never let a training window touch a validation window, standardisation,
+and the coverage summary (with the CLI that shows it)."""
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from llpl.cli import app
+from llpl.data import read_log, write_log
+from llpl.data.dataset import coverage, fit_standardisation, split_by_time
+from llpl.data.features import Samples, samples_from_log
+from llpl.types import Log
+
+META = {"vehicle": "bmw_320i", "wheelbase": 2.58, "steer_max": 1.066}
+
+
+def _samples(duration=300.0, rate=100.0, window=0.3):
+    t = np.arange(0.0, duration, 1.0 / rate)
+    s = np.column_stack([10 + np.sin(t), 0.1 * np.cos(t), 0.01 * t, np.zeros_like(t)])
+    return Samples(s, 0.01 * np.sin(t), t, {"window": window})
+
+
+def test_split_by_time_keeps_whole_blocks_and_a_window_of_guard():
+    samples = _samples()
+    train, val = split_by_time(samples, val_fraction=0.2, block=30.0, rng=np.random.default_rng(1))
+    # 10 blocks of 30 s, 2 for validation
+    assert np.unique(np.floor(val.t / 30.0)).size == 2
+    assert len(val) == pytest.approx(0.2 * len(samples), rel=0.05)
+    # no training sample within one window (0.3 s) of a validation sample: their windows cannot overlap
+    gap = np.min(np.abs(train.t[:, None] - val.t[None, ::50]))
+    assert gap >= 0.3 - 1e-9
+    assert not np.intersect1d(train.t, val.t).size
+    # what is lost is only the guard: at most 2 windows per boundary, 4 boundaries at most
+    assert len(samples) - len(train) - len(val) <= 4 * 2 * 30 + 4
+
+
+def test_split_is_deterministic_given_the_generator():
+    a = split_by_time(_samples(), rng=np.random.default_rng(5))[1]
+    b = split_by_time(_samples(), rng=np.random.default_rng(5))[1]
+    np.testing.assert_array_equal(a.t, b.t)
+
+
+def test_split_rejects_logs_shorter_than_two_blocks():
+    with pytest.raises(ValueError, match="less than two blocks"):
+        split_by_time(_samples(duration=20.0), block=30.0)
+
+
+def test_fit_standardisation_is_mean_and_std_with_a_floor():
+    s = Samples(np.array([[1.0, 2.0, 5.0, 0.0], [3.0, 2.0, 7.0, 0.0]]), np.zeros(2), np.arange(2.0))
+    mean, std = fit_standardisation(s)
+    np.testing.assert_allclose(mean, [2.0, 2.0, 6.0, 0.0])
+    np.testing.assert_allclose(std, [1.0, 1e-6, 1.0, 1e-6])
+
+
+def _circle_log(duration=20.0, gap=None):
+    t = np.arange(0.0, duration, 0.01)
+    keep = np.ones(len(t), bool) if gap is None else (t < gap[0]) | (t >= gap[1])
+    ts = np.arange(0.0, duration, 0.1)
+    n = int(keep.sum())
+    return Log(
+        {
+            "imu": {
+                "t": t[keep],
+                "yaw_rate": np.full(n, 0.15),
+                "accel_x": np.zeros(n),
+                "accel_y": np.full(n, 1.65),
+            },
+            "speed": {"t": t, "speed": np.full_like(t, 11.0)},
+            "steering": {"t": ts, "angle": np.full_like(ts, 0.04)},
+        },
+        dict(META),
+    )
+
+
+def test_coverage_of_a_steady_circle_falls_in_one_bin():
+    # v = 11 m/s, r = 0.15 rad/s: curvature 0.0136 1/m, in the bin [0.01, 0.02) of the 10-12.5 m/s row
+    cov = coverage(_circle_log())
+    i = np.searchsorted(cov.speed_edges, 11.0) - 1
+    j = np.searchsorted(cov.curvature_edges, 0.15 / 11.0) - 1
+    assert cov.speed_curvature[i, j] == pytest.approx(cov.moving)
+    assert cov.speed_curvature.sum() == pytest.approx(cov.moving)
+    assert cov.moving == pytest.approx(19.91, abs=0.02)  # the common clock ends at the last steering stamp
+    k = np.searchsorted(cov.steering_edges, 0.04) - 1
+    assert cov.steering[k] == pytest.approx(cov.steering.sum())
+    assert cov.occupied == pytest.approx(1.0 / cov.speed_curvature.size)
+
+
+def test_coverage_excludes_and_lists_gaps(tmp_path):
+    write_log(_circle_log(gap=(5.0, 7.0)), tmp_path / "g.parquet")
+    log = read_log(tmp_path / "g.parquet")
+    cov = coverage(log)
+    assert cov.usable == pytest.approx(19.91 - 2.0, abs=0.05)
+    (gap,) = cov.gaps
+    assert gap[0] == "imu" and gap[1] == pytest.approx(4.99) and gap[2] == pytest.approx(7.0)
+
+
+def test_demo_data_and_inspect_commands_write_a_log_and_a_plot(tmp_path):
+    runner = CliRunner()
+    out = tmp_path / "demo.parquet"
+    r = runner.invoke(
+        app, ["demo-data", "--minutes", "0.5", "--model", "ks", "--seed", "2", "--out", str(out)]
+    )
+    assert r.exit_code == 0, r.output
+    log = read_log(out)
+    assert log.meta["source"] == "demonstrator" and log.meta["model"] == "ks"
+    assert len(samples_from_log(log)) > 2500
+    r = runner.invoke(app, ["inspect", str(out)])
+    assert r.exit_code == 0, r.output
+    assert "coverage" in r.output and (tmp_path / "demo.coverage.png").stat().st_size > 10_000
+
+
+def test_inspect_of_a_bad_log_fails_with_the_validation_message(tmp_path):
+    bad = tmp_path / "bad.parquet"
+    log = _circle_log()
+    log.streams["speed"]["speed"][3] = np.nan
+    write_log(log, bad)
+    r = CliRunner().invoke(app, ["inspect", str(bad)])
+    assert r.exit_code == 2
+    assert "speed.speed, row 3" in r.output
