@@ -83,11 +83,9 @@ def test_memory_changes_are_written_as_a_difference(tmp_path, rng):
     store, v1, _ = _new_store(tmp_path, rng)
     new, data, rec = _update(store, rng)
     v2 = store.commit_update(b"policy-1", {}, new, data, rec)
-    n_rows = store._conn.execute("SELECT COUNT(*) FROM memory").fetchone()[0]
+    n_rows = store._conn.execute("SELECT SUM(n) FROM memory_added").fetchone()[0]
     assert n_rows == 500 + rec["added"] + rec["replaced"]  # survivors were not re-inserted
-    removed = store._conn.execute("SELECT COUNT(*) FROM memory_removed WHERE version = ?", (v2,)).fetchone()[
-        0
-    ]
+    removed = store._conn.execute("SELECT n FROM memory_removed WHERE version = ?", (v2,)).fetchone()[0]
     assert removed == rec["removed"]
 
 
@@ -103,9 +101,9 @@ def test_callers_memory_gets_the_store_ids_after_a_commit(tmp_path, rng):
     for i in range(2):
         data = _samples(rng, 200)
         mem, st = update_memory(mem, data.s, data.delta, Z4, O4, 0.5)
-        rows_before = store._conn.execute("SELECT COUNT(*) FROM memory").fetchone()[0]
+        rows_before = store._conn.execute("SELECT SUM(n) FROM memory_added").fetchone()[0]
         v = store.commit_update(b"p%d" % (i + 1), {}, mem, data, st)
-        rows_after = store._conn.execute("SELECT COUNT(*) FROM memory").fetchone()[0]
+        rows_after = store._conn.execute("SELECT SUM(n) FROM memory_added").fetchone()[0]
         assert rows_after - rows_before == st["added"] + st["replaced"]
         stored = store.memory()
         order = np.argsort(mem.ids)
@@ -197,6 +195,13 @@ def test_tampered_weights_fail_their_checksum(tmp_path, rng):
         store.load_version(v1)
     with pytest.raises(StoreError, match="sha256"):
         store.incumbent()
+
+
+def test_truncated_memory_blob_is_reported_as_corrupt(tmp_path, rng):
+    store, v1, _ = _new_store(tmp_path, rng)
+    store._conn.execute("UPDATE memory_added SET delta = substr(delta, 1, 80) WHERE version = ?", (v1,))
+    with pytest.raises(StoreError, match=f"memory_added of version {v1} holds 10 values.*corrupt"):
+        store.memory()
 
 
 def test_store_file_symlinked_outside_the_folder_is_refused(tmp_path, rng):

@@ -3,7 +3,7 @@
 It holds everything a lineage has learned, so that a vehicle can be trusted with updates:
 - every policy version: weights (safetensors bytes, opaque here), their sha256, the normaliser and settings
   (JSON), parent, time, metrics, status (incumbent / accepted / rejected / rolled-back);
-- the episodic memory M (eq. 16-20), one row per sample with the version that added it;
+- the episodic memory M (eq. 16-20): every sample with its row id and the version that added it;
 - the data each version learned from (float32 blobs, one row per update; the demonstration at init);
 - the update history: screened, kept, memory size, update time, gate decision and reasons.
 
@@ -12,10 +12,13 @@ version becomes incumbent, the memory changes, the data and the history row are 
 all. After a crash at any moment (SIGKILL, power loss) SQLite's recovery leaves the last committed state:
 the store opens, the last committed incumbent loads, no committed sample is lost.
 
-Memory with history: memory rows are never deleted. A row records the version that added it; a removal
-(a sample replaced by a better one, eq. 17) is a row of `memory_removed` naming the version that removed it.
-The memory of version v is what v and its ancestors added minus what they removed, so `rollback` restores
-the policy *and* the memory it was trained against, and nothing committed is ever lost.
+Memory with history: memory samples are never deleted. Each version stores the samples it added (one
+`memory_added` row: consecutive row ids first_id.., float64 blobs of features, labels and scores) and the
+row ids it removed (a sample replaced by a better one, eq. 17; one `memory_removed` row). The memory of
+version v is what v and its ancestors added minus what they removed, so `rollback` restores the policy
+*and* the memory it was trained against, and nothing committed is ever lost. Blobs per version rather than
+one SQL row per sample: Python's sqlite3 needs ~0.5 s to fetch 50k rows, the blobs take milliseconds
+(measured), and an update must stay well under 1 s.
 
 Memory.ids link a Memory to rows of this store: `memory()` returns them, the knowledge functions keep them
 for surviving samples and give -1 to new ones, and `commit_update` writes only the difference. A Memory built
@@ -43,7 +46,6 @@ FORMAT = "llpl-knowledge-store"
 SCHEMA_VERSION = "1"
 DB_NAME = "store.db"
 STATUSES = ("incumbent", "accepted", "rejected", "rolled-back")
-_FEATURE_COLS = ", ".join(FEATURES)
 
 SCHEMA = f"""
 CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -58,20 +60,19 @@ CREATE TABLE versions (
     metrics TEXT NOT NULL DEFAULT '{{}}'    -- JSON
 );
 CREATE UNIQUE INDEX one_incumbent ON versions(status) WHERE status = 'incumbent';
-CREATE TABLE memory (
-    id INTEGER PRIMARY KEY,
-    added_in INTEGER NOT NULL REFERENCES versions(id),
-    {", ".join(f"{f} REAL NOT NULL" for f in FEATURES)},   -- raw features [m/s, rad/s, m, rad]
-    delta REAL NOT NULL,                    -- steering label [rad]
-    score REAL NOT NULL                     -- EVAL (eq. 19 by default)
+CREATE TABLE memory_added (               -- the samples a version added to the memory
+    version INTEGER PRIMARY KEY REFERENCES versions(id),
+    first_id INTEGER NOT NULL,              -- their row ids are first_id .. first_id + n - 1
+    n INTEGER NOT NULL, dim INTEGER NOT NULL,
+    s BLOB NOT NULL,                        -- (n, dim) float64 raw features, FEATURES order
+    delta BLOB NOT NULL,                    -- (n,) float64 steering label [rad]
+    score BLOB NOT NULL                     -- (n,) float64 EVAL (eq. 19 by default)
 );
-CREATE INDEX memory_added ON memory(added_in);
-CREATE TABLE memory_removed (
-    row INTEGER NOT NULL REFERENCES memory(id),
-    version INTEGER NOT NULL REFERENCES versions(id),
-    PRIMARY KEY (row, version)
+CREATE TABLE memory_removed (             -- the row ids a version removed (replaced, eq. 17)
+    version INTEGER PRIMARY KEY REFERENCES versions(id),
+    n INTEGER NOT NULL,
+    ids BLOB NOT NULL                       -- (n,) int64
 );
-CREATE INDEX memory_removed_version ON memory_removed(version);
 CREATE TABLE updates (
     id INTEGER PRIMARY KEY,
     created REAL NOT NULL,
@@ -97,18 +98,6 @@ CREATE TABLE data (
 );
 """
 
-# memory of a version: rows added by it or an ancestor, minus rows removed by it or an ancestor
-_ANCESTORS = """WITH RECURSIVE anc(id) AS (
-    SELECT ? UNION ALL
-    SELECT v.parent FROM versions v JOIN anc ON v.id = anc.id WHERE v.parent IS NOT NULL)"""
-_LIVE = f"""{_ANCESTORS}
-SELECT m.id, m.added_in, {", ".join("m." + f for f in FEATURES)}, m.delta, m.score FROM memory m
-WHERE m.added_in IN anc AND m.id NOT IN (SELECT r.row FROM memory_removed r WHERE r.version IN anc)
-ORDER BY m.id"""
-_LIVE_IDS = f"""{_ANCESTORS}
-SELECT m.id FROM memory m
-WHERE m.added_in IN anc AND m.id NOT IN (SELECT r.row FROM memory_removed r WHERE r.version IN anc)"""
-
 
 class StoreError(RuntimeError):
     """A knowledge store that cannot be opened or written, or whose content fails its checks."""
@@ -125,6 +114,18 @@ def _json(obj) -> str:
         raise TypeError(f"{type(o).__name__} is not JSON-serialisable")
 
     return json.dumps(obj, default=default, allow_nan=True)
+
+
+def _member(sorted_ref: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """x in sorted_ref, elementwise, by binary search (np.isin/np.unique hash and are ~10x slower here)."""
+    if len(sorted_ref) == 0:
+        return np.zeros(len(x), dtype=bool)
+    i = np.minimum(np.searchsorted(sorted_ref, x), len(sorted_ref) - 1)
+    return sorted_ref[i] == x
+
+
+def _f64(a: np.ndarray) -> bytes:
+    return np.ascontiguousarray(a, dtype=np.float64).tobytes()
 
 
 def _sha256(b: bytes) -> str:
@@ -250,6 +251,24 @@ class KnowledgeStore:
         finally:
             c.close()
 
+    @contextmanager
+    def _snapshot(self):
+        """A read transaction: several SELECTs see one committed state even while another process writes."""
+        if self._conn is None:
+            raise StoreError(f"knowledge store {self.path} is closed")
+        c = self._conn.cursor()
+        try:
+            c.execute("BEGIN")
+            yield c
+        except sqlite3.Error as e:
+            raise self._translate(e) from e
+        finally:
+            try:
+                self._conn.execute("COMMIT")
+            except sqlite3.Error:
+                pass
+            c.close()
+
     def _translate(self, e: BaseException) -> BaseException:
         if not isinstance(e, sqlite3.Error):
             return e
@@ -290,43 +309,91 @@ class KnowledgeStore:
         )
         return int(c.lastrowid)
 
+    def _ancestors(self, c, version_id: int) -> list[int]:
+        """version_id and its ancestors, oldest first."""
+        parents = dict(c.execute("SELECT id, parent FROM versions").fetchall())
+        chain, v = [], int(version_id)
+        while v is not None:
+            if v not in parents or len(chain) > len(parents):
+                raise StoreError(f"{self.path}: version {version_id} has a broken parent chain (at {v})")
+            chain.append(v)
+            v = parents[v]
+        return chain[::-1]
+
+    def _live(self, c, version_id: int, values: bool = True):
+        """The memory of a version: (ids, version, s, delta, score) arrays, ids ascending."""
+        anc = self._ancestors(c, version_id)
+        q = ",".join("?" * len(anc))
+        cols = "version, first_id, n, dim, s, delta, score" if values else "version, first_id, n, dim"
+        segs = c.execute(
+            f"SELECT {cols} FROM memory_added WHERE version IN ({q}) ORDER BY version", anc
+        ).fetchall()
+        rem = c.execute(f"SELECT version, n, ids FROM memory_removed WHERE version IN ({q})", anc).fetchall()
+        removed = [self._blob(b, np.int64, (n,), f"memory_removed of version {v}") for v, n, b in rem]
+        ids = np.concatenate(
+            [np.arange(r[1], r[1] + r[2], dtype=np.int64) for r in segs] or [np.zeros(0, np.int64)]
+        )
+        ver = np.concatenate([np.full(r[2], r[0], dtype=np.int64) for r in segs] or [np.zeros(0, np.int64)])
+        keep = ~_member(np.sort(np.concatenate(removed)), ids) if removed else np.ones(len(ids), dtype=bool)
+        if not values:
+            return ids[keep], ver[keep]
+        what = "memory_added of version {}"
+        s = [self._blob(r[4], np.float64, (r[2], r[3]), what.format(r[0])) for r in segs]
+        d = [self._blob(r[5], np.float64, (r[2],), what.format(r[0])) for r in segs]
+        sc = [self._blob(r[6], np.float64, (r[2],), what.format(r[0])) for r in segs]
+        dim = segs[0][3] if segs else len(FEATURES)
+        s = np.concatenate(s) if s else np.zeros((0, dim))
+        d = np.concatenate(d) if d else np.zeros(0)
+        sc = np.concatenate(sc) if sc else np.zeros(0)
+        return ids[keep], ver[keep], s[keep], d[keep], sc[keep]
+
+    def _blob(self, b: bytes, dtype, shape: tuple, what: str) -> np.ndarray:
+        a = np.frombuffer(b, dtype=dtype)
+        if a.size != int(np.prod(shape)):
+            raise StoreError(
+                f"{self.path}: {what} holds {a.size} values, expected {shape}: the store is corrupt"
+            )
+        return a.reshape(shape)
+
     def _insert_memory(self, c, mem: Memory, idx: np.ndarray, version: int) -> np.ndarray:
-        """Insert mem[idx] as rows added by `version`; returns their row ids (explicit, consecutive)."""
+        """Store mem[idx] as the samples `version` added; returns their row ids (consecutive)."""
         if mem.s.shape[1] != len(FEATURES):
             raise StoreError(
                 f"memory features have {mem.s.shape[1]} columns, the store keeps {len(FEATURES)}"
             )
-        bad = ~(
-            np.isfinite(mem.s[idx]).all(axis=1) & np.isfinite(mem.delta[idx]) & np.isfinite(mem.score[idx])
-        )
+        s, d, sc = mem.s[idx], mem.delta[idx], mem.score[idx]
+        bad = ~(np.isfinite(s).all(axis=1) & np.isfinite(d) & np.isfinite(sc))
         if bad.any():
             raise StoreError(
                 f"memory sample {int(idx[np.flatnonzero(bad)[0]])} is not finite; nothing written"
             )
-        first = int(c.execute("SELECT COALESCE(MAX(id), 0) FROM memory").fetchone()[0]) + 1
-        row_ids = np.arange(first, first + len(idx), dtype=np.int64)
-        s, d, sc = mem.s[idx].tolist(), mem.delta[idx].tolist(), mem.score[idx].tolist()
-        c.executemany(
-            f"INSERT INTO memory (id, added_in, {_FEATURE_COLS}, delta, score) VALUES (?,?,?,?,?,?,?,?)",
-            [(int(r), version, *s[i], d[i], sc[i]) for i, r in enumerate(row_ids.tolist())],
+        first = int(c.execute("SELECT COALESCE(MAX(first_id + n), 1) FROM memory_added").fetchone()[0])
+        c.execute(
+            "INSERT INTO memory_added (version, first_id, n, dim, s, delta, score) VALUES (?,?,?,?,?,?,?)",
+            (version, first, len(idx), s.shape[1], _f64(s), _f64(d), _f64(sc)),
         )
-        return row_ids
+        return np.arange(first, first + len(idx), dtype=np.int64)
 
     def _write_memory(self, c, version: int, parent: int, mem: Memory):
         """Write the difference between the parent's memory and `mem` as of `version`; returns the
-        (positions, row ids) of the rows inserted."""
-        live = np.array([r[0] for r in c.execute(_LIVE_IDS, (parent,)).fetchall()], dtype=np.int64)
+        (positions, row ids) of the samples added."""
+        live = np.sort(self._live(c, parent, values=False)[0])
         ids = mem.ids
-        known = (ids >= 0) & np.isin(ids, live)
+        known_pos = np.flatnonzero((ids >= 0) & _member(live, ids))  # live is ascending
         # a row id may survive once; a second copy of the same row is a new sample
-        _, first = np.unique(ids[known], return_index=True)
-        keep_pos = np.flatnonzero(known)[first]
-        kept_ids = ids[keep_pos]
-        new_pos = np.setdiff1d(np.arange(len(mem)), keep_pos)
-        removed = np.setdiff1d(live, kept_ids)
-        c.executemany(
-            "INSERT INTO memory_removed (row, version) VALUES (?, ?)", [(int(r), version) for r in removed]
-        )
+        order = known_pos[np.argsort(ids[known_pos], kind="stable")]
+        first = np.ones(len(order), dtype=bool)
+        first[1:] = ids[order[1:]] != ids[order[:-1]]
+        keep_pos = np.sort(order[first])
+        is_new = np.ones(len(mem), dtype=bool)
+        is_new[keep_pos] = False
+        new_pos = np.flatnonzero(is_new)
+        removed = live[~_member(np.sort(ids[keep_pos]), live)]
+        if len(removed):
+            c.execute(
+                "INSERT INTO memory_removed (version, n, ids) VALUES (?, ?, ?)",
+                (version, len(removed), np.ascontiguousarray(removed, dtype=np.int64).tobytes()),
+            )
         return new_pos, self._insert_memory(c, mem, new_pos, version)
 
     @staticmethod
@@ -438,7 +505,7 @@ class KnowledgeStore:
                 vid = self._insert_version(
                     c, parent, "rejected", candidate_bytes, meta or {}, record.get("metrics")
                 )
-            size = len(c.execute(_LIVE_IDS, (parent,)).fetchall())
+            size = len(self._live(c, parent, values=False)[0])
             uid = self._write_history(c, "rejection", vid, parent, "rejected", record, size)
             self._write_data(c, uid, vid, "rejected", data_samples)
         return uid
@@ -457,7 +524,7 @@ class KnowledgeStore:
                 return version_id
             c.execute("UPDATE versions SET status = 'rolled-back' WHERE id = ?", (current,))
             c.execute("UPDATE versions SET status = 'incumbent' WHERE id = ?", (int(version_id),))
-            size = len(c.execute(_LIVE_IDS, (int(version_id),)).fetchall())
+            size = len(self._live(c, int(version_id), values=False)[0])
             rec = {"reason": reason, "from": current, "to": int(version_id)}
             self._write_history(c, "rollback", int(version_id), current, "rollback", rec, size)
         return int(version_id)
@@ -519,18 +586,11 @@ class KnowledgeStore:
                 if not rows:
                     raise StoreError(f"{self.path} has no policy yet (init_lineage first)")
                 version_id = rows[0][0]
-            rows = self._read(_LIVE, (int(version_id),))
-        if not rows:
-            return Memory.empty()
-        a = np.array(rows, dtype=float)  # (M, 2 + 4 + 2)
-        nf = len(FEATURES)
-        return Memory(
-            a[:, 2 : 2 + nf],
-            a[:, 2 + nf],
-            a[:, 3 + nf],
-            ids=a[:, 0].astype(np.int64),
-            version=a[:, 1].astype(np.int64),
-        )
+            with self._snapshot() as c:  # one read transaction: a consistent view against other writers
+                if c.execute("SELECT 1 FROM versions WHERE id = ?", (int(version_id),)).fetchone() is None:
+                    raise StoreError(f"{self.path}: no policy version {version_id}")
+                ids, ver, s, d, sc = self._live(c, int(version_id))
+        return Memory(s.copy(), d.copy(), sc.copy(), ids=ids, version=ver)
 
     def updates(self) -> list[dict]:
         with self._lock:
