@@ -57,6 +57,28 @@ def _section_lines(path: Path, axes) -> None:
             a.axvline(s0, color="grey", ls=":", lw=0.8)
 
 
+def knowledge_increment_figure(schemes: dict[str, list[dict]], title: str = ""):
+    """The paper's Fig. 7: per update (pass), samples kept by the screening (eq. 13) and the change of the
+    episodic memory size (eq. 16-20). `schemes`: name -> one dict per pass with "kept" and
+    "memory_increment" (e.g. the lifelong loop's update records or `update_memory` stats)."""
+    fig, ax = plt.subplots(1, 2, figsize=(11, 4))
+    width = 0.8 / max(len(schemes), 1)
+    for i, (name, passes) in enumerate(schemes.items()):
+        x = np.arange(1, len(passes) + 1) + (i - (len(schemes) - 1) / 2) * width
+        ax[0].bar(x, [p["kept"] for p in passes], width, label=name)
+        ax[1].bar(x, [p["memory_increment"] for p in passes], width, label=name)
+    ax[0].set(xlabel="update", ylabel="samples kept by screening", title="incremental data kept (eq. 13)")
+    ax[1].set(xlabel="update", ylabel="memory size increment", title="episodic memory increment (eq. 20)")
+    for a in ax:
+        a.axhline(0, color="k", lw=0.6)
+        a.grid(alpha=0.3, axis="y")
+        a.legend(fontsize=8)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    return fig
+
+
 def coverage_figure(cov, title: str = ""):
     """A log's coverage (llpl.data.dataset.Coverage): time per speed x curvature bin, and the steering
     histogram. Curvature bins are uneven (finer near straight), so the heat map is drawn on bin indices."""
@@ -79,5 +101,29 @@ def coverage_figure(cov, title: str = ""):
     head = f"{cov.duration:.0f} s, {cov.moving:.0f} s moving, {len(cov.gaps)} gaps"
     head += f", {100 * cov.occupied:.0f}% of bins covered"
     fig.suptitle(f"{title}: {head}" if title else head)
+    fig.tight_layout()
+    return fig
+
+
+def actor_critic_curves_figure(updates: list[dict], steps: dict[str, list[float]] | None = None):
+    """Training curves of the actor-critic baseline: critic loss (eq. 21), actor loss (eq. 22, with its BC
+    and PG parts) and the return of each driven section, per update; per-step losses underneath."""
+    fig, ax = plt.subplots(1, 3, figsize=(14, 3.8))
+    k = [u["update"] for u in updates]
+    ax[0].semilogy(k, [u["critic_loss"] for u in updates], "o-", label="critic (mean over update)")
+    ax[1].plot(k, [u["actor_loss"] for u in updates], "o-", label="actor L_BC + lambda L_PG")
+    ax[1].plot(k, [u["bc_loss"] for u in updates], "s--", label="L_BC")
+    ax[2].plot(k, [u["section_return"] for u in updates], "o-", label="section return")
+    if steps:
+        n = len(steps.get("critic_loss", []))
+        if n and updates:
+            x = np.linspace(-0.5, len(updates) - 0.5, n)
+            ax[0].semilogy(x, steps["critic_loss"], lw=0.5, alpha=0.5, color="grey", label="per step")
+    ax[0].set(xlabel="update", ylabel="critic loss", title="critic, eq. (21)")
+    ax[1].set(xlabel="update", ylabel="actor loss", title="actor, eq. (22)-(24)")
+    ax[2].set(xlabel="update (after section)", ylabel="sum of r over the section", title="return")
+    for a in ax:
+        a.grid(alpha=0.3)
+        a.legend(fontsize=8)
     fig.tight_layout()
     return fig
