@@ -218,3 +218,36 @@ def inspect(
     png = out or log_file.with_suffix(".coverage.png")
     save(coverage_figure(cov, log_file.name), png)
     console.print(f"wrote {png}")
+
+
+@app.command()
+def drive(
+    out: FsPath = typer.Option(FsPath("manual.parquet"), help="output log (Parquet)"),
+    minutes: float = typer.Option(10.0, help="longest drive [min]; Esc ends earlier and saves"),
+    vehicle: VehicleName = typer.Option(VehicleName.bmw_320i, help="CommonRoad parameter set"),
+    model: ModelName = typer.Option(ModelName.mb, help="vehicle model: ks, st, std, mb (multi-body)"),
+    speed: float = typer.Option(5.0, help="initial cruise speed [m/s]; up/down arrows change it"),
+    noise: bool = typer.Option(False, help="field-grade sensor noise, bias and jitter"),
+    seed: int = typer.Option(0),
+):
+    """Drive the simulated vehicle yourself (steering wheel/gamepad axis 0, or arrow keys) and record it."""
+    from llpl.data import check_log, write_log
+    from llpl.sim.manual import ManualConfig
+    from llpl.sim.manual import drive as drive_manually
+    from llpl.sim.sensors import SensorConfig
+    from llpl.vehicle import load_vehicle
+
+    veh = load_vehicle(vehicle.value)
+    sensors = SensorConfig.field_grade() if noise else SensorConfig()
+    console.print("driving: arrows steer and change the cruise speed, a wheel/gamepad uses axis 0; Esc stops")
+    log = drive_manually(
+        veh, None, 60.0 * minutes, model.value, sensors, ManualConfig(initial_speed=speed), seed=seed
+    )
+    if log.duration < 1.0:
+        _err("drove less than a second; nothing saved")
+    try:
+        log = check_log(log, str(out))
+    except ValueError as exc:
+        _err(str(exc))
+    write_log(log, out)
+    console.print(f"wrote {out}: {log.duration:.1f} s driven with {log.meta['input']}")
