@@ -52,6 +52,8 @@ class DemonstratorConfig:
     mode_weights: tuple[float, ...] = (0.2, 0.3, 0.25, 0.15, 0.1)
     weave_hz: tuple[float, float] = (0.2, 1.2)  # weaving frequency range [Hz]
     alternate: float = 0.65  # probability that a new turn goes the other way
+    rebalance: float = 0.8  # ... the other way than the recent average turn (`balance_time`)
+    balance_time: float = 10.0  # memory of the recent average turn [s]
 
     def __post_init__(self):
         if len(self.mode_weights) != len(MODES) or min(self.mode_weights) < 0 or sum(self.mode_weights) <= 0:
@@ -91,6 +93,7 @@ class HumanDemonstrator:
     def reset(self) -> None:
         self.mode = "hold"
         self.u = 0.0  # current intention, fraction of a_comfort (signed)
+        self._u_mean = 0.0  # recent average of u (exponential, balance_time)
         self._start, self._end = 0.0, 0.0  # current manoeuvre [s]
         self._u0 = self._u1 = 0.0  # ramp from, to
         self._amp = self._freq = self._phase = 0.0  # weave
@@ -106,8 +109,11 @@ class HumanDemonstrator:
         stretch of the demonstration, not only on average)."""
         r = self.rng
         mag = r.uniform(0.0, 0.1) if r.random() < 0.25 else r.uniform(0.1, 1.0)
-        side = -math.copysign(1.0, self.u) if self.u != 0.0 else 1.0
-        return float(mag * (side if r.random() < self.c.alternate else -side))
+        if abs(self._u_mean) > 0.05:  # been turning one way lately (any speed): turn the other way
+            side, p = -math.copysign(1.0, self._u_mean), self.c.rebalance
+        else:
+            side, p = (-math.copysign(1.0, self.u) if self.u != 0.0 else 1.0), self.c.alternate
+        return float(mag * (side if r.random() < p else -side))
 
     def _next_manoeuvre(self, t: float) -> None:
         r, c = self.rng, self.c
@@ -158,6 +164,7 @@ class HumanDemonstrator:
             dt = self._dt = max(obs.t - self._t_prev, 1e-4)
             self._t_prev = obs.t
         a_comf = comfort_bound(obs.t, c)
+        self._u_mean += (self.u - self._u_mean) * min(1.0, dt / c.balance_time)
         # feeling too much lateral acceleration, ease off (and regain the full range slowly)
         if abs(obs.accel_y) > c.backoff * a_comf:
             self._scale = max(0.3, self._scale - 2.0 * dt)
