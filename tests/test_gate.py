@@ -63,6 +63,22 @@ def test_gate_rejects_candidates_worse_overall(data, worse):
     assert st["mse_candidate"] / st["mse_incumbent"] == pytest.approx(1 + worse)
 
 
+def test_gate_memory_tolerance_is_its_own_setting(data):
+    """A candidate better on the held-out data but 1 % worse on the memory: rejected by default, accepted
+    when the lineage allows the memory 2 %."""
+    heldout, memory = data
+    in_memory = {r.tobytes() for r in memory.s}
+
+    def predict(s):
+        mem = np.array([r.tobytes() in in_memory for r in s])
+        return _truth(s) + np.where(mem, math.sqrt(1.01), 0.8) * _error(s)
+
+    d = evaluate_gate(predict, _incumbent, heldout, memory, STEER_MAX)
+    assert not d.accepted and len(d.reasons) == 1 and d.reasons[0].startswith("memory: MSE")
+    loose = GateConfig(memory_rel_tol=0.02)
+    assert evaluate_gate(predict, _incumbent, heldout, memory, STEER_MAX, config=loose).accepted
+
+
 def test_gate_accepts_a_genuinely_better_candidate(data):
     heldout, memory = data
     calls = []
