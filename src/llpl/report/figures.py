@@ -127,3 +127,20 @@ def actor_critic_curves_figure(updates: list[dict], steps: dict[str, list[float]
         a.legend(fontsize=8)
     fig.tight_layout()
     return fig
+
+
+def bench_scaling_figure(scaling: dict):
+    """Knowledge-evaluation time against data size, tree against brute force, log-log."""
+    rows = scaling["rows"]
+    fig, ax = plt.subplots(figsize=(6, 4))
+    n = [r["n"] for r in rows]
+    slope = scaling["loglog_slope"]
+    ax.loglog(n, [r["tree_s"] for r in rows], "o-", label=f"k-d tree (slope {slope['tree']:.2f})")
+    brute = [(r["n"], r["brute_s"]) for r in rows if r["brute_s"] is not None]
+    if brute:
+        ax.loglog(*zip(*brute, strict=True), "s--", label=f"brute force (slope {slope['brute']:.2f})")
+    ax.set(xlabel="memory size = incremental size [samples]", ylabel="screening time [s]")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend()
+    fig.tight_layout()
+    return fig

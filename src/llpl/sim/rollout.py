@@ -99,7 +99,11 @@ class Simulation:
             v0 = float(self.speed_profile(0.0))
         else:
             v0 = float(path.speed[path.index_at(self.s_start)])
-        self.x = self.model.initial_state(p, x=x0, y=y0, yaw=psi0, speed=v0)
+        # (x0, y0) is the centre of gravity; the kinematic model's state is the rear axle
+        ref = p.b if self.model.name == "ks" else 0.0
+        self.x = self.model.initial_state(
+            p, x=x0 - ref * np.cos(psi0), y=y0 - ref * np.sin(psi0), yaw=psi0, speed=v0
+        )
         self.out = np.zeros(9)
         self._step(self.model.id, self.x.copy(), 0.0, 0.0, 1e-6, 1, 0.1, self.out)  # outputs at t = 0
         self.out[:3] = (x0, y0, psi0)

@@ -81,7 +81,7 @@ def rhs(model: int, x, u, p):
 def outputs(model: int, x, xdot, p, out):
     """Write the quantities sensors and metrics need into `out` (9,).
 
-    out = [X, Y, yaw, v_x, v_y, yaw_rate, a_x, a_y, delta]: position of the model's reference point [m],
+    out = [X, Y, yaw, v_x, v_y, yaw_rate, a_x, a_y, delta]: position of the centre of gravity [m],
     yaw [rad], body-frame velocity [m/s], yaw rate [rad/s], body-frame acceleration [m/s^2] (what an IMU
     at the reference point measures, gravity excluded), front-wheel steering angle [rad].
     """
@@ -89,7 +89,9 @@ def outputs(model: int, x, xdot, p, out):
     out[1] = x[1]
     out[2] = x[4]
     out[8] = x[2]
-    if model == KS:  # rear-axle reference point, no slip: v_y = 0
+    if model == KS:  # KS's reference point is the rear axle: report the centre of gravity like the others
+        out[0] = x[0] + p.b * np.cos(x[4])
+        out[1] = x[1] + p.b * np.sin(x[4])
         l_wb = p.a + p.b
         r = x[3] * np.tan(x[2]) / l_wb
         out[3] = x[3]

@@ -1,0 +1,3 @@
+from llpl.cli import app
+
+app()
