@@ -1,0 +1,256 @@
+"""`llpl train` (imitation, eq. 8), `llpl evolve` (the lifelong loop, Algorithm 1) and `llpl policy ...`
+(inspect, roll back and export the versions of a knowledge store)."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path as FsPath
+
+import typer
+from rich.table import Table
+
+from llpl.cli import ModelName, VehicleName, _fail, app, console, metrics_table, progress_bar
+
+policy_app = typer.Typer(no_args_is_help=True, help="Inspect, roll back and export a knowledge store.")
+app.add_typer(policy_app, name="policy")
+
+
+def _demo_samples(logs: list[FsPath], window: float):
+    from llpl.data.features import Samples, samples_from_log
+    from llpl.data.logs import read_log
+
+    parts = []
+    for fn in logs:
+        log = read_log(fn)  # validated: errors name file, field and row
+        s = samples_from_log(log, window=window)
+        if len(s) == 0:
+            raise ValueError(f"{fn}: no usable samples (the IMU, speed and steering streams do not overlap)")
+        parts.append(s)
+    return Samples.concat(parts)
+
+
+@app.command()
+def train(
+    logs: list[FsPath] = typer.Option(..., "--logs", help="demonstration log(s) (Parquet); repeat for more"),
+    out: FsPath = typer.Option(..., help="policy file to write (safetensors)"),
+    window: float = typer.Option(None, help="feature window dt [s] (default: llpl.data.features)"),
+    seed: int = typer.Option(0),
+    vehicle: VehicleName = typer.Option(VehicleName.bmw_320i, help="sets the output limit (steer_max)"),
+    store: FsPath = typer.Option(None, help="also start a knowledge store (lineage) in this folder"),
+    memory_fraction: float = typer.Option(0.1, help="share of the demonstration in the initial memory"),
+    max_epochs: int = typer.Option(80),
+):
+    """Imitation learning from demonstration logs, eq. (8): a policy file (and optionally a store)."""
+    import numpy as np
+    import torch
+
+    from llpl.data.features import DEFAULT_WINDOW
+    from llpl.learn.imitation import ILConfig, train_il
+    from llpl.vehicle import load_vehicle
+
+    window = DEFAULT_WINDOW if window is None else window
+    try:
+        veh = load_vehicle(vehicle.value)
+        samples = _demo_samples(logs, window)
+        config = ILConfig(max_epochs=max_epochs)
+        with console.status(f"imitation on {len(samples)} samples ({samples.t.ptp() / 60:.1f} min span)"):
+            policy, stats = train_il(
+                samples, config, torch.Generator().manual_seed(seed), steer_max=veh.steer_max
+            )
+    except (ValueError, FileNotFoundError) as exc:
+        _fail(str(exc))
+    policy.meta.update({"seed": seed, "logs": [str(f) for f in logs], "vehicle": veh.name})
+    policy.save(out)
+    console.print(
+        f"trained on {stats['train_samples']} samples, validated on {stats['val_samples']}: "
+        f"val RMSE {np.degrees(stats['val_rmse']):.3f} deg after {stats['epochs']} epochs "
+        f"({stats['seconds']:.1f} s); wrote {out}"
+    )
+    if store is not None:
+        from llpl.learn.lifelong import new_lineage
+
+        try:
+            st = new_lineage(policy, samples, store, memory_fraction, np.random.default_rng(seed))
+        except Exception as exc:  # StoreError and friends: a clear message, no traceback
+            _fail(str(exc))
+        console.print(f"started knowledge store {store} (memory {len(st.memory())} samples)")
+        st.close()
+
+
+@app.command()
+def evolve(
+    policy: FsPath = typer.Option(..., help="a policy file (then --logs is needed) or a knowledge store"),
+    track: str = typer.Option("dlc", help="dlc, curved-road, or a CSV file (x, y[, speed, section])"),
+    method: str = typer.Option("llpl", help="llpl (knowledge evaluation + A-GEM), lll (A-GEM), il"),
+    iterations: int = typer.Option(2, help="revisits after the initial drive"),
+    update_every: str = typer.Option("revisit", help="revisit | section"),
+    logs: list[FsPath] = typer.Option(None, "--logs", help="demonstration log(s) for the initial memory"),
+    vehicle: VehicleName = typer.Option(VehicleName.bmw_320i),
+    model: ModelName = typer.Option(ModelName.mb),
+    speed: float = typer.Option(None, help="constant speed [m/s] instead of the track's profile"),
+    closed_loop: bool = typer.Option(True, help="the gate re-drives the track with the candidate"),
+    seed: int = typer.Option(0),
+    out: FsPath = typer.Option(FsPath("out/evolve"), help="output folder (results.json, logs, store)"),
+):
+    """Drive a track again and again, learning from each drive; per-drive metrics and update statistics."""
+    import numpy as np
+    import torch
+
+    from llpl.data.logs import write_log
+    from llpl.learn.lifelong import EvolveConfig, LifelongConfig, evolve, new_lineage, open_lineage
+    from llpl.policy.mlp import Policy
+    from llpl.sim.rollout import SimConfig
+    from llpl.track import load_track
+    from llpl.vehicle import load_vehicle
+
+    try:
+        path = load_track(track, speed)
+        veh = load_vehicle(vehicle.value)
+        lifelong = LifelongConfig(method=method)
+        config = EvolveConfig(iterations=iterations, update_every=update_every, closed_loop=closed_loop)
+        out.mkdir(parents=True, exist_ok=True)
+        if policy.is_dir():
+            store, pol = open_lineage(policy)
+            demo = store.data(("demo",)) if method == "il" else None
+        else:
+            if not logs:
+                raise ValueError("a policy file needs --logs (the demonstration) to initialise the memory")
+            pol = Policy.load(policy)
+            demo = _demo_samples(logs, pol.window)
+            store_dir = out / "store"
+            if (store_dir / "store.db").exists():
+                raise ValueError(
+                    f"{store_dir} already holds a lineage; choose another --out or pass it as --policy"
+                )
+            store = new_lineage(pol, demo, store_dir, 0.1, np.random.default_rng(seed))
+    except Exception as exc:
+        _fail(str(exc))
+    with progress_bar() as bar:
+        tasks = {}
+
+        def progress(it, f):
+            if it not in tasks:
+                tasks[it] = bar.add_task("initial drive" if it == 0 else f"revisit {it}", total=1.0)
+            bar.update(tasks[it], completed=f)
+
+        gen = torch.Generator().manual_seed(seed)
+        sim = SimConfig(model=model.value)
+        summary, run_logs = evolve(pol, path, veh, lifelong, config, sim, store=store, demo=demo, seed=seed,
+                                   generator=gen, progress=progress)  # fmt: skip
+    for it, log in zip(summary["iterations"], run_logs, strict=True):
+        write_log(log, out / f"drive_{it['iteration']}.parquet")
+        console.print(metrics_table(it["metrics"], f"{it['label']} (policy version {it['policy_version']})"))
+        for u in it["updates"]:
+            gate = "[green]accepted" if u["accepted"] else f"[red]rejected: {'; '.join(u['gate_reasons'])}"
+            console.print(
+                f"  update: screened {u['screened']}, kept {u['kept']}, memory {u['memory_size']}, "
+                f"{u['seconds']:.2f} s; {gate}"
+            )
+    summary["store"] = str(store.folder)
+    summary["written"] = time.strftime("%Y-%m-%dT%H:%M:%S")
+    tmp = out / ".results.json.tmp"
+    tmp.write_text(json.dumps(summary, indent=2, default=str))
+    tmp.replace(out / "results.json")
+    store.close()
+    first, last = summary["iterations"][0]["metrics"]["all"], summary["iterations"][-1]["metrics"]["all"]
+    console.print(
+        f"mean |e_lat| {first['lateral_mean_abs']:.3f} m -> {last['lateral_mean_abs']:.3f} m; wrote {out}/"
+    )
+
+
+def _open(store: FsPath):
+    from llpl.learn.store import KnowledgeStore
+
+    try:
+        return KnowledgeStore(store)
+    except Exception as exc:
+        _fail(str(exc))
+
+
+@policy_app.command("list")
+def policy_list(store: FsPath = typer.Argument(..., help="knowledge store folder")):
+    """Every version of the lineage and every update with its gate decision."""
+    st = _open(store)
+    table = Table(title=f"versions in {store}")
+    for col in ("id", "parent", "status", "created", "trained by", "sha256"):
+        table.add_column(col)
+    for v in st.versions():
+        created = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(v["created"]))
+        table.add_row(str(v["id"]), str(v["parent"]), v["status"], created,
+                      str(v["meta"].get("trained_by", "")), v["sha256"][:12])  # fmt: skip
+    console.print(table)
+    table = Table(title="updates")
+    for col in ("id", "kind", "decision", "version", "screened", "kept", "memory", "time [s]", "reasons"):
+        table.add_column(col)
+    for u in st.updates():
+        t = u["update_time"]
+        table.add_row(str(u["id"]), u["kind"], u["decision"], str(u["version"]), str(u["screened"]),
+                      str(u["kept"]), str(u["memory_size"]), "" if t is None else f"{t:.2f}",
+                      "; ".join(u["reasons"]))  # fmt: skip
+    console.print(table)
+    st.close()
+
+
+@policy_app.command("show")
+def policy_show(
+    store: FsPath = typer.Argument(..., help="knowledge store folder"),
+    version: int = typer.Option(None, help="version id (default: the incumbent)"),
+):
+    """Settings, normaliser, metadata and memory size of one version."""
+    from llpl.policy.mlp import Policy
+
+    st = _open(store)
+    try:
+        if version is None:
+            version, data, _ = st.incumbent()
+        else:
+            data, _ = st.load_version(version)
+        pol = Policy.from_bytes(data, f"{store} version {version}")
+        mem = st.memory(version)
+    except Exception as exc:
+        _fail(str(exc))
+    n = pol.normaliser
+    info = {
+        "version": version,
+        "settings": pol.settings(),
+        "normaliser": {k: getattr(n, k).round(6).tolist() for k in ("mean", "std", "lo", "hi")},
+        "memory_samples": len(mem),
+        "meta": pol.meta,
+    }
+    console.print_json(json.dumps(info, default=str))
+    st.close()
+
+
+@policy_app.command("rollback")
+def policy_rollback(
+    store: FsPath = typer.Argument(..., help="knowledge store folder"),
+    version: int = typer.Option(..., help="the version to make incumbent again"),
+    reason: str = typer.Option("", help="recorded in the history"),
+):
+    """Make an earlier version (and the memory it had) the incumbent again."""
+    st = _open(store)
+    try:
+        st.rollback(version, reason)
+    except Exception as exc:
+        _fail(str(exc))
+    console.print(f"version {version} is the incumbent of {store}")
+    st.close()
+
+
+@policy_app.command("export")
+def policy_export(
+    store: FsPath = typer.Argument(..., help="knowledge store folder"),
+    out: FsPath = typer.Option(..., help="policy file to write"),
+    version: int = typer.Option(None, help="version id (default: the incumbent)"),
+):
+    """Write one version as a standalone policy file (safetensors)."""
+    st = _open(store)
+    try:
+        if version is None:
+            version, _, _ = st.incumbent()
+        st.export(version, out)
+    except Exception as exc:
+        _fail(str(exc))
+    console.print(f"wrote version {version} to {out}")
+    st.close()

@@ -1,0 +1,491 @@
+"""The lifelong loop, Algorithm 1: drive, collect incremental data, evaluate it against the episodic memory,
+update with A-GEM, gate, persist, swap.
+
+`LifelongController` wraps a `PolicyController`. Every control step it drives (Alg. 1 lines 5-6) and records
+what the sensors saw (line 7: speed, IMU yaw rate and the steering-angle sensor, the same streams a
+demonstration log has). When `t_update` seconds have elapsed or the vehicle crosses a section boundary
+(line 8), the buffer becomes a `Log`, `samples_from_log` turns it into samples with the *same feature code*
+as the demonstration, and `Updater.update` runs lines 9-12:
+
+  - split the incremental data D_i by time blocks: `holdout_fraction` of it is held out for the gate
+    (the candidate never trains on it);
+  - method "llpl": D_i* = screen(D_i, M) (eq. 12-13, `learn.knowledge`), A-GEM on D_i* against M
+    (eq. 9-11, 14-15, `learn.agem`), M <- update_memory(M, D_i*) (eq. 16-20);
+  - method "lll" (the paper's direct LLL): A-GEM on all of D_i, M <- M + a random 10 % of D_i;
+  - method "il" (the paper's offline IL retraining): eq. (8) on the demonstration plus everything driven;
+  - the gate (`learn.gate`) compares candidate and incumbent on the held-out data and the memory (and an
+    optional closed-loop check); the knowledge store records the accepted version with its memory and data
+    in one transaction, or records the rejection with its reasons (`learn.store`);
+  - an accepted candidate is published with `PolicyController.set_policy` (line 11).
+
+The incumbent is never trained in place: the update works on a copy, so the policy driving the car is
+always a complete one. In simulation the update runs synchronously between two control steps; with
+`background=True` (a real vehicle) it runs in a `threading.Thread` and the swap is a single reference
+assignment taken at the next control step.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import asdict, dataclass, field, replace
+
+import numpy as np
+import torch
+
+from llpl.data.features import Samples, samples_from_log
+from llpl.learn.agem import AgemConfig, agem_fit
+from llpl.learn.imitation import ILConfig, block_split, train_il
+from llpl.policy.controller import PolicyController
+from llpl.policy.mlp import Normaliser, Policy
+from llpl.types import Log, Observation
+
+METHODS = ("llpl", "lll", "il")
+
+
+@dataclass(frozen=True)
+class LifelongConfig:
+    method: str = "llpl"  # llpl | lll | il (the paper's three schemes)
+    t_update: float = float("inf")  # driving time between updates [s] (Alg. 1 line 8)
+    update_at_sections: bool = True  # also update when the vehicle enters a new path section
+    min_samples: int = 200  # fewer new samples than this: wait for more data
+    holdout_fraction: float = 0.2  # share of D_i held out for the gate (time blocks)
+    holdout_block: float = 2.0  # holdout block length [s]
+    memory_fraction: float = 0.1  # "lll": share of each execution added to the memory at random
+    eta_D: float | None = None  # eq. (13) screening threshold (None: knowledge.default_thresholds)
+    eta_M: float | None = None  # eq. (18) memory threshold
+    use_gate: bool = True
+    agem: AgemConfig = field(default_factory=AgemConfig)
+    il: ILConfig = field(default_factory=ILConfig)
+
+    def __post_init__(self):
+        if self.method not in METHODS:
+            raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
+        if not 0.0 <= self.holdout_fraction < 1.0:
+            raise ValueError(f"holdout_fraction must be in [0, 1), got {self.holdout_fraction}")
+
+
+@dataclass
+class UpdateResult:
+    accepted: bool
+    version: int | None  # store version of the accepted candidate (None: rejected or no store)
+    policy: Policy  # the policy in force after the update
+    record: dict  # statistics: screened, kept, memory size, seconds, gate reasons
+
+
+def _memory_cls():
+    from llpl.learn.knowledge import Memory
+
+    return Memory
+
+
+def widen(norm: Normaliser, s: np.ndarray) -> Normaliser:
+    """The same standardisation (the weights depend on it) with the training range grown to cover s."""
+    if len(s) == 0:
+        return norm
+    return replace(norm, lo=np.minimum(norm.lo, s.min(axis=0)), hi=np.maximum(norm.hi, s.max(axis=0)))
+
+
+class Updater:
+    """Lines 9-12 of Algorithm 1 for one lineage: the incumbent policy, the memory M, the store."""
+
+    def __init__(
+        self,
+        policy: Policy,
+        memory,
+        config: LifelongConfig = LifelongConfig(),
+        generator: torch.Generator | None = None,
+        store=None,
+        demo: Samples | None = None,
+        closed_loop=None,
+        gate_config=None,
+    ):
+        self.policy = policy
+        self.memory = memory
+        self.config = config
+        self.generator = generator if generator is not None else torch.Generator().manual_seed(0)
+        self.rng = np.random.default_rng(int(torch.randint(0, 2**31 - 1, (1,), generator=self.generator)))
+        self.store = store
+        self.demo = demo  # needed by "il" (retraining on all data)
+        self.driven: list[Samples] = []  # everything driven so far ("il")
+        # optional closed-loop check for the gate: closed_loop(candidate, incumbent) -> (ok, details)
+        self.closed_loop = closed_loop
+        self.gate_config = gate_config
+        self.history: list[dict] = []
+        self._lock = threading.Lock()  # one update at a time
+        self._thresholds: tuple[float, float] | None = None  # fixed for the lineage once computed
+
+    def thresholds(self) -> tuple[float, float]:
+        from llpl.learn.knowledge import default_thresholds
+
+        c = self.config
+        if c.eta_D is not None and c.eta_M is not None:
+            return c.eta_D, c.eta_M
+        if self._thresholds is None:
+            # the memory is already the memory-sized share of the demonstration: use all of it (fraction 1)
+            self._thresholds = default_thresholds(self.policy.normaliser(self.memory.s), fraction=1.0)
+        d_default, m_default = self._thresholds
+        return (c.eta_D if c.eta_D is not None else d_default, c.eta_M if c.eta_M is not None else m_default)
+
+    def update(self, data: Samples) -> UpdateResult:
+        with self._lock:
+            return self._update(data)
+
+    def _update(self, data: Samples) -> UpdateResult:
+        from llpl.learn import knowledge
+
+        c = self.config
+        t0 = time.perf_counter()
+        incumbent = self.policy
+        norm = incumbent.normaliser
+        record: dict = {
+            "method": c.method,
+            "samples": len(data),
+            "t_start": float(data.t[0]) if len(data) else 0,
+        }
+        # held-out blocks for the gate; the candidate trains on the rest
+        if c.holdout_fraction > 0 and c.use_gate:
+            il_split = ILConfig(val_fraction=c.holdout_fraction, block=c.holdout_block)
+            tr, ho = block_split(data.t, il_split, self.generator)
+        else:
+            tr, ho = np.arange(len(data)), np.zeros(0, dtype=int)
+        train, heldout = data.subset(tr), data.subset(ho)
+        candidate = incumbent.copy()
+        memory = self.memory
+        if c.method == "llpl":
+            eta_d, eta_m = self.thresholds()
+            mask = knowledge.screen(train.s, train.delta, memory, norm.mean, norm.std, eta_d)  # eq. (12)-(13)
+            kept = train.subset(np.flatnonzero(mask))
+            fit = agem_fit(candidate.net, norm(kept.s), kept.delta, norm(memory.s), memory.delta, c.agem,
+                           self.generator)  # fmt: skip
+            new_memory, mem_stats = knowledge.update_memory(
+                memory, kept.s, kept.delta, norm.mean, norm.std, eta_m
+            )
+            record.update({"eta_D": eta_d, "eta_M": eta_m, "memory_update": _jsonable(mem_stats)})
+        elif c.method == "lll":
+            kept = train
+            fit = agem_fit(candidate.net, norm(kept.s), kept.delta, norm(memory.s), memory.delta, c.agem,
+                           self.generator)  # fmt: skip
+            extra = knowledge.random_memory(train, c.memory_fraction, self.rng)
+            new_memory = _memory_cls().concat([memory, extra])
+        else:  # "il": offline retraining on the demonstration plus all data driven so far
+            kept = train
+            self.driven.append(train)
+            everything = Samples.concat(([self.demo] if self.demo is not None else []) + self.driven)
+            retrained, fit = train_il(everything, c.il, self.generator, steer_max=incumbent.steer_max,
+                                      window=incumbent.window)  # fmt: skip
+            candidate = retrained
+            new_memory = memory
+        if c.method != "il":
+            candidate.normaliser = widen(norm, kept.s)
+        candidate.meta = {**incumbent.meta, "trained_by": c.method, "parent": incumbent.meta.get("version")}
+        candidate.refresh()
+        record.update(
+            {
+                "screened": len(train),
+                "kept": len(kept),
+                "heldout": len(heldout),
+                "memory_size": len(new_memory.delta),
+                "fit": _jsonable(
+                    {k: v for k, v in fit.items() if k not in ("loss_new", "loss_mem", "config")}
+                ),
+                "train_seconds": time.perf_counter() - t0,
+            }
+        )
+        # the gate judges on the memory the candidate was constrained by, M_{i-1} (see learn.gate)
+        accepted, reasons, gate_stats = self._gate(candidate, incumbent, heldout, memory)
+        record.update({"accepted": accepted, "gate_reasons": reasons, "gate": _jsonable(gate_stats)})
+        version = None
+        if accepted:
+            if self.store is not None:
+                version = self.store.commit_update(
+                    candidate.to_bytes(), candidate.meta, new_memory, kept, record
+                )
+                candidate.meta["version"] = version
+            self.policy, self.memory = candidate, new_memory
+        elif self.store is not None:
+            self.store.record_rejection(record)
+        record["seconds"] = time.perf_counter() - t0
+        record["version"] = version
+        self.history.append(record)
+        return UpdateResult(accepted, version, self.policy, record)
+
+    def _gate(self, candidate: Policy, incumbent: Policy, heldout: Samples, memory):
+        if not self.config.use_gate:
+            return True, [], {}
+        from llpl.learn.gate import GateConfig, evaluate_gate
+
+        closed = None
+        if self.closed_loop is not None:  # run lazily: the gate calls it only after the offline checks pass
+
+            def closed():
+                return self.closed_loop(candidate, incumbent)
+
+        d = evaluate_gate(
+            candidate.predict, incumbent.predict, heldout, memory, incumbent.steer_max,
+            closed_loop=closed, config=self.gate_config or GateConfig(),
+        )  # fmt: skip
+        return bool(d.accepted), list(d.reasons), dict(d.stats)
+
+
+def _jsonable(obj):
+    """Stats for JSON: numpy scalars and arrays to Python, dataclasses to dicts."""
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return obj.tolist() if obj.size <= 64 else f"array{obj.shape}"
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if hasattr(obj, "__dataclass_fields__"):
+        return _jsonable(asdict(obj))
+    return obj
+
+
+class ObservationRecorder:
+    """Rebuilds the sensor streams a log would have (IMU and speed every step, steering at its own rate)
+    from the observations the controller sees; `log()` drains the buffer into a `Log`."""
+
+    def __init__(self, steering_period: float = 0.1):
+        self.steering_period = steering_period  # [s]; the steering-angle sensor's 10 Hz by default
+        self.clear()
+
+    def clear(self) -> None:
+        self.t: list[float] = []
+        self.speed: list[float] = []
+        self.yaw_rate: list[float] = []
+        self.steer_t: list[float] = []
+        self.steer: list[float] = []
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+    def add(self, obs: Observation) -> None:
+        self.t.append(obs.t)
+        self.speed.append(obs.speed)
+        self.yaw_rate.append(obs.yaw_rate)
+        # the observation holds the 10 Hz steering sample between updates: record each sample once, at the
+        # step it appeared, so interpolation does not see a staircase
+        if (
+            not self.steer_t
+            or obs.steer != self.steer[-1]
+            or obs.t - self.steer_t[-1] >= self.steering_period - 1e-9
+        ):
+            self.steer_t.append(obs.t)
+            self.steer.append(obs.steer)
+
+    def log(self, keep_last: float = 0.0) -> Log:
+        t = np.asarray(self.t)
+        z = np.zeros_like(t)
+        streams = {
+            "imu": {"t": t, "yaw_rate": np.asarray(self.yaw_rate), "accel_x": z, "accel_y": z},
+            "speed": {"t": t, "speed": np.asarray(self.speed)},
+            "steering": {"t": np.asarray(self.steer_t), "angle": np.asarray(self.steer)},
+        }
+        log = Log(streams, {"source": "lifelong-execution"})
+        self.clear()
+        return log
+
+
+class LifelongController:
+    """Algorithm 1 around a PolicyController: drives, collects, updates at t_update or section boundaries."""
+
+    def __init__(self, controller: PolicyController, updater: Updater, background: bool = False):
+        self.controller = controller
+        self.updater = updater
+        self.background = background
+        self.recorder = ObservationRecorder()
+        self.results: list[UpdateResult] = []
+        self._t_last = None
+        self._section = None
+        self._thread: threading.Thread | None = None
+
+    @property
+    def config(self) -> LifelongConfig:
+        return self.updater.config
+
+    def reset(self) -> None:
+        self.controller.reset()
+        self.recorder.clear()
+        self._t_last = None
+        self._section = None
+
+    def __call__(self, obs: Observation) -> float:
+        if self._t_last is None:
+            self._t_last, self._section = obs.t, obs.section
+        due = obs.t - self._t_last >= self.config.t_update
+        boundary = self.config.update_at_sections and obs.section != self._section
+        if (due or boundary) and not self._busy():
+            self.flush()
+            self._t_last, self._section = obs.t, obs.section
+        self.recorder.add(obs)
+        return self.controller(obs)
+
+    def _busy(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    def flush(self) -> UpdateResult | None:
+        """Run an update on what was collected since the last one (Alg. 1 lines 9-13)."""
+        window = self.controller.policy.window
+        if len(self.recorder) * 0.01 <= window + 0.5:
+            self.recorder.clear()
+            return None
+        data = samples_from_log(self.recorder.log(), window=window)
+        if len(data) < self.config.min_samples:
+            return None
+        if self.background:
+            self._thread = threading.Thread(target=self._run, args=(data,), daemon=True)
+            self._thread.start()
+            return None
+        return self._run(data)
+
+    def _run(self, data: Samples) -> UpdateResult:
+        result = self.updater.update(data)
+        self.results.append(result)
+        if result.accepted:
+            self.controller.set_policy(result.policy)  # Alg. 1 line 11: takes effect at the next step
+        return result
+
+    def join(self, timeout: float | None = None) -> None:
+        if self._thread is not None:
+            self._thread.join(timeout)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# lineages and the evolve experiment (what `llpl evolve` runs)
+def new_lineage(
+    policy: Policy,
+    demo: Samples,
+    folder,
+    memory_fraction: float = 0.1,
+    rng: np.random.Generator | None = None,
+):
+    """Algorithm 1 lines 1-2 on disk: a knowledge store in `folder` whose first version is `policy`, with M
+    initialised by a random `memory_fraction` of the demonstration. Returns the open store."""
+    from llpl.learn.knowledge import initial_memory
+    from llpl.learn.store import KnowledgeStore
+
+    rng = rng if rng is not None else np.random.default_rng(0)
+    memory = initial_memory(demo, fraction=memory_fraction, rng=rng)
+    store = KnowledgeStore(folder, create=True)
+    meta = {**policy.meta, "settings": policy.settings(), "version": None}
+    version = store.init_lineage(policy.to_bytes(), meta, memory, demo)
+    policy.meta["version"] = version
+    return store
+
+
+def open_lineage(folder) -> tuple[object, Policy]:
+    """(store, incumbent policy) of an existing lineage."""
+    from llpl.learn.store import KnowledgeStore
+
+    store = KnowledgeStore(folder)
+    version, data, _ = store.incumbent()
+    policy = Policy.from_bytes(data, f"{folder} (version {version})")
+    policy.meta["version"] = version
+    return store, policy
+
+
+@dataclass(frozen=True)
+class EvolveConfig:
+    iterations: int = 2  # revisits after the initial drive (the paper's DLC: 1st and 2nd revisit)
+    update_every: str = "revisit"  # "revisit": after each full drive; "section": at every section boundary
+    closed_loop: bool = True  # the gate's closed-loop check: the candidate re-drives the last stretch
+    closed_loop_tol: float = 0.10  # it may be this much worse in mean |e_lat| than the incumbent [-]
+    closed_loop_abs: float = 0.01  # ... plus this [m]
+
+    def __post_init__(self):
+        if self.update_every not in ("revisit", "section"):
+            raise ValueError(f"update_every must be 'revisit' or 'section', got {self.update_every!r}")
+        if self.iterations < 0:
+            raise ValueError("iterations must be >= 0")
+
+
+def closed_loop_check(path, vehicle, sim_config, seed: int, config: EvolveConfig):
+    """A gate check: candidate and incumbent drive `path` (short: the stretch just driven); the candidate
+    passes if it completes, does not leave the lane where the incumbent did not, and its mean |e_lat| is
+    at most (1 + tol) * incumbent's + abs."""
+    from llpl.sim.rollout import rollout
+
+    cache: dict[int, dict] = {}
+
+    def drive(policy: Policy) -> dict:
+        key = id(policy)
+        if key not in cache:
+            r = rollout(path, vehicle, PolicyController(policy, vehicle), sim_config, seed=seed)
+            m = r.metrics["all"]
+            cache[key] = {"completed": r.completed, "lateral_mean_abs": m["lateral_mean_abs"],
+                          "left_lane": m["left_lane"]}  # fmt: skip
+        return cache[key]
+
+    def check(candidate: Policy, incumbent: Policy) -> tuple[bool, dict]:
+        c, i = drive(candidate), drive(incumbent)
+        ok = c["completed"] and (not c["left_lane"] or i["left_lane"])
+        bound = (1 + config.closed_loop_tol) * i["lateral_mean_abs"] + config.closed_loop_abs
+        ok = ok and c["lateral_mean_abs"] <= bound
+        return bool(ok), {"candidate": c, "incumbent": i}
+
+    return check
+
+
+def evolve(
+    policy: Policy,
+    path,
+    vehicle,
+    lifelong: LifelongConfig,
+    config: EvolveConfig = EvolveConfig(),
+    sim_config=None,
+    store=None,
+    memory=None,
+    demo: Samples | None = None,
+    seed: int = 0,
+    generator: torch.Generator | None = None,
+    progress=None,
+) -> tuple[dict, list]:
+    """Drive `path` 1 + iterations times with the lifelong controller; returns (results, logs).
+
+    results: per drive ("iterations"): metrics per section, completed, and the update records (screened,
+    kept, memory size, seconds, gate decision and reasons); logs: the executed log of every drive."""
+    from llpl.sim.rollout import SimConfig, rollout
+
+    sim_config = sim_config or SimConfig()
+    if memory is None:
+        memory = store.memory() if store is not None else None
+    if memory is None:
+        raise ValueError("evolve needs an episodic memory: a knowledge store or an explicit Memory")
+    lifelong = replace(lifelong, update_at_sections=config.update_every == "section")
+    check = closed_loop_check(path, vehicle, sim_config, seed, config) if config.closed_loop else None
+    updater = Updater(policy, memory, lifelong, generator, store, demo, check)
+    ctrl = LifelongController(PolicyController(policy, vehicle), updater)
+    results, logs = [], []
+    for it in range(config.iterations + 1):
+        version = ctrl.controller.policy.meta.get("version")
+        n_before = len(ctrl.results)
+        r = rollout(path, vehicle, ctrl, sim_config, seed=seed + it,
+                    progress=(lambda f, it=it: progress(it, f)) if progress else None)  # fmt: skip
+        if it < config.iterations:  # the data of the last part (or the whole drive) -> one more update
+            ctrl.flush()
+        updates = [u.record for u in ctrl.results[n_before:]]
+        results.append(
+            {
+                "iteration": it,
+                "label": "initial" if it == 0 else f"revisit {it}",
+                "policy_version": version,
+                "completed": r.completed,
+                "metrics": r.metrics,
+                "safety": dict(ctrl.controller.safety.counts),
+                "updates": _jsonable(updates),
+            }
+        )
+        logs.append(r.log)
+    summary = {
+        "method": lifelong.method,
+        "track": path.name,
+        "vehicle": vehicle.name,
+        "seed": seed,
+        "lifelong": _jsonable(lifelong),
+        "evolve": _jsonable(config),
+        "memory_size": len(updater.memory),
+        "iterations": results,
+    }
+    return summary, logs

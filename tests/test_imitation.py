@@ -1,0 +1,73 @@
+"""Imitation learning, eq. (8): it learns a hand-made inverse dynamics; splits and determinism."""
+
+import numpy as np
+import pytest
+import torch
+
+from llpl.data.features import Samples
+from llpl.learn.imitation import ILConfig, block_split, time_blocks, train_il
+
+L, T = 2.58, 0.3  # wheelbase [m], window [s]
+
+
+def _kinematic_arcs(n, rng):
+    """Steady arcs of a kinematic bicycle: yaw rate r = v tan(delta) / L, over the window
+    d_yaw = r T and d_lat = v T d_yaw / 2 (small angles). Inverse dynamics: delta = atan(L d_yaw / (v T))."""
+    v = rng.uniform(5, 20, n)
+    delta = rng.uniform(-0.08, 0.08, n)
+    r = v * np.tan(delta) / L
+    d_yaw = r * T
+    s = np.column_stack([v, r, v * T * d_yaw / 2, d_yaw])
+    return Samples(s, delta, np.arange(n) * 0.01, {"window": T})
+
+
+def test_imitation_learns_the_inverse_of_a_kinematic_bicycle():
+    rng = np.random.default_rng(0)
+    pol, stats = train_il(
+        _kinematic_arcs(8000, rng), ILConfig(max_epochs=40), torch.Generator().manual_seed(0)
+    )
+    test = _kinematic_arcs(2000, np.random.default_rng(1))
+    truth = np.arctan(L * test.s[:, 3] / (test.s[:, 0] * T))  # the hand-made inverse
+    err = pol.predict(test.s) - truth
+    assert np.sqrt(np.mean(err**2)) < 0.1 * np.std(truth)  # well under the labels' spread (0.046 rad)
+    assert stats["val_rmse"] < 0.1 * np.std(truth) and pol.window == T
+
+
+def test_same_seed_same_weights_different_seed_different_weights():
+    data = _kinematic_arcs(3000, np.random.default_rng(2))
+    cfg = ILConfig(max_epochs=3)
+    a, _ = train_il(data, cfg, torch.Generator().manual_seed(5))
+    b, _ = train_il(data, cfg, torch.Generator().manual_seed(5))
+    c, _ = train_il(data, cfg, torch.Generator().manual_seed(6))
+    s = data.s[:50]
+    np.testing.assert_array_equal(a.predict(s), b.predict(s))
+    assert not np.array_equal(a.predict(s), c.predict(s))
+
+
+def test_time_blocks_hand_computed_and_restart_with_a_new_log():
+    t = np.array([0.0, 4.9, 5.0, 12.0, 0.0, 6.0])  # second log starts at index 4
+    ids = time_blocks(t, 5.0)
+    assert ids[0] == ids[1] != ids[2] != ids[3]
+    assert ids[4] not in ids[:4] and ids[5] != ids[4]
+    assert len(np.unique(ids)) == 5  # [0, 4.9] | 5.0 | 12.0 | log 2: 0.0 | 6.0
+
+
+def test_validation_holds_out_whole_time_blocks():
+    t = np.arange(10_000) * 0.01  # 100 s: ten 10 s blocks
+    tr, va = block_split(t, ILConfig(val_fraction=0.2, block=10.0), torch.Generator().manual_seed(0))
+    assert len(va) == 2000 and len(tr) == 8000
+    assert set(np.unique(t[va] // 10)).isdisjoint(np.unique(t[tr] // 10))
+
+
+def test_output_limit_is_the_vehicles_steering_range():
+    pol, _ = train_il(_kinematic_arcs(2000, np.random.default_rng(3)), ILConfig(max_epochs=2),
+                      torch.Generator().manual_seed(0), steer_max=0.2)  # fmt: skip
+    assert pol.steer_max == 0.2
+    assert np.all(np.abs(pol.predict(np.full((5, 4), 1e6))) <= 0.2)
+
+
+def test_non_finite_labels_are_refused_naming_the_row():
+    data = _kinematic_arcs(500, np.random.default_rng(4))
+    data.delta[123] = np.nan
+    with pytest.raises(ValueError, match="row 123"):
+        train_il(data)

@@ -1,0 +1,166 @@
+"""The lifelong loop (Algorithm 1): an update end to end through knowledge evaluation, A-GEM, gate, store."""
+
+import numpy as np
+import pytest
+import torch
+
+from llpl.data.features import Samples
+from llpl.learn.agem import AgemConfig
+from llpl.learn.imitation import ILConfig, train_il
+from llpl.learn.lifelong import LifelongConfig, LifelongController, ObservationRecorder, Updater, new_lineage
+from llpl.policy.controller import PolicyController
+from llpl.types import Observation
+
+L, T = 2.58, 0.3
+
+
+def _arcs(n, rng, t0=0.0, sign=1.0):
+    """Kinematic-bicycle steady arcs (see test_imitation); sign=-1 gives labels that contradict them."""
+    v = rng.uniform(8, 16, n)
+    delta = rng.uniform(-0.06, 0.06, n)
+    r = v * np.tan(delta) / L
+    s = np.column_stack([v, r, v * T * r * T / 2, r * T])
+    return Samples(s, sign * delta, t0 + np.arange(n) * 0.01, {"window": T})
+
+
+@pytest.fixture(scope="module")
+def rough_policy():
+    # an under-trained imitation policy: room for an update to improve it
+    demo = _arcs(3000, np.random.default_rng(0))
+    pol, _ = train_il(demo, ILConfig(max_epochs=2, lr=1e-3), torch.Generator().manual_seed(0), steer_max=0.5)
+    return pol, demo
+
+
+def _updater(pol, demo, folder, method="llpl", epochs=15):
+    from llpl.learn.lifelong import open_lineage
+
+    new_lineage(pol.copy(), demo, folder, 0.1, np.random.default_rng(0)).close()
+    store, policy = open_lineage(folder)  # the updater starts from the store's incumbent
+    cfg = LifelongConfig(method=method, agem=AgemConfig(epochs=epochs, lr=1e-3))
+    return Updater(policy, store.memory(), cfg, torch.Generator().manual_seed(0), store, demo), store
+
+
+def test_an_update_on_consistent_data_is_accepted_and_committed_as_the_new_incumbent(rough_policy, tmp_path):
+    pol, demo = rough_policy
+    up, store = _updater(pol, demo, tmp_path / "ks")
+    m0 = len(store.memory())
+    res = up.update(_arcs(1600, np.random.default_rng(1), t0=100.0))  # 16 s of data at 100 Hz
+    rec = res.record
+    assert res.accepted, rec["gate_reasons"]
+    assert rec["screened"] + rec["heldout"] == rec["samples"] == 1600 and 0 < rec["kept"] <= rec["screened"]
+    vid, _, _ = store.incumbent()
+    assert vid == res.version == 2 and up.policy is res.policy
+    assert len(store.memory()) == rec["memory_size"] >= m0
+    assert [u["decision"] for u in store.updates()] == ["init", "accepted"]
+    store.close()
+
+
+def test_an_update_on_contradicting_labels_is_rejected_and_the_incumbent_stays(rough_policy, tmp_path):
+    pol, demo = rough_policy
+    up, store = _updater(pol, demo, tmp_path / "ks", method="lll", epochs=30)
+    before = up.policy
+    s_probe = demo.s[:20]
+    out_before = before.predict(s_probe)
+    res = up.update(_arcs(1600, np.random.default_rng(2), t0=100.0, sign=-1.0))
+    assert not res.accepted and res.record["gate_reasons"]
+    assert up.policy is before and store.incumbent()[0] == 1
+    np.testing.assert_array_equal(before.predict(s_probe), out_before)  # trained on a copy, never in place
+    assert store.updates()[-1]["decision"] == "rejected"
+    store.close()
+
+
+def test_lll_adds_a_random_tenth_of_each_execution_to_the_memory(rough_policy, tmp_path):
+    pol, demo = rough_policy
+    cfg = LifelongConfig(method="lll", use_gate=False, agem=AgemConfig(epochs=1))
+    from llpl.learn.knowledge import initial_memory
+
+    mem = initial_memory(demo, fraction=0.1, rng=np.random.default_rng(0))
+    up = Updater(pol.copy(), mem, cfg, torch.Generator().manual_seed(0))
+    res = up.update(_arcs(1000, np.random.default_rng(3), t0=50.0))
+    assert res.accepted and res.record["memory_size"] == len(mem) + 100
+
+
+def test_il_method_retrains_on_demonstration_plus_everything_driven(rough_policy):
+    pol, demo = rough_policy
+    cfg = LifelongConfig(method="il", use_gate=False, il=ILConfig(max_epochs=2))
+    from llpl.learn.knowledge import initial_memory
+
+    up = Updater(
+        pol.copy(), initial_memory(demo, fraction=0.1), cfg, torch.Generator().manual_seed(0), demo=demo
+    )
+    up.update(_arcs(800, np.random.default_rng(4), t0=50.0))
+    res = up.update(_arcs(800, np.random.default_rng(5), t0=70.0))
+    assert res.record["fit"]["samples"] == len(demo) + 2 * res.record["screened"]
+
+
+def _obs(t, steer, section=0, speed=10.0):
+    return Observation(
+        t, 0.0, 0.0, 0.0, speed, 0.01, 0.0, 0.0, steer, 0.0, 0.0, 0.0, 0.0, 10.0, section, 0, None
+    )
+
+
+def test_recorder_keeps_each_10hz_steering_sample_once():
+    rec = ObservationRecorder()
+    for k in range(100):  # 1 s at 100 Hz; the steering sensor changes every 10 steps
+        rec.add(_obs(k * 0.01, 0.001 * (k // 10)))
+    log = rec.log()
+    assert len(log["imu"]["t"]) == 100 and len(log["steering"]["t"]) == 10
+    np.testing.assert_allclose(log["steering"]["t"], np.arange(10) * 0.1)
+    assert len(rec) == 0
+
+
+class _CountingUpdater:
+    config = LifelongConfig(t_update=2.0, min_samples=10, update_at_sections=True)
+
+    def __init__(self):
+        self.calls = []
+
+    def update(self, data):
+        self.calls.append(len(data))
+
+        class R:
+            accepted = False
+
+        return R()
+
+
+class _Ctrl:
+    class policy:  # noqa: N801 (stands in for a Policy: only its window is read)
+        window = 0.3
+
+    def __call__(self, obs):
+        return 0.0
+
+    def reset(self):
+        pass
+
+
+def test_updates_fire_when_t_update_has_elapsed_and_at_section_boundaries():
+    up = _CountingUpdater()
+    lc = LifelongController(_Ctrl(), up)
+    for k in range(500):  # 5 s, a section boundary at 1.5 s
+        t = k * 0.01
+        lc(_obs(t, 0.0, section=0 if t < 1.5 else 1))
+    # boundary at 1.5 s, then t_update at 3.5 s: two updates. The data runs from the first to the last
+    # 10 Hz steering sample (0 ... 1.4 s, then 1.5 ... 3.4 s), minus one window (0.3 s), at 100 Hz
+    assert up.calls == pytest.approx([111, 161], abs=1)  # +-1: where the float clock falls
+
+
+def test_background_update_publishes_a_complete_policy_and_leaves_the_incumbent_intact(rough_policy, bmw):
+    pol, demo = rough_policy
+    from llpl.learn.knowledge import initial_memory
+
+    incumbent = pol.copy()
+    probe = demo.s[:10]
+    out = incumbent.predict(probe)
+    cfg = LifelongConfig(method="llpl", use_gate=False, agem=AgemConfig(epochs=3), min_samples=10)
+    up = Updater(incumbent, initial_memory(demo, fraction=0.1), cfg, torch.Generator().manual_seed(0))
+    lc = LifelongController(PolicyController(incumbent, bmw), up, background=True)
+    rec = lc.recorder
+    for k in range(600):
+        rec.add(_obs(k * 0.01, 0.02 * np.sin(k * 0.01)))
+    lc.flush()
+    lc.join(60)
+    assert lc.results and lc.results[0].accepted
+    assert lc.controller.policy is lc.results[0].policy is not incumbent
+    np.testing.assert_array_equal(incumbent.predict(probe), out)
