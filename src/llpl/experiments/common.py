@@ -1,0 +1,403 @@
+"""What every experiment shares: the setup (vehicle, plant, demonstration, imitation settings), the cached
+initial policy per seed, a drive-and-update loop over the lifelong pieces, statistics over seeds and
+atomic JSON results.
+
+The expensive part of every experiment is the same: record the synthetic demonstration and train the
+initial IL policy (eq. 8). `prepare()` does it once per (setup, seed) and caches the policy file and the
+demonstration samples in the results folder, so the five experiments of `llpl reproduce` share them.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import platform
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, fields, is_dataclass, replace
+from pathlib import Path as FsPath
+
+import numpy as np
+import torch
+
+from llpl.data.features import DEFAULT_WINDOW, Samples, samples_from_log
+from llpl.learn.imitation import ILConfig, train_il
+from llpl.policy.mlp import Policy
+from llpl.track.path import Path
+from llpl.types import Log
+from llpl.vehicle.params import Vehicle
+
+Progress = Callable[[float], None] | None
+
+
+@dataclass(frozen=True)
+class Setup:
+    """The vehicle, plant and initial policy shared by the experiments (the paper's sec. IV-A)."""
+
+    vehicle: str = "bmw_320i"  # CommonRoad parameter set
+    vehicle_overrides: tuple[tuple[str, float], ...] = ()  # e.g. (("m", 1600.0),) [SI units]
+    model: str = "mb"  # the plant: CommonRoad multi-body model
+    demo_minutes: float = 10.0  # synthetic human demonstration (paper: 10 min)
+    demo_speeds: tuple[float, ...] = (5.0, 10.0, 15.0, 20.0)  # its cruise speeds [m/s] (paper's)
+    window: float = DEFAULT_WINDOW  # feature window dt [s] (eq. 5)
+    il: ILConfig = field(default_factory=lambda: ILConfig(stride=2))  # eq. (8) training
+    memory_fraction: float = 0.1  # initial episodic memory: share of the demonstration (Alg. 1 line 2)
+
+    def load_vehicle(self) -> Vehicle:
+        from llpl.vehicle import load_vehicle
+
+        return load_vehicle(self.vehicle, dict(self.vehicle_overrides))
+
+    def key(self) -> str:
+        """A short hash of everything that determines the initial policy (the cache key)."""
+        d = {k: v for k, v in to_jsonable(self).items() if k != "memory_fraction"}
+        return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:12]
+
+
+@dataclass
+class Prepared:
+    """A seed's initial policy, its demonstration samples and the initial episodic memory."""
+
+    seed: int
+    policy: Policy
+    demo: Samples
+    il_stats: dict
+    cached: bool  # loaded from the cache (no demonstration recorded, no training)
+
+    def memory(self, setup: Setup):
+        from llpl.learn.knowledge import initial_memory
+
+        return initial_memory(self.demo, fraction=setup.memory_fraction, rng=np.random.default_rng(self.seed))
+
+
+def prepare(setup: Setup, seed: int, cache: FsPath | None = None, progress: Progress = None) -> Prepared:
+    """Record the demonstration and train the initial policy for `seed`, or load both from `cache`."""
+    torch.set_num_threads(1)  # 2 shared cores: one thread is faster than two fighting
+    folder = FsPath(cache) / f"initial-{setup.key()}" / f"seed-{seed}" if cache is not None else None
+    if folder is not None and (folder / "policy.safetensors").exists() and (folder / "demo.npz").exists():
+        policy = Policy.load(folder / "policy.safetensors")
+        with np.load(folder / "demo.npz") as z:
+            demo = Samples(z["s"], z["delta"], z["t"], {"window": float(z["window"])})
+        stats = json.loads((folder / "il.json").read_text())
+        return Prepared(seed, policy, demo, stats, True)
+    from llpl.sim.drivers import record_demonstration
+
+    vehicle = setup.load_vehicle()
+    log = record_demonstration(
+        setup.demo_minutes, vehicle, seed=seed, speeds=setup.demo_speeds, model=setup.model, progress=progress
+    )
+    demo = samples_from_log(log, window=setup.window)
+    policy, stats = train_il(demo, setup.il, torch.Generator().manual_seed(seed), steer_max=vehicle.steer_max)
+    policy.meta.update({"seed": seed, "vehicle": vehicle.name, "setup": setup.key()})
+    stats = to_jsonable(stats)
+    if folder is not None:
+        folder.mkdir(parents=True, exist_ok=True)
+        policy.save(folder / "policy.safetensors")
+        tmp = folder / ".demo.tmp.npz"
+        np.savez(tmp, s=demo.s, delta=demo.delta, t=demo.t, window=setup.window)
+        os.replace(tmp, folder / "demo.npz")
+        save_json(stats, folder / "il.json")
+    return Prepared(seed, policy, demo, stats, False)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# driving and updating
+def safe_rollout(
+    path: Path,
+    vehicle: Vehicle,
+    controller,
+    sim_config,
+    *,
+    seed: int = 0,
+    s_start: float = 0.0,
+    s_end: float | None = None,
+    lateral_offset: float = 0.0,
+    **options,
+):
+    """`llpl.sim.rollout.rollout`, except that a plant that breaks down (the multi-body model divides by
+    zero once the car spins, or its state turns non-finite) ends the run as *lost* with the log so far,
+    instead of aborting a whole experiment. The loop is rollout's own: reset, then controller -> step."""
+    from llpl.sim.metrics import tracking_metrics
+    from llpl.sim.rollout import RolloutResult, Simulation
+
+    sim = Simulation(path, vehicle, sim_config, seed, s_start, s_end, lateral_offset, **options)
+    obs = sim.reset()
+    if hasattr(controller, "reset"):
+        controller.reset()
+    steps, broke = 0, False
+    t0 = time.perf_counter()
+    try:
+        while not sim.done:
+            obs = sim.step(controller(obs))
+            steps += 1
+    except (ZeroDivisionError, FloatingPointError):
+        broke = True
+    wall = time.perf_counter() - t0
+    log = sim.log()
+    log.meta["plant_failure"] = broke
+    metrics = tracking_metrics(log, path, vehicle) if path is not None and steps > 1 else {}
+    if not metrics and path is not None:
+        metrics = {"all": _nan_metrics()}
+    return RolloutResult(log, metrics, not (sim.lost or broke), wall, steps)
+
+
+def _nan_metrics() -> dict:
+    keys = (
+        "lateral_rmse",
+        "heading_rmse",
+        "lateral_mean_abs",
+        "heading_mean_abs",
+        "lateral_max_abs",
+        "heading_max_abs",
+        "steer_rate_rms",
+        "lateral_accel_rms",
+        "lateral_accel_max",
+        "lateral_jerk_rms",
+        "min_lane_margin",
+        "distance",
+        "duration",
+    )
+    return {k: float("nan") for k in keys} | {"left_lane": True, "body_left_lane": True, "samples": 0}
+
+
+def lifelong_updater(prepared: Prepared, setup: Setup, method: str, lifelong=None, seed: int = 0):
+    """An `Updater` (Alg. 1 lines 9-12) for one lineage starting from the seed's initial policy."""
+    from llpl.learn.lifelong import LifelongConfig, Updater
+
+    config = replace(lifelong or LifelongConfig(), method=method)
+    gen = torch.Generator().manual_seed(1000 + seed)
+    return Updater(prepared.policy.copy(), prepared.memory(setup), config, gen, demo=prepared.demo)
+
+
+def segment_check(
+    path: Path,
+    vehicle: Vehicle,
+    sim_config,
+    seed: int,
+    s0: float,
+    s1: float,
+    tol: float = 0.10,
+    abs_tol: float = 0.01,
+):
+    """The gate's closed-loop check on the stretch [s0, s1] just driven: the candidate re-drives it and may
+    be at most (1 + tol) * incumbent's mean |e_lat| + abs_tol [m], and may not leave the lane or get lost
+    where the incumbent did not (the same rule as `llpl.learn.lifelong.closed_loop_check`)."""
+    from llpl.policy.controller import PolicyController
+
+    def drive(policy: Policy) -> dict:
+        r = safe_rollout(
+            path, vehicle, PolicyController(policy, vehicle), sim_config, seed=seed, s_start=s0, s_end=s1
+        )
+        m = r.metrics["all"]
+        return {
+            "completed": r.completed,
+            "lateral_mean_abs": m["lateral_mean_abs"],
+            "left_lane": m["left_lane"],
+        }
+
+    def check(candidate: Policy, incumbent: Policy) -> tuple[bool, dict]:
+        c, i = drive(candidate), drive(incumbent)
+        ok = c["completed"] and (not c["left_lane"] or i["left_lane"])
+        ok = ok and c["lateral_mean_abs"] <= (1 + tol) * i["lateral_mean_abs"] + abs_tol
+        return bool(ok), {"candidate": c, "incumbent": i}
+
+    return check
+
+
+@dataclass
+class Drive:
+    """One drive of a stretch and the update that followed it."""
+
+    metrics: dict  # tracking metrics of the stretch ("all" plus per section)
+    completed: bool
+    log: Log
+    update: dict | None  # the update record (None: no update)
+    policy_before: Policy
+
+
+def drive_and_update(
+    updater,
+    path: Path,
+    vehicle: Vehicle,
+    sim_config,
+    seed: int,
+    s0: float = 0.0,
+    s1: float | None = None,
+    update: bool = True,
+    closed_loop: bool = True,
+) -> Drive:
+    """Drive [s0, s1] with the updater's incumbent (collecting what the sensors saw, Alg. 1 lines 5-7),
+    then update on that data (lines 8-13). The closed-loop check re-drives the same stretch."""
+    from llpl.learn.lifelong import LifelongController
+    from llpl.policy.controller import PolicyController
+
+    policy = updater.policy
+    ctrl = LifelongController(PolicyController(policy, vehicle), updater)
+    # no update while driving: the stretch is driven by one policy and the update follows it
+    updater.config = replace(updater.config, t_update=float("inf"), update_at_sections=False)
+    r = safe_rollout(path, vehicle, ctrl, sim_config, seed=seed, s_start=s0, s_end=s1)
+    record = None
+    if update:
+        s_end = s1 if s1 is not None else path.length
+        updater.closed_loop = (
+            segment_check(path, vehicle, sim_config, seed, s0, s_end) if closed_loop else None
+        )
+        res = ctrl.flush()
+        record = res.record if res is not None else None
+    return Drive(r.metrics, r.completed, r.log, record, policy)
+
+
+def trace(log: Log, every: int = 5) -> dict:
+    """A log thinned for figures and JSON: s, x, y, e_lat, e_psi, steering every `every` control steps."""
+    c, tr = log["control"], log["truth"]
+    sl = slice(None, None, every)
+    return {
+        "t": _round(c["t"][sl]),
+        "s": _round(c["s"][sl]),
+        "x": _round(tr["x"][sl]),
+        "y": _round(tr["y"][sl]),
+        "e_lat": _round(c["e_lat"][sl], 5),
+        "e_psi": _round(c["e_psi"][sl], 6),
+        "delta": _round(tr["delta"][sl], 6),
+    }
+
+
+def _round(a: np.ndarray, digits: int = 3) -> list[float]:
+    return np.round(np.asarray(a, dtype=float), digits).tolist()
+
+
+# ---------------------------------------------------------------------------------------------------------
+# statistics over seeds
+def reduction(new: float, old: float) -> float:
+    """Relative change [%] of `new` against `old` (negative: a reduction, as the paper reports it)."""
+    if not (math.isfinite(new) and math.isfinite(old)) or old == 0:
+        return float("nan")
+    return 100.0 * (new - old) / old
+
+
+def spread(values) -> dict:
+    """Median and spread over seeds: {"median", "min", "max", "q1", "q3", "n", "values"} (NaNs dropped)."""
+    v = np.asarray([x for x in values if x is not None and math.isfinite(x)], dtype=float)
+    if len(v) == 0:
+        return {
+            "median": float("nan"),
+            "min": float("nan"),
+            "max": float("nan"),
+            "q1": float("nan"),
+            "q3": float("nan"),
+            "n": 0,
+            "values": [],
+        }
+    q1, med, q3 = np.percentile(v, [25, 50, 75])
+    return {
+        "median": float(med),
+        "min": float(v.min()),
+        "max": float(v.max()),
+        "q1": float(q1),
+        "q3": float(q3),
+        "n": int(len(v)),
+        "values": v.tolist(),
+    }
+
+
+# ---------------------------------------------------------------------------------------------------------
+# results on disk
+def to_jsonable(obj):
+    """Dataclasses, numpy scalars/arrays, tuples and paths as JSON types; non-finite floats stay floats
+    (json writes NaN, which Python and JavaScript read back)."""
+    if is_dataclass(obj) and not isinstance(obj, type):
+        return {f.name: to_jsonable(getattr(obj, f.name)) for f in fields(obj)}
+    if isinstance(obj, dict):
+        return {str(k): to_jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [to_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, FsPath):
+        return str(obj)
+    return obj
+
+
+def save_json(obj, filename: str | FsPath) -> FsPath:
+    """Write JSON atomically (a temp file in the same folder, then rename): never half a file."""
+    fn = FsPath(filename)
+    fn.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=fn.parent, prefix=f".{fn.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(to_jsonable(obj), f, indent=1)
+        os.replace(tmp, fn)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return fn
+
+
+def load_json(filename: str | FsPath):
+    fn = FsPath(filename)
+    try:
+        return json.loads(fn.read_text())
+    except FileNotFoundError:
+        raise
+    except ValueError as exc:
+        raise ValueError(f"{fn}: not valid JSON: {exc}") from exc
+
+
+def save_result(name: str, config, result: dict, out: FsPath) -> FsPath:
+    """`out/<name>/config.json` (the frozen config) and `out/<name>/result.json`."""
+    folder = FsPath(out) / name
+    save_json(config, folder / "config.json")
+    return save_json(result, folder / "result.json")
+
+
+def versions() -> dict[str, str]:
+    """Software versions for the report."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {"python": platform.python_version(), "platform": platform.platform()}
+    for name in ("llpl", "numpy", "scipy", "torch", "numba", "osqp", "commonroad-vehicle-models", "rosbags"):
+        try:
+            out[name] = version(name)
+        except PackageNotFoundError:
+            out[name] = "not installed"
+    return out
+
+
+class Timer:
+    """Wall time of a block [s]: `with Timer() as t: ...; t.seconds`."""
+
+    def __enter__(self):
+        self.t0 = time.perf_counter()
+        self.seconds = 0.0
+        return self
+
+    def __exit__(self, *exc):
+        self.seconds = time.perf_counter() - self.t0
+        return False
+
+
+__all__ = [
+    "Drive",
+    "Prepared",
+    "Setup",
+    "Timer",
+    "asdict",
+    "drive_and_update",
+    "lifelong_updater",
+    "load_json",
+    "prepare",
+    "reduction",
+    "save_json",
+    "save_result",
+    "segment_check",
+    "spread",
+    "to_jsonable",
+    "trace",
+    "versions",
+]

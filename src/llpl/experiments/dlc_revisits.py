@@ -1,0 +1,187 @@
+"""Experiment 1, the paper's Fig. 4-5: the double lane change at 12 m/s driven by the initial IL policy,
+then revisited twice, each time after an LLPL update on the data of the previous drive.
+
+Measured per seed: the path, lateral and heading deviation over distance of every drive; the mean lateral
+deviation over the manoeuvre (paper: 2nd revisit -66.76 % against the initial policy, -23.78 % against the
+1st); and convergence (Fig. 5): each policy starts `perturbation` metres beside a straight road and we
+record how its lateral error decays (settling distance to within `settle_band`, overshoot).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from llpl.experiments.common import (
+    Progress,
+    Setup,
+    drive_and_update,
+    lifelong_updater,
+    prepare,
+    reduction,
+    safe_rollout,
+    spread,
+    trace,
+)
+from llpl.learn.lifelong import LifelongConfig
+from llpl.track.path import Path
+
+NAME = "dlc_revisits"
+
+
+@dataclass(frozen=True)
+class RevisitConfig:
+    setup: Setup = field(default_factory=Setup)
+    track: str = "dlc"  # dlc, curved-road or a CSV file
+    speed: float | None = 12.0  # constant speed [m/s] (paper: 12 m/s, not in the demonstration)
+    section: str = "dlc"  # section the metrics are taken over ("all" if the track has no such section)
+    revisits: int = 2  # paper: 1st and 2nd revisit
+    closed_loop: bool = True  # the update gate re-drives the stretch with the candidate
+    lifelong: LifelongConfig = field(default_factory=LifelongConfig)
+    perturbation: float = 1.0  # initial lateral offset of the convergence test [m]
+    perturbation_length: float = 120.0  # straight road of the convergence test [m]
+    settle_band: float = 0.1  # |e_lat| below which the vehicle counts as converged [m]
+
+
+def section_metrics(metrics: dict, section: str) -> dict:
+    """The metrics of `section`, or of the whole drive when the track has no such section."""
+    return metrics.get(section, metrics["all"])
+
+
+def straight(length: float, speed: float) -> Path:
+    """A straight road along x of `length` [m] driven at `speed` [m/s]."""
+    x = np.linspace(0.0, length, max(int(length), 2))
+    return Path.from_points(x, np.zeros_like(x), speed=speed, name="straight")
+
+
+def convergence(policy, vehicle, sim_config, config: RevisitConfig, seed: int) -> dict:
+    """Fig. 5: start `perturbation` m off a straight road; the decay of the lateral error."""
+    from llpl.policy.controller import PolicyController
+
+    v = config.speed or 12.0
+    road = straight(config.perturbation_length, v)
+    r = safe_rollout(
+        road,
+        vehicle,
+        PolicyController(policy, vehicle),
+        sim_config,
+        seed=seed,
+        lateral_offset=config.perturbation,
+    )
+    c = r.log["control"]
+    e = np.abs(c["e_lat"])
+    outside = np.flatnonzero(e > config.settle_band)
+    settled = bool(len(outside) == 0 or outside[-1] < len(e) - 1)
+    settle = float(c["s"][outside[-1] + 1]) if len(outside) and settled else 0.0
+    sign = np.sign(config.perturbation)
+    overshoot = float(max(0.0, -np.min(sign * c["e_lat"])))  # beyond the centre line, opposite side [m]
+    tail = e[c["s"] > c["s"][-1] - 20.0]
+    return {
+        "completed": r.completed,
+        "settled": settled,
+        "settling_distance": settle if settled else float("nan"),
+        "overshoot": overshoot,
+        "final_abs": float(np.mean(tail)) if len(tail) else float("nan"),
+        "trace": trace(r.log, every=5),
+    }
+
+
+def run(config: RevisitConfig = RevisitConfig(), seeds=(0,), cache=None, progress: Progress = None) -> dict:
+    from llpl.sim.rollout import SimConfig
+    from llpl.track import load_track
+
+    setup = config.setup
+    vehicle = setup.load_vehicle()
+    path = load_track(config.track, config.speed)
+    sim = SimConfig(model=setup.model)
+    per_seed = []
+    total = len(seeds) * (config.revisits + 1)
+    done = 0
+    for seed in seeds:
+        prepared = prepare(setup, seed, cache)
+        updater = lifelong_updater(prepared, setup, "llpl", config.lifelong, seed)
+        drives = []
+        for it in range(config.revisits + 1):
+            last = it == config.revisits
+            d = drive_and_update(
+                updater, path, vehicle, sim, seed, update=not last, closed_loop=config.closed_loop
+            )
+            m = section_metrics(d.metrics, config.section)
+            drives.append(
+                {
+                    "label": "initial" if it == 0 else f"revisit {it}",
+                    "completed": d.completed,
+                    "metrics": m,
+                    "trace": trace(d.log),
+                    "update": _update_summary(d.update),
+                    "convergence": convergence(d.policy_before, vehicle, sim, config, seed),
+                }
+            )
+            done += 1
+            if progress:
+                progress(done / total)
+        lat = [d["metrics"]["lateral_mean_abs"] for d in drives]
+        head = [d["metrics"]["heading_mean_abs"] for d in drives]
+        per_seed.append(
+            {
+                "seed": seed,
+                "drives": drives,
+                "reduction_last_vs_initial": reduction(lat[-1], lat[0]),
+                "reduction_last_vs_previous": reduction(lat[-1], lat[-2]) if len(lat) > 1 else float("nan"),
+                "heading_reduction_last_vs_initial": reduction(head[-1], head[0]),
+            }
+        )
+    labels = [d["label"] for d in per_seed[0]["drives"]]
+    summary = {
+        "lateral_mean_abs": {
+            lab: spread(s["drives"][i]["metrics"]["lateral_mean_abs"] for s in per_seed)
+            for i, lab in enumerate(labels)
+        },
+        "heading_mean_abs": {
+            lab: spread(s["drives"][i]["metrics"]["heading_mean_abs"] for s in per_seed)
+            for i, lab in enumerate(labels)
+        },
+        "lateral_rmse": {
+            lab: spread(s["drives"][i]["metrics"]["lateral_rmse"] for s in per_seed)
+            for i, lab in enumerate(labels)
+        },
+        "settling_distance": {
+            lab: spread(s["drives"][i]["convergence"]["settling_distance"] for s in per_seed)
+            for i, lab in enumerate(labels)
+        },
+        "reduction_last_vs_initial": spread(s["reduction_last_vs_initial"] for s in per_seed),
+        "reduction_last_vs_previous": spread(s["reduction_last_vs_previous"] for s in per_seed),
+        "heading_reduction_last_vs_initial": spread(s["heading_reduction_last_vs_initial"] for s in per_seed),
+        "completed": sum(all(d["completed"] for d in s["drives"]) for s in per_seed),
+        "updates_accepted": sum(
+            1 for s in per_seed for d in s["drives"] if (d["update"] or {}).get("accepted")
+        ),
+        "updates": sum(1 for s in per_seed for d in s["drives"] if d["update"] is not None),
+    }
+    return {
+        "name": NAME,
+        "track": path.name,
+        "vehicle": vehicle.name,
+        "seeds": list(seeds),
+        "labels": labels,
+        "per_seed": per_seed,
+        "summary": summary,
+    }
+
+
+def _update_summary(record: dict | None) -> dict | None:
+    if record is None:
+        return None
+    keep = (
+        "method",
+        "samples",
+        "screened",
+        "kept",
+        "memory_size",
+        "train_seconds",
+        "seconds",
+        "accepted",
+        "gate_reasons",
+    )
+    return {k: record.get(k) for k in keep}

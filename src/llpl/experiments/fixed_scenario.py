@@ -1,0 +1,164 @@
+"""Experiment 4, the paper's Fig. 12: one fixed scenario (section S4 of the curved road) driven again and
+again; after every drive each method updates on that drive's data.
+
+Per iteration: lateral RMSE of the drive and its running mean (the paper's dashed and solid lines) for
+LLPL, direct LLL (A-GEM, 10 % random memory) and the actor-critic. The paper's actor-critic needs about 100
+iterations to match LLPL (about 100 times the data); `ac_iterations` sets how far ours is followed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+import torch
+
+from llpl.experiments.common import (
+    Progress,
+    Setup,
+    drive_and_update,
+    lifelong_updater,
+    prepare,
+    safe_rollout,
+    spread,
+)
+from llpl.experiments.curved_road import stretches
+from llpl.learn.lifelong import LifelongConfig
+
+NAME = "fixed_scenario"
+METHODS = ("llpl", "lll", "actor-critic")
+
+
+@dataclass(frozen=True)
+class FixedScenarioConfig:
+    setup: Setup = field(default_factory=Setup)
+    track: str = "curved-road"
+    section: str = "S4"  # the fixed scenario (paper: S4)
+    section_fraction: float = 1.0  # drive the first share of the section [-]
+    iterations: int = 10  # drives for llpl and lll
+    ac_iterations: int = 30  # drives for the actor-critic (paper: about 100)
+    methods: tuple[str, ...] = METHODS
+    closed_loop: bool = True
+    lifelong: LifelongConfig = field(default_factory=LifelongConfig)
+    ac_steps_per_update: int = 500
+    match_tolerance: float = 0.10  # "matches LLPL": RMSE within this share of LLPL's final RMSE [-]
+
+
+def running_mean(values) -> list[float]:
+    v = np.asarray(values, dtype=float)
+    return (np.cumsum(v) / np.arange(1, len(v) + 1)).tolist() if len(v) else []
+
+
+def first_match(rmse: list[float], target: float, tol: float) -> int | None:
+    """The first iteration (1-based) whose RMSE is within (1 + tol) * target, or None."""
+    for i, r in enumerate(rmse):
+        if np.isfinite(r) and r <= (1 + tol) * target:
+            return i + 1
+    return None
+
+
+def run(
+    config: FixedScenarioConfig = FixedScenarioConfig(), seeds=(0,), cache=None, progress: Progress = None
+):
+    from llpl.sim.rollout import SimConfig
+    from llpl.track import load_track
+
+    setup = config.setup
+    vehicle = setup.load_vehicle()
+    path = load_track(config.track)
+    if config.section not in path.sections:
+        raise ValueError(f"track {path.name}: no section {config.section!r}; it has {list(path.sections)}")
+    _, s0, s1 = stretches(path, [config.section], config.section_fraction)[0]
+    sim = SimConfig(model=setup.model)
+    counts = {m: (config.ac_iterations if m == "actor-critic" else config.iterations) for m in config.methods}
+    total = len(seeds) * sum(counts.values())
+    done = 0
+    per_seed = []
+    for seed in seeds:
+        prepared = prepare(setup, seed, cache)
+        methods = {}
+        for method in config.methods:
+            rows = []
+            if method == "actor-critic":
+                from llpl.baselines.actor_critic import ACConfig, ActorCriticAgent
+
+                agent = ActorCriticAgent(
+                    replace(ACConfig(), steps_per_update=config.ac_steps_per_update),
+                    torch.Generator().manual_seed(2000 + seed),
+                )
+                agent.pretrain(prepared.demo, policy=prepared.policy)
+                rng = np.random.default_rng(seed)
+                for it in range(counts[method]):
+                    ctrl = agent.controller(vehicle, explore=True, rng=rng)
+                    r = safe_rollout(path, vehicle, ctrl, sim, seed=seed + it, s_start=s0, s_end=s1)
+                    m = r.metrics.get(config.section, r.metrics["all"])
+                    rows.append(
+                        {
+                            "iteration": it + 1,
+                            "lateral_rmse": m["lateral_rmse"],
+                            "completed": r.completed,
+                            "transitions": sum(len(c) for c in agent.collected),
+                        }
+                    )
+                    if it < counts[method] - 1:
+                        agent.update(r.log, path, vehicle)
+                    done += 1
+                    if progress:
+                        progress(done / total)
+            else:
+                updater = lifelong_updater(prepared, setup, method, config.lifelong, seed)
+                for it in range(counts[method]):
+                    d = drive_and_update(
+                        updater,
+                        path,
+                        vehicle,
+                        sim,
+                        seed + it,
+                        s0,
+                        s1,
+                        update=it < counts[method] - 1,
+                        closed_loop=config.closed_loop,
+                    )
+                    m = d.metrics.get(config.section, d.metrics["all"])
+                    u = d.update or {}
+                    rows.append(
+                        {
+                            "iteration": it + 1,
+                            "lateral_rmse": m["lateral_rmse"],
+                            "completed": d.completed,
+                            "accepted": u.get("accepted"),
+                            "kept": u.get("kept"),
+                        }
+                    )
+                    done += 1
+                    if progress:
+                        progress(done / total)
+            rmse = [r["lateral_rmse"] for r in rows]
+            methods[method] = {"iterations": rows, "rmse": rmse, "running_mean": running_mean(rmse)}
+        if "llpl" in methods:
+            target = methods["llpl"]["rmse"][-1]
+            for m in methods.values():
+                m["matches_llpl_at"] = first_match(m["rmse"], target, config.match_tolerance)
+        per_seed.append({"seed": seed, "methods": methods})
+    summary = {}
+    for method in config.methods:
+        n = counts[method]
+        summary[method] = {
+            "rmse": [spread(s["methods"][method]["rmse"][i] for s in per_seed) for i in range(n)],
+            "running_mean": [
+                spread(s["methods"][method]["running_mean"][i] for s in per_seed) for i in range(n)
+            ],
+            "matches_llpl_at": spread(s["methods"][method].get("matches_llpl_at") for s in per_seed),
+            "matched": sum(s["methods"][method].get("matches_llpl_at") is not None for s in per_seed),
+            "iterations": n,
+        }
+    return {
+        "name": NAME,
+        "track": path.name,
+        "section": config.section,
+        "vehicle": vehicle.name,
+        "seeds": list(seeds),
+        "methods": list(config.methods),
+        "per_seed": per_seed,
+        "summary": summary,
+    }
