@@ -300,6 +300,11 @@ def import_rosbag(
                 value = _get(msg, fields[name], conn.topic)
                 row = (value * steering_scale,) if name == "steering" else (value,)
             data[name].append((stamp, *row))
+    except ValueError:
+        raise
+    except Exception as exc:  # rosbags' own errors for a damaged data file (e.g. a truncated .db3)
+        issue = Issue(None, None, None, f"damaged ROS bag, reading stopped ({type(exc).__name__}: {exc})")
+        raise LogValidationError(src, [issue]) from exc
     finally:
         reader.close()
     streams = {}

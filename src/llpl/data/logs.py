@@ -53,8 +53,12 @@ def write_log(log: Log, filename: str | FsPath) -> None:
     meta = {"format_version": FORMAT_VERSION, **{k: v for k, v in log.meta.items() if k != "validation"}}
     table = pa.table(arrays).replace_schema_metadata({META_KEY: json.dumps(meta).encode()})
     tmp = fn.with_name(fn.name + ".tmp")
-    pq.write_table(table, tmp, compression="zstd")
-    tmp.replace(fn)
+    try:
+        pq.write_table(table, tmp, compression="zstd")
+        tmp.replace(fn)
+    except BaseException:  # a full disk or a kill mid-write: no half-written temp file left behind
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def read_log_unvalidated(filename: str | FsPath) -> Log:

@@ -19,6 +19,7 @@ never bridge them, see llpl.data.features).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -303,6 +304,9 @@ def _check_cross_streams(streams: dict) -> list[Issue]:
             (0.5 / G, 2.0 / G, "acceleration in g instead of m/s^2?"),
             (0.7 / 3.6, 1.4 / 3.6, "speed in km/h instead of m/s?"),
             (-1.4, -0.7, "one axis is flipped (REP-145: y left, z up)?"),
+            # anything else far from 1: channels swapped (accel_x or the yaw rate in accel_y) or mixed up
+            (-math.inf, 0.5, "axes or channels swapped (accel_x/accel_y, yaw_rate/accel_y)?"),
+            (2.0, math.inf, "axes or channels swapped (accel_x/accel_y, yaw_rate/accel_y)?"),
         ):
             if lo < slope < hi:
                 issues.append(
@@ -313,6 +317,7 @@ def _check_cross_streams(streams: dict) -> list[Issue]:
                         f"accel_y is about {slope:.3f} x (speed x yaw rate), expected 1 in cornering: {what}",
                     )
                 )
+                break  # the first (most specific) explanation only
     return issues
 
 

@@ -154,7 +154,14 @@ class KnowledgeStore:
             )
         for name in (DB_NAME, DB_NAME + "-wal", DB_NAME + "-shm"):
             self._inside(self.folder / name)
-        if not os.access(self.folder, os.W_OK) or (self.path.exists() and not os.access(self.path, os.W_OK)):
+        # root passes os.access whatever the mode bits say: a folder or database with no write bit at all
+        # is read-only by intent, so it is refused for everyone (a store is never opened read-only)
+        protected = [p for p in (self.folder, self.path) if p.exists() and not p.stat().st_mode & 0o222]
+        if (
+            protected
+            or not os.access(self.folder, os.W_OK)
+            or (self.path.exists() and not os.access(self.path, os.W_OK))
+        ):
             raise StoreError(
                 f"knowledge store folder {self.folder} is read-only: a store needs write access to the "
                 f"folder (SQLite keeps its write-ahead log {DB_NAME}-wal next to the database)"
