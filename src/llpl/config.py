@@ -1,0 +1,240 @@
+"""Safe configuration loading: TOML (standard library `tomllib`) or JSON into the project's frozen config
+dataclasses, with a schema.
+
+Nothing here executes code from a file: TOML and JSON are data-only formats (no YAML tags, no pickle). The
+schema is the dataclass itself plus `RANGES` (limits per `Class.field`):
+
+- an unknown key is an error naming its key path (`lifelong.agem.lrr`), with the known keys listed;
+- a value of the wrong type (a string for a float, a float for an int, a bool for a number) is an error;
+- a value outside its range is an error naming the key path and the range;
+- whatever the dataclass's own `__post_init__` refuses is re-raised with the key path in front.
+
+Paths in a config (or in a store) are resolved with `safe_path(base, value)`: relative to `base`, and
+never outside it (no `..` escape, no absolute path, no symlink that points out of the folder).
+
+`ConfigError` is a ValueError, so the CLI reports it like any other bad input.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import tomllib
+import types
+import typing
+from pathlib import Path as FsPath
+
+INF = math.inf
+
+
+class ConfigError(ValueError):
+    """A config file or value that does not fit the schema; the message names the file and the key path."""
+
+
+# Class.field -> (lo, hi, lo_open, hi_open): the allowed interval. Limits are physical or algorithmic:
+# a tolerance is a share, a period is positive, a learning rate is positive and below 1.
+RANGES: dict[str, tuple[float, float, bool, bool]] = {
+    # learn.lifelong
+    "LifelongConfig.t_update": (0.0, INF, True, False),  # [s]
+    "LifelongConfig.min_samples": (1, INF, False, False),
+    "LifelongConfig.holdout_fraction": (0.0, 1.0, False, True),
+    "LifelongConfig.holdout_block": (0.0, INF, True, True),  # [s]
+    "LifelongConfig.memory_fraction": (0.0, 1.0, False, False),
+    "LifelongConfig.eta_D": (0.0, INF, True, True),
+    "LifelongConfig.eta_M": (0.0, INF, True, True),
+    "EvolveConfig.iterations": (0, 1000, False, False),
+    "EvolveConfig.closed_loop_tol": (0.0, 10.0, False, False),
+    "EvolveConfig.closed_loop_abs": (0.0, 10.0, False, False),  # [m]
+    # learn.agem
+    "AgemConfig.epochs": (0, 10_000, False, False),
+    "AgemConfig.batch_size": (1, 1 << 20, False, False),
+    "AgemConfig.memory_batch_size": (1, 1 << 20, False, False),
+    "AgemConfig.lr": (0.0, 1.0, True, False),
+    "AgemConfig.weight_decay": (0.0, 1.0, False, False),
+    # learn.imitation
+    "ILConfig.lr": (0.0, 1.0, True, False),
+    "ILConfig.lr_final": (0.0, 1.0, False, False),
+    "ILConfig.batch": (1, 1 << 20, False, False),
+    "ILConfig.max_epochs": (1, 100_000, False, False),
+    "ILConfig.patience": (1, 100_000, False, False),
+    "ILConfig.stride": (1, 1000, False, False),
+    "ILConfig.val_fraction": (0.0, 1.0, True, True),
+    "ILConfig.block": (0.0, INF, True, True),  # [s]
+    "ILConfig.weight_decay": (0.0, 1.0, False, False),
+    # learn.gate
+    "GateConfig.overall_rel_tol": (0.0, 1.0, False, False),
+    "GateConfig.overall_abs_tol": (0.0, 1.0, False, False),  # [rad^2]
+    "GateConfig.memory_rel_tol": (0.0, 1.0, False, False),
+    "GateConfig.slice_rel_tol": (0.0, 10.0, False, False),
+    "GateConfig.slice_abs_tol": (0.0, 1.0, False, False),  # [rad^2]
+    "GateConfig.min_slice_samples": (1, INF, False, False),
+    "GateConfig.min_speed": (0.0, 80.0, True, False),  # [m/s]
+    "GateConfig.steer_margin": (0.0, 0.1, False, False),  # [rad]
+    # policy.safety: a steering limit beyond 1.5 rad (86 deg) or 10 rad/s is no road car's
+    "SafetyConfig.steer_max": (0.0, 1.5, True, False),  # [rad]
+    "SafetyConfig.rate_max": (0.0, 10.0, True, False),  # [rad/s]
+    "SafetyConfig.dt": (0.0, 0.1, True, False),  # [s]
+    "SafetyConfig.ood_margin": (0.0, 100.0, False, False),
+}
+
+
+def _where(file, path: str) -> str:
+    return f"{file}: key '{path}'" if path else f"{file}"
+
+
+def _in_range(value: float, spec: tuple[float, float, bool, bool]) -> bool:
+    lo, hi, lo_open, hi_open = spec
+    above = value > lo if lo_open else value >= lo
+    below = value < hi if hi_open else value <= hi
+    return above and below
+
+
+def _range_text(spec) -> str:
+    lo, hi, lo_open, hi_open = spec
+    return f"{'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}"
+
+
+def _convert(value, tp, file, path: str):
+    """value (from TOML/JSON) -> an instance of the annotation tp, or ConfigError naming the key path."""
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        args = typing.get_args(tp)
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for a in args:
+            if a is type(None):
+                continue
+            try:
+                return _convert(value, a, file, path)
+            except ConfigError as e:
+                errors.append(str(e))
+        raise ConfigError(errors[0] if len(errors) == 1 else f"{_where(file, path)}: {value!r} fits no type")
+    if dataclasses.is_dataclass(tp):
+        return _build(tp, value, file, path)
+    if origin is tuple:
+        if not isinstance(value, list | tuple):
+            raise ConfigError(f"{_where(file, path)}: expected a list, got {type(value).__name__}")
+        args = typing.get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_convert(v, args[0], file, f"{path}[{i}]") for i, v in enumerate(value))
+        if len(args) != len(value):
+            raise ConfigError(f"{_where(file, path)}: expected {len(args)} entries, got {len(value)}")
+        return tuple(
+            _convert(v, a, file, f"{path}[{i}]") for i, (v, a) in enumerate(zip(value, args, strict=True))
+        )
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{_where(file, path)}: expected true or false, got {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{_where(file, path)}: expected an integer, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(f"{_where(file, path)}: expected a number, got {value!r}")
+        value = float(value)
+        if math.isnan(value):
+            raise ConfigError(f"{_where(file, path)}: NaN is not a setting")
+        return value
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{_where(file, path)}: expected a string, got {value!r}")
+        return value
+    raise ConfigError(f"{_where(file, path)}: type {tp} cannot be read from a config file")
+
+
+def _build(cls, data, file, path: str = ""):
+    """A frozen dataclass `cls` from a mapping, checking keys, types and RANGES."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{_where(file, path)}: expected a table of {cls.__name__} settings, got {data!r}")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
+    unknown = [k for k in data if k not in fields]
+    if unknown:
+        key = f"{path}.{unknown[0]}" if path else unknown[0]
+        raise ConfigError(
+            f"{file}: unknown key '{key}' (known keys of {cls.__name__}: {', '.join(sorted(fields))})"
+        )
+    kwargs = {}
+    for name, value in data.items():
+        key = f"{path}.{name}" if path else name
+        v = _convert(value, hints[name], file, key)
+        spec = RANGES.get(f"{cls.__name__}.{name}")
+        if spec is not None and isinstance(v, int | float) and not isinstance(v, bool):
+            if not _in_range(v, spec):
+                raise ConfigError(f"{file}: key '{key}' = {v!r} is outside {_range_text(spec)}")
+        kwargs[name] = v
+    try:
+        return cls(**kwargs)
+    except (ValueError, TypeError) as e:  # the dataclass's own checks (__post_init__)
+        raise ConfigError(f"{_where(file, path)}: {e}") from e
+
+
+def read_config_file(file: str | os.PathLike) -> dict:
+    """The raw table of a .toml or .json file (data only: no code runs)."""
+    fn = FsPath(file)
+    if not fn.is_file():
+        raise ConfigError(f"{fn}: no such config file")
+    suffix = fn.suffix.lower()
+    try:
+        if suffix == ".toml":
+            with fn.open("rb") as f:
+                data = tomllib.load(f)
+        elif suffix == ".json":
+            data = json.loads(fn.read_text(encoding="utf-8"))
+        else:
+            raise ConfigError(f"{fn}: a config is .toml or .json, not {suffix or 'a file without suffix'}")
+    except (tomllib.TOMLDecodeError, json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ConfigError(f"{fn}: not valid {suffix[1:].upper()}: {e}") from e
+    if not isinstance(data, dict):
+        raise ConfigError(f"{fn}: the top level must be a table")
+    return data
+
+
+def load_config(file: str | os.PathLike, schema: dict[str, type]) -> dict:
+    """Sections of a config file as dataclass instances: schema maps a top-level key to its dataclass, e.g.
+    {"lifelong": LifelongConfig, "gate": GateConfig}. Missing sections get the dataclass defaults; unknown
+    sections and keys, wrong types and out-of-range values are ConfigErrors naming the key path."""
+    data = read_config_file(file)
+    unknown = [k for k in data if k not in schema]
+    if unknown:
+        raise ConfigError(f"{file}: unknown section '{unknown[0]}' (known: {', '.join(sorted(schema))})")
+    return {name: _build(cls, data.get(name, {}), file, name) for name, cls in schema.items()}
+
+
+def config_from_dict(cls, data: dict, source: str = "<config>"):
+    """One dataclass from a mapping with the same checks (for configs embedded in other files)."""
+    return _build(cls, data, source)
+
+
+def learn_schema() -> dict[str, type]:
+    """The sections `llpl train --config` and `llpl evolve --config` read."""
+    from llpl.learn.gate import GateConfig
+    from llpl.learn.imitation import ILConfig
+    from llpl.learn.lifelong import EvolveConfig, LifelongConfig
+
+    return {"il": ILConfig, "lifelong": LifelongConfig, "evolve": EvolveConfig, "gate": GateConfig}
+
+
+# ------------------------------------------------------------------------------------------------- paths
+def safe_path(base: str | os.PathLike, value: str | os.PathLike, what: str = "path") -> FsPath:
+    """`value` resolved inside the folder `base`. Refuses absolute paths, `..` components and anything
+    (symlinks included, at any level) that resolves outside `base`: a config or a store from a stranger
+    must not make us read or overwrite files elsewhere."""
+    root = FsPath(base).resolve()
+    raw = os.fspath(value)
+    if not raw or "\x00" in raw:
+        raise ConfigError(f"{what} {raw!r}: empty or contains a NUL byte")
+    p = FsPath(raw)
+    if p.is_absolute() or p.drive:
+        raise ConfigError(f"{what} {raw!r} is absolute; give a path relative to {root}")
+    if ".." in p.parts:
+        raise ConfigError(f"{what} {raw!r} contains '..'; it must stay inside {root}")
+    target = (root / p).resolve()  # follows every symlink on the way
+    if target != root and root not in target.parents:
+        raise ConfigError(f"{what} {raw!r} resolves to {target}, outside {root} (a symlink?)")
+    return target
