@@ -23,11 +23,10 @@ from llpl.policy.mlp import HIDDEN, Normaliser, Policy, PolicyNet
 
 @dataclass(frozen=True)
 class ILConfig:
-    lr: float = 1e-3  # Adam step size at the start; cosine decay to lr_final over max_epochs
-    lr_final: float = 1e-5
+    lr: float = 1e-3  # Adam step size
     batch: int = 256  # minibatch size [samples]
-    max_epochs: int = 100
-    patience: int = 20  # epochs without a validation improvement before stopping
+    max_epochs: int = 150
+    patience: int = 15  # epochs without a validation improvement before stopping
     stride: int = 1  # use every stride-th sample (at 100 Hz neighbours are near-copies; 2 halves the cost)
     val_fraction: float = 0.2  # share of time blocks held out
     block: float = 10.0  # validation block length [s]
@@ -111,9 +110,6 @@ def train_il(
         torch.manual_seed(int(torch.randint(0, 2**31 - 1, (1,), generator=g)))  # nn.Linear init draws here
         net = PolicyNet(steer_max, hidden=config.hidden)
     opt = torch.optim.Adam(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
-    # cosine decay: a large step early finds the basin from any seed, a small one late settles in it (the
-    # seed-to-seed spread of the closed loop came from unconverged runs)
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, config.max_epochs, eta_min=config.lr_final)
     best, best_state, best_epoch, history = float("inf"), None, 0, []
     for epoch in range(config.max_epochs):
         net.train()
@@ -124,7 +120,6 @@ def train_il(
             opt.zero_grad()
             loss.backward()
             opt.step()
-        sched.step()
         net.eval()
         val = mse(net, z_va, y_va)
         history.append(val)

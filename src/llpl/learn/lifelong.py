@@ -55,7 +55,16 @@ class LifelongConfig:
     eta_D: float | None = None  # eq. (13) screening threshold (None: knowledge.default_thresholds)
     eta_M: float | None = None  # eq. (18) memory threshold
     use_gate: bool = True
-    agem: AgemConfig = field(default_factory=AgemConfig)
+    # exact A-GEM (SGD on the projected gradient) with a large memory batch for g_ref. Measured on a DLC
+    # drive's data (16 s): Adam at lr 3e-4 halved the held-out error but tripled the memory's (Adam's
+    # per-parameter scaling undoes the projection; even lr 1e-5 doubled it); SGD at 0.02 cut the held-out
+    # error by a third for +18 % on the memory. docs: report of the core engineer.
+    agem: AgemConfig = field(
+        default_factory=lambda: AgemConfig(optimiser="sgd", lr=0.02, memory_batch_size=1024)
+    )
+    # the gate: "markedly worse" on the memory is +25 % (the slice tolerance); exact A-GEM still lets the
+    # memory loss creep up a little, and the closed-loop check judges what matters
+    gate: object = None  # llpl.learn.gate.GateConfig; None: GateConfig(memory_rel_tol=0.25)
     il: ILConfig = field(default_factory=ILConfig)
 
     def __post_init__(self):
@@ -110,7 +119,7 @@ class Updater:
         self.driven: list[Samples] = []  # everything driven so far ("il")
         # optional closed-loop check for the gate: closed_loop(candidate, incumbent) -> (ok, details)
         self.closed_loop = closed_loop
-        self.gate_config = gate_config
+        self.gate_config = gate_config or config.gate
         self.history: list[dict] = []
         self._lock = threading.Lock()  # one update at a time
         self._thresholds: tuple[float, float] | None = None  # fixed for the lineage once computed
@@ -134,6 +143,7 @@ class Updater:
     def _update(self, data: Samples) -> UpdateResult:
         from llpl.learn import knowledge
 
+        torch.set_num_threads(1)  # shared cores: small matrix products are 10x slower with two threads
         c = self.config
         t0 = time.perf_counter()
         incumbent = self.policy
@@ -223,7 +233,7 @@ class Updater:
 
         d = evaluate_gate(
             candidate.predict, incumbent.predict, heldout, memory, incumbent.steer_max,
-            closed_loop=closed, config=self.gate_config or GateConfig(),
+            closed_loop=closed, config=self.gate_config or GateConfig(memory_rel_tol=0.25),
         )  # fmt: skip
         return bool(d.accepted), list(d.reasons), dict(d.stats)
 
