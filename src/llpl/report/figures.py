@@ -144,3 +144,248 @@ def bench_scaling_figure(scaling: dict):
     ax.legend()
     fig.tight_layout()
     return fig
+
+
+# ---------------------------------------------------------------------------------------------------------
+# the paper's section IV, from the results of llpl.experiments (plain dicts); one function per figure
+def _band(ax, x, stats: list[dict], label: str, style: str = "o-"):
+    """Median line with a min-max band over seeds (stats: llpl.experiments.common.spread dicts)."""
+    med = [s["median"] for s in stats]
+    line = ax.plot(x, med, style, label=label, ms=4)[0]
+    ax.fill_between(
+        x, [s["min"] for s in stats], [s["max"] for s in stats], color=line.get_color(), alpha=0.15
+    )
+    return line
+
+
+def dlc_revisits_figure(result: dict):
+    """Fig. 4-5: paths, lateral and heading deviation over distance of the initial policy and the revisits
+    (first seed), and the convergence from a lateral perturbation on a straight road."""
+    seed = result["per_seed"][0]
+    fig, ax = plt.subplots(2, 2, figsize=(12, 7))
+    for d in seed["drives"]:
+        tr = d["trace"]
+        ax[0, 0].plot(tr["x"], tr["y"], lw=1, label=d["label"])
+        ax[0, 1].plot(tr["s"], tr["e_lat"], lw=1, label=d["label"])
+        ax[1, 0].plot(tr["s"], np.degrees(tr["e_psi"]), lw=1, label=d["label"])
+        cv = d["convergence"]["trace"]
+        ax[1, 1].plot(cv["s"], cv["e_lat"], lw=1, label=d["label"])
+    ax[0, 0].set(xlabel="x [m]", ylabel="y [m]", title=f"paths ({result['track']}, seed {seed['seed']})")
+    ax[0, 1].set(xlabel="s [m]", ylabel="lateral deviation [m]", title="lateral deviation (Fig. 4)")
+    ax[1, 0].set(xlabel="s [m]", ylabel="heading deviation [deg]", title="heading deviation")
+    ax[1, 1].set(xlabel="s [m]", ylabel="lateral deviation [m]", title="convergence from an offset (Fig. 5)")
+    for a in ax.flat:
+        a.grid(alpha=0.3)
+        a.legend(fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def six_epochs_figure(result: dict):
+    """Fig. 6-8: lateral RMSE per iteration, samples stored per update, update time per update (median and
+    min-max over seeds) for IL, LLL and LLPL."""
+    fig, ax = plt.subplots(1, 3, figsize=(15, 4))
+    for m in result["methods"]:
+        s = result["summary"][m]
+        _band(ax[0], np.arange(1, len(s["lateral_rmse"]) + 1), s["lateral_rmse"], m)
+        k = np.arange(1, len(s["stored_increment"]) + 1)
+        _band(ax[1], k, s["stored_increment"], m, "s-")
+        _band(ax[2], k, s["update_seconds"], m, "^-")
+    ax[0].set(xlabel="iteration", ylabel="lateral RMSE [m]", title="tracking per iteration (Fig. 6)")
+    ax[1].set(xlabel="update", ylabel="samples stored", title="data / memory increment (Fig. 7)")
+    ax[2].set(xlabel="update", ylabel="update time [s]", title="update time (Fig. 8)", yscale="log")
+    for a in ax:
+        a.grid(alpha=0.3)
+        a.legend(fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def road_map_figure(result: dict):
+    """Fig. 9: the road in bird's view coloured by section, and its curvature over distance."""
+    road = result["road"]
+    fig, ax = plt.subplots(1, 2, figsize=(13, 4.5))
+    x, y, sec = np.asarray(road["x"]), np.asarray(road["y"]), np.asarray(road["section"])
+    for k, label in enumerate(road["labels"]):
+        m = sec == k
+        ax[0].plot(x[m], y[m], lw=2, label=label)
+        ax[1].plot(np.asarray(road["s"])[m], np.asarray(road["kappa"])[m], lw=1, label=label)
+    ax[0].set(xlabel="x [m]", ylabel="y [m]", title="curved road (Fig. 9a)")
+    ax[0].axis("equal")
+    ax[1].set(xlabel="s [m]", ylabel="curvature [1/m]", title="curvature per section (Fig. 9b)")
+    for a in ax:
+        a.grid(alpha=0.3)
+        a.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    return fig
+
+
+def curved_road_traces_figure(result: dict):
+    """Fig. 10: lateral deviation, heading deviation and steering over distance, every method (first seed)."""
+    seed = result["per_seed"][0]
+    fig, ax = plt.subplots(3, 1, figsize=(13, 8), sharex=True)
+    for m, r in seed["methods"].items():
+        if not r.get("traces"):
+            continue
+        s = np.concatenate([t["s"] for t in r["traces"]])
+        ax[0].plot(s, np.concatenate([t["e_lat"] for t in r["traces"]]), lw=0.7, label=m)
+        ax[1].plot(s, np.degrees(np.concatenate([t["e_psi"] for t in r["traces"]])), lw=0.7, label=m)
+        ax[2].plot(s, np.degrees(np.concatenate([t["delta"] for t in r["traces"]])), lw=0.7, label=m)
+    for _, s0, _ in result["road"]["spans"][1:]:
+        for a in ax:
+            a.axvline(s0, color="grey", ls="--", lw=0.8)
+    ax[0].set(ylabel="lateral dev. [m]", title=f"curved road, seed {seed['seed']} (Fig. 10)")
+    ax[1].set(ylabel="heading dev. [deg]")
+    ax[2].set(ylabel="steering [deg]", xlabel="s [m]")
+    for a in ax:
+        a.grid(alpha=0.3)
+        a.legend(fontsize=7, ncol=4)
+    fig.tight_layout()
+    return fig
+
+
+def curved_road_sections_figure(result: dict):
+    """Fig. 11: mean lateral and heading deviation and steering-rate RMS per section (median over seeds,
+    whiskers min-max)."""
+    sections = result["summary"]["sections"]
+    methods = result["methods"]
+    fig, ax = plt.subplots(1, 3, figsize=(15, 4))
+    width = 0.8 / max(len(methods), 1)
+    keys = [
+        ("lateral_mean_abs", "mean |lateral dev.| [m]", 1.0),
+        ("heading_mean_abs", "mean |heading dev.| [deg]", 180 / np.pi),
+        ("steer_rate_rms", "steering-rate RMS [deg/s]", 180 / np.pi),
+    ]
+    for i, m in enumerate(methods):
+        x = np.arange(len(sections)) + (i - (len(methods) - 1) / 2) * width
+        for a, (k, _, f) in zip(ax, keys, strict=True):
+            st = [result["summary"]["methods"][m]["sections"][lab][k] for lab in sections]
+            med = np.array([s["median"] for s in st]) * f
+            err = np.array([[s["median"] - s["min"], s["max"] - s["median"]] for s in st]).T * f
+            a.bar(x, med, width, yerr=err, capsize=2, label=m)
+    for a, (_, lab, _) in zip(ax, keys, strict=True):
+        a.set_xticks(np.arange(len(sections)), sections)
+        a.set(ylabel=lab)
+        a.grid(alpha=0.3, axis="y")
+        a.legend(fontsize=7)
+    ax[0].set_title("lateral (Fig. 11a)")
+    ax[1].set_title("heading (Fig. 11b)")
+    ax[2].set_title("smoothness")
+    fig.tight_layout()
+    return fig
+
+
+def fixed_scenario_figure(result: dict):
+    """Fig. 12: RMSE of each iteration (dashed) and its running mean (solid), median over seeds."""
+    fig, ax = plt.subplots(figsize=(9, 4.5))
+    for m in result["methods"]:
+        s = result["summary"][m]
+        x = np.arange(1, len(s["rmse"]) + 1)
+        line = _band(ax, x, s["running_mean"], f"{m} (running mean)", "-")
+        ax.plot(
+            x, [v["median"] for v in s["rmse"]], "--", color=line.get_color(), lw=1, label=f"{m} (iteration)"
+        )
+    ax.set(
+        xlabel="iteration",
+        ylabel="lateral RMSE [m]",
+        title=f"{result['section']} driven repeatedly (Fig. 12)",
+    )
+    ax.set_xscale("log")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def field_logs_figure(result: dict):
+    """Fig. 13-14: a stretch of the imported synthetic field log (IMU yaw rate, lateral acceleration, the
+    10 Hz steering), the path extracted from the logs, and the deviations of IL and LLPL along it."""
+    seed = result["per_seed"][0]
+    raw = seed["raw"]
+    fig, ax = plt.subplots(2, 3, figsize=(15, 7))
+    ax[0, 0].plot(raw["t"], raw["yaw_rate"], lw=0.6)
+    ax[0, 0].set(xlabel="t [s]", ylabel="yaw rate [rad/s]", title="synthetic field log: IMU 100 Hz (Fig. 13)")
+    ax[0, 1].plot(raw["t"], raw["accel_y"], lw=0.6)
+    ax[0, 1].set(xlabel="t [s]", ylabel="lateral accel. [m/s²]", title="IMU lateral acceleration")
+    ax[0, 2].step(raw["steer_t"], raw["steer"], where="post", lw=0.8)
+    ax[0, 2].set(xlabel="t [s]", ylabel="steering [rad]", title="steering 10 Hz")
+    ax[1, 0].plot(seed["path"]["x"], seed["path"]["y"], "k--", lw=1, label="extracted path")
+    for m, ev in seed["eval"].items():
+        tr = ev["trace"]
+        ax[1, 0].plot(tr["x"], tr["y"], lw=0.8, label=m)
+        ax[1, 1].plot(tr["s"], tr["e_lat"], lw=0.8, label=m)
+        ax[1, 2].plot(tr["s"], np.degrees(tr["e_psi"]), lw=0.8, label=m)
+    ax[1, 0].set(xlabel="x [m]", ylabel="y [m]", title="path from the logs (Fig. 14a)")
+    ax[1, 0].axis("equal")
+    ax[1, 1].set(xlabel="s [m]", ylabel="lateral dev. [m]", title="lateral (Fig. 14b)")
+    ax[1, 2].set(xlabel="s [m]", ylabel="heading dev. [deg]", title="heading (Fig. 14c)")
+    for a in ax.flat:
+        a.grid(alpha=0.3)
+    for a in ax[1]:
+        a.legend(fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def sweep_figure(rows: list[dict], metric: str = "lateral_mean_abs"):
+    """A sweep's final metric per (method, vehicle, track) cell: median and min-max over seeds."""
+    cells: dict[str, list[float]] = {}
+    for r in rows:
+        cells.setdefault(f"{r['method']}\n{r['vehicle']}\n{r['track']}", []).append(r["final"][metric])
+    fig, ax = plt.subplots(figsize=(max(6, 1.2 * len(cells)), 4))
+    for i, v in enumerate(cells.values()):
+        v = np.asarray(v, dtype=float)
+        ax.bar(
+            i,
+            np.nanmedian(v),
+            0.6,
+            yerr=[[np.nanmedian(v) - np.nanmin(v)], [np.nanmax(v) - np.nanmedian(v)]],
+            capsize=3,
+        )
+        ax.set_xticks(range(len(cells)), list(cells), fontsize=7)
+    ax.set(ylabel=metric, title="sweep: last drive, median over seeds")
+    ax.grid(alpha=0.3, axis="y")
+    fig.tight_layout()
+    return fig
+
+
+def seed_spread_figure(runs: dict[str, list[dict]], metric: str = "lateral_mean_abs", title: str = ""):
+    """Initial-policy robustness: one dot per seed for each setting (e.g. window dt); a cross marks a run
+    that left the lane. runs: label -> [{"seed", metric, "left_lane"}, ...]."""
+    fig, ax = plt.subplots(figsize=(max(5, 1.4 * len(runs)), 4))
+    for i, rows in enumerate(runs.values()):
+        v = np.array([r[metric] for r in rows], dtype=float)
+        left = np.array([bool(r["left_lane"]) for r in rows])
+        x = i + np.linspace(-0.2, 0.2, len(v)) if len(v) > 1 else np.full(len(v), float(i))
+        ax.scatter(x[~left], v[~left], c="tab:blue", s=25, label="stayed in lane" if i == 0 else None)
+        ax.scatter(x[left], v[left], c="tab:red", marker="x", s=35, label="left the lane" if i == 0 else None)
+        ax.hlines(np.median(v), i - 0.3, i + 0.3, colors="k", lw=1)
+    ax.set_xticks(range(len(runs)), list(runs))
+    ax.set(ylabel=f"{metric} [m]", yscale="log", title=title or "initial policy on the DLC, per seed")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def evolve_figure(summaries: dict[str, list[dict]], section: str = "dlc", metric: str = "lateral_mean_abs"):
+    """`llpl evolve` results: the metric per drive (initial, revisit 1, ...), one thin line per seed and the
+    median in bold, one colour per method. summaries: method -> [results.json dicts]."""
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for k, (method, runs) in enumerate(summaries.items()):
+        color = f"C{k}"
+        curves = []
+        for r in runs:
+            y = [it["metrics"].get(section, it["metrics"]["all"])[metric] for it in r["iterations"]]
+            curves.append(y)
+            ax.plot(range(len(y)), y, color=color, lw=0.7, alpha=0.5)
+        n = min(len(c) for c in curves)
+        med = np.median(np.array([c[:n] for c in curves]), axis=0)
+        ax.plot(range(n), med, "o-", color=color, lw=2, label=f"{method} (median of {len(curves)})")
+        labels = [it["label"] for it in runs[0]["iterations"]][:n]
+    ax.set_xticks(range(len(labels)), labels)
+    ax.set(ylabel=f"{section} {metric} [m]", yscale="log", title="lifelong learning over revisits")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return fig
