@@ -1,4 +1,4 @@
-"""`llpl simulate` and (for now) `llpl reproduce`."""
+"""`llpl simulate`."""
 
 from __future__ import annotations
 
@@ -55,21 +55,3 @@ def simulate(
     console.print(metrics_table(result.metrics, f"{controller} on {path.name} ({veh.name}, {model.value})"))
     status = "completed" if result.completed else "[red]LOST the path"
     console.print(f"{status}; real-time factor {result.real_time_factor:.0f}x; wrote {out}/")
-
-
-@app.command()
-def reproduce(
-    out: FsPath = typer.Option(FsPath("results"), help="output folder"),
-    quick: bool = typer.Option(False, help="a short version of every experiment"),
-    seeds: int = typer.Option(3, help="number of seeds"),
-):
-    """The main job. For now: Stanley on the 7 km curved road on the multi-body plant."""
-    simulate(
-        track="curved-road",
-        vehicle=VehicleName.bmw_320i,
-        model=ModelName.mb,
-        controller="stanley",
-        speed=None,
-        seed=0,
-        out=out / "simulate",
-    )

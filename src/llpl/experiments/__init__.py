@@ -1,0 +1,143 @@
+"""The paper's experiments (sec. IV), each a function returning data, and `reproduce()` that runs them all
+and writes results.json, per-experiment JSON and the report.
+
+Scales (measured wall times are in the report and the README):
+- "quick": one seed, a 3-minute demonstration, shortened sections and few iterations (a smoke run);
+- "default": 3 seeds, the paper's 10-minute demonstration, the full roads, shortened where the time budget
+  of the 2-core machine forces it (say so in the report: fixed-scenario iterations, field-log minutes);
+- "full": the paper's scale where it differs (36 min of field logs, 100 actor-critic iterations).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import replace
+from pathlib import Path as FsPath
+
+from llpl.experiments import curved_road, dlc_revisits, field_logs, fixed_scenario, paper, six_epochs
+from llpl.experiments.common import Setup, save_json, save_result, to_jsonable, versions
+from llpl.learn.imitation import ILConfig
+
+EXPERIMENTS = {
+    "dlc_revisits": (dlc_revisits.RevisitConfig, dlc_revisits.run),
+    "six_epochs": (six_epochs.SixEpochConfig, six_epochs.run),
+    "curved_road": (curved_road.CurvedRoadConfig, curved_road.run),
+    "fixed_scenario": (fixed_scenario.FixedScenarioConfig, fixed_scenario.run),
+    "field_logs": (field_logs.FieldConfig, field_logs.run),
+}
+SCALES = ("quick", "default", "full")
+
+
+def configs(
+    scale: str = "default", setup: Setup | None = None, track: str | None = None, road: str | None = None
+) -> dict:
+    """The frozen config of every experiment at a scale. `setup` changes the vehicle/plant/demonstration,
+    `track` the double-lane-change experiments' track (a CSV), `road` the sectioned road of experiments
+    3-4."""
+    if scale not in SCALES:
+        raise ValueError(f"scale must be one of {SCALES}, got {scale!r}")
+    base = setup or Setup()
+    if scale == "quick":
+        base = replace(base, demo_minutes=min(base.demo_minutes, 3.0), il=replace(base.il, max_epochs=40))
+    dlc = {"track": track, "speed": None, "section": "all"} if track else {}
+    rd = {"track": road} if road else {}
+    out = {
+        "dlc_revisits": dlc_revisits.RevisitConfig(setup=base, **dlc),
+        "six_epochs": six_epochs.SixEpochConfig(
+            setup=base, **dlc, il_retrain=ILConfig(stride=8, max_epochs=30, patience=10)
+        ),
+        "curved_road": curved_road.CurvedRoadConfig(setup=base, **rd),
+        "fixed_scenario": fixed_scenario.FixedScenarioConfig(
+            setup=base, section_fraction=0.5, iterations=8, ac_iterations=24, **rd
+        ),
+        "field_logs": field_logs.FieldConfig(
+            setup=replace(base, il=replace(base.il, stride=4)), initial_minutes=8.0, updates=6
+        ),
+    }
+    if road and scale != "full":
+        out["fixed_scenario"] = replace(out["fixed_scenario"], section=_first_section(road))
+    if scale == "quick":
+        out["six_epochs"] = replace(
+            out["six_epochs"], iterations=3, il_retrain=ILConfig(stride=8, max_epochs=10, patience=5)
+        )
+        out["curved_road"] = replace(out["curved_road"], section_fraction=0.12, ac_steps_per_update=100)
+        out["fixed_scenario"] = replace(
+            out["fixed_scenario"],
+            section_fraction=0.2,
+            iterations=4,
+            ac_iterations=6,
+            ac_steps_per_update=100,
+        )
+        out["field_logs"] = replace(
+            out["field_logs"], initial_minutes=2.0, updates=2, update_seconds=30.0, eval_seconds=30.0
+        )
+    elif scale == "full":
+        out["fixed_scenario"] = replace(
+            out["fixed_scenario"], section_fraction=1.0, iterations=20, ac_iterations=100
+        )
+        out["field_logs"] = replace(out["field_logs"], initial_minutes=36.0, updates=10)
+    return out
+
+
+def _first_section(road: str) -> str:
+    from llpl.track import load_track
+
+    return load_track(road).sections[0]
+
+
+def reproduce(
+    out: str | FsPath,
+    scale: str = "default",
+    seeds=(0, 1, 2),
+    only: tuple[str, ...] | None = None,
+    setup: Setup | None = None,
+    track: str | None = None,
+    road: str | None = None,
+    progress: Callable[[str], Callable[[float], None]] | None = None,
+    command: str = "",
+) -> dict:
+    """Run the experiments, write out/<name>/{config,result}.json, out/results.json and the report.
+    `progress(name)` returns the callback for that experiment's fraction done."""
+    from llpl.report.html import build_report
+
+    out = FsPath(out)
+    out.mkdir(parents=True, exist_ok=True)
+    cfgs = configs(scale, setup, track, road)
+    names = [n for n in EXPERIMENTS if only is None or n in only]
+    unknown = [n for n in (only or ()) if n not in EXPERIMENTS]
+    if unknown:
+        raise ValueError(f"unknown experiment(s) {unknown}; choose from {list(EXPERIMENTS)}")
+    started = time.strftime("%Y-%m-%dT%H:%M:%S")
+    t0 = time.perf_counter()
+    results, seconds = {}, {}
+    cache = out / "cache"
+    for name in names:
+        _, fn = EXPERIMENTS[name]
+        t = time.perf_counter()
+        results[name] = fn(
+            cfgs[name], seeds=tuple(seeds), cache=cache, progress=progress(name) if progress else None
+        )
+        seconds[name] = time.perf_counter() - t
+        save_result(name, cfgs[name], results[name], out)
+    comparison = paper.compare(results)
+    doc = {
+        "meta": {
+            "title": "llpl: the paper's experiments, measured",
+            "command": command or "llpl reproduce",
+            "quick": scale == "quick",
+            "scale": scale,
+            "seeds": list(seeds),
+            "started": started,
+            "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
+            "wall_seconds": time.perf_counter() - t0,
+            "experiment_seconds": seconds,
+            "versions": versions(),
+        },
+        "configs": {n: to_jsonable(cfgs[n]) for n in names},
+        "results": results,
+        "comparison": comparison,
+    }
+    save_json(doc, out / "results.json")
+    build_report(out, doc)
+    return doc

@@ -51,7 +51,9 @@ class FieldConfig:
     updates: int = 6  # LLPL updates
     update_seconds: float = 100.0  # logged driving per update (paper: 100 s)
     eval_seconds: float = 60.0  # length of the logged stretch turned into the evaluation path [s]
-    path_smoothing: float = 0.05  # smoothing of the extracted path (make_splrep s per point) [m^2]
+    path_smoothing: float = 0.0  # smoothing of the extracted path (Path.from_points smooth) [m^2]; 0: the
+    # dead-reckoned trajectory is an integral of speed and yaw rate, already smooth; a smoothing spline
+    # (smooth > 0) picks few knots and put the curvature of an exact 100 m circle 10-15 % off (measured)
     lifelong: LifelongConfig = field(default_factory=LifelongConfig)
 
 

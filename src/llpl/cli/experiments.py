@@ -1,0 +1,196 @@
+"""`llpl reproduce` (the main job: every experiment of the paper's sec. IV and the report), `llpl report DIR`
+(rebuild the report from DIR/results.json) and `llpl sweep` (a grid on Ray)."""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path as FsPath
+
+import typer
+
+from llpl.cli import ModelName, VehicleName, _fail, app, console, progress_bar
+
+
+def _setup(vehicle: str, model: str, demo_minutes: float | None):
+    from dataclasses import replace
+
+    from llpl.experiments.common import Setup
+
+    setup = Setup(vehicle=vehicle, model=model)
+    return replace(setup, demo_minutes=demo_minutes) if demo_minutes else setup
+
+
+def _csv_list(text: str, what: str) -> tuple[str, ...]:
+    items = tuple(s.strip() for s in text.split(",") if s.strip())
+    if not items:
+        _fail(f"--{what} needs at least one comma-separated value")
+    return items
+
+
+@app.command()
+def reproduce(
+    out: FsPath = typer.Option(
+        FsPath("results"), help="output folder (results.json, report.html, report.md)"
+    ),
+    quick: bool = typer.Option(False, help="one seed, short demonstration, shortened sections (< 3 min)"),
+    full: bool = typer.Option(
+        False,
+        help="the paper's scale where the default is cut (36 min field logs, "
+        "100 actor-critic iterations); takes hours",
+    ),
+    seeds: int = typer.Option(None, help="number of seeds (default 3, quick 1)"),
+    only: str = typer.Option(
+        None,
+        help="comma-separated experiments (dlc_revisits, six_epochs, curved_road, "
+        "fixed_scenario, field_logs)",
+    ),
+    vehicle: VehicleName = typer.Option(VehicleName.bmw_320i, help="CommonRoad parameter set"),
+    model: ModelName = typer.Option(ModelName.mb, help="the plant"),
+    track: str = typer.Option(None, help="CSV track for experiments 1-2 instead of the double lane change"),
+    road: str = typer.Option(
+        None, help="CSV track with sections for experiments 3-4 instead of the curved road"
+    ),
+    demo_minutes: float = typer.Option(None, help="length of the synthetic demonstration [min]"),
+):
+    """The main job: every experiment of the paper's section IV, measured; writes OUT/report.html and .md."""
+    from llpl.experiments import EXPERIMENTS
+    from llpl.experiments import reproduce as run
+
+    if quick and full:
+        _fail("--quick and --full exclude each other")
+    scale = "quick" if quick else "full" if full else "default"
+    n = seeds if seeds is not None else (1 if quick else 3)
+    if n < 1:
+        _fail("--seeds must be >= 1")
+    names = _csv_list(only, "only") if only else None
+    bad = [x for x in names or () if x not in EXPERIMENTS]
+    if bad:
+        _fail(f"unknown experiment(s) {', '.join(bad)}; choose from {', '.join(EXPERIMENTS)}")
+    for f in (track, road):
+        if f and not FsPath(f).exists():
+            _fail(f"no such track file: {f}")
+    t0 = time.perf_counter()
+    with progress_bar() as bar:
+        tasks = {}
+
+        def progress(name):
+            tasks[name] = bar.add_task(name, total=1.0)
+            return lambda f: bar.update(tasks[name], completed=f)
+
+        try:
+            doc = run(
+                out,
+                scale,
+                tuple(range(n)),
+                names,
+                _setup(vehicle.value, model.value, demo_minutes),
+                track,
+                road,
+                progress,
+                command=" ".join(["llpl", *sys.argv[1:]]),
+            )
+        except (ValueError, FileNotFoundError) as exc:
+            _fail(str(exc))
+    _print_headline(doc)
+    console.print(
+        f"wall time {time.perf_counter() - t0:.0f} s; wrote {out}/report.html, {out}/report.md, "
+        f"{out}/results.json"
+    )
+
+
+def _print_headline(doc: dict) -> None:
+    from rich.table import Table
+
+    from llpl.report.tables import headline
+
+    t = headline(doc.get("comparison", []))
+    table = Table(title=t["title"])
+    for c in t["columns"][:5]:
+        table.add_column(c)
+    for row in t["rows"]:
+        table.add_row(*row[:5])
+    console.print(table)
+
+
+@app.command()
+def report(folder: FsPath = typer.Argument(..., help="a results folder written by reproduce or sweep")):
+    """Rebuild report.html and report.md from FOLDER/results.json."""
+    from llpl.report.html import build_report
+
+    try:
+        html_fn, md_fn = build_report(folder)
+    except (ValueError, FileNotFoundError) as exc:
+        _fail(str(exc))
+    console.print(f"wrote {html_fn} and {md_fn}")
+
+
+@app.command()
+def sweep(
+    methods: str = typer.Option("llpl,lll", help="comma-separated: llpl, lll, il"),
+    seeds: int = typer.Option(3, help="number of seeds"),
+    vehicles: str = typer.Option("bmw_320i", help="comma-separated CommonRoad parameter sets"),
+    tracks: str = typer.Option("dlc", help="comma-separated: dlc, curved-road or CSV files"),
+    iterations: int = typer.Option(2, help="updates (revisits) after the first drive"),
+    speed: float = typer.Option(None, help="constant speed [m/s]"),
+    model: ModelName = typer.Option(ModelName.mb),
+    demo_minutes: float = typer.Option(None, help="length of the synthetic demonstration [min]"),
+    address: str = typer.Option(None, help="Ray cluster address (default: a local cluster on this machine)"),
+    local: bool = typer.Option(False, help="run in this process without Ray"),
+    out: FsPath = typer.Option(FsPath("results-sweep"), help="output folder"),
+):
+    """A grid of methods x seeds x vehicles x tracks on Ray; results in the report format."""
+    from llpl.experiments import sweep as sw
+    from llpl.experiments.common import save_json, save_result, to_jsonable, versions
+    from llpl.report.html import build_report
+    from llpl.vehicle.params import VEHICLES
+
+    ms = _csv_list(methods, "methods")
+    bad = [m for m in ms if m not in ("llpl", "lll", "il")]
+    vs = _csv_list(vehicles, "vehicles")
+    bad += [v for v in vs if v not in VEHICLES]
+    ts = _csv_list(tracks, "tracks")
+    bad += [t for t in ts if t not in ("dlc", "curved-road") and not FsPath(t).exists()]
+    if bad:
+        _fail(f"unknown method, vehicle or track file: {', '.join(bad)}")
+    config = sw.SweepConfig(
+        setup=_setup(vs[0], model.value, demo_minutes),
+        methods=ms,
+        seeds=tuple(range(seeds)),
+        vehicles=vs,
+        tracks=ts,
+        iterations=iterations,
+        speed=speed,
+    )
+    t0 = time.perf_counter()
+    started = time.strftime("%Y-%m-%dT%H:%M:%S")
+    with progress_bar() as bar:
+        task = bar.add_task(f"sweep: {len(config.cells())} cells", total=1.0)
+        try:
+            result = sw.run(
+                config,
+                out / "cache",
+                address,
+                "local" if local else "ray",
+                lambda f: bar.update(task, completed=f),
+            )
+        except (RuntimeError, ValueError, FileNotFoundError) as exc:
+            _fail(str(exc))
+    save_result("sweep", config, result, out)
+    doc = {
+        "meta": {
+            "title": "llpl sweep",
+            "command": " ".join(["llpl", *sys.argv[1:]]),
+            "seeds": list(config.seeds),
+            "started": started,
+            "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
+            "wall_seconds": time.perf_counter() - t0,
+            "versions": versions(),
+        },
+        "configs": {"sweep": to_jsonable(config)},
+        "results": {"sweep": result},
+        "comparison": [],
+    }
+    save_json(doc, out / "results.json")
+    html_fn, _ = build_report(out, doc)
+    console.print(f"{len(result['rows'])} cells in {time.perf_counter() - t0:.0f} s; wrote {html_fn}")

@@ -1,0 +1,324 @@
+"""Experiment 6: every number the paper reports next to ours, and generated sentences where ours falls short.
+
+Nothing here states a result: each claim says where the paper's number is and how to read ours from the
+experiments' results; `compare()` measures, and the sentence is a template chosen by comparing numbers
+(ours against the paper's, and the diagnostics of the same run: accepted updates, completed drives,
+initial error) and filled with them.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from llpl.experiments.common import spread
+
+
+@dataclass(frozen=True)
+class Claim:
+    key: str
+    experiment: str  # result name
+    what: str  # description, with the paper's figure
+    paper: float  # the paper's number
+    unit: str
+    kind: str  # "reduction" (negative % is better), "at_most" (ours should be <=), "count" (iterations)
+    values: Callable[[dict], list[float]]  # per-seed values of ours from the experiment's result
+
+
+def _seeds(key):
+    return lambda r: [s[key] for s in r["per_seed"]]
+
+
+def _dlc(i):
+    return lambda r: [s["drives"][i]["metrics"]["lateral_mean_abs"] for s in r["per_seed"]]
+
+
+def _curved(key):
+    return lambda r: [s["reductions"].get(key, float("nan")) for s in r["per_seed"]]
+
+
+def _update_time(method):
+    def get(r):
+        out = []
+        for s in r["per_seed"]:
+            t = [row["update_seconds"] for row in s["methods"].get(method, []) if "update_seconds" in row]
+            out.append(float(np.mean(t)) if t else float("nan"))
+        return out
+
+    return get
+
+
+def _time_ratio(r):
+    il, ll = _update_time("il")(r), _update_time("llpl")(r)
+    return [a / b if b > 0 else float("nan") for a, b in zip(il, ll, strict=True)]
+
+
+def _match(method):
+    return lambda r: [s["methods"].get(method, {}).get("matches_llpl_at") for s in r["per_seed"]]
+
+
+def _nan_none(v):
+    return [float("nan") if x is None else float(x) for x in v]
+
+
+CLAIMS: tuple[Claim, ...] = (
+    Claim(
+        "dlc_2nd_vs_initial",
+        "dlc_revisits",
+        "DLC: mean lateral deviation, 2nd revisit vs initial (Fig. 4)",
+        -66.76,
+        "%",
+        "reduction",
+        _seeds("reduction_last_vs_initial"),
+    ),
+    Claim(
+        "dlc_2nd_vs_1st",
+        "dlc_revisits",
+        "DLC: mean lateral deviation, 2nd revisit vs 1st (Fig. 4)",
+        -23.78,
+        "%",
+        "reduction",
+        _seeds("reduction_last_vs_previous"),
+    ),
+    Claim(
+        "llpl_update_seconds",
+        "six_epochs",
+        "DLC: LLPL update time per iteration (Fig. 8, paper: < 4 s)",
+        4.0,
+        "s",
+        "at_most",
+        _update_time("llpl"),
+    ),
+    Claim(
+        "il_over_llpl_time",
+        "six_epochs",
+        "DLC: IL retraining time / LLPL update time (Fig. 8, ~100x)",
+        100.0,
+        "x",
+        "at_least",
+        _time_ratio,
+    ),
+    Claim(
+        "curved_overall_lateral",
+        "curved_road",
+        "Curved road: overall lateral deviation, LLPL vs IL-only",
+        -46.82,
+        "%",
+        "reduction",
+        _curved("overall_lateral"),
+    ),
+    Claim(
+        "curved_overall_heading",
+        "curved_road",
+        "Curved road: overall heading deviation, LLPL vs IL-only",
+        -41.22,
+        "%",
+        "reduction",
+        _curved("overall_heading"),
+    ),
+    Claim(
+        "curved_s2_lateral",
+        "curved_road",
+        "Curved road: S2 lateral deviation, LLPL vs IL-only (Fig. 11)",
+        -85.6,
+        "%",
+        "reduction",
+        _curved("S2_lateral"),
+    ),
+    Claim(
+        "curved_s3_lateral",
+        "curved_road",
+        "Curved road: S3 lateral deviation, LLPL vs IL-only (Fig. 11)",
+        -75.7,
+        "%",
+        "reduction",
+        _curved("S3_lateral"),
+    ),
+    Claim(
+        "fixed_llpl_converges",
+        "fixed_scenario",
+        "S4 repeated: iteration at which LLPL reaches its level",
+        2.0,
+        "iterations",
+        "at_most",
+        lambda r: _nan_none(_match("llpl")(r)),
+    ),
+    Claim(
+        "fixed_lll_matches",
+        "fixed_scenario",
+        "S4 repeated: iteration at which LLL matches LLPL (~10)",
+        10.0,
+        "iterations",
+        "count",
+        lambda r: _nan_none(_match("lll")(r)),
+    ),
+    Claim(
+        "fixed_ac_matches",
+        "fixed_scenario",
+        "S4 repeated: iteration at which the actor-critic matches LLPL",
+        100.0,
+        "iterations",
+        "count",
+        lambda r: _nan_none(_match("actor-critic")(r)),
+    ),
+    Claim(
+        "field_lateral",
+        "field_logs",
+        "Synthetic field logs: lateral deviation, LLPL vs IL (Fig. 14)",
+        -23.30,
+        "%",
+        "reduction",
+        _seeds("reduction_lateral"),
+    ),
+    Claim(
+        "field_heading",
+        "field_logs",
+        "Synthetic field logs: heading deviation, LLPL vs IL (Fig. 14)",
+        -21.64,
+        "%",
+        "reduction",
+        _seeds("reduction_heading"),
+    ),
+)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# diagnostics of a run: what the likely cause of a shortfall is chosen from
+def diagnostics(result: dict) -> dict:
+    """Accepted/total updates, drives completed, the initial error: from any experiment's result."""
+    name = result.get("name")
+    d = {"updates": 0, "accepted": 0, "drives": 0, "completed": 0, "initial_error": float("nan")}
+
+    def count(u):
+        if u:
+            d["updates"] += 1
+            d["accepted"] += bool(u.get("accepted"))
+
+    for s in result.get("per_seed", []):
+        if name == "dlc_revisits":
+            for dr in s["drives"]:
+                count(dr["update"])
+                d["drives"] += 1
+                d["completed"] += bool(dr["completed"])
+        elif name == "six_epochs":
+            for row in s["methods"].get("llpl", []):
+                if "accepted" in row:
+                    count(row)
+                d["drives"] += 1
+                d["completed"] += bool(row["completed"])
+        elif name == "curved_road":
+            m = s["methods"].get("llpl", {})
+            for u in m.get("updates", []):
+                count(u)
+            for row in m.get("sections", []):
+                d["drives"] += 1
+                d["completed"] += bool(row["completed"])
+        elif name == "fixed_scenario":
+            for row in s["methods"].get("llpl", {}).get("iterations", []):
+                if row.get("accepted") is not None:
+                    count(row)
+                d["drives"] += 1
+                d["completed"] += bool(row["completed"])
+        elif name == "field_logs":
+            for u in s["updates"]:
+                count(u)
+            for m in s["eval"].values():
+                d["drives"] += 1
+                d["completed"] += bool(m["completed"])
+    if name == "dlc_revisits" and result.get("per_seed"):
+        d["initial_error"] = spread(
+            s["drives"][0]["metrics"]["lateral_mean_abs"] for s in result["per_seed"]
+        )["median"]
+    if name == "curved_road" and result.get("per_seed"):
+        d["initial_error"] = spread(
+            s["methods"]["il-only"]["overall"]["lateral_mean_abs"]
+            for s in result["per_seed"]
+            if "il-only" in s["methods"]
+        )["median"]
+    return d
+
+
+def verdict(claim: Claim, ours: dict, diag: dict) -> tuple[str, str]:
+    """(status, sentence): status is "matches", "short" or "n/a"; the sentence is generated."""
+    med = ours["median"]
+    p = claim.paper
+    fmt = f"{med:+.1f} {claim.unit}" if claim.unit == "%" else f"{med:.3g} {claim.unit}"
+    if ours["n"] == 0 or not math.isfinite(med):
+        if claim.kind == "count":
+            return "short", (
+                f"ours: never within the tolerance in the iterations run (paper {p:g}); "
+                + _cause(diag, claim)
+            )
+        return "n/a", "not measured in this run (experiment skipped or no finite value)"
+    if claim.kind == "reduction":
+        ok = med <= p
+    elif claim.kind in ("at_most", "count"):
+        ok = med <= p
+    else:  # at_least
+        ok = med >= p
+    if ok:
+        return "matches", f"ours: {fmt} (paper {p:g} {claim.unit}); as good as the paper's or better."
+    return "short", f"ours: {fmt} (paper {p:g} {claim.unit}); falls short because " + _cause(diag, claim)
+
+
+def _cause(d: dict, claim: Claim) -> str:
+    """The likely cause, picked by the run's own numbers (first that applies)."""
+    if claim.key == "il_over_llpl_time":
+        return (
+            "our IL retraining uses a cut-down schedule to fit the time budget (six_epochs config "
+            "il_retrain), and a 2x64 network on tens of thousands of samples retrains in seconds on a CPU."
+        )
+    if claim.kind == "at_most" and claim.unit == "s":
+        return (
+            "the machine is a shared 2-core CPU; the A-GEM epochs and the gate's checks cost seconds there."
+        )
+    if d["updates"] and d["accepted"] < d["updates"] / 2:
+        return (
+            f"the update gate rejected {d['updates'] - d['accepted']} of {d['updates']} updates (the "
+            "candidates were worse on held-out or memory data), so the policy mostly stayed the initial one."
+        )
+    if d["drives"] and d["completed"] < d["drives"]:
+        return (
+            f"{d['drives'] - d['completed']} of {d['drives']} drives lost the path or the plant broke down, "
+            "so the data the updates learned from were far outside the demonstration."
+        )
+    if math.isfinite(d["initial_error"]) and d["initial_error"] < 0.1:
+        return (
+            f"the initial IL policy already tracks within {d['initial_error']:.3f} m mean lateral deviation, "
+            "leaving little for the updates to remove."
+        )
+    return (
+        "the updates were accepted but improved less; our synthetic demonstrator, features and plant "
+        "(CommonRoad MB) differ from the paper's human driver and Simulink vehicle, so the initial "
+        "policy's errors differ in kind."
+    )
+
+
+def compare(results: dict[str, dict]) -> list[dict]:
+    """One row per paper claim: the paper's number, ours (median and spread over seeds), status, sentence."""
+    rows = []
+    for c in CLAIMS:
+        r = results.get(c.experiment)
+        if r is None:
+            ours, diag = spread([]), {}
+            status, text = "n/a", "not measured in this run (experiment skipped)"
+        else:
+            ours = spread(c.values(r))
+            diag = diagnostics(r)
+            status, text = verdict(c, ours, diag)
+        rows.append(
+            {
+                "key": c.key,
+                "experiment": c.experiment,
+                "what": c.what,
+                "paper": c.paper,
+                "unit": c.unit,
+                "ours": ours,
+                "status": status,
+                "sentence": text,
+            }
+        )
+    return rows

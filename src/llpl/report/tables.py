@@ -1,0 +1,258 @@
+"""Tables of the report, built from the experiments' results (plain dicts). A table is data,
+{"title", "columns", "rows"} with rows of strings; `markdown()` and `html()` render it."""
+
+from __future__ import annotations
+
+import html as _html
+import math
+
+import numpy as np
+
+
+def num(x, digits: int = 3) -> str:
+    if x is None:
+        return "–"
+    if isinstance(x, bool):
+        return "yes" if x else "no"
+    if isinstance(x, int | np.integer):
+        return str(int(x))
+    x = float(x)
+    if not math.isfinite(x):
+        return "–"
+    return f"{x:.{digits}g}" if abs(x) < 1e4 else f"{x:.0f}"
+
+
+def med(stats: dict, digits: int = 3, scale: float = 1.0) -> str:
+    """'median [min, max]' of a spread dict."""
+    if not stats or stats.get("n", 0) == 0:
+        return "–"
+    m, lo, hi = (stats[k] * scale for k in ("median", "min", "max"))
+    if stats["n"] == 1:
+        return num(m, digits)
+    return f"{num(m, digits)} [{num(lo, digits)}, {num(hi, digits)}]"
+
+
+def table(title: str, columns: list[str], rows: list[list[str]]) -> dict:
+    return {"title": title, "columns": columns, "rows": rows}
+
+
+def markdown(t: dict) -> str:
+    esc = lambda s: str(s).replace("|", "\\|").replace("\n", " ")  # noqa: E731
+    lines = [f"**{t['title']}**", "", "| " + " | ".join(esc(c) for c in t["columns"]) + " |"]
+    lines.append("|" + "---|" * len(t["columns"]))
+    lines += ["| " + " | ".join(esc(c) for c in row) + " |" for row in t["rows"]]
+    return "\n".join(lines) + "\n"
+
+
+def html(t: dict) -> str:
+    e = _html.escape
+    head = "".join(f"<th>{e(str(c))}</th>" for c in t["columns"])
+    body = "".join("<tr>" + "".join(f"<td>{e(str(c))}</td>" for c in row) + "</tr>" for row in t["rows"])
+    caption = f"<caption>{e(t['title'])}</caption>"
+    return f"<table>{caption}<thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
+
+
+# ---------------------------------------------------------------------------------------------------------
+def headline(comparison: list[dict]) -> dict:
+    """Paper versus us: every number the paper reports, ours as median [min, max] over seeds."""
+    rows = []
+    for c in comparison:
+        rows.append(
+            [
+                c["what"],
+                f"{num(c['paper'], 4)} {c['unit']}",
+                med(c["ours"], 3),
+                str(c["ours"]["n"]),
+                c["status"],
+                c["sentence"],
+            ]
+        )
+    return table(
+        "Paper versus us (median [min, max] over seeds)",
+        ["claim", "paper", "ours", "seeds", "status", "note"],
+        rows,
+    )
+
+
+def dlc_revisits(result: dict) -> dict:
+    s = result["summary"]
+    rows = [
+        [
+            lab,
+            med(s["lateral_mean_abs"][lab]),
+            med(s["lateral_rmse"][lab]),
+            med(s["heading_mean_abs"][lab], 3, 180 / math.pi),
+            med(s["settling_distance"][lab]),
+        ]
+        for lab in result["labels"]
+    ]
+    rows.append(
+        [
+            "2nd vs initial [%]",
+            med(s["reduction_last_vs_initial"]),
+            "",
+            med(s["heading_reduction_last_vs_initial"]),
+            "",
+        ]
+    )
+    rows.append(["2nd vs 1st [%]", med(s["reduction_last_vs_previous"]), "", "", ""])
+    return table(
+        f"Double lane change revisits ({result['track']}, {s['updates_accepted']} of {s['updates']} updates "
+        f"accepted, {s['completed']} of {len(result['seeds'])} seeds completed every drive)",
+        [
+            "drive",
+            "mean |e_lat| [m]",
+            "lateral RMSE [m]",
+            "mean |e_psi| [deg]",
+            "settling distance from offset [m]",
+        ],
+        rows,
+    )
+
+
+def six_epochs(result: dict) -> dict:
+    rows = []
+    for m in result["methods"]:
+        s = result["summary"][m]
+        rows.append(
+            [
+                m,
+                *(med(x) for x in s["lateral_rmse"]),
+                med(s["mean_update_seconds"]),
+                num(sum(x["median"] for x in s["stored_increment"] if x["n"]), 4),
+            ]
+        )
+    n = len(result["summary"][result["methods"][0]]["lateral_rmse"])
+    cols = ["method", *(f"RMSE {i + 1} [m]" for i in range(n)), "update time [s]", "samples stored (sum)"]
+    return table(
+        "Six-iteration comparison on the double lane change (lateral RMSE per iteration)", cols, rows
+    )
+
+
+def curved_road_overall(result: dict) -> dict:
+    rows = []
+    for m in result["methods"]:
+        s = result["summary"]["methods"][m]
+        o = s["overall"]
+        rows.append(
+            [
+                m,
+                med(o["lateral_mean_abs"]),
+                med(o["heading_mean_abs"], 3, 180 / math.pi),
+                med(o["steer_rate_rms"], 3, 180 / math.pi),
+                med(o["lateral_accel_max"]),
+                f"{s['completed']} of {len(result['seeds'])}",
+            ]
+        )
+    return table(
+        "Curved road, overall (sample-weighted over the sections driven)",
+        [
+            "method",
+            "mean |e_lat| [m]",
+            "mean |e_psi| [deg]",
+            "steering-rate RMS [deg/s]",
+            "max |a_y| [m/s²]",
+            "seeds completed",
+        ],
+        rows,
+    )
+
+
+def curved_road_sections(
+    result: dict, key: str = "lateral_mean_abs", scale: float = 1.0, unit: str = "m"
+) -> dict:
+    sections = result["summary"]["sections"]
+    rows = [
+        [m, *(med(result["summary"]["methods"][m]["sections"][lab][key], 3, scale) for lab in sections)]
+        for m in result["methods"]
+    ]
+    return table(f"Curved road per section: {key} [{unit}]", ["method", *sections], rows)
+
+
+def fixed_scenario(result: dict) -> dict:
+    rows = []
+    for m in result["methods"]:
+        s = result["summary"][m]
+        rows.append(
+            [
+                m,
+                str(s["iterations"]),
+                med(s["rmse"][0]),
+                med(s["rmse"][-1]),
+                med(s["running_mean"][-1]),
+                med(s["matches_llpl_at"]),
+                f"{s['matched']} of {len(result['seeds'])}",
+            ]
+        )
+    return table(
+        f"{result['section']} driven repeatedly",
+        [
+            "method",
+            "iterations",
+            "first RMSE [m]",
+            "last RMSE [m]",
+            "running mean [m]",
+            "matches LLPL at iteration",
+            "seeds that matched",
+        ],
+        rows,
+    )
+
+
+def field_logs(result: dict) -> dict:
+    rows = []
+    for m in ("il", "llpl"):
+        lat = [s["eval"][m]["lateral_mean_abs"] for s in result["per_seed"]]
+        head = [s["eval"][m]["heading_mean_abs"] for s in result["per_seed"]]
+        from llpl.experiments.common import spread
+
+        rows.append(
+            [
+                m,
+                med(spread(lat)),
+                med(spread(head), 3, 180 / math.pi),
+                f"{result['summary']['completed'][m]} of {len(result['seeds'])}",
+            ]
+        )
+    s = result["summary"]
+    rows.append(["LLPL vs IL [%]", med(s["reduction_lateral"]), med(s["reduction_heading"]), ""])
+    return table(
+        f"Synthetic field logs (simulated, not real): evaluation on the path extracted from the logs "
+        f"({s['updates_accepted']} of {s['updates']} updates accepted)",
+        ["policy", "mean |e_lat| [m]", "mean |e_psi| [deg]", "completed"],
+        rows,
+    )
+
+
+def sweep(rows_in: list[dict]) -> dict:
+    rows = [
+        [
+            r["method"],
+            r["vehicle"],
+            r["track"],
+            str(r["seed"]),
+            num(r["first"]["lateral_mean_abs"]),
+            num(r["final"]["lateral_mean_abs"]),
+            num(r["final"]["lateral_rmse"]),
+            num(r["seconds"], 3),
+        ]
+        for r in rows_in
+    ]
+    return table(
+        "Sweep (first and last drive)",
+        [
+            "method",
+            "vehicle",
+            "track",
+            "seed",
+            "first mean |e_lat| [m]",
+            "last mean |e_lat| [m]",
+            "last lateral RMSE [m]",
+            "wall [s]",
+        ],
+        rows,
+    )
+
+
+def key_values(title: str, d: dict) -> dict:
+    return table(title, ["setting", "value"], [[str(k), str(v)] for k, v in d.items()])

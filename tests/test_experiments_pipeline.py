@@ -1,0 +1,217 @@
+"""Miniatures of every experiment (tiny demonstration, shortened tracks, few iterations, one seed): the
+pipeline runs end to end and the results have the documented format; plus hand-computed checks of the
+small functions the experiments are made of."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from llpl.experiments import common, curved_road, dlc_revisits, field_logs, fixed_scenario, paper, six_epochs
+from llpl.learn.imitation import ILConfig
+
+TINY = common.Setup(demo_minutes=1.0, il=ILConfig(max_epochs=3, patience=3, stride=4))
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    return tmp_path_factory.mktemp("cache")
+
+
+def _json_round_trip(result):
+    text = json.dumps(common.to_jsonable(result))
+    return json.loads(text)
+
+
+# ------------------------------------------------------------------------------------------ hand-computed
+def test_reduction_is_the_relative_change_in_percent():
+    assert common.reduction(1.0, 4.0) == pytest.approx(-75.0)
+    assert common.reduction(3.0, 2.0) == pytest.approx(50.0)
+    assert math.isnan(common.reduction(1.0, 0.0))
+
+
+def test_spread_is_median_quartiles_and_range_without_nans():
+    s = common.spread([3.0, 1.0, float("nan"), 2.0, None, 10.0])
+    assert (s["median"], s["min"], s["max"], s["n"]) == (2.5, 1.0, 10.0, 4)
+    assert s["q1"] == pytest.approx(1.75) and s["q3"] == pytest.approx(4.75)
+    assert common.spread([])["n"] == 0
+
+
+def test_running_mean_and_first_match():
+    assert fixed_scenario.running_mean([4.0, 2.0, 0.0]) == [4.0, 3.0, 2.0]
+    assert fixed_scenario.first_match([0.5, 0.3, 0.21, 0.2], target=0.2, tol=0.1) == 3
+    assert fixed_scenario.first_match([0.5, 0.4], target=0.2, tol=0.1) is None
+
+
+def test_overall_weights_section_means_by_samples():
+    rows = [
+        {"samples": 100, "completed": True, **dict.fromkeys(curved_road.KEYS, 1.0)},
+        {"samples": 300, "completed": True, **dict.fromkeys(curved_road.KEYS, 3.0)},
+    ]
+    o = curved_road.overall(rows)
+    assert o["lateral_mean_abs"] == pytest.approx(2.5)  # (100 * 1 + 300 * 3) / 400
+    assert o["lateral_rmse"] == pytest.approx(math.sqrt((100 + 300 * 9) / 400))  # RMS of RMSEs
+    assert o["lateral_accel_max"] == 3.0
+
+
+def test_field_vehicle_keeps_the_wheelbase_and_moves_the_centre_of_gravity_forward():
+    setup = common.Setup()
+    p = setup.load_vehicle().p
+    o = field_logs.field_overrides(setup, field_logs.FieldConfig())
+    assert o["a"] + o["b"] == pytest.approx(p.a + p.b)
+    assert o["a"] == pytest.approx(p.a - 0.05 * (p.a + p.b))
+    assert o["m"] == pytest.approx(1.12 * p.m)
+
+
+def test_rough_terrain_kicks_only_yaw_rate_and_lateral_velocity():
+    disturb = field_logs.rough_terrain(0.01, 0.02)
+    x = np.zeros(29)
+    kicked = np.array([disturb(0.0, x, np.random.default_rng(i)) for i in range(2000)])
+    moved = np.flatnonzero(kicked.std(axis=0) > 0)
+    assert list(moved) == [5, 10]
+    assert kicked[:, 5].std() == pytest.approx(0.01, rel=0.1)
+    assert kicked[:, 10].std() == pytest.approx(0.02, rel=0.1)
+    assert np.all(x == 0)  # the plant state passed in is not modified
+
+
+def test_path_extracted_from_a_constant_turn_has_its_curvature():
+    from llpl.types import Log
+
+    t = np.arange(0.0, 40.0, 0.01)
+    v, r = 10.0, 0.1  # a 100 m radius circle
+    log = Log({"imu": {"t": t, "yaw_rate": np.full_like(t, r), "accel_x": 0 * t, "accel_y": v * r + 0 * t},
+               "speed": {"t": t, "speed": np.full_like(t, v)},
+               "steering": {"t": t[::10], "angle": np.full(len(t[::10]), 0.03)}})  # fmt: skip
+    path = field_logs.extract_path(log, seconds=20.0, smoothing=0.0, start=5.0)
+    assert path.length == pytest.approx(v * 20.0, rel=0.02)
+    inner = path.kappa[20:-20]
+    np.testing.assert_allclose(inner, r / v, rtol=1e-3)
+
+
+def test_bag_written_by_the_experiment_imports_to_the_same_values(tmp_path):
+    from llpl.types import Log
+
+    ti = np.arange(0.0, 3.0, 0.01) + 1e-4 * np.sin(np.arange(300))  # jittered stamps
+    ts = np.arange(0.0, 3.0, 0.1)
+    r = 0.2 * np.sin(ti)  # yaw rate [rad/s]; accel_y = v r, as the importer's physics check expects
+    log = Log({"imu": {"t": ti, "yaw_rate": r, "accel_x": 0.1 + 0 * ti, "accel_y": (10 + ti) * r},
+               "speed": {"t": ti, "speed": 10 + ti},
+               "steering": {"t": ts, "angle": 0.01 * ts}})  # fmt: skip
+    bag = field_logs.write_bag(log, tmp_path / "bag")
+    got = field_logs.import_bag(bag, common.Setup())
+    np.testing.assert_allclose(got["imu"]["t"] - field_logs.T0, ti, atol=2e-6)
+    np.testing.assert_allclose(got["imu"]["yaw_rate"], r, atol=1e-12)
+    np.testing.assert_allclose(got["steering"]["angle"], 0.01 * ts, atol=1e-12)
+    np.testing.assert_allclose(got["speed"]["speed"], 10 + ti, atol=1e-12)
+    with pytest.raises(FileExistsError):
+        field_logs.write_bag(log, bag)
+
+
+def test_a_plant_breakdown_ends_the_run_as_lost_instead_of_raising(bmw):
+    from llpl.sim.rollout import SimConfig
+    from llpl.track import double_lane_change
+
+    calls = []
+
+    def bad(obs):
+        calls.append(obs.t)
+        return float("nan") if len(calls) > 50 else 0.0
+
+    r = common.safe_rollout(double_lane_change(12.0), bmw, bad, SimConfig(model="ks"))
+    assert not r.completed and r.log.meta["plant_failure"]
+    assert r.steps == 50
+
+
+def test_verdict_matches_or_names_the_cause_from_the_numbers():
+    c = paper.CLAIMS[0]  # a reduction, paper -66.76 %
+    ok = paper.verdict(c, common.spread([-70.0, -68.0]), {"updates": 2, "accepted": 2, "drives": 3,
+                                                          "completed": 3, "initial_error": 0.5})  # fmt: skip
+    assert ok[0] == "matches" and "-69.0 %" in ok[1]
+    short = paper.verdict(c, common.spread([-5.0]), {"updates": 4, "accepted": 1, "drives": 3, "completed": 3,
+                                                     "initial_error": 0.5})  # fmt: skip
+    assert short[0] == "short" and "rejected 3 of 4 updates" in short[1]
+    lost = paper.verdict(c, common.spread([10.0]), {"updates": 2, "accepted": 2, "drives": 3, "completed": 1,
+                                                    "initial_error": 0.5})  # fmt: skip
+    assert "2 of 3 drives lost the path" in lost[1]
+
+
+# ------------------------------------------------------------------------------------------ miniatures
+def test_prepare_caches_the_initial_policy_per_seed(cache):
+    first = common.prepare(TINY, 0, cache)
+    again = common.prepare(TINY, 0, cache)
+    assert again.cached
+    np.testing.assert_array_equal(first.demo.s, again.demo.s)
+    z = np.zeros((1, 4))
+    assert first.policy.predict(z) == pytest.approx(again.policy.predict(z))
+    assert len(first.memory(TINY)) == round(0.1 * len(first.demo))
+
+
+def test_dlc_revisits_miniature(cache):
+    cfg = dlc_revisits.RevisitConfig(setup=TINY, revisits=1, perturbation_length=40.0)
+    r = _json_round_trip(dlc_revisits.run(cfg, seeds=(0,), cache=cache))
+    assert r["labels"] == ["initial", "revisit 1"]
+    d0 = r["per_seed"][0]["drives"][0]
+    assert d0["update"]["screened"] > 0 and set(d0["convergence"]) >= {
+        "settling_distance",
+        "overshoot",
+        "trace",
+    }
+    assert len(d0["trace"]["s"]) == len(d0["trace"]["e_lat"]) > 10
+    assert r["summary"]["lateral_mean_abs"]["initial"]["n"] == 1
+    lat = [d["metrics"]["lateral_mean_abs"] for d in r["per_seed"][0]["drives"]]
+    assert r["per_seed"][0]["reduction_last_vs_initial"] == pytest.approx(common.reduction(lat[1], lat[0]))
+
+
+def test_six_epochs_miniature(cache):
+    cfg = six_epochs.SixEpochConfig(setup=TINY, iterations=2, il_retrain=ILConfig(max_epochs=2, stride=8))
+    r = _json_round_trip(six_epochs.run(cfg, seeds=(0,), cache=cache))
+    for m in ("il", "lll", "llpl"):
+        rows = r["per_seed"][0]["methods"][m]
+        assert [x["iteration"] for x in rows] == [1, 2]
+        assert rows[0]["update_seconds"] > 0 and "stored_increment" in rows[0]
+        assert len(r["summary"][m]["lateral_rmse"]) == 2
+    lll = r["per_seed"][0]["methods"]["lll"][0]
+    # direct LLL adds a random 10 % of what it trained on to the memory
+    assert lll["stored_increment"] == round(0.1 * lll["screened"])
+
+
+def test_curved_road_miniature(cache):
+    cfg = curved_road.CurvedRoadConfig(setup=TINY, sections=("S1", "S2", "S3"), section_fraction=0.06,
+                                       ac_steps_per_update=5)  # fmt: skip
+    r = _json_round_trip(curved_road.run(cfg, seeds=(0,), cache=cache))
+    assert r["summary"]["sections"] == ["S1", "S2", "S3"]
+    for m in curved_road.METHODS:
+        rows = r["per_seed"][0]["methods"][m]["sections"]
+        assert [x["section"] for x in rows] == ["S1", "S2", "S3"]
+    assert len(r["per_seed"][0]["methods"]["llpl"]["updates"]) == 2  # after S1 and S2
+    assert len(r["per_seed"][0]["methods"]["actor-critic"]["updates"]) == 2
+    assert set(r["summary"]["reductions"]) >= {
+        "overall_lateral",
+        "overall_heading",
+        "S2_lateral",
+        "S3_lateral",
+    }
+    assert len(r["road"]["spans"]) == 3
+
+
+def test_fixed_scenario_miniature(cache):
+    cfg = fixed_scenario.FixedScenarioConfig(setup=TINY, section_fraction=0.05, iterations=2, ac_iterations=3,
+                                             ac_steps_per_update=5)  # fmt: skip
+    r = _json_round_trip(fixed_scenario.run(cfg, seeds=(0,), cache=cache))
+    s = r["per_seed"][0]["methods"]
+    assert len(s["llpl"]["rmse"]) == 2 and len(s["actor-critic"]["rmse"]) == 3
+    assert s["llpl"]["matches_llpl_at"] is not None  # LLPL reaches its own last level at the latest there
+    assert s["actor-critic"]["running_mean"][0] == pytest.approx(s["actor-critic"]["rmse"][0])
+
+
+def test_field_logs_miniature(tmp_path):
+    cfg = field_logs.FieldConfig(
+        setup=TINY, initial_minutes=0.5, updates=1, update_seconds=15.0, eval_seconds=10.0
+    )
+    r = _json_round_trip(field_logs.run(cfg, seeds=(0,), cache=tmp_path))
+    s = r["per_seed"][0]
+    assert (tmp_path / s["bags"]["initial"].split("/")[-2] / "initial" / "metadata.yaml").exists()
+    assert s["initial_samples"] > 1000 and s["further_samples"] > 500
+    assert set(s["eval"]) == {"il", "llpl"} and "synthetic" in r["note"]
+    assert len(s["raw"]["t"]) > 100 and len(s["raw"]["steer_t"]) < len(s["raw"]["t"])  # 10 Hz vs 100 Hz
