@@ -16,8 +16,9 @@ matrix exponential of the augmented matrix [[A, B, E], [0, 0, 0]].
 The plant's steering servo (first-order lag tau, rate limit steer_v_max; `llpl.vehicle.actuator`) is, by
 default, a fifth state: delta_dot = (u - delta) / tau, with the command u as the input, and the rate bound
 |delta_{i+1} - delta_i| <= steer_v_max ts on the predicted steering angle. Measured on the MB plant
-(see docs/baselines.md and the report of issue 5) this tracks better than the 4-state model with a bound
-on the command rate.
+(BMW 320i, DLC at 12 m/s, re-solved every 10 ms control step): lateral RMSE 0.0052 m, max 0.016 m with the
+servo state, against 0.0090 m and 0.035 m for the 4-state model with a bound on the command rate; re-solving
+only every 0.1 s (holding the command) gave 0.0066 m and 0.026 m, so the default re-solves every call.
 
 Road-curvature feed-forward: the path's kappa at s + v (i + 1/2) ts (the middle of prediction step i, the
 second-order choice for a disturbance held over the step) enters as the known disturbance E_d v kappa_i.

@@ -1,0 +1,404 @@
+"""The offline-to-online actor-critic baseline (paper sec. IV-C, eq. 21-24; after Nair et al. 2018, the
+paper's ref. [25], without its Q-filter).
+
+Actor pi_w: the LLPL policy's network (`llpl.policy.mlp.PolicyNet`, 2x64 tanh, steer_max * tanh output)
+on the same four standardised features (`llpl.data.features.FEATURES`), initialised as a copy of the same
+imitation-learned initial policy (`llpl.learn.imitation.train_il` on the same demonstration): behaviour
+cloning on the demonstration IS the IL initial policy. Its normaliser (mean, std, training range) is kept
+fixed, so actor and critic see the same inputs throughout.
+
+Critic Q_phi(s, delta): four fully connected hidden layers of 128 units (ReLU) on (z, delta / steer_max).
+
+Transitions. A transition is (s_k, delta_k, r_k, s_k') with s_k' the features `transition_period` (0.1 s)
+later; every control step (100 Hz) starts one. Why not the next 10 ms step: the steering needs about a
+second to show in the lateral error, and bootstrapping through a hundred 10 ms steps propagates value far
+too slowly from a few minutes of data; at 0.1 s steps gamma = 0.95 spans about 2 s of driving.
+
+Reward r_k = -e_y,k^2 - e_psi,k^2 - delta_k^2 (eq. 21) [m^2, rad^2 as numbers]; delta_k is the command
+(exploration noise included), e_y and e_psi the path errors in the log's control stream.
+
+The demonstration's reward (the paper leaves it open). The demonstration was driven in an open area with
+no reference path. We use the inverse-dynamics relabelling of eq. (7): the demonstration's own future
+trajectory is its reference (that is exactly what its features s_k = (x_k, dx*_k) say), so e_y = e_psi = 0
+and r_k = -delta_k^2. Bias this brings, stated plainly: (1) on demonstration states the critic learns that
+only steering effort costs, so Q there is higher (less negative) than for path data at similar features,
+and its action gradient points to smaller |delta| everywhere the demonstration dominates, i.e. the
+policy-gradient term pulls towards under-steering (cutting corners) and only BC holds it back; (2) the
+demonstration's "reference" moves with its own actions (its s_k' is whatever it did), so these are not
+transitions of the tracking MDP, and bootstrapping over them is optimistic. Both grow with lambda, which
+is one reason the paper needs lambda as small as 0.05.
+
+Losses. Critic, eq. (21): mean (y_k - Q_phi(s_k, delta_k))^2 with y_k = r_k + gamma Q_phi'(s_k',
+pi_w'(s_k')) from the target networks (the paper prints the difference without the square; a regression
+loss needs it). Actor, eq. (22)-(24): L_BC + lambda L_PG, L_BC = mean (pi_w(s_k) - delta_k)^2 over
+demonstration + collected data (squared, as in the IL of eq. 8; the paper's ||.||_2 of a scalar is |.|),
+L_PG = -mean Q_phi(s_k, pi_w(s_k)); lambda = 0.05, and lambda = 0 for the first two updates (warm-up).
+Means instead of the paper's sums keep the same lambda ratio and batch-size-independent step sizes.
+Targets follow by Polyak averaging: theta' <- (1 - tau) theta' + tau theta after every gradient step.
+
+Online: exploration noise N(0, (0.1 steer_max)^2) on every command while driving, steer_max being the
+actor's output range (the demonstrator's largest angle); one update after each section, `steps_per_update`
+minibatch steps on the demonstration plus ALL data collected so far.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+import os
+import tempfile
+from dataclasses import asdict, dataclass
+from pathlib import Path as FsPath
+from typing import NamedTuple
+
+import numpy as np
+import torch
+
+from llpl.data.features import Samples, target_from_path
+from llpl.policy.mlp import Policy, PolicyNet
+from llpl.track.path import Path
+from llpl.types import Log, Observation
+from llpl.vehicle.params import Vehicle
+
+
+@dataclass(frozen=True)
+class ACConfig:
+    gamma: float = 0.95  # discount per transition
+    transition_period: float = 0.1  # time from s_k to s_k' [s]
+    tau: float = 0.005  # Polyak rate of the target networks
+    lam: float = 0.05  # lambda of eq. (22)
+    warmup_updates: int = 2  # updates with lambda = 0 (BC only)
+    noise: float = 0.1  # exploration std as a fraction of the actor's steer_max
+    critic_hidden: tuple[int, ...] = (128, 128, 128, 128)
+    lr_actor: float = 1e-4  # Adam
+    lr_critic: float = 3e-4  # Adam
+    batch: int = 256
+    steps_per_update: int = 500  # minibatch steps after each section
+    gap_tolerance: float = 0.5  # a demonstration pair whose time gap is off by more than this share of
+    # transition_period spans a gap in the data and is dropped
+
+    def __post_init__(self):
+        if not 0.0 <= self.gamma < 1.0:
+            raise ValueError(f"gamma must be in [0, 1), got {self.gamma}")
+        if not 0.0 < self.tau <= 1.0:
+            raise ValueError(f"tau must be in (0, 1], got {self.tau}")
+        if self.lam < 0 or self.noise < 0 or self.transition_period <= 0:
+            raise ValueError("lam and noise must be >= 0 and transition_period > 0 s")
+
+
+class Transitions(NamedTuple):
+    s: np.ndarray  # (N, 4) features, FEATURES order
+    delta: np.ndarray  # (N,) action [rad]
+    r: np.ndarray  # (N,) reward
+    s_next: np.ndarray  # (N, 4)
+
+    def __len__(self) -> int:
+        return len(self.r)
+
+    @staticmethod
+    def concat(parts: list[Transitions]) -> Transitions:
+        parts = [p for p in parts if len(p)]
+        if not parts:
+            return Transitions(np.zeros((0, 4)), np.zeros(0), np.zeros(0), np.zeros((0, 4)))
+        return Transitions(*(np.concatenate([getattr(p, f) for p in parts]) for f in Transitions._fields))
+
+
+# ---------------------------------------------------------------------------------------------------------
+# data (pure functions)
+def reward(e_y, e_psi, delta):
+    """r = -e_y^2 - e_psi^2 - delta^2 (eq. 21); works on arrays."""
+    return -np.square(e_y) - np.square(e_psi) - np.square(delta)
+
+
+def _pairs(t: np.ndarray, period: float, tolerance: float) -> tuple[np.ndarray, np.ndarray]:
+    """(k, k') index pairs with k' the first sample at or after t[k] + period, kept if t[k'] - t[k] is
+    within tolerance * period of `period`: pairs across gaps are dropped, and so are pairs across the
+    boundary of concatenated runs (where t stops increasing), each run being searched on its own."""
+    t = np.asarray(t, dtype=float)
+    starts = np.concatenate([[0], np.flatnonzero(np.diff(t) <= 0) + 1, [len(t)]]) if len(t) else [0, 0]
+    ks, js = [], []
+    for a, b in zip(starts[:-1], starts[1:], strict=True):
+        tt = t[a:b]
+        k = np.arange(len(tt))
+        j = np.searchsorted(tt, tt + period - 1e-9)
+        inside = j < len(tt)
+        j = np.minimum(j, len(tt) - 1)
+        ok = inside & (j > k) & (np.abs(tt[j] - tt - period) <= tolerance * period)
+        ks.append(a + k[ok])
+        js.append(a + j[ok])
+    return np.concatenate(ks).astype(np.int64), np.concatenate(js).astype(np.int64)
+
+
+def demo_transitions(demo: Samples, config: ACConfig = ACConfig()) -> Transitions:
+    """Demonstration transitions, relabelled by eq. (7): its own future is its reference, so
+    e_y = e_psi = 0 and r_k = -delta_k^2."""
+    k, j = _pairs(demo.t, config.transition_period, config.gap_tolerance)
+    d = demo.delta[k]
+    return Transitions(demo.s[k], d, reward(0.0, 0.0, d), demo.s[j])
+
+
+def path_features(log: Log, path: Path, vehicle: Vehicle, window: float) -> tuple[np.ndarray, np.ndarray]:
+    """(t (M,), s (M, 4)): the policy input at every control step of a log, rebuilt as the controller built
+    it (`target_from_path` on the pose, arc length, speed and yaw rate of that step)."""
+    c, tr = log["control"], log["truth"]
+    t = c["t"]
+    speed = np.interp(t, log["speed"]["t"], log["speed"]["speed"])
+    yaw_rate = np.interp(t, log["imu"]["t"], log["imu"]["yaw_rate"])
+    s = np.array(
+        [
+            target_from_path(path, tr["x"][i], tr["y"][i], tr["yaw"][i], c["s"][i], speed[i], yaw_rate[i],
+                             vehicle.p.b, window)
+            for i in range(len(t))
+        ]
+    ).reshape(-1, 4)  # fmt: skip
+    return t, s
+
+
+def log_transitions(log: Log, path: Path, vehicle: Vehicle, window: float, config: ACConfig) -> Transitions:
+    """Transitions of a driven log: features as the controller saw them, the commands, eq. (21)'s reward."""
+    c = log["control"]
+    t, s = path_features(log, path, vehicle, window)
+    k, j = _pairs(t, config.transition_period, config.gap_tolerance)
+    r = reward(c["e_lat"][k], c["e_psi"][k], c["command"][k])
+    return Transitions(s[k], c["command"][k], r, s[j])
+
+
+# ---------------------------------------------------------------------------------------------------------
+# networks and losses (small pure functions of tensors)
+class Critic(torch.nn.Module):
+    """Q(z (N, 4), a (N,)) -> (N,); a = delta / steer_max."""
+
+    def __init__(self, n_in: int = 4, hidden: tuple[int, ...] = (128, 128, 128, 128)):
+        super().__init__()
+        layers: list[torch.nn.Module] = []
+        width = n_in + 1
+        for h in hidden:
+            layers += [torch.nn.Linear(width, h), torch.nn.ReLU()]
+            width = h
+        layers.append(torch.nn.Linear(width, 1))
+        self.body = torch.nn.Sequential(*layers)
+
+    def forward(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        return self.body(torch.cat([z, a.unsqueeze(-1)], dim=-1)).squeeze(-1)
+
+
+def td_target(r, z_next, gamma: float, critic_target: Critic, actor_target: PolicyNet, steer_max: float):
+    """y = r + gamma Q_phi'(s', pi_w'(s')), eq. (21); no gradient."""
+    with torch.no_grad():
+        a_next = actor_target(z_next) / steer_max
+        return r + gamma * critic_target(z_next, a_next)
+
+
+def critic_loss(critic: Critic, z, delta, y, steer_max: float) -> torch.Tensor:
+    """Eq. (21): mean (y - Q_phi(s, delta))^2."""
+    return ((y - critic(z, delta / steer_max)) ** 2).mean()
+
+
+def actor_loss(actor: PolicyNet, critic: Critic, z, delta, lam: float, steer_max: float):
+    """Eq. (22)-(24): (L_BC + lambda L_PG, L_BC, L_PG); L_BC = mean (pi(s) - delta)^2,
+    L_PG = -mean Q(s, pi(s)). With lambda = 0 the critic is not evaluated (BC only)."""
+    pi = actor(z)
+    bc = ((pi - delta) ** 2).mean()
+    if lam == 0.0:
+        return bc, bc, torch.zeros(())
+    pg = -critic(z, pi / steer_max).mean()
+    return bc + lam * pg, bc, pg
+
+
+def polyak(target: torch.nn.Module, source: torch.nn.Module, tau: float) -> None:
+    """theta' <- (1 - tau) theta' + tau theta, in place."""
+    with torch.no_grad():
+        for pt, ps in zip(target.parameters(), source.parameters(), strict=True):
+            pt.mul_(1.0 - tau).add_(ps, alpha=tau)
+
+
+# ---------------------------------------------------------------------------------------------------------
+class ActorCriticController:
+    """The actor as a `Controller`: the LLPL policy controller's target construction (target_from_path,
+    clipped to the training range in standardised units), the actor's numpy copy, plus exploration noise."""
+
+    def __init__(self, agent: ActorCriticAgent, vehicle: Vehicle, explore: bool, rng: np.random.Generator):
+        self.agent, self.vehicle, self.explore, self.rng = agent, vehicle, explore, rng
+        self.rear_offset = vehicle.p.b  # CoG to rear axle [m]
+        self.sigma = agent.config.noise * agent.steer_max  # exploration std [rad]
+        self.trace: list[np.ndarray] = []  # the features of every step (for checks and analysis)
+
+    def reset(self) -> None:
+        self.trace = []
+
+    def __call__(self, obs: Observation) -> float:
+        if obs.path is None:
+            raise ValueError("the actor-critic controller needs a reference path (obs.path is None)")
+        policy = self.agent.policy
+        self.agent._last_path = obs.path
+        s = target_from_path(
+            obs.path, obs.x, obs.y, obs.yaw, obs.s, obs.speed, obs.yaw_rate, self.rear_offset, policy.window
+        )
+        self.trace.append(s)
+        n = policy.normaliser
+        z = np.minimum(np.maximum((s - policy._mean) * policy._inv_std, n.z_lo), n.z_hi)
+        delta = policy.act_z(z)
+        if self.explore and self.sigma > 0:
+            delta += float(self.rng.normal(0.0, self.sigma))
+        lim = self.vehicle.steer_max
+        return min(max(delta, -lim), lim)
+
+
+class ActorCriticAgent:
+    """Offline-to-online actor-critic: `pretrain(demo)`, `controller(...)` to drive, `update(log)` after
+    each section, `save_curves(folder)`."""
+
+    def __init__(self, config: ACConfig = ACConfig(), generator: torch.Generator | None = None):
+        self.config = config
+        self.g = generator if generator is not None else torch.Generator().manual_seed(0)
+        self.policy: Policy | None = None
+        self.collected: list[Transitions] = []
+        self.curves: list[dict] = []  # one dict per update
+        self.step_curves: dict[str, list[float]] = {"critic_loss": [], "actor_loss": []}
+        self.n_updates = 0
+        self._last_path: Path | None = None
+        self._vehicle: Vehicle | None = None
+
+    # ------------------------------------------------------------------ offline
+    def pretrain(self, demo: Samples, policy: Policy | None = None, il_config=None) -> dict:
+        """Initialise from the demonstration: the actor copies `policy` (the IL initial policy shared with
+        LLPL) or, without one, is trained by IL here; the critic starts from random weights."""
+        torch.set_num_threads(1)
+        stats: dict = {}
+        if policy is None:
+            from llpl.learn.imitation import ILConfig, train_il
+
+            policy, stats = train_il(demo, il_config or ILConfig(), generator=self.g)
+        self.policy = policy.copy()  # our own weights: fine-tuning must not touch the shared policy
+        self.policy.meta = {**self.policy.meta, "trained_by": "actor-critic"}
+        self.actor = self.policy.net
+        self.steer_max = self.policy.steer_max
+        self.actor_target = copy.deepcopy(self.actor)
+        torch.manual_seed(int(torch.randint(0, 2**31 - 1, (1,), generator=self.g)))  # critic init
+        self.critic = Critic(hidden=self.config.critic_hidden)
+        self.critic_target = copy.deepcopy(self.critic)
+        self.opt_actor = torch.optim.Adam(self.actor.parameters(), lr=self.config.lr_actor)
+        self.opt_critic = torch.optim.Adam(self.critic.parameters(), lr=self.config.lr_critic)
+        self.demo = demo_transitions(demo, self.config)
+        if len(self.demo) == 0:
+            raise ValueError("the demonstration yields no transitions (shorter than transition_period?)")
+        return {"il": stats, "demo_transitions": len(self.demo)}
+
+    def controller(self, vehicle: Vehicle, explore: bool = False, rng: np.random.Generator | None = None):
+        if self.policy is None:
+            raise RuntimeError("call pretrain(demo) before driving")
+        self._vehicle = vehicle
+        return ActorCriticController(
+            self, vehicle, explore, rng if rng is not None else np.random.default_rng(0)
+        )
+
+    # ------------------------------------------------------------------ online
+    def update(self, section_log: Log, path: Path | None = None, vehicle: Vehicle | None = None) -> dict:
+        """One update after a section: add its transitions, then `steps_per_update` minibatch steps on the
+        demonstration plus all collected data. Returns this update's curve entry."""
+        c = self.config
+        path = path or self._last_path
+        vehicle = vehicle or self._vehicle
+        if path is None or vehicle is None:
+            raise ValueError("update needs the path and vehicle the section was driven on")
+        new = log_transitions(section_log, path, vehicle, self.policy.window, c)
+        entry = self._update_on(new)
+        entry["section_return"] = _section_return(section_log)
+        return entry
+
+    def _update_on(self, new: Transitions) -> dict:
+        """Add `new` to the collected data and run one update on demonstration + everything collected."""
+        torch.set_num_threads(1)
+        c = self.config
+        self.collected.append(new)
+        data = Transitions.concat([self.demo, *self.collected])
+        norm = self.policy.normaliser
+        z = torch.as_tensor(norm(data.s), dtype=torch.float32)
+        zn = torch.as_tensor(norm(data.s_next), dtype=torch.float32)
+        d = torch.as_tensor(data.delta, dtype=torch.float32)
+        r = torch.as_tensor(data.r, dtype=torch.float32)
+        lam = 0.0 if self.n_updates < c.warmup_updates else c.lam  # warm-up: BC only
+        closses, alosses, bcs, pgs, qs = [], [], [], [], []
+        self.actor.train()
+        for _ in range(c.steps_per_update):
+            b = torch.randint(0, len(r), (c.batch,), generator=self.g)
+            y = td_target(r[b], zn[b], c.gamma, self.critic_target, self.actor_target, self.steer_max)
+            lc = critic_loss(self.critic, z[b], d[b], y, self.steer_max)
+            self.opt_critic.zero_grad()
+            lc.backward()
+            self.opt_critic.step()
+            la, bc, pg = actor_loss(self.actor, self.critic, z[b], d[b], lam, self.steer_max)
+            self.opt_actor.zero_grad()
+            la.backward()
+            self.opt_actor.step()
+            polyak(self.critic_target, self.critic, c.tau)
+            polyak(self.actor_target, self.actor, c.tau)
+            closses.append(float(lc.detach()))
+            alosses.append(float(la.detach()))
+            bcs.append(float(bc.detach()))
+            pgs.append(float(pg.detach()))
+            qs.append(float(y.mean()))
+        self.actor.eval()
+        self.policy.refresh()  # the numpy copy the controller drives with
+        self.step_curves["critic_loss"] += closses
+        self.step_curves["actor_loss"] += alosses
+        entry = {
+            "update": self.n_updates,
+            "lambda": lam,
+            "critic_loss": float(np.mean(closses)),
+            "actor_loss": float(np.mean(alosses)),
+            "bc_loss": float(np.mean(bcs)),
+            "pg_loss": float(np.mean(pgs)),
+            "mean_td_target": float(np.mean(qs)),
+            "section_return": float("nan"),
+            "section_mean_reward": float(new.r.mean()) if len(new) else float("nan"),
+            "new_transitions": len(new),
+            "transitions": len(data),
+        }
+        self.curves.append(entry)
+        self.n_updates += 1
+        return entry
+
+    def save_curves(self, folder: str | FsPath) -> list[FsPath]:
+        """curves.json (per update, per step, and the config) and curves.png, written atomically."""
+        from llpl.report.figures import actor_critic_curves_figure, save
+
+        folder = FsPath(folder)
+        folder.mkdir(parents=True, exist_ok=True)
+        doc = {"config": asdict(self.config), "updates": self.curves, "steps": self.step_curves}
+        fn = folder / "curves.json"
+        fd, tmp = tempfile.mkstemp(dir=folder, prefix=".curves.", suffix=".tmp")
+        with os.fdopen(fd, "w") as f:
+            json.dump(doc, f, indent=2)
+        os.replace(tmp, fn)
+        png = save(actor_critic_curves_figure(self.curves, self.step_curves), folder / "curves.png")
+        return [fn, png]
+
+
+def _section_return(log: Log) -> float:
+    """The undiscounted return of a driven section per control step: sum of eq. (21)'s reward over its
+    control steps (100 Hz)."""
+    c = log["control"]
+    return float(reward(c["e_lat"], c["e_psi"], c["command"]).sum())
+
+
+def run_sections(
+    agent: ActorCriticAgent, path: Path, vehicle: Vehicle, sections, seed: int = 0, sim_config=None
+) -> list[dict]:
+    """Drive `sections` (labels of `path`) one after the other with exploration, updating after each
+    (the paper's online fine-tuning). Returns, per section, its metrics, completion and update curve."""
+    from llpl.sim.rollout import SimConfig, rollout
+
+    rng = np.random.default_rng(seed)
+    results = []
+    for k, label in enumerate(sections):
+        s0, s1 = path.section_range(label)
+        ctrl = agent.controller(vehicle, explore=True, rng=rng)
+        res = rollout(path, vehicle, ctrl, sim_config or SimConfig(), seed=seed + k, s_start=s0, s_end=s1)
+        curve = agent.update(res.log, path, vehicle)
+        m = res.metrics.get(label, res.metrics["all"])
+        results.append({"section": label, "completed": res.completed, "metrics": m, "update": curve})
+        if not math.isfinite(curve["critic_loss"]):
+            raise FloatingPointError(f"critic loss diverged after section {label}")
+    return results
