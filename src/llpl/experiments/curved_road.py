@@ -55,6 +55,9 @@ class CurvedRoadConfig:
     closed_loop: bool = True  # LLPL's gate re-drives the section with the candidate
     lifelong: LifelongConfig = field(default_factory=LifelongConfig)
     ac_steps_per_update: int = 500  # actor-critic minibatch steps after each section
+    mpc_solve_period: float = 0.1  # MPC re-solves every 0.1 s (the paper's sampling period), holding the
+    # command between; re-solving every 10 ms step costs 10x the time for 0.0052 vs 0.0066 m lateral RMSE
+    # on the DLC (llpl.baselines.mpc) and made MPC the slowest part of the whole reproduction
     trace_every: int = 10  # control steps between trace points in the results [-]
     trace_seeds: int = 1  # seeds whose traces are kept (the figures show the first)
 
@@ -105,9 +108,10 @@ def run_method(
             PolicyController(prepared.policy, vehicle), path, vehicle, sim, seed, spans, keep_trace, every
         )
     elif method == "mpc":
-        from llpl.baselines.mpc import MPC
+        from llpl.baselines.mpc import MPC, MPCConfig
 
-        rows, traces = _drive_fixed(MPC(vehicle), path, vehicle, sim, seed, spans, keep_trace, every)
+        mpc = MPC(vehicle, MPCConfig(solve_period=config.mpc_solve_period))
+        rows, traces = _drive_fixed(mpc, path, vehicle, sim, seed, spans, keep_trace, every)
     elif method == "llpl":
         updater = lifelong_updater(prepared, config.setup, "llpl", config.lifelong, seed)
         rows, traces = [], []
