@@ -98,9 +98,11 @@ def test_actor_loss_with_lambda_zero_is_behaviour_cloning():
     assert float(total.detach()) == pytest.approx(float(expected.detach()), rel=1e-6)
     assert float(bc.detach()) == float(total.detach()) and float(pg) == 0.0
     total_l, bc_l, pg_l = actor_loss(actor, critic, z, d, 0.05, 0.3)
-    q = critic(z, actor(z) / 0.3).mean()
-    assert float(pg_l) == pytest.approx(-float(q), rel=1e-5)
-    assert float(total_l) == pytest.approx(float(bc_l) + 0.05 * float(pg_l), rel=1e-5)
+    q = critic(z, actor(z) / 0.3).mean().detach()
+    assert float(pg_l.detach()) == pytest.approx(-float(q), rel=1e-5)
+    assert float(total_l.detach()) == pytest.approx(
+        float(bc_l.detach()) + 0.05 * float(pg_l.detach()), rel=1e-5
+    )
 
 
 def test_polyak_moves_targets_by_tau_towards_the_source():

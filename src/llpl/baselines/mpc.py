@@ -225,7 +225,7 @@ class _SparseQP:
         self.solver.update(Ax=vals[self.order], l=self.l, u=self.u)
 
     def solve(self):
-        res = self.solver.solve()
+        res = self.solver.solve(raise_error=False)  # the status check below names the failure
         if res.info.status_val not in (
             osqp.SolverStatus.OSQP_SOLVED,
             osqp.SolverStatus.OSQP_SOLVED_INACCURATE,
