@@ -162,6 +162,7 @@ def test_discretisation_matches_fine_integration_of_the_continuous_model(bmw):
     Ad, Bd, Ed = discretise(A, B, E, 0.1)
     z = np.array([0.5, -0.1, 0.05, 0.02, 0.01])
     u, d = 0.03, 0.2
+
     def f(x):
         return A @ x + B * u + E * d
 
