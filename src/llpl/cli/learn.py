@@ -54,7 +54,7 @@ def train(
         veh = load_vehicle(vehicle.value)
         samples = _demo_samples(logs, window)
         config = ILConfig(max_epochs=max_epochs)
-        with console.status(f"imitation on {len(samples)} samples ({samples.t.ptp() / 60:.1f} min span)"):
+        with console.status(f"imitation on {len(samples)} samples ({np.ptp(samples.t) / 60:.1f} min span)"):
             policy, stats = train_il(
                 samples, config, torch.Generator().manual_seed(seed), steer_max=veh.steer_max
             )
@@ -168,6 +168,14 @@ def _open(store: FsPath):
         _fail(str(exc))
 
 
+def _short(reasons: list[str], width: int = 60) -> str:
+    """The first reason, cut to `width`, and how many more (`llpl policy show` has them all)."""
+    if not reasons:
+        return ""
+    first = reasons[0] if len(reasons[0]) <= width else reasons[0][: width - 1] + "…"
+    return first + (f" (+{len(reasons) - 1} more)" if len(reasons) > 1 else "")
+
+
 @policy_app.command("list")
 def policy_list(store: FsPath = typer.Argument(..., help="knowledge store folder")):
     """Every version of the lineage and every update with its gate decision."""
@@ -187,7 +195,7 @@ def policy_list(store: FsPath = typer.Argument(..., help="knowledge store folder
         t = u["update_time"]
         table.add_row(str(u["id"]), u["kind"], u["decision"], str(u["version"]), str(u["screened"]),
                       str(u["kept"]), str(u["memory_size"]), "" if t is None else f"{t:.2f}",
-                      "; ".join(u["reasons"]))  # fmt: skip
+                      _short(u["reasons"]))  # fmt: skip
     console.print(table)
     st.close()
 

@@ -143,5 +143,6 @@ def train_il(
         "seconds": time.perf_counter() - t0,
         "config": asdict(config),
     }
-    policy = Policy(net, norm, window, {"trained_by": "imitation", "il": {k: v for k, v in stats.items()}})
+    il_meta = {k: v for k, v in stats.items() if k != "history"}
+    policy = Policy(net, norm, window, {"trained_by": "imitation", "il": il_meta})
     return policy, stats
