@@ -21,8 +21,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 
+from llpl.track.path import pose_at_arrays
 from llpl.types import Log
 
 FEATURES = ("speed", "yaw_rate", "d_lat", "d_yaw")
@@ -115,6 +117,7 @@ def dead_reckon(t: np.ndarray, speed: np.ndarray, yaw_rate: np.ndarray):
     return x, y, psi
 
 
+@numba.njit(cache=True)
 def window_displacement(x0, y0, psi0, x1, y1, psi1):
     """(d_lat, d_yaw): pose 1 seen from pose 0's frame (lateral left positive); works on arrays too."""
     dx, dy = x1 - x0, y1 - y0
@@ -145,11 +148,22 @@ def samples_from_log(log: Log, window: float = DEFAULT_WINDOW, rate: float = DEF
     return Samples(s, r.delta[k][ok], r.t[k][ok], meta)
 
 
+@numba.njit(cache=True)
+def path_target(xs, ys, psis, x, y, yaw, s, speed, yaw_rate, rear_offset, window):
+    """`target_from_path` on the path's arrays (compiled, so the policy's control step can call it)."""
+    rx = x - rear_offset * math.cos(yaw)
+    ry = y - rear_offset * math.sin(yaw)
+    gx, gy, gpsi = pose_at_arrays(xs, ys, psis, s - rear_offset + max(speed, 0.0) * window)
+    d_lat, d_yaw = window_displacement(rx, ry, yaw, gx, gy, gpsi)
+    out = np.empty(4)
+    out[0], out[1], out[2], out[3] = speed, yaw_rate, d_lat, d_yaw
+    return out
+
+
 def target_from_path(path, x, y, yaw, s, speed, yaw_rate, rear_offset, window=DEFAULT_WINDOW):
     """The policy input when driving: (v, r) now, and the reference pose `window` ahead at the current
     speed seen from the rear axle. x, y: centre of gravity [m]; rear_offset: CoG to rear axle [m]."""
-    rx = x - rear_offset * math.cos(yaw)
-    ry = y - rear_offset * math.sin(yaw)
-    gx, gy, gpsi = path.pose_ahead(s - rear_offset, speed, window)
-    d_lat, d_yaw = window_displacement(rx, ry, yaw, gx, gy, gpsi)
-    return np.array([speed, yaw_rate, d_lat, d_yaw])
+    return path_target(
+        path.x, path.y, path.psi, float(x), float(y), float(yaw), float(s), float(speed), float(yaw_rate),
+        float(rear_offset), float(window),
+    )  # fmt: skip

@@ -60,6 +60,20 @@ def _project_pose(xs, ys, ss, psis, px, py, yaw, hint, window):
     return i, s, e, e_psi, psi
 
 
+@numba.njit(cache=True)
+def pose_at_arrays(xs, ys, psis, s):
+    """(x, y, psi) at arc length s of a path sampled every DS metres (clamped), linear interpolation."""
+    n = xs.shape[0]
+    s = min(max(s, 0.0), (n - 1) * DS)
+    i = min(int(s / DS), n - 2)
+    t = (s - i * DS) / DS
+    return (
+        xs[i] + t * (xs[i + 1] - xs[i]),
+        ys[i] + t * (ys[i + 1] - ys[i]),
+        psis[i] + t * (psis[i + 1] - psis[i]),
+    )
+
+
 class Projection(NamedTuple):
     index: int  # segment index (use as the next hint)
     s: float  # arc length of the foot point [m]
@@ -181,14 +195,7 @@ class Path:
 
     def pose_at(self, s: float) -> tuple[float, float, float]:
         """(x, y, psi) at arc length s (clamped to the path), linear interpolation."""
-        s = min(max(s, 0.0), self.s[-1])
-        i = min(int(s / DS), len(self.s) - 2)
-        t = (s - self.s[i]) / DS
-        return (
-            self.x[i] + t * (self.x[i + 1] - self.x[i]),
-            self.y[i] + t * (self.y[i + 1] - self.y[i]),
-            self.psi[i] + t * (self.psi[i + 1] - self.psi[i]),
-        )
+        return pose_at_arrays(self.x, self.y, self.psi, float(s))
 
     def pose_ahead(self, s: float, speed: float, horizon: float) -> tuple[float, float, float]:
         """The reference pose reached after `horizon` [s] at the current speed: pose_at(s + v * horizon)."""
