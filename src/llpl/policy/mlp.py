@@ -174,7 +174,7 @@ class Policy:
             "meta": json.dumps(self.meta, default=str),
             "sha256": tensors_sha256(tensors),
         }
-        return st_save(tensors, metadata)
+        return _sorted_header(st_save(tensors, metadata))
 
     @staticmethod
     def from_bytes(data: bytes, source: str = "<bytes>") -> Policy:
@@ -229,6 +229,19 @@ def atomic_write(fn: FsPath, data: bytes) -> None:
     except BaseException:
         FsPath(tmp).unlink(missing_ok=True)
         raise
+
+
+def _sorted_header(data: bytes) -> bytes:
+    """safetensors writes `__metadata__` from a Rust HashMap, in a different key order on every call: the
+    same policy gave different bytes (and store sha256s). Rewrite the header with sorted metadata keys so a
+    policy's file is a pure function of its content; the tensor bytes and their offsets are unchanged."""
+    (n,) = struct.unpack("<Q", data[:8])
+    header = json.loads(data[8 : 8 + n])
+    if "__metadata__" in header:
+        header["__metadata__"] = dict(sorted(header["__metadata__"].items()))
+    h = json.dumps(header, separators=(",", ":"), ensure_ascii=False).encode()
+    h += b" " * (-len(h) % 8)  # safetensors aligns the tensor data to 8 bytes
+    return struct.pack("<Q", len(h)) + h + data[8 + n :]
 
 
 def tensors_sha256(tensors: dict[str, np.ndarray]) -> str:
