@@ -1,0 +1,64 @@
+"""The report: tables from measured numbers, figures embedded (HTML) and linked (Markdown), atomic files,
+clear errors for a missing or broken results.json."""
+
+import json
+
+import pytest
+
+from llpl.experiments import paper
+from llpl.experiments.common import spread
+from llpl.report import tables
+from llpl.report.html import build_report
+
+
+def _sweep_doc():
+    rows = []
+    for seed, (first, last) in enumerate([(0.4, 0.2), (0.5, 0.3)]):
+        d0 = {"lateral_mean_abs": first, "lateral_rmse": first * 1.2}
+        d1 = {"lateral_mean_abs": last, "lateral_rmse": last * 1.2}
+        rows.append({"method": "llpl", "vehicle": "bmw_320i", "track": "dlc", "seed": seed, "first": d0,
+                     "final": d1, "seconds": 1.5})  # fmt: skip
+    return {"meta": {"title": "t", "seeds": [0, 1], "wall_seconds": 3.0, "versions": {"numpy": "2"}},
+            "configs": {"sweep": {"iterations": 1}}, "results": {"sweep": {"name": "sweep", "rows": rows}},
+            "comparison": paper.compare({})}  # fmt: skip
+
+
+def test_median_and_range_are_printed_from_the_spread():
+    assert tables.med(spread([1.0, 2.0, 4.0])) == "2 [1, 4]"
+    assert tables.med(spread([0.25])) == "0.25"
+    assert tables.med(spread([])) == "–"
+
+
+def test_markdown_table_escapes_cell_separators():
+    md = tables.markdown(tables.table("T", ["a", "b"], [["x|y", "1"]]))
+    assert "| x\\|y | 1 |" in md and md.count("\n") == 5
+
+
+def test_every_paper_claim_has_a_row_even_when_not_measured():
+    rows = paper.compare({})
+    assert len(rows) == len(paper.CLAIMS)
+    assert {r["status"] for r in rows} == {"n/a"}
+    assert {r["paper"] for r in rows} >= {-66.76, -23.78, -46.82, -41.22, -85.6, -75.7, -23.30, -21.64}
+
+
+def test_report_embeds_figures_in_html_and_links_them_in_markdown(tmp_path):
+    html_fn, md_fn = build_report(tmp_path, _sweep_doc())
+    html, md = html_fn.read_text(), md_fn.read_text()
+    assert html.count("data:image/png;base64,") == 1
+    assert "![sweep](figures/sweep.png)" in md and (tmp_path / "figures" / "sweep.png").stat().st_size > 1000
+    assert "0.2" in md and "-66.76 %" in md  # the sweep's last drive, the paper's number in the headline
+    assert not list(tmp_path.glob(".*.tmp"))  # written atomically, nothing half-written left behind
+
+
+def test_report_is_rebuilt_from_results_json_and_errors_name_the_file(tmp_path):
+    with pytest.raises(FileNotFoundError, match="results.json"):
+        build_report(tmp_path)
+    (tmp_path / "results.json").write_text("{not json")
+    with pytest.raises(ValueError, match="results.json: not valid JSON"):
+        build_report(tmp_path)
+    (tmp_path / "results.json").write_text(json.dumps({"results": {}}))
+    with pytest.raises(ValueError, match="'meta' missing"):
+        build_report(tmp_path)
+    (tmp_path / "results.json").write_text(json.dumps(_sweep_doc()))
+    html_fn, _ = build_report(tmp_path)
+    assert "Sweep" in html_fn.read_text()
