@@ -245,9 +245,28 @@ def drive_and_update(
         updater.closed_loop = (
             segment_check(path, vehicle, sim_config, seed, s0, s_end) if closed_loop else None
         )
-        res = ctrl.flush()
-        record = res.record if res is not None else None
+        n = len(ctrl.recorder)
+        try:
+            res = ctrl.flush()
+            record = res.record if res is not None else None
+        except ValueError as exc:  # too little data for the held-out split (a drive lost within seconds)
+            record = skipped_update(updater, n, str(exc))
     return Drive(r.metrics, r.completed, r.log, record, policy)
+
+
+def skipped_update(updater, samples: int, reason: str) -> dict:
+    """The record of an update that could not run: nothing kept, the memory unchanged, not accepted."""
+    return {
+        "method": updater.config.method,
+        "samples": samples,
+        "screened": 0,
+        "kept": 0,
+        "memory_size": len(updater.memory),
+        "train_seconds": 0.0,
+        "seconds": 0.0,
+        "accepted": False,
+        "gate_reasons": [f"update skipped: {reason}"],
+    }
 
 
 def trace(log: Log, every: int = 5) -> dict:
