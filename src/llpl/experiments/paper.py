@@ -228,6 +228,14 @@ def diagnostics(result: dict) -> dict:
             for m in s["eval"].values():
                 d["drives"] += 1
                 d["completed"] += bool(m["completed"])
+    if name == "fixed_scenario" and result.get("per_seed"):
+        ratio = spread(
+            s["methods"]["llpl"]["rmse"][-1] / s["methods"]["llpl"]["rmse"][0]
+            for s in result["per_seed"]
+            if "llpl" in s["methods"]
+        )["median"]
+        d["llpl_improved"] = bool(math.isfinite(ratio) and ratio < 0.95)
+        d["llpl_ratio"] = ratio
     if name == "dlc_revisits" and result.get("per_seed"):
         d["initial_error"] = spread(
             s["drives"][0]["metrics"]["lateral_mean_abs"] for s in result["per_seed"]
@@ -259,6 +267,11 @@ def verdict(claim: Claim, ours: dict, diag: dict) -> tuple[str, str]:
         ok = med <= p
     else:  # at_least
         ok = med >= p
+    if ok and claim.experiment == "fixed_scenario" and not diag.get("llpl_improved", True):
+        return "short", (
+            f"ours: {fmt}, but LLPL itself did not improve on the scenario (last/first RMSE "
+            f"{diag['llpl_ratio']:.2f}), so matching it means little; " + _cause(diag, claim)
+        )
     if ok:
         return "matches", f"ours: {fmt} (paper {p:g} {claim.unit}); as good as the paper's or better."
     return "short", f"ours: {fmt} (paper {p:g} {claim.unit}); falls short because " + _cause(diag, claim)
