@@ -89,6 +89,7 @@ def evolve(
     vehicle: VehicleName = typer.Option(VehicleName.bmw_320i),
     model: ModelName = typer.Option(ModelName.mb),
     speed: float = typer.Option(None, help="constant speed [m/s] instead of the track's profile"),
+    gate: bool = typer.Option(True, help="gate every update (off: the paper's Algorithm 1 as written)"),
     closed_loop: bool = typer.Option(True, help="the gate re-drives the track with the candidate"),
     seed: int = typer.Option(0),
     out: FsPath = typer.Option(FsPath("out/evolve"), help="output folder (results.json, logs, store)"),
@@ -107,7 +108,7 @@ def evolve(
     try:
         path = load_track(track, speed)
         veh = load_vehicle(vehicle.value)
-        lifelong = LifelongConfig(method=method)
+        lifelong = LifelongConfig(method=method, use_gate=gate)
         config = EvolveConfig(iterations=iterations, update_every=update_every, closed_loop=closed_loop)
         out.mkdir(parents=True, exist_ok=True)
         if policy.is_dir():
