@@ -72,6 +72,7 @@ def _fail(message: str) -> None:
 
 # Command groups register themselves on import. One line each; keep them sorted.
 from llpl.cli import bench  # noqa: E402,F401
+from llpl.cli import check  # noqa: E402,F401
 from llpl.cli import data  # noqa: E402,F401
 from llpl.cli import experiments  # noqa: E402,F401
 from llpl.cli import learn  # noqa: E402,F401

@@ -1,0 +1,98 @@
+"""Safe config loading (llpl.config): TOML/JSON into the frozen config dataclasses, schema-checked, with
+key paths in every error; paths cannot leave their folder."""
+
+import os
+
+import pytest
+
+from llpl.config import ConfigError, config_from_dict, learn_schema, load_config, safe_path
+from llpl.learn.agem import AgemConfig
+from llpl.learn.gate import GateConfig
+from llpl.learn.lifelong import LifelongConfig
+from llpl.policy.safety import SafetyConfig
+
+
+def _write(tmp_path, name, text):
+    fn = tmp_path / name
+    fn.write_text(text)
+    return fn
+
+
+def test_toml_loads_into_frozen_nested_dataclasses(tmp_path):
+    fn = _write(tmp_path, "c.toml", '[lifelong]\nmethod = "lll"\nt_update = 50\n[lifelong.agem]\nepochs = 5\n'
+                '[gate]\nspeed_edges = [0.0, 10.0, 20.0]\n')  # fmt: skip
+    cfg = load_config(fn, learn_schema())
+    assert cfg["lifelong"] == LifelongConfig(method="lll", t_update=50.0, agem=AgemConfig(epochs=5))
+    assert isinstance(cfg["lifelong"].t_update, float)  # an integer in the file is a float setting
+    assert (
+        cfg["gate"].speed_edges == (0.0, 10.0, 20.0)
+        and cfg["gate"].slice_rel_tol == GateConfig().slice_rel_tol
+    )
+    with pytest.raises(AttributeError):  # frozen
+        cfg["lifelong"].method = "il"
+
+
+def test_json_and_toml_give_the_same_config(tmp_path):
+    a = load_config(_write(tmp_path, "a.json", '{"lifelong": {"agem": {"lr": 0.001}}}'), learn_schema())
+    b = load_config(_write(tmp_path, "b.toml", "[lifelong.agem]\nlr = 0.001\n"), learn_schema())
+    assert a == b
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("[lifelong.agem]\nlrr = 0.1\n", "unknown key 'lifelong.agem.lrr'"),
+        ("[lifelong]\nholdout_fraction = 1.0\n", "'lifelong.holdout_fraction' = 1.0 is outside [0, 1)"),
+        ("[lifelong.agem]\nlr = 0.0\n", "'lifelong.agem.lr' = 0.0 is outside (0, 1]"),
+        ("[il]\nmax_epochs = 2.5\n", "'il.max_epochs': expected an integer"),
+        ("[gate]\noverall_rel_tol = true\n", "'gate.overall_rel_tol': expected a number"),
+        ("[gate]\nspeed_edges = [0.0, 'x']\n", "'gate.speed_edges[1]': expected a number"),
+        ("[gate]\nspeed_edges = [10.0, 0.0]\n", "key 'gate': speed_edges must be increasing"),
+        ("[lifelong]\nmethod = 'magic'\n", "key 'lifelong': method must be one of"),
+        ("[nope]\n", "unknown section 'nope'"),
+        ("lifelong = 3\n", "'lifelong': expected a table of LifelongConfig settings"),
+    ],
+)
+def test_bad_configs_are_refused_with_the_key_path(tmp_path, text, message):
+    fn = _write(tmp_path, "bad.toml", text)
+    with pytest.raises(ConfigError) as e:
+        load_config(fn, learn_schema())
+    assert message in str(e.value) and str(fn) in str(e.value)
+
+
+def test_safety_limits_out_of_range_are_refused():
+    assert config_from_dict(SafetyConfig, {"steer_max": 0.5, "rate_max": 0.4}) == SafetyConfig(0.5, 0.4)
+    with pytest.raises(ConfigError, match="'steer_max' = 57.3 is outside"):  # degrees for radians
+        config_from_dict(SafetyConfig, {"steer_max": 57.3, "rate_max": 0.4})
+    with pytest.raises(ConfigError, match="'dt' = 1.0 is outside"):
+        config_from_dict(SafetyConfig, {"steer_max": 0.5, "rate_max": 0.4, "dt": 1.0})
+
+
+def test_nan_and_non_data_formats_are_refused(tmp_path):
+    with pytest.raises(ConfigError, match="NaN is not a setting"):
+        load_config(_write(tmp_path, "n.json", '{"gate": {"slice_rel_tol": NaN}}'), learn_schema())
+    with pytest.raises(ConfigError, match=".toml or .json"):
+        load_config(
+            _write(tmp_path, "c.yaml", "lifelong: !!python/object/apply:os.system [id]"), learn_schema()
+        )
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_config(_write(tmp_path, "c.toml", "[lifelong\n"), learn_schema())
+    with pytest.raises(ConfigError, match="no such config file"):
+        load_config(tmp_path / "missing.toml", learn_schema())
+
+
+def test_paths_cannot_escape_their_folder(tmp_path):
+    base = tmp_path / "store"
+    (base / "logs").mkdir(parents=True)
+    outside = tmp_path / "outside"
+    outside.mkdir()
+    assert safe_path(base, "logs/a.parquet") == (base / "logs" / "a.parquet").resolve()
+    for bad, why in (("../outside/x", "contains '..'"), (str(outside / "x"), "is absolute"), ("", "empty"),
+                     ("logs/\x00x", "NUL")):  # fmt: skip
+        with pytest.raises(ConfigError, match=why):
+            safe_path(base, bad)
+    os.symlink(outside, base / "link")
+    with pytest.raises(ConfigError, match="outside"):
+        safe_path(base, "link/secret")
+    os.symlink(base / "logs", base / "inner")  # a symlink that stays inside is fine
+    assert safe_path(base, "inner/a") == (base / "logs" / "a").resolve()

@@ -1,0 +1,30 @@
+"""Soak: the background-updating lifelong controller keeps driving while updates run in their thread."""
+
+import pytest
+
+from llpl.reliability.soak import SoakConfig, rss_kib, run_soak
+
+
+def test_rss_is_read_from_proc():
+    assert rss_kib() > 10_000  # a Python with numpy and torch loaded holds more than 10 MB
+
+
+def test_short_soak_drives_every_step_while_background_updates_run(tmp_path):
+    config = SoakConfig(sim_seconds=60.0, t_update=20.0, demo_minutes=1.0, il_epochs=3, agem_epochs=3, pace=0)
+    r = run_soak(config, cache=tmp_path)
+    assert r["control_steps"] == 6000
+    assert r["updates_finished"] == r["updates_started"] >= 1
+    assert r["step_while_updating"]["n"] > 0  # the control loop went on while an update ran
+    assert r["updates_accepted"] + r["updates_rejected"] == r["updates_finished"]
+    assert r["memory_size_max"] <= r["memory_size_initial"] + sum(r["memory_size_per_update"])
+
+
+@pytest.mark.slow
+def test_one_hour_soak_completes_with_bounded_memory(tmp_path):
+    r = run_soak(SoakConfig(), cache=tmp_path)
+    assert r["control_steps"] == 360_000 and r["simulated_seconds"] == pytest.approx(3600.0)
+    assert r["updates_finished"] >= 5
+    assert r["memory_size_max"] <= 10 * r["memory_size_initial"]
+    assert (
+        r["rss_kib_end"] - r["rss_kib_after_first_update"] < 512 * 1024
+    )  # [KiB]: no leak of 0.5 GiB per hour
