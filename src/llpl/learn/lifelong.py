@@ -41,6 +41,7 @@ from llpl.policy.mlp import Normaliser, Policy
 from llpl.types import Log, Observation
 
 METHODS = ("llpl", "lll", "il")
+GATE_DEFAULTS = {"memory_rel_tol": 0.25, "slice_abs_tol": 1e-5}  # see LifelongConfig.gate
 
 
 @dataclass(frozen=True)
@@ -62,9 +63,11 @@ class LifelongConfig:
     agem: AgemConfig = field(
         default_factory=lambda: AgemConfig(optimiser="sgd", lr=0.02, memory_batch_size=1024)
     )
-    # the gate: "markedly worse" on the memory is +25 % (the slice tolerance); exact A-GEM still lets the
-    # memory loss creep up a little, and the closed-loop check judges what matters
-    gate: object = None  # llpl.learn.gate.GateConfig; None: GateConfig(memory_rel_tol=0.25)
+    # the gate (None: GATE_DEFAULTS below). Measured on DLC updates: exact A-GEM kept the memory's overall MSE
+    # unchanged (2.520e-6 vs 2.525e-6 rad^2) while the held-out MSE fell 24x, yet the gate's default slice
+    # check rejected it for slices going from 1.3 to 2.2 mrad RMS. A slice is "markedly worse" here only
+    # beyond +25 % AND (3.2 mrad)^2; the closed-loop check judges the behaviour.
+    gate: object = None  # llpl.learn.gate.GateConfig
     il: ILConfig = field(default_factory=ILConfig)
 
     def __post_init__(self):
@@ -233,7 +236,7 @@ class Updater:
 
         d = evaluate_gate(
             candidate.predict, incumbent.predict, heldout, memory, incumbent.steer_max,
-            closed_loop=closed, config=self.gate_config or GateConfig(memory_rel_tol=0.25),
+            closed_loop=closed, config=self.gate_config or GateConfig(**GATE_DEFAULTS),
         )  # fmt: skip
         return bool(d.accepted), list(d.reasons), dict(d.stats)
 
@@ -413,8 +416,8 @@ class EvolveConfig:
 
 def closed_loop_check(path, vehicle, sim_config, seed: int, config: EvolveConfig):
     """A gate check: candidate and incumbent drive `path` (short: the stretch just driven); the candidate
-    passes if it completes, does not leave the lane where the incumbent did not, and its mean |e_lat| is
-    at most (1 + tol) * incumbent's + abs."""
+    passes if it does not lose the path or leave the lane where the incumbent did not, and its mean |e_lat|
+    is at most (1 + tol) * incumbent's + abs."""
     from llpl.sim.rollout import rollout
 
     cache: dict[int, dict] = {}
@@ -430,7 +433,8 @@ def closed_loop_check(path, vehicle, sim_config, seed: int, config: EvolveConfig
 
     def check(candidate: Policy, incumbent: Policy) -> tuple[bool, dict]:
         c, i = drive(candidate), drive(incumbent)
-        ok = c["completed"] and (not c["left_lane"] or i["left_lane"])
+        # no worse than the incumbent: a failure the incumbent also has is no reason to keep the incumbent
+        ok = (c["completed"] or not i["completed"]) and (not c["left_lane"] or i["left_lane"])
         bound = (1 + config.closed_loop_tol) * i["lateral_mean_abs"] + config.closed_loop_abs
         ok = ok and c["lateral_mean_abs"] <= bound
         return bool(ok), {"candidate": c, "incumbent": i}
