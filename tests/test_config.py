@@ -96,3 +96,22 @@ def test_paths_cannot_escape_their_folder(tmp_path):
         safe_path(base, "link/secret")
     os.symlink(base / "logs", base / "inner")  # a symlink that stays inside is fine
     assert safe_path(base, "inner/a") == (base / "logs" / "a").resolve()
+
+
+def test_llpl_evolve_and_train_refuse_a_bad_config_with_the_key_path(tmp_path):
+    from typer.testing import CliRunner
+
+    from llpl.cli import app
+    from llpl.data.logs import write_log
+    from llpl.reliability.corpus import good_log
+
+    write_log(good_log(), tmp_path / "demo.parquet")
+    bad = _write(tmp_path, "bad.toml", "[lifelong.agem]\nlrr = 1\n")
+    args = ["evolve", "--policy", str(tmp_path / "p.safetensors"), "--logs", str(tmp_path / "demo.parquet"),
+            "--config", str(bad), "--out", str(tmp_path / "o")]  # fmt: skip
+    r = CliRunner().invoke(app, args)
+    assert r.exit_code == 2 and "lifelong.agem.lrr" in r.output
+    bad = _write(tmp_path, "bad2.toml", "[il]\nmax_epochs = 0\n")
+    r = CliRunner().invoke(app, ["train", "--logs", str(tmp_path / "demo.parquet"), "--out",
+                                 str(tmp_path / "p.safetensors"), "--config", str(bad)])  # fmt: skip
+    assert r.exit_code == 2 and "il.max_epochs" in r.output

@@ -30,6 +30,13 @@ def _demo_samples(logs: list[FsPath], window: float):
     return Samples.concat(parts)
 
 
+def _settings(file: FsPath) -> dict:
+    """A config file through llpl.config (schema-checked; ConfigError names the key path)."""
+    from llpl.config import learn_schema, load_config
+
+    return load_config(file, learn_schema())
+
+
 @app.command()
 def train(
     logs: list[FsPath] = typer.Option(..., "--logs", help="demonstration log(s) (Parquet); repeat for more"),
@@ -40,6 +47,9 @@ def train(
     store: FsPath = typer.Option(None, help="also start a knowledge store (lineage) in this folder"),
     memory_fraction: float = typer.Option(0.1, help="share of the demonstration in the initial memory"),
     max_epochs: int = typer.Option(80),
+    config_file: FsPath = typer.Option(
+        None, "--config", help="TOML/JSON settings; its [il] replaces --max-epochs"
+    ),
 ):
     """Imitation learning from demonstration logs, eq. (8): a policy file (and optionally a store)."""
     import numpy as np
@@ -53,7 +63,7 @@ def train(
     try:
         veh = load_vehicle(vehicle.value)
         samples = _demo_samples(logs, window)
-        config = ILConfig(max_epochs=max_epochs)
+        config = ILConfig(max_epochs=max_epochs) if config_file is None else _settings(config_file)["il"]
         with console.status(f"imitation on {len(samples)} samples ({np.ptp(samples.t) / 60:.1f} min span)"):
             policy, stats = train_il(
                 samples, config, torch.Generator().manual_seed(seed), steer_max=veh.steer_max
@@ -93,6 +103,9 @@ def evolve(
     closed_loop: bool = typer.Option(True, help="the gate re-drives the track with the candidate"),
     seed: int = typer.Option(0),
     out: FsPath = typer.Option(FsPath("out/evolve"), help="output folder (results.json, logs, store)"),
+    config_file: FsPath = typer.Option(
+        None, "--config", help="TOML/JSON settings; its [lifelong] and [evolve] replace the flags above"
+    ),
 ):
     """Drive a track again and again, learning from each drive; per-drive metrics and update statistics."""
     import numpy as np
@@ -110,6 +123,9 @@ def evolve(
         veh = load_vehicle(vehicle.value)
         lifelong = LifelongConfig(method=method, use_gate=gate)
         config = EvolveConfig(iterations=iterations, update_every=update_every, closed_loop=closed_loop)
+        if config_file is not None:  # the file's [lifelong] and [evolve] replace the flags' settings
+            settings = _settings(config_file)
+            lifelong, config, method = settings["lifelong"], settings["evolve"], settings["lifelong"].method
         out.mkdir(parents=True, exist_ok=True)
         if policy.is_dir():
             store, pol = open_lineage(policy)
