@@ -28,3 +28,25 @@ def test_one_hour_soak_completes_with_bounded_memory(tmp_path):
     assert (
         r["rss_kib_end"] - r["rss_kib_after_first_update"] < 512 * 1024
     )  # [KiB]: no leak of 0.5 GiB per hour
+
+
+def test_memory_update_on_clustered_driving_data_is_not_quadratic_in_memory():
+    """Straight driving at a constant speed gives thousands of near-identical samples; the thinning of
+    eq. (16)-(20) once enumerated all their pairs (10k samples: +0.7 GB, found by the soak)."""
+    import resource
+    import time
+
+    import numpy as np
+
+    from llpl.learn.knowledge import Memory, update_memory
+
+    rng = np.random.default_rng(0)
+    mem = Memory.from_samples(rng.normal(size=(500, 4)), 0.01 * rng.normal(size=500))
+    s = np.array([3.0, 0.0, 0.0, 0.0]) + 1e-4 * rng.normal(size=(20_000, 4))  # far from the memory: novel
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # [KiB]
+    t0 = time.perf_counter()
+    new, stats = update_memory(mem, s, np.zeros(20_000), np.zeros(4), np.ones(4), 0.01)
+    grew = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before
+    # one cluster, one representative: 4e8 pairs would need gigabytes
+    assert stats["added"] == 1 and stats["thinned"] == 19_999 and len(new) == 501
+    assert grew < 100 * 1024 and time.perf_counter() - t0 < 5.0

@@ -246,13 +246,14 @@ def update_memory(
     wins = score_k < best_in_S  # eq. (17): k = argmin EVAL over S_k u {k}; ties keep the memory sample
     rejected = has_S & ~wins
 
-    # best-first thinning among the candidates that would enter the memory
+    # best-first thinning among the candidates that would enter the memory. Neighbours are looked up only
+    # for the samples taken (each blocks its ball): all candidate pairs would be O(N^2) in memory when the
+    # data cluster (straight driving at a constant speed gives thousands of near-identical samples; 10k of
+    # them took 0.7 GB), while taken samples are >= eta_M apart, so each sample lies in few of their balls.
     cand = np.flatnonzero(wins)
     z_c = z_k[cand]
-    r_c, c_c, _ = _pairs_within(_tree(z_c), z_c, z_c, eta_M) if len(cand) else (rows[:0], rows[:0], None)
-    by_row = np.argsort(r_c, kind="stable")  # neighbour lists as CSR: c_c[start[i]:start[i + 1]]
-    r_c, c_c = r_c[by_row], c_c[by_row]
-    start = np.searchsorted(r_c, np.arange(len(cand) + 1))
+    tree_c = _tree(z_c) if len(cand) else None
+    radius = math.sqrt(eta_M) if eta_M > 0 else 0.0
     order = np.lexsort((cand, score_k[cand]))  # lowest EVAL first, ties by position in the data
     taken = np.zeros(len(cand), dtype=bool)
     blocked = np.zeros(len(cand), dtype=bool)
@@ -260,7 +261,10 @@ def update_memory(
         if blocked[i]:
             continue
         taken[i] = True
-        blocked[c_c[start[i] : start[i + 1]]] = True  # includes i itself (sim 0), harmless: it is taken
+        if radius > 0:
+            nb = np.asarray(tree_c.query_ball_point(z_c[i], radius), dtype=np.int64)
+            sim = ((z_c[nb] - z_c[i]) ** 2).sum(axis=1)  # eq. (12), strict sim < eta_M as in _pairs_within
+            blocked[nb[sim < eta_M]] = True  # includes i itself (sim 0), harmless: it is taken
     enter = cand[taken]
 
     enter_mask = np.zeros(n, dtype=bool)
