@@ -15,6 +15,7 @@ import time
 from pathlib import Path as FsPath
 
 import typer
+from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
@@ -326,6 +327,8 @@ def check(
         from llpl.cli import _fail
 
         _fail(f"unknown section(s) {bad}; choose from {', '.join(SECTIONS)}")
+    # the tables have up to 8 columns: when printing to a file or pipe (80 columns by default) use 132
+    wide = console if console.is_terminal else Console(width=132)
     summary = {"quick": quick, "sections": {}}
     all_ok = True
     with tempfile.TemporaryDirectory(prefix="llpl-check-") as tmp:
@@ -337,7 +340,7 @@ def check(
                 )
             seconds = time.perf_counter() - t0
             for t in tables:
-                console.print(t, width=max(console.width, 132))
+                wide.print(t)
             console.print(f"[dim]{name}: {seconds:.0f} s, figures in {out / (name + '.json')}[/dim]\n")
             _save({"ok": ok, "quick": quick, "seconds": seconds, **result}, out / f"{name}.json")
             summary["sections"][name] = {"ok": ok, "seconds": seconds}
