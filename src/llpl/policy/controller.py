@@ -4,6 +4,11 @@ Per control step:
 1. s = target_from_path(...): speed and yaw rate now, and the reference pose `window` seconds ahead at the
    current speed seen from the rear axle. This is `llpl.data.features`' own code, the one that made the
    training samples from logs, so training and driving cannot drift apart.
+1b. The amended target (`amend_target`, the paper's Fig. 2): the lateral error is to be removed over
+   `correction_time` T_c (2 s), not within the window. Measured (human demonstrator, dt = 0.3 s, DLC at
+   12 m/s on MB, 5 IL seeds): with the plain target all 5 left the lane (4 lost the path, mean |e_y| 1.0-4.7
+   m); with T_c = 2 s 4 of 5 stayed in the lane at 0.08-0.13 m. The plain target is a lateral gain of
+   ~2 L / (v dt)^2, three times Stanley's, and the loop oscillated through the servo's lag and rate limit.
 2. Far off the path. With a large tracking error the reference pose `window` ahead is unreachable within the
    window, and the target (d_lat, d_yaw) lies far outside anything the demonstration contains; what an MLP
    outputs there is an accident of extrapolation (it can saturate the wrong way). The design: standardise
@@ -33,6 +38,20 @@ from llpl.types import Controller, Observation
 from llpl.vehicle.params import Vehicle
 
 
+def amend_target(s: np.ndarray, e_lat: float, window: float, correction_time: float) -> np.ndarray:
+    """The amended tracking target (paper Fig. 2): remove the lateral error over T_c, not within the window.
+
+    The plain target asks the vehicle to be back on the path after `window` seconds. Through the inverse
+    dynamics that is a lateral gain of about 2 L / (v dt)^2 [rad/m] (0.4 rad/m at 12 m/s and 0.3 s, three
+    times Stanley's), which with the servo's lag and rate limit makes the loop oscillate. Shifting the target
+    point back towards the vehicle by w e_lat, w = max(0, 1 - dt / T_c), leaves a fraction dt / T_c of the
+    error to be removed within the window: the gain drops by that factor. Heading target unchanged."""
+    w = max(0.0, 1.0 - window / correction_time)
+    out = s.copy()
+    out[2] = s[2] + w * e_lat  # d_lat is left positive in the vehicle frame; e_lat > 0: vehicle left of path
+    return out
+
+
 class PolicyController:
     """A learned policy driving along `obs.path`. Statistics of the safety layer in `self.safety.counts`."""
 
@@ -43,12 +62,16 @@ class PolicyController:
         safety: SafetyConfig | None = None,
         fallback: Controller | None = None,
         clip_to_training_range: bool = True,
+        correction_time: float | None = 2.0,
     ):
         self.vehicle = vehicle
         self.rear_offset = vehicle.p.b  # CoG to rear axle [m]: the point the features describe
         self.safety = SafetyFilter(safety or SafetyConfig.for_vehicle(vehicle))
         self.fallback = fallback
         self.clip = clip_to_training_range
+        if correction_time is not None and not correction_time > 0:
+            raise ValueError(f"correction_time must be > 0 s or None, got {correction_time}")
+        self.correction_time = correction_time  # T_c [s]; see amend_target
         self._policy = policy
         self._first = True
         self.last_z = np.zeros(4)  # standardised input of the last step (unclipped), for inspection
@@ -83,6 +106,8 @@ class PolicyController:
             self.safety.reset(obs.steer)
             self._first = False
         s = self.features(obs, policy)
+        if self.correction_time is not None:
+            s = amend_target(s, obs.e_lat, policy.window, self.correction_time)
         n = policy.normaliser
         z = (s - policy._mean) * policy._inv_std
         self.last_z = z
