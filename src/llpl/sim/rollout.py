@@ -113,6 +113,7 @@ class Simulation:
         self.hint = -1
         self.done = False
         self.lost = False
+        self.diverged = False  # the plant left its domain (non-finite state)
         self._rows: list[tuple] = []
         self._truth: list[np.ndarray] = []
         return self._observe()
@@ -125,14 +126,22 @@ class Simulation:
         self._record(command)
         applied = self.delay(command)
         accel = self.speed_ctrl(self._obs.v_ref, self._obs.speed, c.dt)
-        self.x = self._step(
-            self.model.id, self.x, applied, accel, c.dt, self._n_sub, c.actuator.tau, self.out
-        )
-        if self.disturbance is not None:
-            self.x = self.disturbance(self.t, self.x, self.rng)
+        try:
+            x = self._step(self.model.id, self.x, applied, accel, c.dt, self._n_sub, c.actuator.tau, self.out)
+        except ZeroDivisionError:  # CommonRoad's tyre slip divides by wheel speeds: a spinning car
+            x = np.full_like(self.x, np.nan)
         self.t += c.dt
-        if not np.isfinite(self.out).all():
-            raise FloatingPointError(f"plant state became non-finite at t = {self.t:.2f} s")
+        if not (np.isfinite(x).all() and np.isfinite(self.out).all()):
+            # the vehicle left the model's domain (spun out): the run ends here, as lost; the log keeps
+            # everything up to the last valid step
+            self.done = self.lost = self.diverged = True
+            return self._obs
+        if self.disturbance is not None:
+            x = self.disturbance(self.t, x, self.rng)
+            if not np.isfinite(x).all():
+                self.done = self.lost = self.diverged = True
+                return self._obs
+        self.x = x
         return self._observe()
 
     # ------------------------------------------------------------------ internals
