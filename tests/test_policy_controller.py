@@ -43,7 +43,7 @@ def test_controller_feeds_the_training_features_hand_computed_on_a_straight(bmw)
     # vehicle 0.4 m left of a straight path, heading along it: the rear axle sees the reference pose
     # v * window ahead at lateral -0.4 m and heading change 0 (eq. 5-6 in the vehicle frame)
     path, pol = _straight(), _spy()
-    ctrl = PolicyController(pol, bmw, correction_time=None)  # the plain target of llpl.data.features
+    ctrl = PolicyController(pol, bmw, lookahead=None)  # the plain target of llpl.data.features
     ctrl(_obs(path, y=0.4, yaw_rate=0.02))
     s = pol.seen * pol.normaliser.std + pol.normaliser.mean
     np.testing.assert_allclose(s, [10.0, 0.02, -0.4, 0.0], atol=1e-9)
@@ -54,7 +54,7 @@ def test_controller_features_equal_target_from_path_on_a_curve(bmw):
     path = Path.from_points(60 * np.sin(th), 60 * (1 - np.cos(th)), speed=12.0, name="arc")
     pol = _spy(window=0.5)
     obs = _obs(path, x=20.0, y=3.6, yaw=0.3, speed=12.0, yaw_rate=0.2)
-    PolicyController(pol, bmw, clip_to_training_range=False, correction_time=None)(obs)
+    PolicyController(pol, bmw, clip_to_training_range=False, lookahead=None)(obs)
     want = target_from_path(path, obs.x, obs.y, obs.yaw, obs.s, obs.speed, obs.yaw_rate, bmw.p.b, 0.5)
     np.testing.assert_allclose(pol.seen * pol.normaliser.std + pol.normaliser.mean, want, atol=1e-12)
 
@@ -68,7 +68,7 @@ def test_policy_trained_on_a_known_function_gets_the_right_inputs(bmw):
 
     data = Samples(s, -0.1 * s[:, 2], np.arange(6000) * 0.01, {"window": 0.3})
     pol, _ = train_il(data, ILConfig(max_epochs=30), torch.Generator().manual_seed(0), steer_max=0.5)
-    ctrl = PolicyController(pol, bmw, correction_time=None)
+    ctrl = PolicyController(pol, bmw, lookahead=None)
     ctrl.safety.reset(0.05)  # no rate limit in the way
     ctrl._first = False
     assert ctrl(_obs(_straight(), y=0.5)) == pytest.approx(0.05, abs=0.004)
@@ -76,7 +76,7 @@ def test_policy_trained_on_a_known_function_gets_the_right_inputs(bmw):
 
 def test_far_off_path_target_is_clipped_to_the_training_range_and_flagged(bmw):
     path, pol = _straight(), _spy()
-    ctrl = PolicyController(pol, bmw, correction_time=None)
+    ctrl = PolicyController(pol, bmw, lookahead=None)
     ctrl(_obs(path, y=5.0))  # d_lat = -5 m, far beyond the training range of +-2 m
     n = pol.normaliser
     assert pol.seen[2] == n.z_lo[2]  # clipped to the most extreme demonstrated request
@@ -86,7 +86,7 @@ def test_far_off_path_target_is_clipped_to_the_training_range_and_flagged(bmw):
 
 def test_out_of_distribution_hands_over_to_the_fallback(bmw):
     path = _straight()
-    ctrl = PolicyController(_spy(), bmw, fallback=lambda obs: 0.3, correction_time=None)
+    ctrl = PolicyController(_spy(), bmw, fallback=lambda obs: 0.3, lookahead=None)
     ctrl(_obs(path, y=0.0, steer=0.3))
     assert ctrl.safety.counts["fallback"] == 0
     assert ctrl(_obs(path, y=6.0, steer=0.3)) == pytest.approx(0.3)
@@ -139,10 +139,30 @@ def test_set_policy_swap_never_exposes_a_half_updated_policy(bmw):
     assert seen <= expected
 
 
-def test_amended_target_leaves_a_window_over_tc_share_of_the_lateral_error():
-    from llpl.policy.controller import amend_target
+def test_arc_target_equals_the_paths_own_target_on_a_circle_with_no_error(bmw):
+    from llpl.data.features import arc_target, target_from_path
+    from llpl.track.path import Path
 
-    s = np.array([12.0, 0.0, -0.4, 0.0])  # 0.4 m left of a straight: plain target d_lat = -0.4 m
-    out = amend_target(s, e_lat=0.4, window=0.3, correction_time=2.0)
-    assert out[2] == pytest.approx(-0.4 * 0.3 / 2.0) and out[3] == 0.0 and s[2] == -0.4
-    assert amend_target(s, 0.4, window=0.3, correction_time=0.2)[2] == -0.4  # T_c <= dt: plain target
+    th = np.linspace(0, np.pi, 400)
+    circle = Path.from_points(60 * np.sin(th), 60 * (1 - np.cos(th)))
+    s0 = 40.0
+    x_r, y_r, psi = circle.pose_at(s0 - bmw.p.b)  # rear axle on the circle, heading along it
+    x, y = x_r + bmw.p.b * np.cos(psi), y_r + bmw.p.b * np.sin(psi)
+    args = (x, y, psi, s0, 12.0, 0.2, bmw.p.b, 0.3)
+    plain = target_from_path(circle, *args)
+    arc = arc_target(circle.x, circle.y, circle.psi, *args, 0.5)
+    np.testing.assert_allclose(arc, plain, atol=2e-3)
+    assert arc[3] == pytest.approx(12.0 * 0.3 / 60.0, rel=1e-2)  # heading change = v dt kappa
+
+
+def test_arc_target_is_a_feasible_turn_back_towards_the_path(bmw):
+    from llpl.data.features import arc_target
+    from llpl.track.path import Path
+
+    line = Path.from_points(np.linspace(0, 200, 201), np.zeros(201))
+    # 0.4 m left of a straight, parallel: the arc turns right, heading change and offset of the same sign,
+    # d_lat = d_yaw * a / 2 (a circle), unlike the plain target's pure offset with no heading change
+    out = arc_target(line.x, line.y, line.psi, 50.0, 0.4, 0.0, 50.0, 12.0, 0.0, bmw.p.b, 0.3, 0.5)
+    assert out[3] < 0 and out[2] < 0
+    assert out[2] == pytest.approx(out[3] * 12.0 * 0.3 / 2, rel=1e-2)
+    assert abs(out[2]) < 0.4 * 0.5  # only part of the error is asked for within the window

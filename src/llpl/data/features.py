@@ -160,6 +160,31 @@ def path_target(xs, ys, psis, x, y, yaw, s, speed, yaw_rate, rear_offset, window
     return out
 
 
+@numba.njit(cache=True)
+def arc_target(xs, ys, psis, x, y, yaw, s, speed, yaw_rate, rear_offset, window, lookahead):
+    """The amended tracking target (paper Fig. 2), compiled: the pose `window` ahead along the arc that
+    rejoins the path.
+
+    From the rear axle, the circle through the path point `lookahead` seconds ahead (pure pursuit's arc,
+    curvature kappa = 2 y_L / L^2 with y_L that point's lateral offset in the vehicle frame) is a path the
+    vehicle can actually follow; the target is where that arc puts the rear axle after `window` seconds at
+    the current speed: d_lat = (1 - cos(kappa a)) / kappa, d_yaw = kappa a, a = v window. On a path of
+    constant curvature with no error the arc is the path itself, so the target equals `path_target`.
+    """
+    rx = x - rear_offset * math.cos(yaw)
+    ry = y - rear_offset * math.sin(yaw)
+    v = max(speed, 0.0)
+    gx, gy, gpsi = pose_at_arrays(xs, ys, psis, s - rear_offset + max(v, 1.0) * lookahead)
+    y_l, _ = window_displacement(rx, ry, yaw, gx, gy, gpsi)
+    kappa = 2.0 * y_l / max((gx - rx) ** 2 + (gy - ry) ** 2, 1e-6)
+    a = v * window
+    ka = kappa * a
+    d_lat = a * ka / 2.0 if abs(ka) < 1e-6 else (1.0 - math.cos(ka)) / kappa
+    out = np.empty(4)
+    out[0], out[1], out[2], out[3] = speed, yaw_rate, d_lat, ka
+    return out
+
+
 def target_from_path(path, x, y, yaw, s, speed, yaw_rate, rear_offset, window=DEFAULT_WINDOW):
     """The policy input when driving: (v, r) now, and the reference pose `window` ahead at the current
     speed seen from the rear axle. x, y: centre of gravity [m]; rear_offset: CoG to rear axle [m]."""

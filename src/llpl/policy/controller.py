@@ -4,11 +4,16 @@ Per control step:
 1. s = target_from_path(...): speed and yaw rate now, and the reference pose `window` seconds ahead at the
    current speed seen from the rear axle. This is `llpl.data.features`' own code, the one that made the
    training samples from logs, so training and driving cannot drift apart.
-1b. The amended target (`amend_target`, the paper's Fig. 2): the lateral error is to be removed over
-   `correction_time` T_c (2 s), not within the window. Measured (human demonstrator, dt = 0.3 s, DLC at
-   12 m/s on MB, 5 IL seeds): with the plain target all 5 left the lane (4 lost the path, mean |e_y| 1.0-4.7
-   m); with T_c = 2 s 4 of 5 stayed in the lane at 0.08-0.13 m. The plain target is a lateral gain of
-   ~2 L / (v dt)^2, three times Stanley's, and the loop oscillated through the servo's lag and rate limit.
+1b. The amended target (paper Fig. 2; `llpl.data.features.arc_target`, on by default): the pose `window`
+   ahead along the arc that rejoins the path at `lookahead` (0.5 s) ahead, instead of the path's own pose
+   `window` ahead. The plain target asks the vehicle to be back on the path within the window: a lateral
+   gain of ~2 L / (v dt)^2, three times Stanley's, and a (d_lat, d_yaw) pair no vehicle can make (a lateral
+   offset with no heading change), far from every demonstrated transition. Measured (human demonstrator,
+   dt = 0.3 s, MB plant, IL seeds 0/2; mean |e_y| on the DLC at 12 m/s, S1, S4, S7): plain target lost the
+   path; lateral-error fading over T_c = 2 s gave 0.047/0.148/0.178/0.175 m (seed 0) and
+   0.047/0.152/0.086/0.163 m (seed 2); the arc with a 0.5 s look-ahead 0.030/0.044/0.043/0.048 m and
+   0.038/0.045/0.032/0.039 m (a 0.7 s look-ahead: smoother, 20-50 % larger errors). An IL seed that drives
+   badly (seed 1 of that run) stays bad under every target.
 2. Far off the path. With a large tracking error the reference pose `window` ahead is unreachable within the
    window, and the target (d_lat, d_yaw) lies far outside anything the demonstration contains; what an MLP
    outputs there is an accident of extrapolation (it can saturate the wrong way). The design: standardise
@@ -31,25 +36,11 @@ from pathlib import Path as FsPath
 
 import numpy as np
 
-from llpl.data.features import target_from_path
+from llpl.data.features import arc_target, target_from_path
 from llpl.policy.mlp import Policy
 from llpl.policy.safety import SafetyConfig, SafetyFilter, out_of_distribution
 from llpl.types import Controller, Observation
 from llpl.vehicle.params import Vehicle
-
-
-def amend_target(s: np.ndarray, e_lat: float, window: float, correction_time: float) -> np.ndarray:
-    """The amended tracking target (paper Fig. 2): remove the lateral error over T_c, not within the window.
-
-    The plain target asks the vehicle to be back on the path after `window` seconds. Through the inverse
-    dynamics that is a lateral gain of about 2 L / (v dt)^2 [rad/m] (0.4 rad/m at 12 m/s and 0.3 s, three
-    times Stanley's), which with the servo's lag and rate limit makes the loop oscillate. Shifting the target
-    point back towards the vehicle by w e_lat, w = max(0, 1 - dt / T_c), leaves a fraction dt / T_c of the
-    error to be removed within the window: the gain drops by that factor. Heading target unchanged."""
-    w = max(0.0, 1.0 - window / correction_time)
-    out = s.copy()
-    out[2] = s[2] + w * e_lat  # d_lat is left positive in the vehicle frame; e_lat > 0: vehicle left of path
-    return out
 
 
 class PolicyController:
@@ -62,16 +53,16 @@ class PolicyController:
         safety: SafetyConfig | None = None,
         fallback: Controller | None = None,
         clip_to_training_range: bool = True,
-        correction_time: float | None = 2.0,
+        lookahead: float | None = 0.5,
     ):
         self.vehicle = vehicle
         self.rear_offset = vehicle.p.b  # CoG to rear axle [m]: the point the features describe
         self.safety = SafetyFilter(safety or SafetyConfig.for_vehicle(vehicle))
         self.fallback = fallback
         self.clip = clip_to_training_range
-        if correction_time is not None and not correction_time > 0:
-            raise ValueError(f"correction_time must be > 0 s or None, got {correction_time}")
-        self.correction_time = correction_time  # T_c [s]; see amend_target
+        if lookahead is not None and not lookahead > 0:
+            raise ValueError(f"lookahead must be > 0 s or None (the plain target), got {lookahead}")
+        self.lookahead = lookahead  # [s]; see step 1b
         self._policy = policy
         self._first = True
         self.last_z = np.zeros(4)  # standardised input of the last step (unclipped), for inspection
@@ -92,11 +83,17 @@ class PolicyController:
             self.fallback.reset()
 
     def features(self, obs: Observation, policy: Policy | None = None) -> np.ndarray:
-        """Step 1: the raw policy input s (4,) for this observation."""
+        """Steps 1-1b: the raw policy input s (4,) for this observation."""
         p = policy or self._policy
-        return target_from_path(
-            obs.path, obs.x, obs.y, obs.yaw, obs.s, obs.speed, obs.yaw_rate, self.rear_offset, p.window
-        )
+        if self.lookahead is None:
+            return target_from_path(
+                obs.path, obs.x, obs.y, obs.yaw, obs.s, obs.speed, obs.yaw_rate, self.rear_offset, p.window
+            )
+        path = obs.path
+        return arc_target(
+            path.x, path.y, path.psi, obs.x, obs.y, obs.yaw, obs.s, obs.speed, obs.yaw_rate,
+            self.rear_offset, p.window, self.lookahead,
+        )  # fmt: skip
 
     def __call__(self, obs: Observation) -> float:
         if obs.path is None:
@@ -106,8 +103,6 @@ class PolicyController:
             self.safety.reset(obs.steer)
             self._first = False
         s = self.features(obs, policy)
-        if self.correction_time is not None:
-            s = amend_target(s, obs.e_lat, policy.window, self.correction_time)
         n = policy.normaliser
         z = (s - policy._mean) * policy._inv_std
         self.last_z = z
