@@ -25,18 +25,10 @@ def _obs(path, x=50.0, y=0.0, yaw=0.0, speed=10.0, yaw_rate=0.0, steer=0.0):
                        10.0, 0, pr.index, path)  # fmt: skip
 
 
-class Spy(Policy):
-    """Records what the controller hands to the network."""
-
-    def act_z(self, z):
-        self.seen = np.array(z)
-        return 0.0
-
-
 def _spy(window=0.3, spread=(5.0, 0.5, 2.0, 0.5)):
     rng = np.random.default_rng(0)
     s = rng.uniform(-1, 1, size=(1000, 4)) * np.array(spread) + np.array([10.0, 0, 0, 0])
-    return Spy(PolicyNet(0.5), Normaliser.fit(s), window=window)
+    return Policy(PolicyNet(0.5), Normaliser.fit(s), window=window)
 
 
 def test_controller_feeds_the_training_features_hand_computed_on_a_straight(bmw):
@@ -45,7 +37,7 @@ def test_controller_feeds_the_training_features_hand_computed_on_a_straight(bmw)
     path, pol = _straight(), _spy()
     ctrl = PolicyController(pol, bmw, lookahead=None)  # the plain target of llpl.data.features
     ctrl(_obs(path, y=0.4, yaw_rate=0.02))
-    s = pol.seen * pol.normaliser.std + pol.normaliser.mean
+    s = ctrl.last_input * pol.normaliser.std + pol.normaliser.mean
     np.testing.assert_allclose(s, [10.0, 0.02, -0.4, 0.0], atol=1e-9)
 
 
@@ -54,9 +46,10 @@ def test_controller_features_equal_target_from_path_on_a_curve(bmw):
     path = Path.from_points(60 * np.sin(th), 60 * (1 - np.cos(th)), speed=12.0, name="arc")
     pol = _spy(window=0.5)
     obs = _obs(path, x=20.0, y=3.6, yaw=0.3, speed=12.0, yaw_rate=0.2)
-    PolicyController(pol, bmw, clip_to_training_range=False, lookahead=None)(obs)
+    ctrl = PolicyController(pol, bmw, clip_to_training_range=False, lookahead=None)
+    ctrl(obs)
     want = target_from_path(path, obs.x, obs.y, obs.yaw, obs.s, obs.speed, obs.yaw_rate, bmw.p.b, 0.5)
-    np.testing.assert_allclose(pol.seen * pol.normaliser.std + pol.normaliser.mean, want, atol=1e-12)
+    np.testing.assert_allclose(ctrl.last_input * pol.normaliser.std + pol.normaliser.mean, want, atol=1e-12)
 
 
 def test_policy_trained_on_a_known_function_gets_the_right_inputs(bmw):
@@ -79,7 +72,7 @@ def test_far_off_path_target_is_clipped_to_the_training_range_and_flagged(bmw):
     ctrl = PolicyController(pol, bmw, lookahead=None)
     ctrl(_obs(path, y=5.0))  # d_lat = -5 m, far beyond the training range of +-2 m
     n = pol.normaliser
-    assert pol.seen[2] == n.z_lo[2]  # clipped to the most extreme demonstrated request
+    assert ctrl.last_input[2] == n.z_lo[2]  # clipped to the most extreme demonstrated request
     assert ctrl.last_ood and ctrl.safety.counts["ood"] == 1
     assert ctrl.last_z[2] == pytest.approx((-5.0 - n.mean[2]) / n.std[2])
 
@@ -94,12 +87,13 @@ def test_out_of_distribution_hands_over_to_the_fallback(bmw):
 
 
 def test_first_command_is_rate_limited_from_the_measured_wheel_angle(bmw):
-    class Const(Policy):
-        def act_z(self, z):
-            return 0.5
-
+    net = PolicyNet(0.6)
+    last = [m for m in net.body if isinstance(m, torch.nn.Linear)][-1]
+    with torch.no_grad():  # a policy that always asks for full left steering (0.6 rad)
+        last.weight.zero_()
+        last.bias.fill_(10.0)
     s = np.random.default_rng(0).normal(size=(100, 4))
-    ctrl = PolicyController(Const(PolicyNet(0.6), Normaliser.fit(s)), bmw)
+    ctrl = PolicyController(Policy(net, Normaliser.fit(s)), bmw)
     out = ctrl(_obs(_straight(), steer=0.2))
     assert out == pytest.approx(0.2 + bmw.steer_v_max * 0.01)
 

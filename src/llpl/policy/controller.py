@@ -34,13 +34,29 @@ from __future__ import annotations
 
 from pathlib import Path as FsPath
 
+import numba
 import numpy as np
 
-from llpl.data.features import arc_target, target_from_path
-from llpl.policy.mlp import Policy
+from llpl.data.features import arc_target, path_target, target_from_path
+from llpl.policy.mlp import Policy, mlp_forward
 from llpl.policy.safety import SafetyConfig, SafetyFilter, out_of_distribution
 from llpl.types import Controller, Observation
 from llpl.vehicle.params import Vehicle
+
+
+@numba.njit(cache=True)
+def policy_step(xs, ys, psis, x, y, yaw, s, speed, yaw_rate, rear, window, lookahead, mean, inv_std,
+                z_lo, z_hi, clip, margin, ws, bs, steer_max):  # fmt: skip
+    """Steps 1-3 in one compiled call: (raw command [rad], out of distribution, standardised input z,
+    the input the network saw (z clipped to the training range))."""
+    if lookahead > 0.0:
+        f = arc_target(xs, ys, psis, x, y, yaw, s, speed, yaw_rate, rear, window, lookahead)
+    else:
+        f = path_target(xs, ys, psis, x, y, yaw, s, speed, yaw_rate, rear, window)
+    z = (f - mean) * inv_std
+    ood = out_of_distribution(z, z_lo, z_hi, margin)
+    zc = np.minimum(np.maximum(z, z_lo), z_hi) if clip else z
+    return mlp_forward(zc, ws, bs, steer_max), ood, z, zc
 
 
 class PolicyController:
@@ -66,6 +82,7 @@ class PolicyController:
         self._policy = policy
         self._first = True
         self.last_z = np.zeros(4)  # standardised input of the last step (unclipped), for inspection
+        self.last_input = np.zeros(4)  # what the network saw (clipped)
         self.last_ood = False
 
     @property
@@ -102,19 +119,18 @@ class PolicyController:
         if self._first:  # start the rate limiter from the measured wheel angle, not from zero
             self.safety.reset(obs.steer)
             self._first = False
-        s = self.features(obs, policy)
-        n = policy.normaliser
-        z = (s - policy._mean) * policy._inv_std
-        self.last_z = z
-        ood = out_of_distribution(z, n.z_lo, n.z_hi, self.safety.config.ood_margin)
+        p, path = policy, obs.path
+        raw, ood, z, zc = policy_step(
+            path.x, path.y, path.psi, obs.x, obs.y, obs.yaw, obs.s, obs.speed, obs.yaw_rate,
+            self.rear_offset, p.window, self.lookahead or 0.0, p._mean, p._inv_std, p._z_lo, p._z_hi,
+            self.clip, self.safety.config.ood_margin, p._wt, p._bt, p.steer_max,
+        )  # fmt: skip
+        self.last_z, self.last_input = z, zc
         self.last_ood = ood
         self.safety.counts["ood"] += ood
         if ood and self.fallback is not None:
             self.safety.counts["fallback"] += 1
             raw = float(self.fallback(obs))
-        else:
-            zc = np.minimum(np.maximum(z, n.z_lo), n.z_hi) if self.clip else z
-            raw = policy.act_z(zc)
         return self.safety(raw).command
 
 

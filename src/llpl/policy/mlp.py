@@ -23,6 +23,7 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path as FsPath
 
+import numba
 import numpy as np
 import torch
 from safetensors.numpy import load as st_load
@@ -114,8 +115,10 @@ class Policy:
         with torch.no_grad():
             self._w = [m.weight.detach().double().numpy().copy() for m in lin]
             self._b = [m.bias.detach().double().numpy().copy() for m in lin]
+        self._wt, self._bt = tuple(self._w), tuple(self._b)  # the compiled step takes tuples
         n = self.normaliser
         self._mean, self._inv_std = n.mean.astype(float), 1.0 / n.std.astype(float)
+        self._z_lo, self._z_hi = n.z_lo.astype(float), n.z_hi.astype(float)
 
     # ------------------------------------------------------------------ inference
     def predict(self, s: np.ndarray) -> np.ndarray:
@@ -125,24 +128,14 @@ class Policy:
             return self.net(z).double().numpy()
 
     def act(self, s: np.ndarray) -> float:
-        """One sample through the numpy copy of the weights (float64; agrees with predict to ~1e-6)."""
-        h = (s - self._mean) * self._inv_std
-        last = len(self._w) - 1
-        for i, (w, b) in enumerate(zip(self._w, self._b, strict=True)):
-            h = w @ h + b
-            if i < last:
-                h = np.tanh(h)
-        return float(self.steer_max * np.tanh(h[0]))
+        """One sample through the float64 copy of the weights (compiled; agrees with predict to ~1e-6)."""
+        return mlp_forward(
+            (np.asarray(s, float) - self._mean) * self._inv_std, self._wt, self._bt, self.steer_max
+        )
 
     def act_z(self, z: np.ndarray) -> float:
         """Like `act`, for an input already standardised (the controller clips in standardised units)."""
-        h = z
-        last = len(self._w) - 1
-        for i, (w, b) in enumerate(zip(self._w, self._b, strict=True)):
-            h = w @ h + b
-            if i < last:
-                h = np.tanh(h)
-        return float(self.steer_max * np.tanh(h[0]))
+        return mlp_forward(np.asarray(z, float), self._wt, self._bt, self.steer_max)
 
     def copy(self) -> Policy:
         return Policy.from_bytes(self.to_bytes())
@@ -216,6 +209,18 @@ class Policy:
         if not fn.is_file():
             raise FileNotFoundError(f"no policy file at {fn}")
         return Policy.from_bytes(fn.read_bytes(), str(fn))
+
+
+@numba.njit(cache=True)
+def mlp_forward(z, ws, bs, steer_max):
+    """The network on one standardised input: tanh hidden layers, steer_max * tanh output [rad]."""
+    h = z
+    last = len(ws) - 1
+    for i in range(len(ws)):
+        h = np.dot(ws[i], h) + bs[i]
+        if i < last:
+            h = np.tanh(h)
+    return steer_max * np.tanh(h[0])
 
 
 def atomic_write(fn: FsPath, data: bytes) -> None:

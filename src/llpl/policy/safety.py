@@ -17,6 +17,7 @@ import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
+import numba
 import numpy as np
 
 
@@ -60,12 +61,13 @@ def limit_command(raw: float, prev: float, steer_max: float, step_max: float) ->
     return SafetyResult(cmd, False, angle, rate)
 
 
+@numba.njit(cache=True)
 def out_of_distribution(z: np.ndarray, z_lo: np.ndarray, z_hi: np.ndarray, margin: float) -> bool:
     """True when any standardised feature lies beyond the training range by more than `margin`, or is not
     finite."""
     if not np.isfinite(z).all():
         return True
-    return bool(np.any(z < z_lo - margin) or np.any(z > z_hi + margin))
+    return np.any(z < z_lo - margin) or np.any(z > z_hi + margin)
 
 
 class SafetyFilter:
