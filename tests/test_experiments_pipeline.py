@@ -10,6 +10,7 @@ import pytest
 
 from llpl.experiments import common, curved_road, dlc_revisits, field_logs, fixed_scenario, paper, six_epochs
 from llpl.learn.imitation import ILConfig
+from llpl.sim.rollout import rollout
 
 TINY = common.Setup(demo_minutes=1.0, il=ILConfig(max_epochs=3, patience=3, stride=4))
 
@@ -118,9 +119,9 @@ def test_a_plant_breakdown_ends_the_run_as_lost_instead_of_raising(bmw):
         calls.append(obs.t)
         return float("nan") if len(calls) > 50 else 0.0
 
-    r = common.safe_rollout(double_lane_change(12.0), bmw, bad, SimConfig(model="ks"))
+    r = rollout(double_lane_change(12.0), bmw, bad, SimConfig(model="ks"))
     assert not r.completed and r.log.meta["plant_failure"]
-    assert r.steps == 50
+    assert r.steps == 51  # the 51st command (NaN) broke the plant; the log ends there
 
 
 def test_verdict_matches_or_names_the_cause_from_the_numbers():

@@ -107,10 +107,11 @@ def test_log_driven_exactly_along_a_path_yields_the_paths_own_targets():
 
 
 def test_noiseless_ks_features_equal_the_rear_axle_truth(bmw):
-    # KS's reference point is the rear axle and it has no slip: dead reckoning is exact up to integration
+    # KS's rear axle has no slip: dead reckoning is exact up to integration (truth reports the centre of
+    # gravity, the rear axle is p.b behind it)
     for path in (double_lane_change(12.0, bmw.width), _circle()):
         log, s = _drive(bmw, path, "ks")
-        d_lat, d_yaw = _truth_displacement(log, s.t, W, rear=0.0)
+        d_lat, d_yaw = _truth_displacement(log, s.t, W, rear=bmw.p.b)
         assert np.abs(s.s[:, 2] - d_lat).max() < 2e-4
         assert np.abs(s.s[:, 3] - d_yaw).max() < 1e-6
         assert np.abs(d_lat).max() > 0.1

@@ -26,6 +26,7 @@ import torch
 from llpl.data.features import DEFAULT_WINDOW, Samples, samples_from_log
 from llpl.learn.imitation import ILConfig, train_il
 from llpl.policy.mlp import Policy
+from llpl.sim.rollout import rollout
 from llpl.track.path import Path
 from llpl.types import Log
 from llpl.vehicle.params import Vehicle
@@ -105,64 +106,6 @@ def prepare(setup: Setup, seed: int, cache: FsPath | None = None, progress: Prog
 
 # ---------------------------------------------------------------------------------------------------------
 # driving and updating
-def safe_rollout(
-    path: Path,
-    vehicle: Vehicle,
-    controller,
-    sim_config,
-    *,
-    seed: int = 0,
-    s_start: float = 0.0,
-    s_end: float | None = None,
-    lateral_offset: float = 0.0,
-    **options,
-):
-    """`llpl.sim.rollout.rollout`, except that a plant that breaks down (the multi-body model divides by
-    zero once the car spins, or its state turns non-finite) ends the run as *lost* with the log so far,
-    instead of aborting a whole experiment. The loop is rollout's own: reset, then controller -> step."""
-    from llpl.sim.metrics import tracking_metrics
-    from llpl.sim.rollout import RolloutResult, Simulation
-
-    sim = Simulation(path, vehicle, sim_config, seed, s_start, s_end, lateral_offset, **options)
-    obs = sim.reset()
-    if hasattr(controller, "reset"):
-        controller.reset()
-    steps, broke = 0, False
-    t0 = time.perf_counter()
-    try:
-        while not sim.done:
-            obs = sim.step(controller(obs))
-            steps += 1
-    except (ZeroDivisionError, FloatingPointError):
-        broke = True
-    wall = time.perf_counter() - t0
-    log = sim.log()
-    log.meta["plant_failure"] = broke
-    metrics = tracking_metrics(log, path, vehicle) if path is not None and steps > 1 else {}
-    if not metrics and path is not None:
-        metrics = {"all": _nan_metrics()}
-    return RolloutResult(log, metrics, not (sim.lost or broke), wall, steps)
-
-
-def _nan_metrics() -> dict:
-    keys = (
-        "lateral_rmse",
-        "heading_rmse",
-        "lateral_mean_abs",
-        "heading_mean_abs",
-        "lateral_max_abs",
-        "heading_max_abs",
-        "steer_rate_rms",
-        "lateral_accel_rms",
-        "lateral_accel_max",
-        "lateral_jerk_rms",
-        "min_lane_margin",
-        "distance",
-        "duration",
-    )
-    return {k: float("nan") for k in keys} | {"left_lane": True, "body_left_lane": True, "samples": 0}
-
-
 def lifelong_updater(prepared: Prepared, setup: Setup, method: str, lifelong=None, seed: int = 0):
     """An `Updater` (Alg. 1 lines 9-12) for one lineage starting from the seed's initial policy."""
     from llpl.learn.lifelong import LifelongConfig, Updater
@@ -188,7 +131,7 @@ def segment_check(
     from llpl.policy.controller import PolicyController
 
     def drive(policy: Policy) -> dict:
-        r = safe_rollout(
+        r = rollout(
             path, vehicle, PolicyController(policy, vehicle), sim_config, seed=seed, s_start=s0, s_end=s1
         )
         m = r.metrics["all"]
@@ -238,7 +181,7 @@ def drive_and_update(
     ctrl = LifelongController(PolicyController(policy, vehicle), updater)
     # no update while driving: the stretch is driven by one policy and the update follows it
     updater.config = replace(updater.config, t_update=float("inf"), update_at_sections=False)
-    r = safe_rollout(path, vehicle, ctrl, sim_config, seed=seed, s_start=s0, s_end=s1)
+    r = rollout(path, vehicle, ctrl, sim_config, seed=seed, s_start=s0, s_end=s1)
     record = None
     if update:
         s_end = s1 if s1 is not None else path.length

@@ -27,11 +27,11 @@ from llpl.experiments.common import (
     lifelong_updater,
     prepare,
     reduction,
-    safe_rollout,
     spread,
     trace,
 )
 from llpl.learn.lifelong import LifelongConfig
+from llpl.sim.rollout import rollout
 
 NAME = "curved_road"
 METHODS = ("il-only", "llpl", "actor-critic", "mpc")
@@ -87,7 +87,7 @@ def _drive_fixed(controller, path, vehicle, sim, seed, spans, keep_trace, every)
 
     rows, traces = [], []
     for k, (label, s0, s1) in enumerate(spans):
-        r = safe_rollout(path, vehicle, controller, sim, seed=seed + k, s_start=s0, s_end=s1)
+        r = rollout(path, vehicle, controller, sim, seed=seed + k, s_start=s0, s_end=s1)
         rows.append({"section": label, "completed": r.completed, **_section_row(r.metrics, label)})
         if keep_trace:
             traces.append(trace(r.log, every))
@@ -151,7 +151,7 @@ def run_method(
         rows, traces = [], []
         for k, (label, s0, s1) in enumerate(spans):
             ctrl = agent.controller(vehicle, explore=True, rng=rng)
-            r = safe_rollout(path, vehicle, ctrl, sim, seed=seed + k, s_start=s0, s_end=s1)
+            r = rollout(path, vehicle, ctrl, sim, seed=seed + k, s_start=s0, s_end=s1)
             rows.append({"section": label, "completed": r.completed, **_section_row(r.metrics, label)})
             if keep_trace:
                 traces.append(trace(r.log, every))

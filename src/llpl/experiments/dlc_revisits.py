@@ -20,11 +20,11 @@ from llpl.experiments.common import (
     lifelong_updater,
     prepare,
     reduction,
-    safe_rollout,
     spread,
     trace,
 )
 from llpl.learn.lifelong import LifelongConfig
+from llpl.sim.rollout import rollout
 from llpl.track.path import Path
 
 NAME = "dlc_revisits"
@@ -61,7 +61,7 @@ def convergence(policy, vehicle, sim_config, config: RevisitConfig, seed: int) -
 
     v = config.speed or 12.0
     road = straight(config.perturbation_length, v)
-    r = safe_rollout(
+    r = rollout(
         road,
         vehicle,
         PolicyController(policy, vehicle),

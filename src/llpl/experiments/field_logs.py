@@ -28,8 +28,9 @@ from pathlib import Path as FsPath
 import numpy as np
 import torch
 
-from llpl.experiments.common import Progress, Setup, lifelong_updater, safe_rollout, spread, trace
+from llpl.experiments.common import Progress, Setup, lifelong_updater, spread, trace
 from llpl.learn.lifelong import LifelongConfig
+from llpl.sim.rollout import rollout
 from llpl.types import Log
 
 NAME = "field_logs"
@@ -284,7 +285,7 @@ def run(config: FieldConfig = FieldConfig(), seeds=(0,), cache=None, progress: P
         path = extract_path(logs["further"], config.eval_seconds, config.path_smoothing)
         evals = {}
         for name, pol in (("il", policy), ("llpl", updater.policy)):
-            r = safe_rollout(path, vehicle, PolicyController(pol, vehicle), sim, seed=seed)
+            r = rollout(path, vehicle, PolicyController(pol, vehicle), sim, seed=seed)
             m = r.metrics["all"]
             evals[name] = {
                 "completed": r.completed,

@@ -19,11 +19,11 @@ from llpl.experiments.common import (
     drive_and_update,
     lifelong_updater,
     prepare,
-    safe_rollout,
     spread,
 )
 from llpl.experiments.curved_road import stretches
 from llpl.learn.lifelong import LifelongConfig
+from llpl.sim.rollout import rollout
 
 NAME = "fixed_scenario"
 METHODS = ("llpl", "lll", "actor-critic")
@@ -90,7 +90,7 @@ def run(
                 rng = np.random.default_rng(seed)
                 for it in range(counts[method]):
                     ctrl = agent.controller(vehicle, explore=True, rng=rng)
-                    r = safe_rollout(path, vehicle, ctrl, sim, seed=seed + it, s_start=s0, s_end=s1)
+                    r = rollout(path, vehicle, ctrl, sim, seed=seed + it, s_start=s0, s_end=s1)
                     m = r.metrics.get(config.section, r.metrics["all"])
                     rows.append(
                         {

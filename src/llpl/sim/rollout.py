@@ -249,5 +249,6 @@ def rollout(
             progress(min(done / span, 1.0))
     wall = time.perf_counter() - t0
     log = sim.log()
+    log.meta["plant_failure"] = sim.diverged  # the plant left its domain (a spinning car)
     metrics = tracking_metrics(log, path, vehicle) if path is not None else {}
     return RolloutResult(log, metrics, not sim.lost, wall, steps)
