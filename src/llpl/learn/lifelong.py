@@ -339,21 +339,29 @@ class LifelongController:
         return self._thread is not None and self._thread.is_alive()
 
     def flush(self) -> UpdateResult | None:
-        """Run an update on what was collected since the last one (Alg. 1 lines 9-13)."""
+        """Run an update on what was collected since the last one (Alg. 1 lines 9-13).
+
+        Only the buffer hand-over happens here, on the control thread; turning it into samples and the
+        update itself run in `_run` (in the background thread when `background`), so the control step that
+        starts an update stays short."""
         window = self.controller.policy.window
-        if len(self.recorder) * 0.01 <= window + 0.5:
+        steps = len(self.recorder)  # one recorded observation per 10 ms control step
+        if steps * 0.01 <= window + 0.5:
             self.recorder.clear()
             return None
-        data = samples_from_log(self.recorder.log(), window=window)
-        if len(data) < self.config.min_samples:
+        if steps - window / 0.01 < self.config.min_samples:  # too little yet: keep collecting
             return None
+        log = self.recorder.log()
         if self.background:
-            self._thread = threading.Thread(target=self._run, args=(data,), daemon=True)
+            self._thread = threading.Thread(target=self._run, args=(log, window), daemon=True)
             self._thread.start()
             return None
-        return self._run(data)
+        return self._run(log, window)
 
-    def _run(self, data: Samples) -> UpdateResult:
+    def _run(self, log: Log, window: float) -> UpdateResult | None:
+        data = samples_from_log(log, window=window)
+        if len(data) < self.config.min_samples:  # gaps removed more than expected
+            return None
         result = self.updater.update(data)
         self.results.append(result)
         if result.accepted:
