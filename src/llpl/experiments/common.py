@@ -44,7 +44,7 @@ class Setup:
     demo_minutes: float = 10.0  # synthetic human demonstration (paper: 10 min)
     demo_speeds: tuple[float, ...] = (5.0, 10.0, 15.0, 20.0)  # its cruise speeds [m/s] (paper's)
     window: float = DEFAULT_WINDOW  # feature window dt [s] (eq. 5)
-    il: ILConfig = field(default_factory=lambda: ILConfig(stride=2))  # eq. (8) training
+    il: ILConfig = field(default_factory=ILConfig)  # eq. (8) training (every sample: stride 2 drove worse)
     memory_fraction: float = 0.1  # initial episodic memory: share of the demonstration (Alg. 1 line 2)
 
     def load_vehicle(self) -> Vehicle:

@@ -23,10 +23,13 @@ from llpl.policy.mlp import HIDDEN, Normaliser, Policy, PolicyNet
 
 @dataclass(frozen=True)
 class ILConfig:
-    lr: float = 1e-3  # Adam step size
+    # measured (10 min human demonstration, MB plant, DLC at 12 m/s, IL seeds 1 and 2): lr 1e-3 with
+    # patience 15 stopped early and drove out of the lane (0.83 and 1.47 m mean |e_y|); lr 3e-4 with
+    # patience 60 reached a lower validation loss and stayed in at 0.041 and 0.050 m
+    lr: float = 3e-4  # Adam step size
     batch: int = 256  # minibatch size [samples]
-    max_epochs: int = 150
-    patience: int = 15  # epochs without a validation improvement before stopping
+    max_epochs: int = 200
+    patience: int = 60  # epochs without a validation improvement before stopping
     stride: int = 1  # use every stride-th sample (at 100 Hz neighbours are near-copies; 2 halves the cost)
     val_fraction: float = 0.2  # share of time blocks held out
     block: float = 10.0  # validation block length [s]
