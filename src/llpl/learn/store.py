@@ -31,7 +31,6 @@ import hashlib
 import json
 import os
 import sqlite3
-import tempfile
 import threading
 import time
 from contextlib import contextmanager
@@ -639,15 +638,7 @@ class KnowledgeStore:
         if dest.is_dir():
             raise StoreError(f"export destination {dest} is a folder; give a file name")
         dest.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{dest.name}.", dir=dest.parent)
-        try:
-            with os.fdopen(fd, "wb") as f:
-                f.write(b)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, dest)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
+        from llpl.policy.mlp import atomic_write
+
+        atomic_write(dest, b)
         return dest
