@@ -71,3 +71,24 @@ def test_non_finite_labels_are_refused_naming_the_row():
     data.delta[123] = np.nan
     with pytest.raises(ValueError, match="row 123"):
         train_il(data)
+
+
+@pytest.mark.slow
+def test_initial_policy_tracks_the_dlc_at_12_mps_for_at_least_9_of_10_seeds(bmw):
+    """Issue 4's robustness claim: one 10-minute synthetic human demonstration (5/10/15/20 m/s, seed 0),
+    IL seeds 0-9, the double lane change at 12 m/s (absent from the demonstration) on the MB plant.
+    Measured: 10 of 10 in the lane, mean |e_y| 0.038-0.054 m (median 0.042), max |e_y| 0.18-0.29 m;
+    about 1.5 min of training per seed on this machine."""
+    from llpl.data.features import samples_from_log
+    from llpl.policy.controller import PolicyController
+    from llpl.sim.drivers import record_demonstration
+    from llpl.sim.rollout import rollout
+    from llpl.track import double_lane_change
+
+    demo = samples_from_log(record_demonstration(10, bmw, seed=0))
+    inside = []
+    for seed in range(10):
+        pol, _ = train_il(demo, ILConfig(), torch.Generator().manual_seed(seed), steer_max=bmw.steer_max)
+        r = rollout(double_lane_change(12.0, bmw.width), bmw, PolicyController(pol, bmw))
+        inside.append(r.completed and not r.metrics["dlc"]["left_lane"])
+    assert sum(inside) >= 9
