@@ -26,6 +26,7 @@ assignment taken at the next control step.
 
 from __future__ import annotations
 
+import sys
 import threading
 import time
 from dataclasses import asdict, dataclass, field, replace
@@ -308,6 +309,10 @@ class LifelongController:
         self.controller = controller
         self.updater = updater
         self.background = background
+        if background:
+            # the update thread holds the GIL in numpy/torch code; Python hands it back to the control thread
+            # only every switch interval (5 ms by default), half a control period. 0.5 ms bounds that wait.
+            sys.setswitchinterval(min(sys.getswitchinterval(), 0.0005))
         self.recorder = ObservationRecorder()
         self.results: list[UpdateResult] = []
         self._t_last = None

@@ -32,8 +32,8 @@ class SoakConfig:
     track: str = "curved-road"
     seed: int = 0
     sample_every: float = 10.0  # memory size and RSS sampled this often [s simulated]
-    demo_minutes: float = 4.0  # the initial policy's demonstration (cached)
-    il_epochs: int = 40
+    demo_minutes: float = 10.0  # the initial policy's demonstration (cached), the paper's 10 min
+    il_epochs: int = 200  # the default imitation schedule (40 epochs drove off the road: 1237 of 1238 laps)
     agem_epochs: int = 30
     # at most this many simulated seconds per wall-clock second (0: as fast as it goes). The simulation runs
     # ~20x faster than real time; unpaced, one update (seconds of wall time) would span minutes of driving
@@ -72,7 +72,7 @@ def initial_policy(config: SoakConfig, cache: FsPath | None):
     from llpl.experiments.common import Setup, prepare
     from llpl.learn.imitation import ILConfig
 
-    setup = Setup(demo_minutes=config.demo_minutes, il=ILConfig(stride=2, max_epochs=config.il_epochs))
+    setup = Setup(demo_minutes=config.demo_minutes, il=ILConfig(max_epochs=config.il_epochs))
     p = prepare(setup, config.seed, cache=cache)
     return setup, p
 
