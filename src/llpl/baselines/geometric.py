@@ -8,6 +8,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from llpl.track.path import DS
 from llpl.types import Observation
 from llpl.vehicle.params import Vehicle
 
@@ -33,7 +34,7 @@ class Stanley:
         # cross-track error of the front axle from the CoG's projection: e_fa = e + l_f sin(e_psi), exact
         # on a straight and within l_f^2 kappa / 2 (a few mm here) on the curves of our tracks
         e_fa = obs.e_lat + self.lf * math.sin(obs.e_psi)
-        kappa = obs.path.kappa[min(obs.index + int(self.lf / 0.1), len(obs.path.kappa) - 1)]
+        kappa = obs.path.kappa[min(obs.index + int(self.lf / DS), len(obs.path.kappa) - 1)]
         v = max(obs.speed, 0.0)
         delta = -obs.e_psi - math.atan2(self.c.k * e_fa, self.c.k_soft + v)
         if self.c.feedforward:

@@ -134,17 +134,11 @@ def run(config: RevisitConfig = RevisitConfig(), seeds=(0,), cache=None, progres
         )
     labels = [d["label"] for d in per_seed[0]["drives"]]
     summary = {
-        "lateral_mean_abs": {
-            lab: spread(s["drives"][i]["metrics"]["lateral_mean_abs"] for s in per_seed)
-            for i, lab in enumerate(labels)
-        },
-        "heading_mean_abs": {
-            lab: spread(s["drives"][i]["metrics"]["heading_mean_abs"] for s in per_seed)
-            for i, lab in enumerate(labels)
-        },
-        "lateral_rmse": {
-            lab: spread(s["drives"][i]["metrics"]["lateral_rmse"] for s in per_seed)
-            for i, lab in enumerate(labels)
+        **{
+            key: {
+                lab: spread(d["drives"][i]["metrics"][key] for d in per_seed) for i, lab in enumerate(labels)
+            }
+            for key in ("lateral_mean_abs", "heading_mean_abs", "lateral_rmse")
         },
         "settling_distance": {
             lab: spread(s["drives"][i]["convergence"]["settling_distance"] for s in per_seed)

@@ -37,7 +37,7 @@ from pathlib import Path as FsPath
 import numba
 import numpy as np
 
-from llpl.data.features import arc_target, path_target, target_from_path
+from llpl.data.features import arc_target, path_target
 from llpl.policy.mlp import Policy, mlp_forward
 from llpl.policy.safety import SafetyConfig, SafetyFilter, out_of_distribution
 from llpl.types import Controller, Observation
@@ -98,19 +98,6 @@ class PolicyController:
         self.safety.reset(0.0)
         if self.fallback is not None and hasattr(self.fallback, "reset"):
             self.fallback.reset()
-
-    def features(self, obs: Observation, policy: Policy | None = None) -> np.ndarray:
-        """Steps 1-1b: the raw policy input s (4,) for this observation."""
-        p = policy or self._policy
-        if self.lookahead is None:
-            return target_from_path(
-                obs.path, obs.x, obs.y, obs.yaw, obs.s, obs.speed, obs.yaw_rate, self.rear_offset, p.window
-            )
-        path = obs.path
-        return arc_target(
-            path.x, path.y, path.psi, obs.x, obs.y, obs.yaw, obs.s, obs.speed, obs.yaw_rate,
-            self.rear_offset, p.window, self.lookahead,
-        )  # fmt: skip
 
     def __call__(self, obs: Observation) -> float:
         if obs.path is None:
