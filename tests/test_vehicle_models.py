@@ -1,5 +1,7 @@
 """The compiled right-hand sides are CommonRoad's own functions, bit for bit."""
 
+import math
+
 import numpy as np
 import pytest
 from vehiclemodels.vehicle_parameters import setup_vehicle_parameters
@@ -33,6 +35,71 @@ def test_compiled_rhs_is_bit_identical_to_commonroad_python(model, vehicle, rng)
         ours = rhs(m.id, x.copy(), u, p_nt)
         ref = np.asarray(m.reference(list(x), list(u), p_py), dtype=float)
         np.testing.assert_array_equal(ours, ref)
+
+
+def _rough_states(model, p, rng, n=300):
+    """States far from equilibrium: every state perturbed, some wheel speeds negative (MB's and STD's
+    clipping), steering beyond its limits (the constraints), speeds on both sides of the kinematic switch."""
+    out = []
+    for k in range(n):
+        x = model.initial_state(p, speed=rng.uniform(0.0, 0.2) if k % 5 == 0 else rng.uniform(0.2, 40.0))
+        x = x + rng.normal(0, 0.05, size=x.shape) * np.maximum(1.0, np.abs(x))
+        x[2] = rng.uniform(-1.5, 1.5) * p.steering.max
+        out.append((x, np.array([rng.uniform(-1.5, 1.5) * p.steering.v_max, rng.uniform(-15, 15)])))
+    return out
+
+
+@pytest.mark.parametrize("model", list(MODELS))
+def test_compiled_rhs_is_bit_identical_far_from_equilibrium(model, rng):
+    """The rewritten, compiled functions (lists as arrays, repeated sin/cos computed once: see
+    llpl.vehicle.models) against the package's Python on rough states, exceptions included."""
+    m = MODELS[model]
+    p_py = setup_vehicle_parameters(vehicle_id=VEHICLES["bmw_320i"])
+    p_nt = to_namedtuple(p_py)
+    checked = 0
+    for x, u in _rough_states(m, p_nt, rng):
+        try:  # Python floats: numpy scalars would divide by zero with a warning instead
+            ref = np.asarray(m.reference(x.tolist(), u.tolist(), p_py), dtype=float)
+        except ZeroDivisionError:  # a wheel at standstill: the compiled code raises the same
+            with pytest.raises(ZeroDivisionError):
+                rhs(m.id, x.copy(), u, p_nt)
+            continue
+        xc = x.copy()
+        np.testing.assert_array_equal(rhs(m.id, xc, u, p_nt), ref)
+        checked += 1
+    assert checked > 200
+
+
+def _toy(x, p):
+    """Exercises both rewrites: lists built by literal and append, passed on and returned; repeated cos of
+    an element that is written half-way (must not be hoisted) and of elements that are not (hoisted)."""
+    a = []
+    a.append(math.cos(x[0]) + math.cos(x[1]))
+    x[1] = 2.0 * p
+    a.append(math.cos(x[0]) * math.cos(x[1]))
+    for i in range(2, 4):
+        x[i] = math.sin(x[4]) + math.sin(x[4])
+    b = [a[0], a[1], math.sin(x[3])]
+    if x[0] > 0:
+        b.append(math.tan(x[4]) + math.tan(x[4]))
+    return _toy_sum(b) + math.cos(x[1]), a
+
+
+def _toy_sum(v):
+    return v[0] + 2.0 * v[1] + 3.0 * v[2] + 4.0 * v[len(v) - 1]
+
+
+def test_source_rewrite_keeps_the_semantics():
+    from llpl.vehicle.models import _compile, _rewrite
+
+    assert _rewrite(_toy, dict(_toy.__globals__)) is not None  # the rewrite applies
+    helper = _compile(_toy_sum, {})
+    toy = _compile(_toy, {"_toy_sum": helper})
+    for x0 in (np.array([0.3, 0.7, 0.0, 0.0, -1.2]), np.array([-0.3, 1.7, 5.0, 0.0, 0.4])):
+        x_py, x_nb = list(x0), x0.copy()
+        total_py, a_py = _toy(x_py, 0.8)
+        total_nb, a_nb = toy(x_nb, 0.8)
+        assert total_nb == total_py and list(a_nb) == a_py and list(x_nb) == x_py
 
 
 def test_parameter_overrides_change_only_the_named_field():

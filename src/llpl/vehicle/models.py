@@ -6,12 +6,36 @@ formulas, the kinematic centre-of-gravity model) are their compiled versions, th
 it. The result is bit-identical to the Python reference (tests/test_vehicle_models.py checks this), and the
 package's Python functions remain the test reference.
 
+Before compiling, each function's source goes through two mechanical, semantics-preserving rewrites of its
+syntax tree (`_rewrite`; a function whose source cannot be read, or that defines nested scopes, is
+compiled as it is):
+
+1. **Lists become arrays.** A local list built with `name = []` / `list()` / `[a, b]` and `name.append(e)`
+   becomes a preallocated float64 array with a fill counter `name_n`: appends write `name[name_n]`, reads
+   `name[i]` stay, any other read (returned, passed on) is the filled slice `name[:name_n]`. The capacity
+   is the longest literal plus the number of appends, so a name qualifies only if every use is one of
+   those forms and no append sits in a loop. numba's typed lists are slower to build and read (measured:
+   the MB right-hand side about 15 % faster). The lists of CommonRoad's models hold floats (inputs,
+   derivatives, tyre forces), as numba's list typing already made them.
+2. **Repeated pure calls on state elements are computed once.** Each `math.<f>(x[k])` (f in sin, cos, tan,
+   atan, tanh, exp, fabs: none raises in compiled code) that occurs more than once goes into a local at the
+   start of the innermost block holding all its occurrences, where `x` is a parameter that the function
+   only indexes (never rebinds, never passes on) and element k is never written in it (writes must have
+   constant indices or loop variables of `for i in range(<constants>)`: MB's wheel-spin clipping writes
+   x[23:27], STD's x[7] and x[8]). The arguments are assumed not to alias each other, which holds for
+   every call in llpl (each RK4 stage gets its own state array). MB calls cos and sin 76 times on 4 state
+   elements (x[2], x[6], x[13], x[18]); the same libm call on the same value gives the same bits.
+
 States follow CommonRoad's numbering (see `Model.names`); inputs are u = [steering velocity [rad/s],
 longitudinal acceleration [m/s^2]].
 """
 
 from __future__ import annotations
 
+import ast
+import inspect
+import math
+import textwrap
 import types
 from dataclasses import dataclass
 
@@ -30,12 +54,249 @@ from vehiclemodels.init_mb import init_mb
 from vehiclemodels.init_st import init_st
 from vehiclemodels.init_std import init_std
 
+# ------------------------------------------------------------------------------------------------ rewriting
+_PURE = frozenset({"sin", "cos", "tan", "atan", "tanh", "exp", "fabs"})
+_NOT_SIMPLE = (ast.Lambda, ast.ClassDef, ast.ListComp, ast.SetComp, ast.DictComp, ast.GeneratorExp,
+               ast.FunctionDef, ast.AsyncFunctionDef, ast.Global, ast.Nonlocal)  # fmt: skip
+
+
+def _parents(fn) -> dict:
+    """{id(node): (parent, inside a loop)} for every node below the function definition `fn`."""
+    where = {}
+
+    def walk(node, loop):
+        for child in ast.iter_child_nodes(node):
+            where[id(child)] = (node, loop)
+            walk(child, loop or isinstance(child, (ast.For, ast.While)))
+
+    walk(fn, False)
+    return where
+
+
+def _names(tree, name: str) -> list[ast.Name]:
+    return [n for n in ast.walk(tree) if isinstance(n, ast.Name) and n.id == name]
+
+
+def _index(node) -> int | None:
+    """k of a constant, non-negative index."""
+    ok = isinstance(node, ast.Constant) and type(node.value) is int and node.value >= 0
+    return node.value if ok else None
+
+
+def _call(node, func: str | None = None, nargs: int = 1):
+    """The call's function name (`f` or `module.f`) if `node` is a plain call with nargs arguments."""
+    if not (isinstance(node, ast.Call) and len(node.args) == nargs and not node.keywords):
+        return None
+    name = ast.unparse(node.func) if isinstance(node.func, ast.Name | ast.Attribute) else None
+    return name if func is None or name == func else None
+
+
+def _list_capacity(fn, name: str, where: dict) -> int | None:
+    """Capacity of an array standing in for the local list `name`; None unless every use is `name = <list>`
+    (not reading `name`), `name.append(e)` as a statement outside loops, `name[i]` (no slice) or a read."""
+    longest, appends = None, 0
+    for node in _names(fn, name):
+        parent, loop = where[id(node)]
+        if isinstance(node.ctx, ast.Store):
+            value = parent.value if isinstance(parent, ast.Assign) and parent.targets == [node] else None
+            if not (
+                (isinstance(value, ast.List) and not any(isinstance(e, ast.Starred) for e in value.elts))
+                or _call(value, "list", 0)
+            ) or _names(value, name):
+                return None
+            longest = max(longest or 0, len(getattr(value, "elts", ())))
+        elif isinstance(node.ctx, ast.Del):
+            return None
+        elif isinstance(parent, ast.Attribute):
+            call = where[id(parent)][0]
+            if loop or _call(call, f"{name}.append") is None or not isinstance(where[id(call)][0], ast.Expr):
+                return None
+            appends += 1
+        elif isinstance(parent, ast.Subscript) and isinstance(parent.slice, ast.Slice):
+            return None
+    return None if longest is None else longest + appends
+
+
+def _stmt(text: str, **values) -> ast.stmt:
+    """Parse one statement, replacing the names given as keywords by expressions."""
+    node = ast.parse(text).body[0]
+    for sub in ast.walk(node):
+        for field, value in ast.iter_fields(sub):
+            if isinstance(value, ast.Name) and value.id in values:
+                setattr(sub, field, values[value.id])
+    return node
+
+
+class _ListsToArrays(ast.NodeTransformer):
+    """Rewrite 1 of the module docstring for the lists {name: (capacity, counter name)}."""
+
+    def __init__(self, lists: dict, np_name: str):
+        self.lists, self.np = lists, np_name
+
+    def visit_Assign(self, node):
+        self.generic_visit(node)
+        name = node.targets[0].id if isinstance(node.targets[0], ast.Name) else None
+        if name not in self.lists:
+            return node
+        (cap, n), elts = self.lists[name], getattr(node.value, "elts", [])
+        out = [_stmt(f"{name} = {self.np}.empty({cap})")]
+        out += [_stmt(f"{name}[{i}] = VALUE", VALUE=e) for i, e in enumerate(elts)]
+        return [*out, _stmt(f"{n} = {len(elts)}")]
+
+    def visit_Expr(self, node):
+        owner = getattr(getattr(node.value, "func", None), "value", None)
+        if not (isinstance(owner, ast.Name) and owner.id in self.lists):
+            return self.generic_visit(node)
+        n = self.lists[owner.id][1]  # the only method call left on these names: append
+        return [_stmt(f"{owner.id}[{n}] = VALUE", VALUE=self.visit(node.value.args[0])), _stmt(f"{n} += 1")]
+
+    def visit_Subscript(self, node):
+        if isinstance(node.value, ast.Name) and node.value.id in self.lists:
+            node.slice = self.visit(node.slice)
+            return node
+        return self.generic_visit(node)
+
+    def visit_Name(self, node):
+        if node.id in self.lists and isinstance(node.ctx, ast.Load):
+            counter = ast.Name(self.lists[node.id][1], ast.Load())
+            return ast.Subscript(node, ast.Slice(None, counter), ast.Load())
+        return node
+
+
+def _written(fn, arr: str, where: dict) -> set | None:
+    """Indices of `arr` that `fn` writes: constants and the ranges of loop variables of `for i in
+    range(<constants>)`; None if it may write any."""
+    out = set()
+    for node in ast.walk(fn):
+        if not (isinstance(node, ast.Subscript) and ast.unparse(node.value) == arr) or isinstance(
+            node.ctx, ast.Load
+        ):
+            continue
+        if (k := _index(node.slice)) is not None:
+            out.add(k)
+            continue
+        if not isinstance(node.slice, ast.Name):
+            return None
+        for use in _names(fn, node.slice.id):
+            if isinstance(use.ctx, ast.Load):
+                continue
+            loop = where[id(use)][0]
+            it = loop.iter if isinstance(loop, ast.For) and loop.target is use else None
+            bounds = [a.value for a in getattr(it, "args", ()) if isinstance(a, ast.Constant)]
+            if _call(it, "range", len(bounds)) is None or not 1 <= len(bounds) <= 3:
+                return None
+            out.update(range(*bounds))
+    return out
+
+
+def _hoist_pure_calls(fn, used: set, where: dict) -> None:
+    """Rewrite 2 of the module docstring, in place."""
+    plain = {}  # parameter -> the indices the function writes
+    for a in fn.args.posonlyargs + fn.args.args + fn.args.kwonlyargs:
+        uses = [(n, where[id(n)][0]) for n in _names(fn, a.arg)]
+        if all(
+            isinstance(n.ctx, ast.Load) and isinstance(s, ast.Subscript) and s.value is n for n, s in uses
+        ):
+            if (written := _written(fn, a.arg, where)) is not None:
+                plain[a.arg] = written
+    found: dict[tuple, list] = {}  # (f, arr, k) -> [(call, the blocks from the function body down)]
+
+    def visit(node, blocks):
+        for _, value in ast.iter_fields(node):
+            if isinstance(value, list) and value and isinstance(value[0], ast.stmt):
+                for stmt in value:
+                    visit(stmt, (*blocks, value))
+                continue
+            for child in value if isinstance(value, list) else [value]:
+                if not isinstance(child, ast.AST):
+                    continue
+                f = (_call(child) or "").removeprefix("math.")
+                arg = child.args[0] if f in _PURE else None
+                if (
+                    isinstance(arg, ast.Subscript)
+                    and isinstance(arg.value, ast.Name)
+                    and arg.value.id in plain
+                ):
+                    k = _index(arg.slice)
+                    if k is not None and k not in plain[arg.value.id]:
+                        found.setdefault((f, arg.value.id, k), []).append((child, blocks))
+                visit(child, blocks)
+
+    visit(fn, ())
+    replace, hoisted = {}, []
+    for (f, arr, k), occurrences in sorted(found.items()):
+        if len(occurrences) < 2:
+            continue
+        common = occurrences[0][1]  # the innermost block holding every occurrence
+        for _, blocks in occurrences[1:]:
+            n = 0
+            while n < min(len(common), len(blocks)) and common[n] is blocks[n]:
+                n += 1
+            common = common[:n]
+        local = _fresh(used, f"_{f}_{arr}{k}")
+        replace.update({id(call): local for call, _ in occurrences})
+        hoisted.append((common[-1], _stmt(f"{local} = math.{f}({arr}[{k}])")))
+
+    class Replace(ast.NodeTransformer):
+        def visit_Call(self, node):
+            return (
+                ast.Name(replace[id(node)], ast.Load()) if id(node) in replace else self.generic_visit(node)
+            )
+
+    Replace().visit(fn)
+    for block, stmt in reversed(hoisted):
+        doc = block is fn.body and isinstance(block[0], ast.Expr) and isinstance(block[0].value, ast.Constant)
+        block.insert(1 if doc else 0, stmt)
+
+
+def _fresh(used: set, name: str) -> str:
+    while name in used:
+        name = "_" + name
+    used.add(name)
+    return name
+
+
+def _rewrite(func, g: dict):
+    """`func` rebuilt from its rewritten source in the globals `g` (which gains a numpy name), or None."""
+    try:
+        tree = ast.parse(textwrap.dedent(inspect.getsource(func)))
+    except (OSError, TypeError, SyntaxError):
+        return None
+    fn = tree.body[0]
+    if not isinstance(fn, ast.FunctionDef) or fn.decorator_list or func.__closure__:
+        return None
+    if any(isinstance(n, _NOT_SIMPLE) for n in ast.walk(fn) if n is not fn):
+        return None
+    ast.increment_lineno(tree, func.__code__.co_firstlineno - 1)
+    params = {a.arg for a in ast.walk(fn.args) if isinstance(a, ast.arg)}
+    names = {n.id for n in ast.walk(fn) if isinstance(n, ast.Name)}
+    used = params | names
+    np_name = _fresh(used, "_np")
+    where = _parents(fn)
+    lists = {}
+    for name in sorted(names - params):
+        if (cap := _list_capacity(fn, name, where)) is not None:
+            lists[name] = (cap, _fresh(used, f"{name}_n"))
+    _ListsToArrays(lists, np_name).visit(fn)
+    if g.get("math") is math and not any(not isinstance(n.ctx, ast.Load) for n in _names(fn, "math")):
+        _hoist_pure_calls(fn, used, _parents(fn))
+    ast.fix_missing_locations(tree)
+    g[np_name] = np
+    namespace: dict = {}
+    exec(compile(tree, func.__code__.co_filename, "exec"), g, namespace)
+    clone = namespace[fn.name]
+    clone.__defaults__ = func.__defaults__
+    return clone
+
 
 def _compile(func, helpers: dict):
-    """njit `func` with the given globals replaced by compiled helpers (cached on disk)."""
+    """njit `func`, rewritten (see the module docstring), with the given globals replaced by compiled
+    helpers (cached on disk)."""
     g = dict(func.__globals__)
     g.update(helpers)
-    clone = types.FunctionType(func.__code__, g, func.__name__, func.__defaults__, func.__closure__)
+    clone = _rewrite(func, g)
+    if clone is None:
+        clone = types.FunctionType(func.__code__, g, func.__name__, func.__defaults__, func.__closure__)
     clone.__module__ = func.__module__
     clone.__qualname__ = func.__qualname__
     return numba.njit(cache=True)(clone)
