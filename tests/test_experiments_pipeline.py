@@ -135,6 +135,16 @@ def test_verdict_matches_or_names_the_cause_from_the_numbers():
     lost = paper.verdict(c, common.spread([10.0]), {"updates": 2, "accepted": 2, "drives": 3, "completed": 1,
                                                     "initial_error": 0.5})  # fmt: skip
     assert "2 of 3 drives lost the path" in lost[1]
+    # a ceiling short of the paper's reduction is the first cause named: no update could have reached it
+    base = {"updates": 4, "accepted": 1, "drives": 3, "completed": 3, "initial_error": 0.04}
+    capped = paper.verdict(
+        c, common.spread([-1.0]), {**base, "ceiling_vs_initial": -4.0, "ceiling_error": 0.038}
+    )
+    assert capped[0] == "short" and "ceiling" in capped[1] and "0.038 m, -4.0 %" in capped[1]
+    reachable = paper.verdict(
+        c, common.spread([-1.0]), {**base, "ceiling_vs_initial": -80.0, "ceiling_error": 0.01}
+    )
+    assert "rejected 3 of 4 updates" in reachable[1]
 
 
 # ------------------------------------------------------------------------------------------ miniatures
@@ -149,8 +159,16 @@ def test_prepare_caches_the_initial_policy_per_seed(cache):
 
 
 def test_dlc_revisits_miniature(cache):
-    cfg = dlc_revisits.RevisitConfig(setup=TINY, revisits=1, perturbation_length=40.0)
+    cfg = dlc_revisits.RevisitConfig(setup=TINY, revisits=1, perturbation_length=40.0, ceiling_drives=2)
     r = _json_round_trip(dlc_revisits.run(cfg, seeds=(0,), cache=cache))
+    top = r["per_seed"][0]["ceiling"]
+    # the ceiling learned from the demonstration plus two drives of the scenario, and drove it
+    assert top["drives"] == 2 and top["scenario_samples"] > 0
+    assert top["samples"] == top["scenario_samples"] + len(common.prepare(TINY, 0, cache).demo)
+    assert top["metrics"]["lateral_mean_abs"] > 0
+    assert r["summary"]["ceiling_lateral_mean_abs"]["n"] == 1
+    residual = r["per_seed"][0]["drives"][0]["update"]["inverse_residual"]
+    assert 0 < residual < 0.5  # rad RMS, within the steering range (the tiny 3-epoch policy is poor)
     assert r["labels"] == ["initial", "revisit 1"]
     d0 = r["per_seed"][0]["drives"][0]
     assert d0["update"]["screened"] > 0 and set(d0["convergence"]) >= {

@@ -5,10 +5,19 @@ Measured per seed: the path, lateral and heading deviation over distance of ever
 deviation over the manoeuvre (paper: 2nd revisit -66.76 % against the initial policy, -23.78 % against the
 1st); and convergence (Fig. 5): each policy starts `perturbation` metres beside a straight road and we
 record how its lateral error decays (settling distance to within `settle_band`, overshoot).
+
+The ceiling: what learning can gain is bounded by what the policy structure (the inverse model of eq. 7
+driven through the tracking target) achieves with complete data of the test scenario. `ceiling_drives` > 0
+trains a policy by the same imitation scheme on the demonstration plus that many drives of the test
+scenario itself (Stanley at several gains and start offsets: the scenario's states and transitions, labelled
+by eq. 7 like any log) and drives it once. Its mean deviation against the initial policy's is the room the
+lifelong updates have; `inverse_residual` is the incumbent's RMS steering error on its own execution data
+(the gate's held-out set), the signal an update learns from.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -42,6 +51,7 @@ class RevisitConfig:
     perturbation: float = 1.0  # initial lateral offset of the convergence test [m]
     perturbation_length: float = 120.0  # straight road of the convergence test [m]
     settle_band: float = 0.1  # |e_lat| below which the vehicle counts as converged [m]
+    ceiling_drives: int = 5  # drives of the test scenario for the ceiling policy (0: no ceiling)
 
 
 def section_metrics(metrics: dict, section: str) -> dict:
@@ -87,6 +97,40 @@ def convergence(policy, vehicle, sim_config, config: RevisitConfig, seed: int) -
     }
 
 
+# (Stanley cross-track gain [1/s], start offset [m]) of the ceiling's drives: varied, so the data cover the
+# scenario's neighbourhood and not one trajectory
+CEILING_DRIVES = ((1.5, 0.0), (1.0, 0.3), (2.0, -0.3), (0.7, 0.5), (3.0, -0.5), (1.5, 0.8), (1.0, -0.8))
+
+
+def ceiling(prepared, setup, path, vehicle, sim_config, config: RevisitConfig, seed: int) -> dict:
+    """The policy imitated from the demonstration plus `ceiling_drives` drives of the test scenario."""
+    import torch
+
+    from llpl.baselines.geometric import Stanley, StanleyConfig
+    from llpl.data.features import Samples, samples_from_log
+    from llpl.learn.imitation import train_il
+    from llpl.policy.controller import PolicyController
+
+    n = config.ceiling_drives
+    if n > len(CEILING_DRIVES):
+        raise ValueError(f"ceiling_drives must be at most {len(CEILING_DRIVES)}, got {n}")
+    parts = [prepared.demo]
+    for k, offset in CEILING_DRIVES[:n]:
+        r = rollout(path, vehicle, Stanley(vehicle, StanleyConfig(k=k)), sim_config, seed=seed,
+                    lateral_offset=offset)  # fmt: skip
+        parts.append(samples_from_log(r.log, window=setup.window))
+    data = Samples.concat(parts)
+    policy, stats = train_il(data, setup.il, torch.Generator().manual_seed(seed), steer_max=vehicle.steer_max)
+    r = rollout(path, vehicle, PolicyController(policy, vehicle), sim_config, seed=seed)
+    return {
+        "drives": n,
+        "samples": len(data),
+        "scenario_samples": len(data) - len(prepared.demo),
+        "completed": r.completed,
+        "metrics": section_metrics(r.metrics, config.section),
+    }
+
+
 def run(config: RevisitConfig = RevisitConfig(), seeds=(0,), cache=None, progress: Progress = None) -> dict:
     from llpl.sim.rollout import SimConfig
     from llpl.track import load_track
@@ -96,7 +140,7 @@ def run(config: RevisitConfig = RevisitConfig(), seeds=(0,), cache=None, progres
     path = load_track(config.track, config.speed)
     sim = SimConfig(model=setup.model)
     per_seed = []
-    total = len(seeds) * (config.revisits + 1)
+    total = len(seeds) * (config.revisits + 1 + bool(config.ceiling_drives))
     done = 0
     for seed in seeds:
         prepared = prepare(setup, seed, cache)
@@ -121,12 +165,19 @@ def run(config: RevisitConfig = RevisitConfig(), seeds=(0,), cache=None, progres
             done += 1
             if progress:
                 progress(done / total)
+        if progress and config.ceiling_drives:
+            done += 1  # counted before the ceiling runs: the bar then waits on the training
         lat = [d["metrics"]["lateral_mean_abs"] for d in drives]
         head = [d["metrics"]["heading_mean_abs"] for d in drives]
+        top = ceiling(prepared, setup, path, vehicle, sim, config, seed) if config.ceiling_drives else None
         per_seed.append(
             {
                 "seed": seed,
                 "drives": drives,
+                "ceiling": top,
+                "ceiling_vs_initial": reduction(top["metrics"]["lateral_mean_abs"], lat[0])
+                if top
+                else math.nan,
                 "reduction_last_vs_initial": reduction(lat[-1], lat[0]),
                 "reduction_last_vs_previous": reduction(lat[-1], lat[-2]) if len(lat) > 1 else float("nan"),
                 "heading_reduction_last_vs_initial": reduction(head[-1], head[0]),
@@ -147,6 +198,16 @@ def run(config: RevisitConfig = RevisitConfig(), seeds=(0,), cache=None, progres
         "reduction_last_vs_initial": spread(s["reduction_last_vs_initial"] for s in per_seed),
         "reduction_last_vs_previous": spread(s["reduction_last_vs_previous"] for s in per_seed),
         "heading_reduction_last_vs_initial": spread(s["heading_reduction_last_vs_initial"] for s in per_seed),
+        "ceiling_lateral_mean_abs": spread(
+            s["ceiling"]["metrics"]["lateral_mean_abs"] for s in per_seed if s["ceiling"] is not None
+        ),
+        "ceiling_vs_initial": spread(s["ceiling_vs_initial"] for s in per_seed),
+        "inverse_residual": {
+            lab: spread(
+                s["drives"][i]["update"]["inverse_residual"] for s in per_seed if s["drives"][i]["update"]
+            )
+            for i, lab in enumerate(labels[:-1])
+        },
         "completed": sum(all(d["completed"] for d in s["drives"]) for s in per_seed),
         "updates_accepted": sum(
             1 for s in per_seed for d in s["drives"] if (d["update"] or {}).get("accepted")
@@ -178,4 +239,8 @@ def _update_summary(record: dict | None) -> dict | None:
         "accepted",
         "gate_reasons",
     )
-    return {k: record.get(k) for k in keep}
+    out = {k: record.get(k) for k in keep}
+    # the incumbent's RMS steering error [rad] on the held-out part of its own execution data
+    mse = ((record.get("gate") or {}).get("held-out") or {}).get("mse_incumbent")
+    out["inverse_residual"] = math.sqrt(mse) if mse is not None and math.isfinite(mse) else None
+    return out

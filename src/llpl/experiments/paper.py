@@ -240,6 +240,8 @@ def diagnostics(result: dict) -> dict:
         d["initial_error"] = spread(
             s["drives"][0]["metrics"]["lateral_mean_abs"] for s in result["per_seed"]
         )["median"]
+        d["ceiling_vs_initial"] = result["summary"].get("ceiling_vs_initial", {}).get("median", math.nan)
+        d["ceiling_error"] = result["summary"].get("ceiling_lateral_mean_abs", {}).get("median", math.nan)
     if name == "curved_road" and result.get("per_seed"):
         d["initial_error"] = spread(
             s["methods"]["il-only"]["overall"]["lateral_mean_abs"]
@@ -288,6 +290,13 @@ def _cause(d: dict, claim: Claim) -> str:
         return (
             "the machine is a shared 2-core CPU; the A-GEM epochs and the gate's checks cost seconds there."
         )
+    if claim.kind == "reduction" and math.isfinite(d.get("ceiling_vs_initial", math.nan)):
+        if d["ceiling_vs_initial"] > claim.paper:
+            return (
+                f"no policy of this structure gets that far here: imitating the demonstration plus complete "
+                f"data of the scenario itself (the ceiling) reaches {d['ceiling_error']:.3f} m, "
+                f"{d['ceiling_vs_initial']:+.1f} % against the initial policy."
+            )
     if d["updates"] and d["accepted"] < d["updates"] / 2:
         return (
             f"the update gate rejected {d['updates'] - d['accepted']} of {d['updates']} updates (the "

@@ -170,6 +170,10 @@ def dlc_revisits_figure(result: dict):
         ax[1, 0].plot(tr["s"], np.degrees(tr["e_psi"]), lw=1, label=d["label"])
         cv = d["convergence"]["trace"]
         ax[1, 1].plot(cv["s"], cv["e_lat"], lw=1, label=d["label"])
+    top = seed.get("ceiling")
+    if top is not None:  # the ceiling's mean deviation: the level complete scenario data reaches
+        ax[0, 1].axhline(top["metrics"]["lateral_mean_abs"], color="k", ls=":", lw=1,
+                         label=f"ceiling mean |e| ({top['drives']} scenario drives)")  # fmt: skip
     ax[0, 0].set(xlabel="x [m]", ylabel="y [m]", title=f"paths ({result['track']}, seed {seed['seed']})")
     ax[0, 1].set(xlabel="s [m]", ylabel="lateral deviation [m]", title="lateral deviation (Fig. 4)")
     ax[1, 0].set(xlabel="s [m]", ylabel="heading deviation [deg]", title="heading deviation")

@@ -96,6 +96,15 @@ def dlc_revisits(result: dict) -> dict:
         ]
     )
     rows.append(["2nd vs 1st [%]", med(s["reduction_last_vs_previous"]), "", "", ""])
+    if s.get("ceiling_lateral_mean_abs", {}).get("n"):
+        drives = result["per_seed"][0]["ceiling"]["drives"]
+        label = f"ceiling: demonstration + {drives} drives of the scenario"
+        rows.append([label, med(s["ceiling_lateral_mean_abs"]), "", "", ""])
+        rows.append(["ceiling vs initial [%]", med(s["ceiling_vs_initial"]), "", "", ""])
+    for lab, spread in s.get("inverse_residual", {}).items():
+        rows.append(
+            [f"{lab}: incumbent's RMS error on its own drive [mrad]", med(spread, 3, 1e3), "", "", ""]
+        )
     return table(
         f"Double lane change revisits ({result['track']}, {s['updates_accepted']} of {s['updates']} updates "
         f"accepted, {s['completed']} of {len(result['seeds'])} seeds completed every drive)",
