@@ -66,6 +66,47 @@ def test_projection_gives_signed_errors_and_is_incremental():
     assert right.index == left.index + 10
 
 
+def _nearest_by_scanning(xs, ys, px, py, hint, window):
+    """The projection's definition: every segment in the window, the first of equal distances."""
+    lo, hi = max(0, hint - window), min(len(xs) - 1, hint + window)
+    best = (np.inf, lo, 0.0)
+    for i in range(lo, hi):
+        dx, dy = xs[i + 1] - xs[i], ys[i + 1] - ys[i]
+        t = min(max(((px - xs[i]) * dx + (py - ys[i]) * dy) / (dx * dx + dy * dy), 0.0), 1.0)
+        d2 = (xs[i] + t * dx - px) ** 2 + (ys[i] + t * dy - py) ** 2
+        if d2 < best[0]:
+            best = (d2, i, t)
+    return best[1], best[2], np.sqrt(best[0])
+
+
+def test_projection_skips_segments_but_finds_the_nearest_exactly(rng):
+    """The search skips segments that the triangle inequality rules out; on paths that come back close to
+    themselves (a hairpin, a spiral, the DLC) and points near and far, it returns what scanning every
+    segment of the window returns, bit for bit."""
+    from llpl.track import double_lane_change
+    from llpl.track.path import _project
+
+    line = np.linspace(0.0, 50.0, 51)
+    turn = np.linspace(-np.pi / 2, np.pi / 2, 12)[1:-1]
+    hairpin = Path.from_points(  # out along y = 0, a 1.5 m U-turn, back along y = 3
+        np.r_[line, 50.0 + 1.5 * np.cos(turn), line[::-1]],
+        np.r_[0 * line, 1.5 + 1.5 * np.sin(turn), 3 + 0 * line],
+    )
+    th = np.linspace(0, 6 * np.pi, 400)
+    spiral = Path.from_points((10 + 2 * th) * np.cos(th), (10 + 2 * th) * np.sin(th))
+    paths = [hairpin, spiral, double_lane_change(12.0, 1.8)]
+    for path in paths:
+        n = len(path)
+        for _ in range(300):
+            k = int(rng.integers(n))
+            px, py = path.x[k] + rng.normal(0, rng.choice([0.1, 2.0, 20.0])), path.y[k] + rng.normal(0, 2.0)
+            hint = int(np.clip(k + rng.integers(-30, 30), 0, n - 1))
+            for h, w in ((hint, 200), (n // 2, n), (hint, 5)):
+                i, t, e = _project(path.x, path.y, px, py, h, w, path.chord)
+                i_ref, t_ref, d_ref = _nearest_by_scanning(path.x, path.y, px, py, h, w)
+                assert (i, t, abs(e)) == (i_ref, t_ref, d_ref)
+
+
 def test_circle_curvature_and_pose_ahead():
     th = np.linspace(0, np.pi, 200)
     path = Path.from_points(50 * np.sin(th), 50 * (1 - np.cos(th)))

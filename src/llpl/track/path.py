@@ -9,6 +9,7 @@ searches a small window around the last match instead of the whole path.
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 from typing import NamedTuple
 
 import numba
@@ -23,26 +24,46 @@ def wrap(angle):
 
 
 @numba.njit(cache=True)
-def _project(xs, ys, px, py, hint, window):
+def _segment(xs, ys, px, py, i):
+    """(t, squared distance) of the point on segment i nearest to (px, py)."""
+    dx = xs[i + 1] - xs[i]
+    dy = ys[i + 1] - ys[i]
+    l2 = dx * dx + dy * dy
+    t = ((px - xs[i]) * dx + (py - ys[i]) * dy) / l2
+    t = min(max(t, 0.0), 1.0)
+    qx = xs[i] + t * dx - px
+    qy = ys[i] + t * dy - py
+    return t, qx * qx + qy * qy
+
+
+@numba.njit(cache=True)
+def _project(xs, ys, px, py, hint, window, chord):
     """Nearest segment to (px, py) among segments [hint - window, hint + window]; returns (i, t, e).
 
-    i: segment start index, t in [0, 1] along the segment, e: signed lateral distance (left positive).
+    i: segment start index (the lowest on a tie), t in [0, 1] along the segment, e: signed lateral distance
+    (left positive). `chord` bounds every segment's length [m]. Exact, but it does not visit every segment:
+    sweeping away from the hint, a point at distance d from sample i cannot have a segment within
+    d - k * chord among the k segments after i (triangle inequality), so those whose bound exceeds the
+    best distance found so far are skipped (with a 1e-9 m margin for rounding).
     """
     n = xs.shape[0]
     lo = max(0, hint - window)
-    hi = min(n - 1, hint + window)
+    hi = min(n - 1, hint + window)  # segments lo .. hi - 1
+    start = min(max(hint, lo), hi - 1)
     best_i, best_t, best_d2 = lo, 0.0, 1e300
-    for i in range(lo, hi):
-        dx = xs[i + 1] - xs[i]
-        dy = ys[i + 1] - ys[i]
-        l2 = dx * dx + dy * dy
-        t = ((px - xs[i]) * dx + (py - ys[i]) * dy) / l2
-        t = min(max(t, 0.0), 1.0)
-        qx = xs[i] + t * dx - px
-        qy = ys[i] + t * dy - py
-        d2 = qx * qx + qy * qy
-        if d2 < best_d2:
-            best_i, best_t, best_d2 = i, t, d2
+    best_d = 1e300
+    for direction in (1, -1):
+        i = start if direction == 1 else start - 1
+        while lo <= i < hi:
+            t, d2 = _segment(xs, ys, px, py, i)
+            if d2 < best_d2 or (d2 == best_d2 and i < best_i):
+                best_i, best_t, best_d2 = i, t, d2
+                best_d = np.sqrt(d2)
+            # distance to the sample the sweep leaves from: bounds the next segments' distances
+            j = i + 1 if direction == 1 else i
+            dv = np.sqrt((px - xs[j]) ** 2 + (py - ys[j]) ** 2)
+            q = (dv - best_d - 1e-9) / chord if chord > 0.0 else 0.0
+            i += direction * (int(min(q, 1e9)) - 2 if q > 3.0 else 1)
     dx = xs[best_i + 1] - xs[best_i]
     dy = ys[best_i + 1] - ys[best_i]
     cross = dx * (py - ys[best_i]) - dy * (px - xs[best_i])
@@ -51,9 +72,9 @@ def _project(xs, ys, px, py, hint, window):
 
 
 @numba.njit(cache=True)
-def _project_pose(xs, ys, ss, psis, px, py, yaw, hint, window):
+def _project_pose(xs, ys, ss, psis, px, py, yaw, hint, window, chord):
     """`_project` plus arc length, path heading and the wrapped heading error."""
-    i, t, e = _project(xs, ys, px, py, hint, window)
+    i, t, e = _project(xs, ys, px, py, hint, window, chord)
     s = ss[i] + t * (ss[i + 1] - ss[i])
     psi = psis[i] + t * (psis[i + 1] - psis[i])
     e_psi = (yaw - psi + np.pi) % (2.0 * np.pi) - np.pi
@@ -187,8 +208,16 @@ class Path:
         """Project a pose. With hint < 0 the whole path is searched (use once, at the start)."""
         if hint < 0:
             hint, window = len(self.s) // 2, len(self.s)
-        i, s, e, e_psi, psi = _project_pose(self.x, self.y, self.s, self.psi, px, py, yaw, hint, window)
+        chord = self.chord
+        i, s, e, e_psi, psi = _project_pose(
+            self.x, self.y, self.s, self.psi, px, py, yaw, hint, window, chord
+        )
         return Projection(i, s, e, e_psi, float(self.kappa[i]), psi)
+
+    @cached_property
+    def chord(self) -> float:
+        """The longest segment [m] (about DS): bounds distances for the projection's search."""
+        return float(np.max(np.hypot(np.diff(self.x), np.diff(self.y)))) if len(self.x) > 1 else 0.0
 
     def index_at(self, s: float) -> int:
         return int(min(max(s / DS, 0), len(self.s) - 1))
