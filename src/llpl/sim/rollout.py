@@ -2,7 +2,10 @@
 controller through it, and the Gymnasium environment wraps the same `Simulation`.
 
 One control step (period dt, 10 ms by default):
-  controller(obs) -> steering command -> dead time -> [servo + RK4 plant, compiled] -> sensors -> obs
+  controller(obs) -> steering command -> [dead time -> speed controller -> servo + RK4 plant -> sensors
+  -> projection -> checks, one compiled call: llpl.sim.step] -> obs
+The Python side of a step is the controller, that call and building the `Observation` (about 2 us);
+`disturbance` and `speed_profile` callables add their own cost when given.
 """
 
 from __future__ import annotations
@@ -13,15 +16,18 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from llpl.sim import step as S
 from llpl.sim.metrics import tracking_metrics
-from llpl.sim.sensors import SensorBank, SensorConfig
+from llpl.sim.sensors import CHANNELS, SensorConfig, flat_config
+from llpl.sim.step import control_step
 from llpl.track.path import Path
 from llpl.types import Controller, Log, Observation
-from llpl.vehicle.actuator import ActuatorConfig, DeadTime, SpeedController, SpeedControllerConfig
-from llpl.vehicle.integrate import plant_step, substeps
+from llpl.vehicle.actuator import ActuatorConfig, SpeedControllerConfig
+from llpl.vehicle.integrate import advance, substeps
 from llpl.vehicle.models import get_model
 from llpl.vehicle.params import Vehicle
 
+_observation = tuple.__new__  # Observation(*fields) without the keyword-argument handling (0.4 us less)
 TRUTH = ("x", "y", "yaw", "v_x", "v_y", "yaw_rate", "a_x", "a_y", "delta")  # order of models.outputs
 LOST = 8.0  # lateral error [m] beyond which the run is abandoned as lost
 
@@ -48,6 +54,10 @@ class Simulation:
     the observation are zero, the speed reference comes from `speed_profile(t)`, and the run ends after
     `duration` seconds. `disturbance(t, x, rng) -> x` may perturb the plant state after each step (rough
     terrain); `lost` is the lateral error [m] at which a run is abandoned (None: never).
+
+    Each step is one compiled call (`llpl.sim.step`): the state lives in its arrays; `x` (plant state) and
+    `out` (outputs, see `models.outputs`) are views into them. The two callables cost a Python call each
+    when given (and a disturbance a second compiled call).
     """
 
     def __init__(
@@ -81,15 +91,20 @@ class Simulation:
         self.speed_profile = speed_profile
         self.lost_limit = lost
         self.initial_speed = initial_speed
-        self._step = plant_step(vehicle.p)
+        self._step = control_step(vehicle.p)
         self._n_sub = substeps(config.dt, config.max_sub_dt or self.model.max_dt)
         self._dead_steps = int(round(config.actuator.dead_time / config.dt))
+        if path is not None:
+            cols = (path.x, path.y, path.s, path.psi, path.kappa, path.speed, path.section)
+            self._path = np.ascontiguousarray(np.vstack(cols), dtype=np.float64)
+        else:
+            self._path = np.zeros((7, 2))
+        self._noisy = bool(flat_config(config.sensors)[2].any())
 
     # ------------------------------------------------------------------ lifecycle
     def reset(self) -> Observation:
-        p, path = self.vehicle.p, self.path
+        p, path, c = self.vehicle.p, self.path, self.config
         self.rng = np.random.default_rng(self.seed)
-        self.t = 0.0
         x0, y0, psi0 = path.pose_at(self.s_start) if path is not None else (0.0, 0.0, 0.0)
         x0 -= self.lateral_offset * np.sin(psi0)
         y0 += self.lateral_offset * np.cos(psi0)
@@ -101,88 +116,108 @@ class Simulation:
             v0 = float(path.speed[path.index_at(self.s_start)])
         # (x0, y0) is the centre of gravity; the kinematic model's state is the rear axle
         ref = p.b if self.model.name == "ks" else 0.0
-        self.x = self.model.initial_state(
+        state = self.model.initial_state(
             p, x=x0 - ref * np.cos(psi0), y=y0 - ref * np.sin(psi0), yaw=psi0, speed=v0
         )
-        self.out = np.zeros(9)
-        self._step(self.model.id, self.x.copy(), 0.0, 0.0, 1e-6, 1, 0.1, self.out)  # outputs at t = 0
+        fs, ints = S.layout(len(state), self._dead_steps, 4096 if self._noisy else S.Z_PER_STEP)
+        ints[S.MODEL], ints[S.N_SUB] = self.model.id, self._n_sub
+        ints[S.HAS_PATH], ints[S.V_EXT] = path is not None, self.speed_profile is not None
+        ints[S.DISTURB] = self.disturbance is not None
+        sc = c.speed_controller
+        fs[: S.PERIOD] = (c.dt, c.actuator.tau, sc.kp, sc.ki, sc.a_max, self.s_end,
+                          np.inf if self.duration is None else self.duration,
+                          np.inf if self.lost_limit is None else self.lost_limit,
+                          path.chord if path is not None else 0.0)  # fmt: skip
+        fs[S.PERIOD : S.NOISE + 5] = np.concatenate(flat_config(c.sensors))
+        self._fs, self._ints = fs, ints
+        self.x = S.block(fs, ints, S.X_AT, len(state))
+        self.out = S.block(fs, ints, S.OUT_AT, 9)
+        self._z = S.block(fs, ints, S.Z_AT, ints[S.Z_LEN])
+        self.x[:] = state
+        advance(self.model.id, state.copy(), 0.0, 0.0, p, 1e-6, 1, 0.1, self.out)  # outputs at t = 0
         self.out[:3] = (x0, y0, psi0)
-        self.sensors = SensorBank(self.config.sensors, self.rng)
-        self.delay = DeadTime(self._dead_steps)
-        self.speed_ctrl = SpeedController(self.config.speed_controller)
-        self.hint = -1
-        self.done = False
-        self.lost = False
-        self.diverged = False  # the plant left its domain (non-finite state)
-        self._rows: list[tuple] = []
-        self._truth: list[np.ndarray] = []
-        return self._observe()
+        if self._noisy:
+            self._z[:] = self.rng.standard_normal(len(self._z))
+        if self.duration is not None:  # the log's first size; doubled when full
+            rows = self.duration / c.dt
+        else:  # at the reference speed
+            rows = (self.s_end - self.s_start) / max(float(np.mean(path.speed)) * c.dt, 1e-3)
+        self._log = np.zeros((int(min(max(rows, 0.0), 2.0**16)) + 16, S.N_COLS))
+        self.done = self.lost = self.diverged = False  # diverged: the plant left its domain (non-finite)
+        v_ext = float(self.speed_profile(0.0)) if self.speed_profile is not None else 0.0
+        return self._finish(S.observe(v_ext, fs, ints, self._path, self._log))
+
+    @property
+    def t(self) -> float:
+        """Simulated time [s]."""
+        return float(self._fs[S.T])
 
     def step(self, command: float) -> Observation:
         if self.done:
             raise RuntimeError("step() called on a finished simulation; call reset()")
-        c = self.config
-        command = float(command)
-        self._record(command)
-        applied = self.delay(command)
-        accel = self.speed_ctrl(self._obs.v_ref, self._obs.speed, c.dt)
+        v_ext = 0.0
+        if self.speed_profile is not None:
+            v_ext = float(self.speed_profile(self.t + self.config.dt))
         try:
-            x = self._step(self.model.id, self.x, applied, accel, c.dt, self._n_sub, c.actuator.tau, self.out)
+            r = self._step(float(command), v_ext, self._fs, self._ints, self._path, self._log)
         except ZeroDivisionError:  # CommonRoad's tyre slip divides by wheel speeds: a spinning car
-            x = np.full_like(self.x, np.nan)
-        self.t += c.dt
-        if not (np.isfinite(x).all() and np.isfinite(self.out).all()):
+            self._fs[S.T] += self.config.dt
+            r = (S.DONE | S.LOST | S.DIVERGED,)
+        if self.disturbance is not None and not r[0]:
+            r = self._disturb(v_ext)
+        if r[0]:
+            return self._finish(r)
+        self._obs = obs = _observation(Observation, (*r[1:], self.path))
+        return obs
+
+    # ------------------------------------------------------------------ internals
+    def _disturb(self, v_ext: float) -> tuple:
+        ints = self._ints
+        pending = self._fs[ints[S.PEND_AT] : ints[S.PEND_AT] + ints[S.N_X]]
+        x = self.disturbance(self.t, pending.copy(), self.rng)
+        if not np.isfinite(x).all():
+            return (S.DONE | S.LOST | S.DIVERGED,)
+        self.x[:] = x
+        return S.observe(v_ext, self._fs, ints, self._path, self._log)
+
+    def _finish(self, r: tuple) -> Observation:
+        """The slow part of a step: end of the run, a full log, used-up normals."""
+        status = r[0]
+        if status & S.DIVERGED:
             # the vehicle left the model's domain (spun out): the run ends here, as lost; the log keeps
             # everything up to the last valid step
             self.done = self.lost = self.diverged = True
             return self._obs
-        if self.disturbance is not None:
-            x = self.disturbance(self.t, x, self.rng)
-            if not np.isfinite(x).all():
-                self.done = self.lost = self.diverged = True
-                return self._obs
-        self.x = x
-        return self._observe()
-
-    # ------------------------------------------------------------------ internals
-    def _observe(self) -> Observation:
-        o = self.out
-        sensors = self.sensors
-        sensors.sample(self.t, {"imu": o[5:8], "speed": o[3:4], "steering": o[8:9]}, self.config.dt)
-        imu, spd, steer = sensors.latest["imu"], sensors.latest["speed"], sensors.latest["steering"]
-        if self.path is not None:
-            pr = self.path.project(o[0], o[1], o[2], self.hint)
-            self.hint = i = pr.index
-            s, e_lat, e_psi, kappa = pr.s, pr.e_lat, pr.e_psi, pr.kappa
-            v_ref, section = float(self.path.speed[i]), int(self.path.section[i])
-        else:
-            i, s, e_lat, e_psi, kappa, v_ref, section = 0, 0.0, 0.0, 0.0, 0.0, 0.0, 0
-        if self.speed_profile is not None:
-            v_ref = float(self.speed_profile(self.t))
-        self.lost = self.lost_limit is not None and abs(e_lat) > self.lost_limit
-        timeout = self.duration is not None and self.t >= self.duration - 1e-9
-        self.done = s >= self.s_end or self.lost or timeout
-        self._obs = Observation(
-            self.t, o[0], o[1], o[2], spd[0], imu[0], imu[1], imu[2], steer[0], s, e_lat, e_psi,
-            kappa, v_ref, section, i, self.path,
-        )  # fmt: skip
+        if status & S.GROW:
+            log = np.zeros((2 * len(self._log), S.N_COLS))
+            log[: len(self._log)] = self._log
+            self._log = log
+        if status & S.REFILL and self._noisy:  # keep the unused normals: one stream, drawn in blocks
+            z, k = self._z, int(self._ints[S.Z_POS])
+            rest = len(z) - k
+            z[:rest] = z[k:]
+            z[rest:] = self.rng.standard_normal(len(z) - rest)
+            self._ints[S.Z_POS] = 0
+        self.done, self.lost = bool(status & S.DONE), bool(status & S.LOST)
+        self._obs = _observation(Observation, (*r[1:], self.path))
         return self._obs
-
-    def _record(self, command: float) -> None:
-        ob = self._obs
-        self._rows.append((ob.t, command, ob.s, ob.e_lat, ob.e_psi, ob.kappa, ob.v_ref, ob.section))
-        self._truth.append(self.out.copy())
 
     def log(self) -> Log:
         """The log so far: sensor streams at their rates, plus ground truth and control at dt."""
-        rows = np.asarray(self._rows, dtype=float).reshape(-1, 8)
-        truth = np.asarray(self._truth, dtype=float).reshape(-1, 9)
-        cols = ("t", "command", "s", "e_lat", "e_psi", "kappa", "v_ref", "section")
-        control = {c: rows[:, i] for i, c in enumerate(cols)}
+        ints, log = self._ints, self._log
+        rows = log[: ints[S.N_ROWS]]
+        control = {c: rows[:, i].copy() for i, c in enumerate(S.CONTROL)}
         control["section"] = control["section"].astype(np.int64)
-        streams = self.sensors.streams()
+        streams = {}
+        for k, (name, channels) in enumerate(CHANNELS.items()):
+            rec = log[: ints[S.N_REC + k], S.REC_AT[k] : S.REC_AT[k] + 1 + len(channels)]
+            streams[name] = {
+                "t": rec[:, 0].copy(),
+                **{ch: rec[:, 1 + j].copy() for j, ch in enumerate(channels)},
+            }
         streams["control"] = control
-        streams["truth"] = {"t": control["t"], **{c: truth[:, i] for i, c in enumerate(TRUTH)}}
+        truth = rows[:, S.TRUTH_AT : S.TRUTH_AT + 9]
+        streams["truth"] = {"t": control["t"], **{c: truth[:, i].copy() for i, c in enumerate(TRUTH)}}
         meta = {
             "source": "simulation",
             "vehicle": self.vehicle.name,

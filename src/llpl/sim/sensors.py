@@ -4,13 +4,14 @@ Each channel has configurable white noise (standard deviation), a constant bias 
 (standard deviation of the recorded stamp around the true sample time). All zero by default, as in the
 paper's simulated experiments. IMU conventions follow REP-145: body frame x forward, y left, z up;
 accelerations in m/s^2 (measured on a level, yaw-aligned platform, so without gravity components), rates
-in rad/s.
+in rad/s. Sampling is compiled (`sample`) and runs inside the simulation's compiled step (llpl.sim.step).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 
 
@@ -52,44 +53,60 @@ class SensorConfig:
         )
 
 
-class SensorBank:
-    """Samples the true outputs at each sensor's rate and keeps the latest reading of each."""
+# One flat layout for the compiled step (llpl.sim.step): the five channel values in CHANNELS order
+# (imu: 3, speed: 1, steering: 1), where each stream's values come from in `models.outputs`, and where its
+# records start in the step's log rows (stamp, values).
+START = (0, 3, 4)  # first channel value of each stream
+WIDTH = (3, 1, 1)  # channels per stream
+SOURCE = (5, 6, 7, 3, 8)  # outputs index of each channel value: yaw rate, a_x, a_y, v_x, delta
+STAMP_GAP = 1e-4  # a logger stamps in order: jittered stamps stay this much [s] after the previous one
 
-    def __init__(self, config: SensorConfig, rng: np.random.Generator, t0: float = 0.0):
-        self.specs = {name: getattr(config, name) for name in CHANNELS}
-        self.rng = rng
-        self.next_t = {name: t0 for name in CHANNELS}
-        self.period = {name: 1.0 / spec.rate for name, spec in self.specs.items()}
-        self.latest = {name: np.zeros(len(ch)) for name, ch in CHANNELS.items()}
-        self.records: dict[str, list] = {name: [] for name in CHANNELS}
-        n = {name: len(ch) for name, ch in CHANNELS.items()}
-        self._noise = {
-            k: np.resize(np.asarray(s.noise or (0.0,), float), n[k]) for k, s in self.specs.items()
-        }
-        self._bias = {k: np.resize(np.asarray(s.bias or (0.0,), float), n[k]) for k, s in self.specs.items()}
-        self._noisy = {k: bool(np.any(self._noise[k]) or s.jitter) for k, s in self.specs.items()}
 
-    def sample(self, t: float, truth: dict[str, np.ndarray], dt: float) -> None:
-        """Sample every sensor whose next sample time falls within this control step [t - dt/2, t + dt/2)."""
-        for name, values in truth.items():
-            if t + 0.5 * dt <= self.next_t[name]:
-                continue
-            self.next_t[name] += self.period[name]
-            reading = values + self._bias[name]
-            stamp = t
-            if self._noisy[name]:
-                reading = reading + self._noise[name] * self.rng.standard_normal(len(values))
-                spec = self.specs[name]
-                if spec.jitter:  # a logger stamps in order: keep stamps strictly increasing
-                    stamp = t + spec.jitter * self.rng.standard_normal()
-                    if self.records[name]:
-                        stamp = max(stamp, self.records[name][-1][0] + 1e-4)
-            self.latest[name] = reading
-            self.records[name].append((stamp, *reading))
+def flat_config(config: SensorConfig) -> tuple[np.ndarray, ...]:
+    """Per stream: period [s], jitter [s], noisy (0/1); per channel value: bias, noise std."""
+    specs = [getattr(config, name) for name in CHANNELS]
 
-    def streams(self) -> dict[str, dict[str, np.ndarray]]:
-        out = {}
-        for name, ch in CHANNELS.items():
-            arr = np.asarray(self.records[name], dtype=float).reshape(-1, len(ch) + 1)
-            out[name] = {"t": arr[:, 0], **{c: arr[:, i + 1] for i, c in enumerate(ch)}}
-        return out
+    def per_channel(field: str) -> np.ndarray:  # a spec's tuple, repeated or cut to its stream's width
+        values = [
+            np.resize(np.asarray(getattr(s, field) or (0.0,), float), w)
+            for s, w in zip(specs, WIDTH, strict=True)
+        ]
+        return np.concatenate(values)
+
+    bias, noise = per_channel("bias"), per_channel("noise")
+    period = np.array([1.0 / s.rate for s in specs])
+    jitter = np.array([s.jitter for s in specs], dtype=float)
+    noisy = [bool(np.any(noise[a : a + w]) or s.jitter) for s, a, w in zip(specs, START, WIDTH, strict=True)]
+    return period, jitter, np.array(noisy, dtype=float), bias, noise
+
+
+@numba.njit(cache=True)
+def sample(t, dt, out, next_t, period, jitter, noisy, bias, noise, latest, z, zpos, log, counts, at):
+    """Sample every stream whose next sample time falls within this control step [t - dt/2, t + dt/2).
+
+    `out` holds the true outputs (models.outputs), `latest` the readings (held between samples), `z`
+    standard normals consumed from `zpos` on (returns the new position). Stream k appends (stamp, readings)
+    to `log` at row counts[k], columns from at[k]. A noisy stream draws one normal per channel, then one for
+    the stamp if it has jitter.
+    """
+    for k in range(3):
+        if t + 0.5 * dt <= next_t[k]:
+            continue
+        next_t[k] += period[k]
+        stamp = t
+        row, col = counts[k], at[k]
+        for j in range(START[k], START[k] + WIDTH[k]):
+            reading = out[SOURCE[j]] + bias[j]
+            if noisy[k]:
+                reading = reading + noise[j] * z[zpos]
+                zpos += 1
+            latest[j] = reading
+            log[row, col + 1 + j - START[k]] = reading
+        if noisy[k] and jitter[k]:
+            stamp = t + jitter[k] * z[zpos]
+            zpos += 1
+            if row > 0 and log[row - 1, col] + STAMP_GAP > stamp:
+                stamp = log[row - 1, col] + STAMP_GAP
+        log[row, col] = stamp
+        counts[k] = row + 1
+    return zpos

@@ -73,10 +73,11 @@ def plant_step(p: ParamsNT):
     """A step function with the vehicle's parameters baked in as compile-time constants.
 
     Passing the ~100-field parameter tuple from Python on every call costs about 15 us of unboxing; a
-    closure freezes it instead (about 1 s to compile once per vehicle and process).
+    closure freezes it instead. numba caches a closure on disk keyed by the values it closes over, so the
+    compilation (a few seconds) happens once per vehicle parameter set, not once per process.
     """
 
-    @numba.njit
+    @numba.njit(cache=True)
     def step(model, x, delta_cmd, accel, dt, n_sub, tau, out):
         return advance(model, x, delta_cmd, accel, p, dt, n_sub, tau, out)
 
