@@ -89,6 +89,14 @@ def _toy_sum(v):
     return v[0] + 2.0 * v[1] + 3.0 * v[2] + 4.0 * v[len(v) - 1]
 
 
+def _toy_pair(x):
+    """A list of fixed length, only indexed and returned: it becomes two locals and a tuple."""
+    r = [math.cos(x[0])]
+    r.append(r[0] * 2.0 + math.cos(x[0]))
+    r[0] += 1.0
+    return r
+
+
 def test_source_rewrite_keeps_the_semantics():
     from llpl.vehicle.models import _compile, _rewrite
 
@@ -100,6 +108,7 @@ def test_source_rewrite_keeps_the_semantics():
         total_py, a_py = _toy(x_py, 0.8)
         total_nb, a_nb = toy(x_nb, 0.8)
         assert total_nb == total_py and list(a_nb) == a_py and list(x_nb) == x_py
+        assert list(_compile(_toy_pair, {})(x0)) == _toy_pair(list(x0))
 
 
 def test_parameter_overrides_change_only_the_named_field():

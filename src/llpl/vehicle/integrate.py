@@ -20,12 +20,23 @@ from llpl.vehicle.params import ParamsNT
 def rk4_increment(model: int, x, u, p, h: float):
     """The classical Runge-Kutta slope (k1 + 2 k2 + 2 k3 + k4) / 6 over a step of size h [s]: the mean
     derivative over the step. CommonRoad's MB and STD functions clip negative wheel speeds in their
-    argument, so each stage gets its own array."""
-    k1 = rhs(model, x.copy(), u, p)
-    k2 = rhs(model, x + 0.5 * h * k1, u, p)
-    k3 = rhs(model, x + 0.5 * h * k2, u, p)
-    k4 = rhs(model, x + h * k3, u, p)
-    return (k1 + 2.0 * k2 + 2.0 * k3 + k4) / 6.0
+    argument, so the stages go through a copy (one buffer, rewritten for each stage; written out as loops,
+    the arithmetic is that of the array expressions, element by element, without their temporaries)."""
+    n = x.shape[0]
+    stage = x.copy()
+    k1 = rhs(model, stage, u, p)
+    for i in range(n):
+        stage[i] = x[i] + 0.5 * h * k1[i]
+    k2 = rhs(model, stage, u, p)
+    for i in range(n):
+        stage[i] = x[i] + 0.5 * h * k2[i]
+    k3 = rhs(model, stage, u, p)
+    for i in range(n):
+        stage[i] = x[i] + h * k3[i]
+    k4 = rhs(model, stage, u, p)
+    for i in range(n):
+        stage[i] = (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]) / 6.0
+    return stage
 
 
 @numba.njit(cache=True)
@@ -59,11 +70,13 @@ def advance(model: int, x, delta_cmd: float, accel: float, p, dt: float, n_sub: 
     u = np.empty(2)
     u[1] = accel
     mean_xdot = np.zeros_like(x)
+    x = x.copy()
     for _ in range(n_sub):
         u[0] = servo_rate(delta_cmd, x[2], tau, h, p)
         slope = rk4_increment(model, x, u, p, h)
-        x = x + h * slope
-        mean_xdot += slope / n_sub
+        for i in range(x.shape[0]):  # x = x + h * slope; mean_xdot += slope / n_sub
+            x[i] = x[i] + h * slope[i]
+            mean_xdot[i] += slope[i] / n_sub
     outputs(model, x, mean_xdot, p, out)
     return x
 

@@ -10,21 +10,33 @@ Before compiling, each function's source goes through two mechanical, semantics-
 syntax tree (`_rewrite`; a function whose source cannot be read, or that defines nested scopes, is
 compiled as it is):
 
-1. **Lists become arrays.** A local list built with `name = []` / `list()` / `[a, b]` and `name.append(e)`
-   becomes a preallocated float64 array with a fill counter `name_n`: appends write `name[name_n]`, reads
-   `name[i]` stay, any other read (returned, passed on) is the filled slice `name[:name_n]`. The capacity
-   is the longest literal plus the number of appends, so a name qualifies only if every use is one of
-   those forms and no append sits in a loop. numba's typed lists are slower to build and read (measured:
-   the MB right-hand side about 15 % faster). The lists of CommonRoad's models hold floats (inputs,
-   derivatives, tyre forces), as numba's list typing already made them.
+1. **Lists become locals or arrays.** numba's typed lists cost an allocation and reflection on every
+   build and read. A local list built with `name = []` / `list()` / `[a, b]` and `name.append(e)`, used
+   only in those forms, as `name[i]` or as a plain read (returned, passed on), and never appended to in a
+   loop, becomes
+   (a) plain locals `name_0, name_1, ...` when its length is fixed: bound and appended to only by the
+       function's top-level statements, read and written only as `name[k]` with a constant k after element
+       k exists, and leaving the function only by `return name`, which returns a tuple (the tyre model's
+       `res`, the kinematic models' `u` and `f`); or else
+   (b) a preallocated float64 array with a fill counter `name_n`: appends write `name[name_n]`, `name[i]`
+       stays, any other read is the filled slice `name[:name_n]`; the capacity is the longest literal plus
+       the number of appends (MB's `u`, `f`, `x_ks`).
+   The lists of CommonRoad's models hold floats (inputs, derivatives, tyre forces), as numba's list
+   typing already made them; a tuple returned where the Python returns a list is only indexed by its
+   callers (anything else would not compile).
 2. **Repeated pure calls on state elements are computed once.** Each `math.<f>(x[k])` (f in sin, cos, tan,
    atan, tanh, exp, fabs: none raises in compiled code) that occurs more than once goes into a local at the
    start of the innermost block holding all its occurrences, where `x` is a parameter that the function
    only indexes (never rebinds, never passes on) and element k is never written in it (writes must have
    constant indices or loop variables of `for i in range(<constants>)`: MB's wheel-spin clipping writes
    x[23:27], STD's x[7] and x[8]). The arguments are assumed not to alias each other, which holds for
-   every call in llpl (each RK4 stage gets its own state array). MB calls cos and sin 76 times on 4 state
-   elements (x[2], x[6], x[13], x[18]); the same libm call on the same value gives the same bits.
+   every call in llpl (state, input and parameters are distinct objects). MB calls cos and sin 76 times on
+   4 state elements (x[2], x[6], x[13], x[18]); the same libm call on the same value gives the same bits.
+
+Measured on MB, one evaluation (medians, all variants compiled in one process on this shared 2-core
+machine): 4.2 us as the package wrote it, 2.85 us with lists as arrays, 2.55 us with fixed lists as locals
+too; rule 2 changes nothing measurable (2.6 us): LLVM already merges most repeated intrinsic calls on the
+same loaded value (the IR of the whole evaluation holds 39 -> 37 cos, 21 -> 20 sin calls).
 
 States follow CommonRoad's numbering (see `Model.names`); inputs are u = [steering velocity [rad/s],
 longitudinal acceleration [m/s^2]].
@@ -115,6 +127,91 @@ def _list_capacity(fn, name: str, where: dict) -> int | None:
         elif isinstance(parent, ast.Subscript) and isinstance(parent.slice, ast.Slice):
             return None
     return None if longest is None else longest + appends
+
+
+def _scalar_list(fn, name: str, where: dict) -> list | None:
+    """The statements creating the elements of a local list `name` that can become plain locals, in order,
+    or None. It must be bound once (`name = <list>`) and appended to (`name.append(e)`) only by statements
+    of the function's top level, be read or written only as `name[k]` (k constant) after element k exists,
+    and leave the function, if at all, by `return name` after its last append."""
+    top = {id(stmt): i for i, stmt in enumerate(fn.body)}
+
+    def line(node):  # index of the top-level statement holding node
+        while id(node) not in top:
+            node = where[id(node)][0]
+        return top[id(node)]
+
+    made, uses = [], []  # (statement index, element count after it); (statement index, k or "return")
+    for node in _names(fn, name):
+        parent = where[id(node)][0]
+        grand = where[id(parent)][0] if id(parent) in where else None
+        if isinstance(node.ctx, ast.Store):
+            if made or id(parent) not in top or _list_capacity(fn, name, where) is None:
+                return None
+            made.append((top[id(parent)], len(getattr(parent.value, "elts", ()))))
+        elif isinstance(parent, ast.Attribute):  # append (checked by _list_capacity)
+            if id(grand) not in where or id(where[id(grand)][0]) not in top:
+                return None
+            made.append((top[id(where[id(grand)][0])], None))
+        elif isinstance(parent, ast.Subscript) and parent.value is node and _index(parent.slice) is not None:
+            uses.append((line(parent), _index(parent.slice)))
+        elif isinstance(parent, ast.Return) and id(parent) in top:
+            uses.append((top[id(parent)], "return"))
+        else:
+            return None
+    made.sort()
+    if not made or made[0][1] is None:
+        return None
+    counts, n = [], 0
+    for i, size in made:
+        n = size if size is not None else n + 1
+        counts.append((i, n))
+    for i, k in uses:
+        before = [c for j, c in counts if j < i]
+        if (
+            not before
+            or (k == "return" and (before[-1] != n or n == 0))
+            or (k != "return" and k >= before[-1])
+        ):
+            return None
+    return [i for i, _ in counts]
+
+
+class _ListsToScalars(ast.NodeTransformer):
+    """Rule 1 of the module docstring, first form: `name = [a]; name.append(b)` -> `name_0 = a; name_1 = b`,
+    `name[k]` -> `name_k`, `return name` -> `return (name_0, name_1)`."""
+
+    def __init__(self, lists: dict):
+        self.lists, self.count = lists, dict.fromkeys(lists, 0)  # name -> {k: local name}
+
+    def visit_Assign(self, node):
+        self.generic_visit(node)
+        name = node.targets[0].id if isinstance(node.targets[0], ast.Name) else None
+        if name not in self.lists:
+            return node
+        elts = getattr(node.value, "elts", [])
+        self.count[name] = len(elts)
+        return [_stmt(f"{self.lists[name][k]} = VALUE", VALUE=e) for k, e in enumerate(elts)] or ast.Pass()
+
+    def visit_Expr(self, node):
+        owner = getattr(getattr(node.value, "func", None), "value", None)
+        if not (isinstance(owner, ast.Name) and owner.id in self.lists):
+            return self.generic_visit(node)
+        k = self.count[owner.id]
+        self.count[owner.id] = k + 1
+        return _stmt(f"{self.lists[owner.id][k]} = VALUE", VALUE=self.visit(node.value.args[0]))
+
+    def visit_Subscript(self, node):
+        if isinstance(node.value, ast.Name) and node.value.id in self.lists:
+            return ast.Name(self.lists[node.value.id][_index(node.slice)], node.ctx)
+        return self.generic_visit(node)
+
+    def visit_Return(self, node):
+        if isinstance(node.value, ast.Name) and node.value.id in self.lists:
+            names = self.lists[node.value.id]
+            items = [ast.Name(names[k], ast.Load()) for k in range(self.count[node.value.id])]
+            return ast.Return(ast.Tuple(items, ast.Load()))
+        return self.generic_visit(node)
 
 
 def _stmt(text: str, **values) -> ast.stmt:
@@ -273,10 +370,15 @@ def _rewrite(func, g: dict):
     used = params | names
     np_name = _fresh(used, "_np")
     where = _parents(fn)
-    lists = {}
+    lists, scalars = {}, {}
     for name in sorted(names - params):
-        if (cap := _list_capacity(fn, name, where)) is not None:
+        if (cap := _list_capacity(fn, name, where)) is None:
+            continue
+        if _scalar_list(fn, name, where) is not None:
+            scalars[name] = [_fresh(used, f"{name}_{k}") for k in range(cap)]
+        else:
             lists[name] = (cap, _fresh(used, f"{name}_n"))
+    _ListsToScalars(scalars).visit(fn)
     _ListsToArrays(lists, np_name).visit(fn)
     if g.get("math") is math and not any(not isinstance(n.ctx, ast.Load) for n in _names(fn, "math")):
         _hoist_pure_calls(fn, used, _parents(fn))
