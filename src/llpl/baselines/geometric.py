@@ -29,27 +29,33 @@ class Stanley:
         self.lf = vehicle.p.a  # CoG to front axle [m]
         self.wheelbase = vehicle.wheelbase
         self.limit = vehicle.steer_max
-        # the reference controller of the loop benchmark: settings as plain floats and the path's curvature
-        # as a list (read once per path), so that a step is Python float arithmetic only (3.9 -> ~1.5 us)
+        # the reference controller of the loop benchmark: settings as plain floats, the path's curvature as
+        # a list (read once per path), the observation unpacked at once, min/max as comparisons (in the
+        # order Python's builtins compare, NaN included): 2.5 -> 1.3 us a step, the same commands
         self._gains = (config.k, config.k_soft, config.k_yaw_rate, config.feedforward)
         self._preview = int(self.lf / DS)  # the front axle's index offset from the CoG's projection
-        self._path, self._kappa = None, []
+        self._path, self._kappa, self._last = None, [], 0
 
     def __call__(self, obs: Observation) -> float:
         k, k_soft, k_yaw_rate, feedforward = self._gains
-        if obs.path is not self._path:
-            self._path, self._kappa = obs.path, obs.path.kappa.tolist()
+        _, _, _, _, speed, yaw_rate, _, _, _, _, e_lat, e_psi, _, _, _, index, path = obs
+        if path is not self._path:
+            self._path, self._kappa = path, path.kappa.tolist()
+            self._last = len(self._kappa) - 1
         # cross-track error of the front axle from the CoG's projection: e_fa = e + l_f sin(e_psi), exact
         # on a straight and within l_f^2 kappa / 2 (a few mm here) on the curves of our tracks
-        e_fa = obs.e_lat + self.lf * math.sin(obs.e_psi)
-        kappa = self._kappa[min(obs.index + self._preview, len(self._kappa) - 1)]
-        v = max(obs.speed, 0.0)
-        delta = -obs.e_psi - math.atan2(k * e_fa, k_soft + v)
+        e_fa = e_lat + self.lf * math.sin(e_psi)
+        i = index + self._preview
+        kappa = self._kappa[self._last if self._last < i else i]  # min(i, last)
+        v = 0.0 if 0.0 > speed else speed  # max(speed, 0)
+        delta = -e_psi - math.atan2(k * e_fa, k_soft + v)
         if feedforward:
             delta += math.atan(self.wheelbase * kappa)
         # damp the yaw rate towards the path's (v * kappa)
-        delta -= k_yaw_rate * (obs.yaw_rate - v * kappa)
-        return max(-self.limit, min(self.limit, delta))
+        delta -= k_yaw_rate * (yaw_rate - v * kappa)
+        limit = self.limit
+        delta = delta if delta < limit else limit  # min(limit, delta)
+        return delta if delta > -limit else -limit  # max(-limit, .)
 
 
 @dataclass(frozen=True)
