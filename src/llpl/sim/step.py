@@ -54,6 +54,8 @@ DONE, LOST, DIVERGED, GROW, REFILL = 1, 2, 4, 8, 16
 Z_PER_STEP = 8  # at most 5 channel normals + 3 stamp normals a step
 
 WINDOW = 200  # projection search window [samples] around the hint
+_F, _I = numba.float64, numba.int64
+_SIGNATURE = (_F, _F, _F[::1], _I[::1], _F[:, ::1], _F[:, ::1])  # step(command, v_ext, fs, ints, path, log)
 
 
 def layout(n_x: int, dead: int, z_len: int) -> tuple[np.ndarray, np.ndarray]:
@@ -175,6 +177,7 @@ def control_step(p: ParamsNT):
         x[:] = new
         return observe(v_ext, fs, ints, path, log)
 
+    step.compile(_SIGNATURE)  # now (compiled or loaded from the cache), not inside the first step's timing
     return step
 
 
