@@ -79,6 +79,30 @@ def test_gate_memory_tolerance_is_its_own_setting(data):
     assert evaluate_gate(predict, _incumbent, heldout, memory, STEER_MAX, config=loose).accepted
 
 
+def test_gate_memory_absolute_tolerance_forgives_a_rise_below_it_only(data):
+    """The memory's MSE doubles: rejected with the relative tolerance alone; accepted when the rise is
+    below the memory's absolute tolerance; rejected again when the tolerance is smaller than the rise."""
+    heldout, memory = data
+    in_memory = {r.tobytes() for r in memory.s}
+
+    def predict(s):
+        mem = np.array([r.tobytes() in in_memory for r in s])
+        return _truth(s) + np.where(mem, math.sqrt(2.0), 0.8) * _error(s)
+
+    rise = float(np.mean(_error(memory.s) ** 2))  # candidate MSE - incumbent MSE on the memory [rad^2]
+    rel = {"memory_rel_tol": 0.25, "slice_rel_tol": 1.5}  # slices: doubling is within, judge the whole
+    assert not evaluate_gate(
+        predict, _incumbent, heldout, memory, STEER_MAX, config=GateConfig(**rel)
+    ).accepted
+    above = GateConfig(**rel, memory_abs_tol=1.01 * rise)
+    assert evaluate_gate(predict, _incumbent, heldout, memory, STEER_MAX, config=above).accepted
+    below = GateConfig(**rel, memory_abs_tol=0.5 * rise)
+    d = evaluate_gate(predict, _incumbent, heldout, memory, STEER_MAX, config=below)
+    assert not d.accepted and d.reasons[0].startswith("memory: MSE")
+    with pytest.raises(ValueError, match="memory_abs_tol"):
+        GateConfig(memory_abs_tol=-1.0)
+
+
 def test_gate_accepts_a_genuinely_better_candidate(data):
     heldout, memory = data
     calls = []

@@ -42,6 +42,7 @@ class GateConfig:
     # Adam, A-GEM does not strictly prevent a small rise of its loss (see learn.agem), so a lineage may want
     # a looser bound here than on the held-out data of the regime being learned.
     memory_rel_tol: float | None = None
+    memory_abs_tol: float | None = None  # the memory's own absolute tolerance [rad^2] (None: overall_abs_tol)
     slice_rel_tol: float = 0.25  # "markedly worse" on one slice: more than 25 % ...
     slice_abs_tol: float = 1e-6  # ... and more than (1 mrad)^2 [rad^2]
     min_slice_samples: int = 50  # slices with fewer samples (in the set being checked) are skipped
@@ -51,8 +52,10 @@ class GateConfig:
     steer_margin: float = 1e-6  # outputs up to steer_max + this [rad] count as within limits
 
     def __post_init__(self):
-        if self.memory_rel_tol is not None and not self.memory_rel_tol >= 0:
-            raise ValueError(f"memory_rel_tol must be >= 0 or None, got {self.memory_rel_tol}")
+        for name in ("memory_rel_tol", "memory_abs_tol"):
+            v = getattr(self, name)
+            if v is not None and not v >= 0:
+                raise ValueError(f"{name} must be >= 0 or None, got {v}")
         for name in ("overall_rel_tol", "overall_abs_tol", "slice_rel_tol", "slice_abs_tol"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
@@ -100,10 +103,11 @@ def _worse(cand: float, inc: float, rel: float, abs_: float) -> bool:
 def _check_set(name, s, delta, cand, inc, config: GateConfig, reasons: list, stats: dict) -> None:
     mc, mi = _mse(cand, delta), _mse(inc, delta)
     stats[name] = {"n": len(delta), "mse_candidate": mc, "mse_incumbent": mi, "slices": {}}
-    rel = config.overall_rel_tol
-    if name == "memory" and config.memory_rel_tol is not None:
-        rel = config.memory_rel_tol
-    if _worse(mc, mi, rel, config.overall_abs_tol):
+    rel, abs_ = config.overall_rel_tol, config.overall_abs_tol
+    if name == "memory":
+        rel = rel if config.memory_rel_tol is None else config.memory_rel_tol
+        abs_ = abs_ if config.memory_abs_tol is None else config.memory_abs_tol
+    if _worse(mc, mi, rel, abs_):
         reasons.append(
             f"{name}: MSE {mc:.4g} rad^2 vs incumbent {mi:.4g} rad^2 ({100 * (mc / mi - 1):+.1f} %, "
             f"tolerance {100 * rel:.1f} %)"

@@ -42,7 +42,11 @@ from llpl.policy.mlp import Normaliser, Policy
 from llpl.types import Log, Observation
 
 METHODS = ("llpl", "lll", "il")
-GATE_DEFAULTS = {"memory_rel_tol": 0.25, "slice_abs_tol": 1e-5}  # see LifelongConfig.gate
+GATE_DEFAULTS = {
+    "memory_rel_tol": 0.25,
+    "memory_abs_tol": 1e-6,
+    "slice_abs_tol": 1e-5,
+}  # see LifelongConfig.gate
 
 
 @dataclass(frozen=True)
@@ -67,7 +71,12 @@ class LifelongConfig:
     # the gate (None: GATE_DEFAULTS below). Measured on DLC updates: exact A-GEM kept the memory's overall MSE
     # unchanged (2.520e-6 vs 2.525e-6 rad^2) while the held-out MSE fell 24x, yet the gate's default slice
     # check rejected it for slices going from 1.3 to 2.2 mrad RMS. A slice is "markedly worse" here only
-    # beyond +25 % AND (3.2 mrad)^2; the closed-loop check judges the behaviour.
+    # beyond +25 % AND (3.2 mrad)^2; the closed-loop check judges the behaviour. The memory as a whole is
+    # "forgotten" only beyond +25 % AND a rise of (1 mrad)^2: measured on a DLC drive of a policy whose
+    # demonstration lacked the test speed (15-20 m/s only), exact A-GEM cut the held-out MSE from 27e-6 to
+    # 9.5e-6 rad^2 and raised the memory's from 0.14e-6 to 0.76e-6 (0.37 to 0.87 mrad RMS: millimetres
+    # over the feature window), which the relative bound alone rejected; accepted, the next drive's mean
+    # |e_lat| fell from 0.191 to 0.081 m.
     gate: object = None  # llpl.learn.gate.GateConfig
     il: ILConfig = field(default_factory=ILConfig)
 
