@@ -234,3 +234,16 @@ def test_field_logs_miniature(tmp_path):
     assert s["initial_samples"] > 1000 and s["further_samples"] > 500
     assert set(s["eval"]) == {"il", "llpl"} and "synthetic" in r["note"]
     assert len(s["raw"]["t"]) > 100 and len(s["raw"]["steer_t"]) < len(s["raw"]["t"])  # 10 Hz vs 100 Hz
+
+
+def test_reproduce_demo_speeds_option_sets_the_demonstration_and_refuses_bad_values():
+    from typer.testing import CliRunner
+
+    from llpl.cli import app
+    from llpl.cli.experiments import _setup
+
+    assert _setup("bmw_320i", "mb", None, "15, 20").demo_speeds == (15.0, 20.0)
+    assert _setup("bmw_320i", "mb", None).demo_speeds == common.Setup().demo_speeds
+    for bad in ("fast", "10,-5"):
+        r = CliRunner().invoke(app, ["reproduce", "--only", "dlc_revisits", "--demo-speeds", bad])
+        assert r.exit_code != 0 and "--demo-speeds" in r.output

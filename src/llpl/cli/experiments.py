@@ -12,13 +12,23 @@ import typer
 from llpl.cli import ModelName, VehicleName, _fail, app, console, progress_bar
 
 
-def _setup(vehicle: str, model: str, demo_minutes: float | None):
+def _setup(vehicle: str, model: str, demo_minutes: float | None, demo_speeds: str | None = None):
     from dataclasses import replace
 
     from llpl.experiments.common import Setup
 
     setup = Setup(vehicle=vehicle, model=model)
-    return replace(setup, demo_minutes=demo_minutes) if demo_minutes else setup
+    if demo_minutes:
+        setup = replace(setup, demo_minutes=demo_minutes)
+    if demo_speeds:
+        try:
+            speeds = tuple(float(v) for v in _csv_list(demo_speeds, "demo-speeds"))
+        except ValueError:
+            _fail(f"--demo-speeds must be comma-separated speeds in m/s, got {demo_speeds!r}")
+        if min(speeds) <= 0:
+            _fail(f"--demo-speeds must be positive [m/s], got {demo_speeds!r}")
+        setup = replace(setup, demo_speeds=speeds)
+    return setup
 
 
 def _csv_list(text: str, what: str) -> tuple[str, ...]:
@@ -52,6 +62,9 @@ def reproduce(
         None, help="CSV track with sections for experiments 3-4 instead of the curved road"
     ),
     demo_minutes: float = typer.Option(None, help="length of the synthetic demonstration [min]"),
+    demo_speeds: str = typer.Option(
+        None, help="cruise speeds of the synthetic demonstration, comma-separated [m/s] (default 5,10,15,20)"
+    ),
 ):
     """The main job: every experiment of the paper's section IV, measured; writes OUT/report.html and .md."""
     from llpl.experiments import EXPERIMENTS
@@ -84,7 +97,7 @@ def reproduce(
                 scale,
                 tuple(range(n)),
                 names,
-                _setup(vehicle.value, model.value, demo_minutes),
+                _setup(vehicle.value, model.value, demo_minutes, demo_speeds),
                 track,
                 road,
                 progress,
