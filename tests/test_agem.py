@@ -164,3 +164,46 @@ def test_agem_fit_with_empty_memory_is_fine_tuning():
     net = _net(4)
     stats = agem_fit(net, x, y, torch.zeros(0, 1), torch.zeros(0), AgemConfig(epochs=2, batch_size=32))
     assert stats["steps"] == 4 and stats["projections"] == 0 and stats["loss_mem"] == []
+
+
+def _params(net):
+    return torch.cat([p.detach().reshape(-1) for p in net.parameters()])
+
+
+def test_epoch_selection_keeps_the_best_validated_epoch_within_the_memory_bound():
+    """Learning task B from task A's network (the setting above): with B's own validation data an epoch
+    after the start is kept and it is the validation minimum; with validation labels of the opposite sign no
+    epoch helps and the network is left as it was; a memory bound of zero rise keeps only epochs that did not
+    raise the memory loss."""
+    torch.set_num_threads(1)
+    g = torch.Generator().manual_seed(0)
+    xa = -2.0 * torch.rand(200, 1, generator=g)
+    ya = torch.sin(3 * xa).reshape(-1)
+    xb = 2.0 * torch.rand(240, 1, generator=g)
+    yb = (1.0 - xb.abs()).reshape(-1)
+    base = _net(0)
+    _fit_plain(base, xa, ya, 100, 3e-3, g)
+    mem = torch.randperm(200, generator=torch.Generator().manual_seed(2))[:20]
+    cfg = AgemConfig(epochs=20, batch_size=64, memory_batch_size=20, lr=3e-3)
+
+    def run(val_y, tolerance=None):
+        net = _net(0)
+        net.load_state_dict(base.state_dict())
+        stats = agem_fit(net, xb[:200], yb[:200], xa[mem], ya[mem], cfg, torch.Generator().manual_seed(1),
+                         validation=(xb[200:], val_y), memory_tolerance=tolerance)  # fmt: skip
+        return net, stats
+
+    net, stats = run(yb[200:])
+    k = stats["best_epoch"]
+    assert len(stats["val_mse"]) == cfg.epochs + 1 and k > 0
+    assert stats["val_mse"][k] == min(stats["val_mse"]) < stats["val_mse"][0]
+    assert _mse(net, xb[200:], yb[200:]) == pytest.approx(stats["val_mse"][k], rel=1e-5)
+
+    with torch.no_grad():  # the mirror image of B about the starting network: learning B moves away from it
+        mirror = 2.0 * base(xb[200:]).reshape(-1) - yb[200:]
+    net, stats = run(mirror)
+    assert stats["best_epoch"] == 0 and torch.equal(_params(net), _params(base))
+
+    mem0 = _mse(base, xa[mem], ya[mem])
+    net, stats = run(yb[200:], tolerance=(0.0, 0.0))
+    assert _mse(net, xa[mem], ya[mem]) <= mem0 + 1e-7

@@ -21,6 +21,7 @@ input is. Adam was kept because plain SGD on this small tanh network needed many
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 
@@ -83,13 +84,22 @@ def agem_fit(
     y_mem,
     config: AgemConfig = AgemConfig(),
     generator: torch.Generator | None = None,
+    validation: tuple | None = None,
+    memory_tolerance: tuple[float, float] | None = None,
 ) -> dict:
     """Update `net` in place on the new data with A-GEM against the memory (eq. 9-11, MSE loss eq. 15).
 
     X_new (N, d), y_new (N,), X_mem (M, d), y_mem (M,): *standardised* inputs (tensors or arrays) and steering
     labels [rad]. An empty memory means nothing to protect: plain fine-tuning (stats["projections"] == 0).
+
+    Epoch selection: A-GEM keeps each step from opposing one memory batch, not the finished update from
+    forgetting or from fitting noise. With `validation` = (X_val, y_val), new data held out of the fit, `net`
+    ends with the parameters of the epoch (0: unchanged) with the lowest validation MSE among the epochs whose
+    MSE on the whole memory stays within `memory_tolerance` = (rel, abs) of epoch 0's: at most
+    mse_0 (1 + rel) + abs [rad^2] (None: no limit; the update gate's memory bound is the natural choice).
+
     Returns stats: steps, projections (steps where g . g_ref < 0), loss_new / loss_mem (mean batch loss per
-    epoch), seconds.
+    epoch), best_epoch and val_mse (per epoch, from 0) when validating, seconds.
     """
     g_rng = generator if generator is not None else torch.Generator().manual_seed(0)
     params = [p for p in net.parameters() if p.requires_grad]
@@ -112,7 +122,22 @@ def agem_fit(
     t0 = time.perf_counter()
     was_training = net.training
     net.train()
-    for _ in range(config.epochs if n else 0):
+    select = validation is not None and len(validation[1]) > 0
+    if select:
+        X_val, y_val = _as_tensor(validation[0], dtype), _as_tensor(validation[1], dtype).reshape(-1)
+        limit = math.inf
+        if memory_tolerance is not None and m:
+            with torch.no_grad():
+                limit = float(_mse(net, X_mem, y_mem)) * (1.0 + memory_tolerance[0]) + memory_tolerance[1]
+
+        def score() -> tuple[float, bool]:
+            with torch.no_grad():
+                ok = not math.isfinite(limit) or float(_mse(net, X_mem, y_mem)) <= limit
+                return float(_mse(net, X_val, y_val)), ok
+
+        best_val, _ = score()
+        best_state, best_epoch, val_curve = _state(net), 0, [best_val]
+    for epoch in range(config.epochs if n else 0):
         perm = torch.randperm(n, generator=g_rng)
         sum_new = sum_mem = 0.0
         batches = 0
@@ -146,11 +171,24 @@ def agem_fit(
         loss_new_curve.append(sum_new / batches)
         if m:
             loss_mem_curve.append(sum_mem / batches)
+        if select:
+            v, ok = score()
+            val_curve.append(v)
+            if ok and v < best_val:
+                best_val, best_state, best_epoch = v, _state(net), epoch + 1
     net.train(was_training)
-    return {
+    stats = {
         "steps": steps,
         "projections": projections,
         "loss_new": loss_new_curve,
         "loss_mem": loss_mem_curve,
-        "seconds": time.perf_counter() - t0,
     }
+    if select:
+        net.load_state_dict(best_state)
+        stats.update({"best_epoch": best_epoch, "val_mse": val_curve})
+    stats["seconds"] = time.perf_counter() - t0
+    return stats
+
+
+def _state(net: torch.nn.Module) -> dict:
+    return {k: v.detach().clone() for k, v in net.state_dict().items()}

@@ -61,6 +61,11 @@ class LifelongConfig:
     eta_D: float | None = None  # eq. (13) screening threshold (None: knowledge.default_thresholds)
     eta_M: float | None = None  # eq. (18) memory threshold
     use_gate: bool = True
+    # keep the A-GEM epoch that is best on validation blocks of the kept data (learn.agem.agem_fit). Measured
+    # (DLC at 12 m/s on MB, 5 seeds, 2nd revisit / initial): the paper's demonstration 0.93-1.10 without,
+    # 0.93-1.07 with; a 15-20 m/s demonstration median 0.56 [0.41, 1.00] without (4 of 10 updates rejected),
+    # 0.62 [0.42, 0.73] with (1 of 10 rejected)
+    select_epoch: bool = True
     # exact A-GEM (SGD on the projected gradient) with a large memory batch for g_ref. Measured on a DLC
     # drive's data (16 s): Adam at lr 3e-4 halved the held-out error but tripled the memory's (Adam's
     # per-parameter scaling undoes the projection; even lr 1e-5 doubled it); SGD at 0.02 cut the held-out
@@ -179,16 +184,14 @@ class Updater:
             eta_d, eta_m = self.thresholds()
             mask = knowledge.screen(train.s, train.delta, memory, norm.mean, norm.std, eta_d)  # eq. (12)-(13)
             kept = train.subset(np.flatnonzero(mask))
-            fit = agem_fit(candidate.net, norm(kept.s), kept.delta, norm(memory.s), memory.delta, c.agem,
-                           self.generator)  # fmt: skip
+            fit = self._fit(candidate, kept, memory)
             new_memory, mem_stats = knowledge.update_memory(
                 memory, kept.s, kept.delta, norm.mean, norm.std, eta_m
             )
             record.update({"eta_D": eta_d, "eta_M": eta_m, "memory_update": _jsonable(mem_stats)})
         elif c.method == "lll":
             kept = train
-            fit = agem_fit(candidate.net, norm(kept.s), kept.delta, norm(memory.s), memory.delta, c.agem,
-                           self.generator)  # fmt: skip
+            fit = self._fit(candidate, kept, memory)
             extra = knowledge.random_memory(train, c.memory_fraction, self.rng)
             new_memory = _memory_cls().concat([memory, extra])
         else:  # "il": offline retraining on the demonstration plus all data driven so far
@@ -215,8 +218,13 @@ class Updater:
                 "train_seconds": time.perf_counter() - t0,
             }
         )
-        # the gate judges on the memory the candidate was constrained by, M_{i-1} (see learn.gate)
-        accepted, reasons, gate_stats = self._gate(candidate, incumbent, heldout, memory)
+        # no epoch beat the incumbent on the validation blocks: nothing was learned, nothing to publish
+        if c.use_gate and fit.get("best_epoch") == 0:
+            accepted, gate_stats = False, {}
+            reasons = [f"no A-GEM epoch improved the validation blocks of the new data (MSE "
+                       f"{fit['val_mse'][0]:.4g} rad^2 unchanged) within the memory bound"]  # fmt: skip
+        else:  # the gate judges on the memory the candidate was constrained by, M_{i-1} (see learn.gate)
+            accepted, reasons, gate_stats = self._gate(candidate, incumbent, heldout, memory)
         record.update({"accepted": accepted, "gate_reasons": reasons, "gate": _jsonable(gate_stats)})
         version = None
         if accepted:
@@ -232,6 +240,28 @@ class Updater:
         record["version"] = version
         self.history.append(record)
         return UpdateResult(accepted, version, self.policy, record)
+
+    def _fit(self, candidate: Policy, kept: Samples, memory) -> dict:
+        """A-GEM on the kept data (eq. 9-11). With `select_epoch`, a share of the kept data's time blocks
+        picks the epoch to keep, among those the gate would not call forgetting (`agem_fit`)."""
+        c, norm = self.config, candidate.normaliser
+        fit_part, validation, tolerance = kept, None, None
+        if c.select_epoch:
+            split = ILConfig(val_fraction=c.holdout_fraction, block=c.holdout_block)
+            try:
+                f, v = block_split(kept.t, split, self.generator)
+            except ValueError:  # fewer than two blocks kept: nothing to validate on, fit everything
+                f, v = np.arange(len(kept)), np.zeros(0, dtype=int)
+            if len(f) and len(v):
+                fit_part, val = kept.subset(f), kept.subset(v)
+                validation = (norm(val.s), val.delta)
+                from llpl.learn.gate import GateConfig
+
+                g = self.gate_config or GateConfig(**GATE_DEFAULTS)
+                rel = g.overall_rel_tol if g.memory_rel_tol is None else g.memory_rel_tol
+                tolerance = (rel, g.overall_abs_tol if g.memory_abs_tol is None else g.memory_abs_tol)
+        return agem_fit(candidate.net, norm(fit_part.s), fit_part.delta, norm(memory.s), memory.delta, c.agem,
+                        self.generator, validation, tolerance)  # fmt: skip
 
     def _gate(self, candidate: Policy, incumbent: Policy, heldout: Samples, memory):
         if not self.config.use_gate:

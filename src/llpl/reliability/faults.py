@@ -92,7 +92,7 @@ def _faulty_training(case: str, mean, std, seed: int):
 
     real = lifelong.agem_fit
 
-    def fit(net, z_new, d_new, z_mem, d_mem, config, generator):
+    def fit(net, z_new, d_new, z_mem, d_mem, config, generator, *selection):
         _install_fault(net, case, mean, std, seed)
         return {"epochs": 0, "steps": 0, "fault": case}
 
