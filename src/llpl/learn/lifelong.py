@@ -64,7 +64,8 @@ class LifelongConfig:
     # keep the A-GEM epoch that is best on validation blocks of the kept data (learn.agem.agem_fit). Measured
     # (DLC at 12 m/s on MB, 5 seeds, 2nd revisit / initial): the paper's demonstration 0.93-1.10 without,
     # 0.93-1.07 with; a 15-20 m/s demonstration median 0.56 [0.41, 1.00] without (4 of 10 updates rejected),
-    # 0.62 [0.42, 0.73] with (1 of 10 rejected)
+    # 0.56 [0.42, 0.73] with (3 of 10 rejected; `llpl reproduce --only dlc_revisits --seeds 5
+    # --demo-speeds 15,20`)
     select_epoch: bool = True
     # exact A-GEM (SGD on the projected gradient) with a large memory batch for g_ref. Measured on a DLC
     # drive's data (16 s): Adam at lr 3e-4 halved the held-out error but tripled the memory's (Adam's
