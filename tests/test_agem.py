@@ -110,18 +110,24 @@ def _mse(net, x, y):
         return float(((net(x).reshape(-1) - y) ** 2).mean())
 
 
-def test_agem_forgets_less_than_plain_fine_tuning():
-    """Task A: y = sin(3x) on x in [-2, 0]; task B: y = 1 - |x| on x in [0, 2] (a different region and shape).
-    After learning A, learning B with A-GEM and a 10% memory of A keeps A's loss much lower than fine-tuning
-    with the same optimiser, step size and epochs."""
+def _two_tasks(n_b: int = 200):
+    """Task A: y = sin(3x) on x in [-2, 0]; task B: y = 1 - |x| on x in [0, 2]; a network trained on A."""
     torch.set_num_threads(1)
     g = torch.Generator().manual_seed(0)
     xa = -2.0 * torch.rand(200, 1, generator=g)
     ya = torch.sin(3 * xa).reshape(-1)
-    xb = 2.0 * torch.rand(200, 1, generator=g)
+    xb = 2.0 * torch.rand(n_b, 1, generator=g)
     yb = (1.0 - xb.abs()).reshape(-1)
     base = _net(0)
     _fit_plain(base, xa, ya, 100, 3e-3, g)
+    return xa, ya, xb, yb, base
+
+
+def test_agem_forgets_less_than_plain_fine_tuning():
+    """Task A: y = sin(3x) on x in [-2, 0]; task B: y = 1 - |x| on x in [0, 2] (a different region and shape).
+    After learning A, learning B with A-GEM and a 10% memory of A keeps A's loss much lower than fine-tuning
+    with the same optimiser, step size and epochs."""
+    xa, ya, xb, yb, base = _two_tasks()
     loss_a0 = _mse(base, xa, ya)
     assert loss_a0 < 0.02
 
@@ -175,14 +181,7 @@ def test_epoch_selection_keeps_the_best_validated_epoch_within_the_memory_bound(
     after the start is kept and it is the validation minimum; with validation labels of the opposite sign no
     epoch helps and the network is left as it was; a memory bound of zero rise keeps only epochs that did not
     raise the memory loss."""
-    torch.set_num_threads(1)
-    g = torch.Generator().manual_seed(0)
-    xa = -2.0 * torch.rand(200, 1, generator=g)
-    ya = torch.sin(3 * xa).reshape(-1)
-    xb = 2.0 * torch.rand(240, 1, generator=g)
-    yb = (1.0 - xb.abs()).reshape(-1)
-    base = _net(0)
-    _fit_plain(base, xa, ya, 100, 3e-3, g)
+    xa, ya, xb, yb, base = _two_tasks(n_b=240)
     mem = torch.randperm(200, generator=torch.Generator().manual_seed(2))[:20]
     cfg = AgemConfig(epochs=20, batch_size=64, memory_batch_size=20, lr=3e-3)
 
