@@ -131,7 +131,7 @@ def test_verdict_matches_or_names_the_cause_from_the_numbers():
     assert ok[0] == "matches" and "-69.0 %" in ok[1]
     short = paper.verdict(c, common.spread([-5.0]), {"updates": 4, "accepted": 1, "drives": 3, "completed": 3,
                                                      "initial_error": 0.5})  # fmt: skip
-    assert short[0] == "short" and "rejected 3 of 4 updates" in short[1]
+    assert short[0] == "short" and "3 of 4 updates were rejected" in short[1]
     lost = paper.verdict(c, common.spread([10.0]), {"updates": 2, "accepted": 2, "drives": 3, "completed": 1,
                                                     "initial_error": 0.5})  # fmt: skip
     assert "2 of 3 drives lost the path" in lost[1]
@@ -144,7 +144,7 @@ def test_verdict_matches_or_names_the_cause_from_the_numbers():
     reachable = paper.verdict(
         c, common.spread([-1.0]), {**base, "ceiling_vs_initial": -80.0, "ceiling_error": 0.01}
     )
-    assert "rejected 3 of 4 updates" in reachable[1]
+    assert "3 of 4 updates were rejected" in reachable[1]
 
 
 # ------------------------------------------------------------------------------------------ miniatures

@@ -62,3 +62,21 @@ def test_report_is_rebuilt_from_results_json_and_errors_name_the_file(tmp_path):
     (tmp_path / "results.json").write_text(json.dumps(_sweep_doc()))
     html_fn, _ = build_report(tmp_path)
     assert "Sweep" in html_fn.read_text()
+
+
+def test_llpl_report_recomputes_the_verdicts_with_the_current_code(tmp_path):
+    from typer.testing import CliRunner
+
+    from llpl.cli import app
+
+    doc = _sweep_doc()
+    doc["comparison"] = [{**row, "note": "a stale sentence"} for row in doc["comparison"]]
+    record = json.dumps(doc)
+    (tmp_path / "results.json").write_text(record)
+    r = CliRunner().invoke(app, ["report", str(tmp_path)])
+    assert r.exit_code == 0, r.output
+    md = (tmp_path / "report.md").read_text()
+    assert "a stale sentence" not in md and "not measured in this run" in md
+    assert (tmp_path / "results.json").read_text() == record  # the run's record stays as it was
+    r = CliRunner().invoke(app, ["report", str(tmp_path / "missing")])
+    assert r.exit_code != 0 and "no results to build a report from" in r.output

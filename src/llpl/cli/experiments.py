@@ -128,11 +128,21 @@ def _print_headline(doc: dict) -> None:
 
 @app.command()
 def report(folder: FsPath = typer.Argument(..., help="a results folder written by reproduce or sweep")):
-    """Rebuild report.html and report.md from FOLDER/results.json."""
+    """Rebuild report.html and report.md from FOLDER/results.json (the paper-versus-us verdicts are
+    recomputed from the results by the current code)."""
+    from llpl.experiments import paper
+    from llpl.experiments.common import load_json
     from llpl.report.html import build_report
 
     try:
-        html_fn, md_fn = build_report(folder)
+        if not (folder / "results.json").exists():
+            _fail(
+                f"{folder / 'results.json'}: no results to build a report from (run `llpl reproduce` first)"
+            )
+        doc = load_json(folder / "results.json")
+        if isinstance(doc, dict) and "comparison" in doc and isinstance(doc.get("results"), dict):
+            doc["comparison"] = paper.compare(doc["results"])
+        html_fn, md_fn = build_report(folder, doc)
     except (ValueError, FileNotFoundError) as exc:
         _fail(str(exc))
     console.print(f"wrote {html_fn} and {md_fn}")

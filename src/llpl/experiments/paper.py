@@ -299,8 +299,9 @@ def _cause(d: dict, claim: Claim) -> str:
             )
     if d["updates"] and d["accepted"] < d["updates"] / 2:
         return (
-            f"the update gate rejected {d['updates'] - d['accepted']} of {d['updates']} updates (the "
-            "candidates were worse on held-out or memory data), so the policy mostly stayed the initial one."
+            f"{d['updates'] - d['accepted']} of {d['updates']} updates were rejected (no epoch improved the "
+            "validation data, or the gate found the candidate worse on held-out or memory data), so the "
+            "policy mostly stayed the initial one."
         )
     if d["drives"] and d["completed"] < d["drives"]:
         return (
