@@ -51,8 +51,8 @@ def _rough_states(model, p, rng, n=300):
 
 @pytest.mark.parametrize("model", list(MODELS))
 def test_compiled_rhs_is_bit_identical_far_from_equilibrium(model, rng):
-    """The rewritten, compiled functions (lists as arrays, repeated sin/cos computed once: see
-    llpl.vehicle.models) against the package's Python on rough states, exceptions included."""
+    """The rewritten, compiled functions (lists as locals or arrays: see llpl.vehicle.models) against the
+    package's Python on rough states, exceptions included."""
     m = MODELS[model]
     p_py = setup_vehicle_parameters(vehicle_id=VEHICLES["bmw_320i"])
     p_nt = to_namedtuple(p_py)
@@ -71,8 +71,8 @@ def test_compiled_rhs_is_bit_identical_far_from_equilibrium(model, rng):
 
 
 def _toy(x, p):
-    """Exercises both rewrites: lists built by literal and append, passed on and returned; repeated cos of
-    an element that is written half-way (must not be hoisted) and of elements that are not (hoisted)."""
+    """Exercises the rewrite: lists built by literal and append, passed on and returned, beside writes to
+    the argument half-way."""
     a = []
     a.append(math.cos(x[0]) + math.cos(x[1]))
     x[1] = 2.0 * p

@@ -6,37 +6,27 @@ formulas, the kinematic centre-of-gravity model) are their compiled versions, th
 it. The result is bit-identical to the Python reference (tests/test_vehicle_models.py checks this), and the
 package's Python functions remain the test reference.
 
-Before compiling, each function's source goes through two mechanical, semantics-preserving rewrites of its
+Before compiling, each function's source goes through one mechanical, semantics-preserving rewrite of its
 syntax tree (`_rewrite`; a function whose source cannot be read, or that defines nested scopes, is
-compiled as it is):
-
-1. **Lists become locals or arrays.** numba's typed lists cost an allocation and reflection on every
-   build and read. A local list built with `name = []` / `list()` / `[a, b]` and `name.append(e)`, used
-   only in those forms, as `name[i]` or as a plain read (returned, passed on), and never appended to in a
-   loop, becomes
-   (a) plain locals `name_0, name_1, ...` when its length is fixed: bound and appended to only by the
-       function's top-level statements, read and written only as `name[k]` with a constant k after element
-       k exists, and leaving the function only by `return name`, which returns a tuple (the tyre model's
-       `res`, the kinematic models' `u` and `f`); or else
-   (b) a preallocated float64 array with a fill counter `name_n`: appends write `name[name_n]`, `name[i]`
-       stays, any other read is the filled slice `name[:name_n]`; the capacity is the longest literal plus
-       the number of appends (MB's `u`, `f`, `x_ks`).
-   The lists of CommonRoad's models hold floats (inputs, derivatives, tyre forces), as numba's list
-   typing already made them; a tuple returned where the Python returns a list is only indexed by its
-   callers (anything else would not compile).
-2. **Repeated pure calls on state elements are computed once.** Each `math.<f>(x[k])` (f in sin, cos, tan,
-   atan, tanh, exp, fabs: none raises in compiled code) that occurs more than once goes into a local at the
-   start of the innermost block holding all its occurrences, where `x` is a parameter that the function
-   only indexes (never rebinds, never passes on) and element k is never written in it (writes must have
-   constant indices or loop variables of `for i in range(<constants>)`: MB's wheel-spin clipping writes
-   x[23:27], STD's x[7] and x[8]). The arguments are assumed not to alias each other, which holds for
-   every call in llpl (state, input and parameters are distinct objects). MB calls cos and sin 76 times on
-   4 state elements (x[2], x[6], x[13], x[18]); the same libm call on the same value gives the same bits.
+compiled as it is): lists become locals or arrays. numba's typed lists cost an allocation and reflection
+on every build and read. A local list built with `name = []` / `list()` / `[a, b]` and `name.append(e)`,
+used only in those forms, as `name[i]` or as a plain read (returned, passed on), and never appended to in
+a loop, becomes
+(a) plain locals `name_0, name_1, ...` when its length is fixed: bound and appended to only by the
+    function's top-level statements, read and written only as `name[k]` with a constant k after element
+    k exists, and leaving the function only by `return name`, which returns a tuple (the tyre model's
+    `res`, the kinematic models' `u` and `f`); or else
+(b) a preallocated float64 array with a fill counter `name_n`: appends write `name[name_n]`, `name[i]`
+    stays, any other read is the filled slice `name[:name_n]`; the capacity is the longest literal plus
+    the number of appends (MB's `u`, `f`, `x_ks`).
+The lists of CommonRoad's models hold floats (inputs, derivatives, tyre forces), as numba's list typing
+already made them; a tuple returned where the Python returns a list is only indexed by its callers
+(anything else would not compile).
 
 Measured on MB, one evaluation (medians, all variants compiled in one process on this shared 2-core
 machine): 4.2 us as the package wrote it, 2.85 us with lists as arrays, 2.55 us with fixed lists as locals
-too; rule 2 changes nothing measurable (2.6 us): LLVM already merges most repeated intrinsic calls on the
-same loaded value (the IR of the whole evaluation holds 39 -> 37 cos, 21 -> 20 sin calls).
+too. Computing repeated `math.sin/cos(x[k])` once as well changed nothing measurable: LLVM already merges
+the repeated intrinsic calls on the same loaded value, so that rewrite was removed again.
 
 States follow CommonRoad's numbering (see `Model.names`); inputs are u = [steering velocity [rad/s],
 longitudinal acceleration [m/s^2]].
@@ -46,7 +36,6 @@ from __future__ import annotations
 
 import ast
 import inspect
-import math
 import textwrap
 import types
 from dataclasses import dataclass
@@ -67,7 +56,6 @@ from vehiclemodels.init_st import init_st
 from vehiclemodels.init_std import init_std
 
 # ------------------------------------------------------------------------------------------------ rewriting
-_PURE = frozenset({"sin", "cos", "tan", "atan", "tanh", "exp", "fabs"})
 _NOT_SIMPLE = (ast.Lambda, ast.ClassDef, ast.ListComp, ast.SetComp, ast.DictComp, ast.GeneratorExp,
                ast.FunctionDef, ast.AsyncFunctionDef, ast.Global, ast.Nonlocal)  # fmt: skip
 
@@ -260,92 +248,6 @@ class _ListsToArrays(ast.NodeTransformer):
         return node
 
 
-def _written(fn, arr: str, where: dict) -> set | None:
-    """Indices of `arr` that `fn` writes: constants and the ranges of loop variables of `for i in
-    range(<constants>)`; None if it may write any."""
-    out = set()
-    for node in ast.walk(fn):
-        if not (isinstance(node, ast.Subscript) and ast.unparse(node.value) == arr) or isinstance(
-            node.ctx, ast.Load
-        ):
-            continue
-        if (k := _index(node.slice)) is not None:
-            out.add(k)
-            continue
-        if not isinstance(node.slice, ast.Name):
-            return None
-        for use in _names(fn, node.slice.id):
-            if isinstance(use.ctx, ast.Load):
-                continue
-            loop = where[id(use)][0]
-            it = loop.iter if isinstance(loop, ast.For) and loop.target is use else None
-            bounds = [a.value for a in getattr(it, "args", ()) if isinstance(a, ast.Constant)]
-            if _call(it, "range", len(bounds)) is None or not 1 <= len(bounds) <= 3:
-                return None
-            out.update(range(*bounds))
-    return out
-
-
-def _hoist_pure_calls(fn, used: set, where: dict) -> None:
-    """Rewrite 2 of the module docstring, in place."""
-    plain = {}  # parameter -> the indices the function writes
-    for a in fn.args.posonlyargs + fn.args.args + fn.args.kwonlyargs:
-        uses = [(n, where[id(n)][0]) for n in _names(fn, a.arg)]
-        if all(
-            isinstance(n.ctx, ast.Load) and isinstance(s, ast.Subscript) and s.value is n for n, s in uses
-        ):
-            if (written := _written(fn, a.arg, where)) is not None:
-                plain[a.arg] = written
-    found: dict[tuple, list] = {}  # (f, arr, k) -> [(call, the blocks from the function body down)]
-
-    def visit(node, blocks):
-        for _, value in ast.iter_fields(node):
-            if isinstance(value, list) and value and isinstance(value[0], ast.stmt):
-                for stmt in value:
-                    visit(stmt, (*blocks, value))
-                continue
-            for child in value if isinstance(value, list) else [value]:
-                if not isinstance(child, ast.AST):
-                    continue
-                f = (_call(child) or "").removeprefix("math.")
-                arg = child.args[0] if f in _PURE else None
-                if (
-                    isinstance(arg, ast.Subscript)
-                    and isinstance(arg.value, ast.Name)
-                    and arg.value.id in plain
-                ):
-                    k = _index(arg.slice)
-                    if k is not None and k not in plain[arg.value.id]:
-                        found.setdefault((f, arg.value.id, k), []).append((child, blocks))
-                visit(child, blocks)
-
-    visit(fn, ())
-    replace, hoisted = {}, []
-    for (f, arr, k), occurrences in sorted(found.items()):
-        if len(occurrences) < 2:
-            continue
-        common = occurrences[0][1]  # the innermost block holding every occurrence
-        for _, blocks in occurrences[1:]:
-            n = 0
-            while n < min(len(common), len(blocks)) and common[n] is blocks[n]:
-                n += 1
-            common = common[:n]
-        local = _fresh(used, f"_{f}_{arr}{k}")
-        replace.update({id(call): local for call, _ in occurrences})
-        hoisted.append((common[-1], _stmt(f"{local} = math.{f}({arr}[{k}])")))
-
-    class Replace(ast.NodeTransformer):
-        def visit_Call(self, node):
-            return (
-                ast.Name(replace[id(node)], ast.Load()) if id(node) in replace else self.generic_visit(node)
-            )
-
-    Replace().visit(fn)
-    for block, stmt in reversed(hoisted):
-        doc = block is fn.body and isinstance(block[0], ast.Expr) and isinstance(block[0].value, ast.Constant)
-        block.insert(1 if doc else 0, stmt)
-
-
 def _fresh(used: set, name: str) -> str:
     while name in used:
         name = "_" + name
@@ -380,8 +282,6 @@ def _rewrite(func, g: dict):
             lists[name] = (cap, _fresh(used, f"{name}_n"))
     _ListsToScalars(scalars).visit(fn)
     _ListsToArrays(lists, np_name).visit(fn)
-    if g.get("math") is math and not any(not isinstance(n.ctx, ast.Load) for n in _names(fn, "math")):
-        _hoist_pure_calls(fn, used, _parents(fn))
     ast.fix_missing_locations(tree)
     g[np_name] = np
     namespace: dict = {}
