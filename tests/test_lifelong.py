@@ -164,3 +164,42 @@ def test_background_update_publishes_a_complete_policy_and_leaves_the_incumbent_
     assert lc.results and lc.results[0].accepted
     assert lc.controller.policy is lc.results[0].policy is not incumbent
     np.testing.assert_array_equal(incumbent.predict(probe), out)
+
+
+def test_closed_loop_check_rule_and_one_drive_per_policy(monkeypatch, rough_policy, bmw):
+    """The rule: lost or off the lane only where the incumbent is too; mean |e_lat| within (1 + tol) x the
+    incumbent's + abs_tol. The stretch's bounds reach the rollout; each policy drives once."""
+    import importlib
+
+    from llpl.learn.lifelong import closed_loop_check
+
+    sim_rollout = importlib.import_module("llpl.sim.rollout")  # the module (llpl.sim.rollout is the function)
+
+    pol, _ = rough_policy
+    outcome, calls = {}, []
+
+    class Result:
+        def __init__(self, completed, e, left):
+            self.completed, self.metrics = completed, {"all": {"lateral_mean_abs": e, "left_lane": left}}
+
+    def fake_rollout(path, vehicle, ctrl, sim_config, seed=0, s_start=0.0, s_end=None):
+        calls.append((ctrl.policy, s_start, s_end))
+        return Result(*outcome[id(ctrl.policy)])
+
+    monkeypatch.setattr(sim_rollout, "rollout", fake_rollout)
+    inc = pol.copy()
+    cases = [((True, 0.050, False), True), ((True, 0.0565, False), False),  # bound 1.1 * 0.05 + 0.001 = 0.056
+             ((True, 0.020, True), False), ((False, 0.020, False), False)]  # fmt: skip
+    check = closed_loop_check("path", bmw, None, 0, tol=0.1, abs_tol=0.001, s_start=5.0, s_end=50.0)
+    outcome[id(inc)] = (True, 0.050, False)
+    for result, expected in cases:
+        cand = pol.copy()
+        outcome[id(cand)] = result
+        assert check(cand, inc)[0] is expected, result
+    assert sum(c[0] is inc for c in calls) == 1  # the incumbent drove once for four candidates
+    assert {(c[1], c[2]) for c in calls} == {(5.0, 50.0)}
+    lost_inc = pol.copy()
+    outcome[id(lost_inc)] = (False, 3.0, True)
+    cand = pol.copy()
+    outcome[id(cand)] = (False, 2.0, True)
+    assert check(cand, lost_inc)[0]  # a failure the incumbent shares is no reason to keep it

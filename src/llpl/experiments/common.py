@@ -115,41 +115,6 @@ def lifelong_updater(prepared: Prepared, setup: Setup, method: str, lifelong=Non
     return Updater(prepared.policy.copy(), prepared.memory(setup), config, gen, demo=prepared.demo)
 
 
-def segment_check(
-    path: Path,
-    vehicle: Vehicle,
-    sim_config,
-    seed: int,
-    s0: float,
-    s1: float,
-    tol: float = 0.10,
-    abs_tol: float = 0.01,
-):
-    """The gate's closed-loop check on the stretch [s0, s1] just driven: the candidate re-drives it and may
-    be at most (1 + tol) * incumbent's mean |e_lat| + abs_tol [m], and may not leave the lane or get lost
-    where the incumbent did not (the same rule as `llpl.learn.lifelong.closed_loop_check`)."""
-    from llpl.policy.controller import PolicyController
-
-    def drive(policy: Policy) -> dict:
-        r = rollout(
-            path, vehicle, PolicyController(policy, vehicle), sim_config, seed=seed, s_start=s0, s_end=s1
-        )
-        m = r.metrics["all"]
-        return {
-            "completed": r.completed,
-            "lateral_mean_abs": m["lateral_mean_abs"],
-            "left_lane": m["left_lane"],
-        }
-
-    def check(candidate: Policy, incumbent: Policy) -> tuple[bool, dict]:
-        c, i = drive(candidate), drive(incumbent)
-        ok = c["completed"] and (not c["left_lane"] or i["left_lane"])
-        ok = ok and c["lateral_mean_abs"] <= (1 + tol) * i["lateral_mean_abs"] + abs_tol
-        return bool(ok), {"candidate": c, "incumbent": i}
-
-    return check
-
-
 @dataclass
 class Drive:
     """One drive of a stretch and the update that followed it."""
@@ -174,7 +139,7 @@ def drive_and_update(
 ) -> Drive:
     """Drive [s0, s1] with the updater's incumbent (collecting what the sensors saw, Alg. 1 lines 5-7),
     then update on that data (lines 8-13). The closed-loop check re-drives the same stretch."""
-    from llpl.learn.lifelong import LifelongController
+    from llpl.learn.lifelong import LifelongController, closed_loop_check
     from llpl.policy.controller import PolicyController
 
     policy = updater.policy
@@ -186,7 +151,9 @@ def drive_and_update(
     if update:
         s_end = s1 if s1 is not None else path.length
         updater.closed_loop = (
-            segment_check(path, vehicle, sim_config, seed, s0, s_end) if closed_loop else None
+            closed_loop_check(path, vehicle, sim_config, seed, s_start=s0, s_end=s_end)
+            if closed_loop
+            else None
         )
         n = len(ctrl.recorder)
         try:
@@ -357,7 +324,6 @@ __all__ = [
     "reduction",
     "save_json",
     "save_result",
-    "segment_check",
     "spread",
     "to_jsonable",
     "trace",

@@ -467,29 +467,33 @@ class EvolveConfig:
             raise ValueError("iterations must be >= 0")
 
 
-def closed_loop_check(path, vehicle, sim_config, seed: int, config: EvolveConfig):
-    """A gate check: candidate and incumbent drive `path` (short: the stretch just driven); the candidate
-    passes if it does not lose the path or leave the lane where the incumbent did not, and its mean |e_lat|
-    is at most (1 + tol) * incumbent's + abs."""
+def closed_loop_check(
+    path, vehicle, sim_config, seed: int, tol: float = 0.10, abs_tol: float = 0.01, s_start=0.0, s_end=None
+):
+    """A gate check: candidate and incumbent drive `path` from s_start to s_end (short: the stretch just
+    driven); the candidate passes if it does not lose the path or leave the lane where the incumbent did
+    not, and its mean |e_lat| is at most (1 + tol) * incumbent's + abs_tol [m]. A policy's drive is
+    computed once (the simulation is deterministic)."""
     from llpl.sim.rollout import rollout
 
-    cache: dict[int, dict] = {}
+    cache: dict[int, tuple[Policy, dict]] = {}  # id -> (the policy itself, so the id is not reused, result)
 
     def drive(policy: Policy) -> dict:
-        key = id(policy)
-        if key not in cache:
-            r = rollout(path, vehicle, PolicyController(policy, vehicle), sim_config, seed=seed)
+        hit = cache.get(id(policy))
+        if hit is None or hit[0] is not policy:
+            r = rollout(path, vehicle, PolicyController(policy, vehicle), sim_config, seed=seed,
+                        s_start=s_start, s_end=s_end)  # fmt: skip
             m = r.metrics["all"]
-            cache[key] = {"completed": r.completed, "lateral_mean_abs": m["lateral_mean_abs"],
-                          "left_lane": m["left_lane"]}  # fmt: skip
-        return cache[key]
+            hit = policy, {"completed": r.completed, "lateral_mean_abs": m["lateral_mean_abs"],
+                           "left_lane": m["left_lane"]}  # fmt: skip
+            cache[id(policy)] = hit
+        return hit[1]
 
     def check(candidate: Policy, incumbent: Policy) -> tuple[bool, dict]:
         c, i = drive(candidate), drive(incumbent)
         # no worse than the incumbent: a failure the incumbent also has is no reason to keep the incumbent
         ok = (c["completed"] or not i["completed"]) and (not c["left_lane"] or i["left_lane"])
-        bound = (1 + config.closed_loop_tol) * i["lateral_mean_abs"] + config.closed_loop_abs
-        ok = ok and c["lateral_mean_abs"] <= bound
+        ok = ok and c["lateral_mean_abs"] <= (1 + tol) * i["lateral_mean_abs"] + abs_tol
         return bool(ok), {"candidate": c, "incumbent": i}
 
     return check
@@ -521,7 +525,11 @@ def evolve(
     if memory is None:
         raise ValueError("evolve needs an episodic memory: a knowledge store or an explicit Memory")
     lifelong = replace(lifelong, update_at_sections=config.update_every == "section")
-    check = closed_loop_check(path, vehicle, sim_config, seed, config) if config.closed_loop else None
+    check = None
+    if config.closed_loop:
+        check = closed_loop_check(
+            path, vehicle, sim_config, seed, config.closed_loop_tol, config.closed_loop_abs
+        )
     updater = Updater(policy, memory, lifelong, generator, store, demo, check)
     ctrl = LifelongController(PolicyController(policy, vehicle), updater)
     results, logs = [], []
