@@ -39,6 +39,11 @@ from llpl.track.path import Path
 NAME = "dlc_revisits"
 
 
+# (Stanley cross-track gain [1/s], start offset [m]) of the ceiling's drives: varied, so the data cover the
+# scenario's neighbourhood and not one trajectory
+CEILING_DRIVES = ((1.5, 0.0), (1.0, 0.3), (2.0, -0.3), (0.7, 0.5), (3.0, -0.5), (1.5, 0.8), (1.0, -0.8))
+
+
 @dataclass(frozen=True)
 class RevisitConfig:
     setup: Setup = field(default_factory=Setup)
@@ -52,6 +57,12 @@ class RevisitConfig:
     perturbation_length: float = 120.0  # straight road of the convergence test [m]
     settle_band: float = 0.1  # |e_lat| below which the vehicle counts as converged [m]
     ceiling_drives: int = 5  # drives of the test scenario for the ceiling policy (0: no ceiling)
+
+    def __post_init__(self):
+        if not 0 <= self.ceiling_drives <= len(CEILING_DRIVES):
+            raise ValueError(
+                f"ceiling_drives must be in [0, {len(CEILING_DRIVES)}], got {self.ceiling_drives}"
+            )
 
 
 def section_metrics(metrics: dict, section: str) -> dict:
@@ -97,11 +108,6 @@ def convergence(policy, vehicle, sim_config, config: RevisitConfig, seed: int) -
     }
 
 
-# (Stanley cross-track gain [1/s], start offset [m]) of the ceiling's drives: varied, so the data cover the
-# scenario's neighbourhood and not one trajectory
-CEILING_DRIVES = ((1.5, 0.0), (1.0, 0.3), (2.0, -0.3), (0.7, 0.5), (3.0, -0.5), (1.5, 0.8), (1.0, -0.8))
-
-
 def ceiling(prepared, setup, path, vehicle, sim_config, config: RevisitConfig, seed: int) -> dict:
     """The policy imitated from the demonstration plus `ceiling_drives` drives of the test scenario."""
     import torch
@@ -112,8 +118,6 @@ def ceiling(prepared, setup, path, vehicle, sim_config, config: RevisitConfig, s
     from llpl.policy.controller import PolicyController
 
     n = config.ceiling_drives
-    if n > len(CEILING_DRIVES):
-        raise ValueError(f"ceiling_drives must be at most {len(CEILING_DRIVES)}, got {n}")
     parts = [prepared.demo]
     for k, offset in CEILING_DRIVES[:n]:
         r = rollout(path, vehicle, Stanley(vehicle, StanleyConfig(k=k)), sim_config, seed=seed,
@@ -165,11 +169,14 @@ def run(config: RevisitConfig = RevisitConfig(), seeds=(0,), cache=None, progres
             done += 1
             if progress:
                 progress(done / total)
-        if progress and config.ceiling_drives:
-            done += 1  # counted before the ceiling runs: the bar then waits on the training
         lat = [d["metrics"]["lateral_mean_abs"] for d in drives]
         head = [d["metrics"]["heading_mean_abs"] for d in drives]
-        top = ceiling(prepared, setup, path, vehicle, sim, config, seed) if config.ceiling_drives else None
+        top = None
+        if config.ceiling_drives:
+            top = ceiling(prepared, setup, path, vehicle, sim, config, seed)
+            done += 1
+            if progress:
+                progress(done / total)
         per_seed.append(
             {
                 "seed": seed,

@@ -64,6 +64,13 @@ class GateConfig:
             if len(e) < 2 or any(b <= a for a, b in zip(e, e[1:], strict=False)):
                 raise ValueError(f"{name} must be increasing with at least two edges, got {e}")
 
+    def tolerance(self, name: str) -> tuple[float, float]:
+        """(relative, absolute [rad^2]) tolerance of the overall check on the set `name`."""
+        if name != "memory":
+            return self.overall_rel_tol, self.overall_abs_tol
+        rel = self.overall_rel_tol if self.memory_rel_tol is None else self.memory_rel_tol
+        return rel, self.overall_abs_tol if self.memory_abs_tol is None else self.memory_abs_tol
+
 
 @dataclass(frozen=True)
 class GateDecision:
@@ -103,10 +110,7 @@ def _worse(cand: float, inc: float, rel: float, abs_: float) -> bool:
 def _check_set(name, s, delta, cand, inc, config: GateConfig, reasons: list, stats: dict) -> None:
     mc, mi = _mse(cand, delta), _mse(inc, delta)
     stats[name] = {"n": len(delta), "mse_candidate": mc, "mse_incumbent": mi, "slices": {}}
-    rel, abs_ = config.overall_rel_tol, config.overall_abs_tol
-    if name == "memory":
-        rel = rel if config.memory_rel_tol is None else config.memory_rel_tol
-        abs_ = abs_ if config.memory_abs_tol is None else config.memory_abs_tol
+    rel, abs_ = config.tolerance(name)
     if _worse(mc, mi, rel, abs_):
         reasons.append(
             f"{name}: MSE {mc:.4g} rad^2 vs incumbent {mi:.4g} rad^2 ({100 * (mc / mi - 1):+.1f} %, "

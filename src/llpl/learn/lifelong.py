@@ -62,10 +62,11 @@ class LifelongConfig:
     eta_M: float | None = None  # eq. (18) memory threshold
     use_gate: bool = True
     # keep the A-GEM epoch that is best on validation blocks of the kept data (learn.agem.agem_fit). Measured
-    # (DLC at 12 m/s on MB, 5 seeds, 2nd revisit / initial): the paper's demonstration 0.93-1.10 without,
-    # 0.93-1.07 with; a 15-20 m/s demonstration median 0.56 [0.41, 1.00] without (4 of 10 updates rejected),
-    # 0.56 [0.42, 0.73] with (3 of 10 rejected; `llpl reproduce --only dlc_revisits --seeds 5
-    # --demo-speeds 15,20`)
+    # (DLC at 12 m/s on MB, seeds 0-4, 2nd revisit / initial; experiments.dlc_revisits.run with
+    # RevisitConfig(lifelong=LifelongConfig(select_epoch=...)), without the ceiling): the paper's
+    # demonstration 0.93-1.10 without, 0.93-1.07 with; a 15-20 m/s demonstration median 0.56 [0.41, 1.00]
+    # without (4 of 10 updates rejected), 0.56 [0.42, 0.73] with (3 of 10 rejected; also `llpl reproduce
+    # --only dlc_revisits --seeds 5 --demo-speeds 15,20`)
     select_epoch: bool = True
     # exact A-GEM (SGD on the projected gradient) with a large memory batch for g_ref. Measured on a DLC
     # drive's data (16 s): Adam at lr 3e-4 halved the held-out error but tripled the memory's (Adam's
@@ -174,8 +175,7 @@ class Updater:
         }
         # held-out blocks for the gate; the candidate trains on the rest
         if c.holdout_fraction > 0 and c.use_gate:
-            il_split = ILConfig(val_fraction=c.holdout_fraction, block=c.holdout_block)
-            tr, ho = block_split(data.t, il_split, self.generator)
+            tr, ho = self._blocks(data.t)
         else:
             tr, ho = np.arange(len(data)), np.zeros(0, dtype=int)
         train, heldout = data.subset(tr), data.subset(ho)
@@ -248,26 +248,33 @@ class Updater:
         c, norm = self.config, candidate.normaliser
         fit_part, validation, tolerance = kept, None, None
         if c.select_epoch:
-            split = ILConfig(val_fraction=c.holdout_fraction, block=c.holdout_block)
             try:
-                f, v = block_split(kept.t, split, self.generator)
+                f, v = self._blocks(kept.t)
             except ValueError:  # fewer than two blocks kept: nothing to validate on, fit everything
                 f, v = np.arange(len(kept)), np.zeros(0, dtype=int)
             if len(f) and len(v):
                 fit_part, val = kept.subset(f), kept.subset(v)
                 validation = (norm(val.s), val.delta)
-                from llpl.learn.gate import GateConfig
-
-                g = self.gate_config or GateConfig(**GATE_DEFAULTS)
-                rel = g.overall_rel_tol if g.memory_rel_tol is None else g.memory_rel_tol
-                tolerance = (rel, g.overall_abs_tol if g.memory_abs_tol is None else g.memory_abs_tol)
+                tolerance = self._gate_settings().tolerance("memory")
         return agem_fit(candidate.net, norm(fit_part.s), fit_part.delta, norm(memory.s), memory.delta, c.agem,
                         self.generator, validation, tolerance)  # fmt: skip
+
+    def _blocks(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(rest, held out): a `holdout_fraction` of whole `holdout_block` time blocks held out."""
+        c = self.config
+        return block_split(
+            t, ILConfig(val_fraction=c.holdout_fraction, block=c.holdout_block), self.generator
+        )
+
+    def _gate_settings(self):
+        from llpl.learn.gate import GateConfig
+
+        return self.gate_config or GateConfig(**GATE_DEFAULTS)
 
     def _gate(self, candidate: Policy, incumbent: Policy, heldout: Samples, memory):
         if not self.config.use_gate:
             return True, [], {}
-        from llpl.learn.gate import GateConfig, evaluate_gate
+        from llpl.learn.gate import evaluate_gate
 
         closed = None
         if self.closed_loop is not None:  # run lazily: the gate calls it only after the offline checks pass
@@ -277,7 +284,7 @@ class Updater:
 
         d = evaluate_gate(
             candidate.predict, incumbent.predict, heldout, memory, incumbent.steer_max,
-            closed_loop=closed, config=self.gate_config or GateConfig(**GATE_DEFAULTS),
+            closed_loop=closed, config=self._gate_settings(),
         )  # fmt: skip
         return bool(d.accepted), list(d.reasons), dict(d.stats)
 

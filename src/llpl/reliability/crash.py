@@ -261,6 +261,25 @@ def crash_trial(folder: FsPath, mode: str, seed: int, config: CrashConfig = Cras
     return out
 
 
+# figure name -> the trial field it counts
+_TRIAL_FIELD = {
+    "commits_reported": "reported",
+    "killed_by_sigkill": "killed",
+    "stores_open": "opens",
+    "incumbent_loads": "incumbent_loads",
+    "versions_checked": "versions",
+    "versions_fail_to_load": "versions_failed",
+    "committed_samples_lost": "lost_samples",
+    "committed_versions_missing": "missing_versions",
+    "rejections_missing": "missing_history",
+}
+
+
+def _totals(trials: list[dict], names: tuple[str, ...]) -> dict:
+    """Each named figure summed over the trials."""
+    return {name: sum(t[_TRIAL_FIELD[name]] for t in trials) for name in names}
+
+
 def run_crash(base: FsPath, config: CrashConfig = CrashConfig(), progress=None) -> dict:
     """`config.trials` kill -9 trials over MODES; the figures."""
     import torch
@@ -282,27 +301,27 @@ def run_crash(base: FsPath, config: CrashConfig = CrashConfig(), progress=None) 
         tm = [t for t in trials if t["mode"] == m]
         per_mode[m] = {
             "trials": len(tm),
-            "commits_reported": sum(t["reported"] for t in tm),
-            "stores_open": sum(t["opens"] for t in tm),
-            "incumbent_loads": sum(t["incumbent_loads"] for t in tm),
-            "versions_checked": sum(t["versions"] for t in tm),
-            "versions_fail_to_load": sum(t["versions_failed"] for t in tm),
-            "committed_samples_lost": sum(t["lost_samples"] for t in tm),
-            "committed_versions_missing": sum(t["missing_versions"] for t in tm),
+            **_totals(tm, ("commits_reported", "stores_open", "incumbent_loads", "versions_checked",
+                           "versions_fail_to_load", "committed_samples_lost", "committed_versions_missing")),
             "accepted_reported": sum(1 for t in tm for r in t["reports"] if r.get("accepted")),
-        }
+        }  # fmt: skip
     bad = [t for t in trials if not t["opens"] or not t["incumbent_loads"] or t["versions_failed"]
            or t["lost_samples"] or t["missing_versions"] or t["missing_history"] or t["stalled"]
            or t["policy_file_ok"] is False]  # fmt: skip
     return {
         "trials": len(trials),
-        "killed_by_sigkill": sum(t["killed"] for t in trials),
-        "stores_open": sum(t["opens"] for t in trials),
-        "incumbent_loads": sum(t["incumbent_loads"] for t in trials),
-        "versions_fail_to_load": sum(t["versions_failed"] for t in trials),
-        "committed_samples_lost": sum(t["lost_samples"] for t in trials),
-        "committed_versions_missing": sum(t["missing_versions"] for t in trials),
-        "rejections_missing": sum(t["missing_history"] for t in trials),
+        **_totals(
+            trials,
+            (
+                "killed_by_sigkill",
+                "stores_open",
+                "incumbent_loads",
+                "versions_fail_to_load",
+                "committed_samples_lost",
+                "committed_versions_missing",
+                "rejections_missing",
+            ),
+        ),
         "policy_files_fail_to_load": sum(t["policy_file_ok"] is False for t in trials),
         "stalled_children": sum(t["stalled"] for t in trials),
         "per_mode": per_mode,

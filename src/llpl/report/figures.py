@@ -122,11 +122,7 @@ def actor_critic_curves_figure(updates: list[dict], steps: dict[str, list[float]
     ax[0].set(xlabel="update", ylabel="critic loss", title="critic, eq. (21)")
     ax[1].set(xlabel="update", ylabel="actor loss", title="actor, eq. (22)-(24)")
     ax[2].set(xlabel="update (after section)", ylabel="sum of r over the section", title="return")
-    for a in ax:
-        a.grid(alpha=0.3)
-        a.legend(fontsize=8)
-    fig.tight_layout()
-    return fig
+    return _finish(fig, ax)
 
 
 def bench_scaling_figure(scaling: dict):
@@ -178,11 +174,7 @@ def dlc_revisits_figure(result: dict):
     ax[0, 1].set(xlabel="s [m]", ylabel="lateral deviation [m]", title="lateral deviation (Fig. 4)")
     ax[1, 0].set(xlabel="s [m]", ylabel="heading deviation [deg]", title="heading deviation")
     ax[1, 1].set(xlabel="s [m]", ylabel="lateral deviation [m]", title="convergence from an offset (Fig. 5)")
-    for a in ax.flat:
-        a.grid(alpha=0.3)
-        a.legend(fontsize=8)
-    fig.tight_layout()
-    return fig
+    return _finish(fig, ax)
 
 
 def six_epochs_figure(result: dict):
@@ -198,11 +190,7 @@ def six_epochs_figure(result: dict):
     ax[0].set(xlabel="iteration", ylabel="lateral RMSE [m]", title="tracking per iteration (Fig. 6)")
     ax[1].set(xlabel="update", ylabel="samples stored", title="data / memory increment (Fig. 7)")
     ax[2].set(xlabel="update", ylabel="update time [s]", title="update time (Fig. 8)", yscale="log")
-    for a in ax:
-        a.grid(alpha=0.3)
-        a.legend(fontsize=8)
-    fig.tight_layout()
-    return fig
+    return _finish(fig, ax)
 
 
 def road_map_figure(result: dict):
@@ -217,11 +205,7 @@ def road_map_figure(result: dict):
     ax[0].set(xlabel="x [m]", ylabel="y [m]", title="curved road (Fig. 9a)")
     ax[0].axis("equal")
     ax[1].set(xlabel="s [m]", ylabel="curvature [1/m]", title="curvature per section (Fig. 9b)")
-    for a in ax:
-        a.grid(alpha=0.3)
-        a.legend(fontsize=7, ncol=2)
-    fig.tight_layout()
-    return fig
+    return _finish(fig, ax, fontsize=7, ncol=2)
 
 
 def curved_road_traces_figure(result: dict):
@@ -241,11 +225,7 @@ def curved_road_traces_figure(result: dict):
     ax[0].set(ylabel="lateral dev. [m]", title=f"curved road, seed {seed['seed']} (Fig. 10)")
     ax[1].set(ylabel="heading dev. [deg]")
     ax[2].set(ylabel="steering [deg]", xlabel="s [m]")
-    for a in ax:
-        a.grid(alpha=0.3)
-        a.legend(fontsize=7, ncol=4)
-    fig.tight_layout()
-    return fig
+    return _finish(fig, ax, fontsize=7, ncol=4)
 
 
 def curved_road_sections_figure(result: dict):
@@ -391,5 +371,14 @@ def evolve_figure(summaries: dict[str, list[dict]], section: str = "dlc", metric
     ax.set(ylabel=f"{section} {metric} [m]", yscale="log", title="lifelong learning over revisits")
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def _finish(fig, ax, **legend):
+    """Grid and legend on every axis (legend options: matplotlib's; default fontsize 8), tight layout."""
+    for a in np.ravel(ax):
+        a.grid(alpha=0.3)
+        a.legend(**{"fontsize": 8, **legend})
     fig.tight_layout()
     return fig
