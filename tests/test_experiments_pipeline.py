@@ -10,9 +10,12 @@ import pytest
 
 from llpl.experiments import common, curved_road, dlc_revisits, field_logs, fixed_scenario, paper, six_epochs
 from llpl.learn.imitation import ILConfig
+from llpl.learn.lifelong import LifelongConfig
 from llpl.sim.rollout import rollout
 
 TINY = common.Setup(demo_minutes=1.0, il=ILConfig(max_epochs=3, patience=3, stride=4))
+# the tiny 3-epoch policy can leave the lane within about 2 s: update on what it drove, however short
+SHORT_DRIVES = LifelongConfig(min_samples=100, holdout_block=0.5)
 
 
 @pytest.fixture(scope="module")
@@ -159,7 +162,13 @@ def test_prepare_caches_the_initial_policy_per_seed(cache):
 
 
 def test_dlc_revisits_miniature(cache):
-    cfg = dlc_revisits.RevisitConfig(setup=TINY, revisits=1, perturbation_length=40.0, ceiling_drives=2)
+    cfg = dlc_revisits.RevisitConfig(
+        setup=TINY,
+        revisits=1,
+        perturbation_length=40.0,
+        ceiling_drives=2,
+        lifelong=SHORT_DRIVES,
+    )
     r = _json_round_trip(dlc_revisits.run(cfg, seeds=(0,), cache=cache))
     top = r["per_seed"][0]["ceiling"]
     # the ceiling learned from the demonstration plus two drives of the scenario, and drove it
@@ -183,7 +192,9 @@ def test_dlc_revisits_miniature(cache):
 
 
 def test_six_epochs_miniature(cache):
-    cfg = six_epochs.SixEpochConfig(setup=TINY, iterations=2, il_retrain=ILConfig(max_epochs=2, stride=8))
+    cfg = six_epochs.SixEpochConfig(
+        setup=TINY, iterations=2, il_retrain=ILConfig(max_epochs=2, stride=8), lifelong=SHORT_DRIVES
+    )
     r = _json_round_trip(six_epochs.run(cfg, seeds=(0,), cache=cache))
     for m in ("il", "lll", "llpl"):
         rows = r["per_seed"][0]["methods"][m]
@@ -197,7 +208,7 @@ def test_six_epochs_miniature(cache):
 
 def test_curved_road_miniature(cache):
     cfg = curved_road.CurvedRoadConfig(setup=TINY, sections=("S1", "S2", "S3"), section_fraction=0.06,
-                                       ac_steps_per_update=5)  # fmt: skip
+                                       ac_steps_per_update=5, lifelong=SHORT_DRIVES)  # fmt: skip
     r = _json_round_trip(curved_road.run(cfg, seeds=(0,), cache=cache))
     assert r["summary"]["sections"] == ["S1", "S2", "S3"]
     for m in curved_road.METHODS:

@@ -35,7 +35,7 @@ def test_controller_feeds_the_training_features_hand_computed_on_a_straight(bmw)
     # vehicle 0.4 m left of a straight path, heading along it: the rear axle sees the reference pose
     # v * window ahead at lateral -0.4 m and heading change 0 (eq. 5-6 in the vehicle frame)
     path, pol = _straight(), _spy()
-    ctrl = PolicyController(pol, bmw, lookahead=None)  # the plain target of llpl.data.features
+    ctrl = PolicyController(pol, bmw, lookahead=None, predict=0.0)  # the plain target of llpl.data.features
     ctrl(_obs(path, y=0.4, yaw_rate=0.02))
     s = ctrl.last_input * pol.normaliser.std + pol.normaliser.mean
     np.testing.assert_allclose(s, [10.0, 0.02, -0.4, 0.0], atol=1e-9)
@@ -46,7 +46,7 @@ def test_controller_features_equal_target_from_path_on_a_curve(bmw):
     path = Path.from_points(60 * np.sin(th), 60 * (1 - np.cos(th)), speed=12.0, name="arc")
     pol = _spy(window=0.5)
     obs = _obs(path, x=20.0, y=3.6, yaw=0.3, speed=12.0, yaw_rate=0.2)
-    ctrl = PolicyController(pol, bmw, clip_to_training_range=False, lookahead=None)
+    ctrl = PolicyController(pol, bmw, clip_to_training_range=False, lookahead=None, predict=0.0)
     ctrl(obs)
     want = target_from_path(path, obs.x, obs.y, obs.yaw, obs.s, obs.speed, obs.yaw_rate, bmw.p.b, 0.5)
     np.testing.assert_allclose(ctrl.last_input * pol.normaliser.std + pol.normaliser.mean, want, atol=1e-12)
@@ -61,7 +61,7 @@ def test_policy_trained_on_a_known_function_gets_the_right_inputs(bmw):
 
     data = Samples(s, -0.1 * s[:, 2], np.arange(6000) * 0.01, {"window": 0.3})
     pol, _ = train_il(data, ILConfig(max_epochs=30), torch.Generator().manual_seed(0), steer_max=0.5)
-    ctrl = PolicyController(pol, bmw, lookahead=None)
+    ctrl = PolicyController(pol, bmw, lookahead=None, predict=0.0)
     ctrl.safety.reset(0.05)  # no rate limit in the way
     ctrl._first = False
     assert ctrl(_obs(_straight(), y=0.5)) == pytest.approx(0.05, abs=0.004)
@@ -69,7 +69,7 @@ def test_policy_trained_on_a_known_function_gets_the_right_inputs(bmw):
 
 def test_far_off_path_target_is_clipped_to_the_training_range_and_flagged(bmw):
     path, pol = _straight(), _spy()
-    ctrl = PolicyController(pol, bmw, lookahead=None)
+    ctrl = PolicyController(pol, bmw, lookahead=None, predict=0.0)
     ctrl(_obs(path, y=5.0))  # d_lat = -5 m, far beyond the training range of +-2 m
     n = pol.normaliser
     assert ctrl.last_input[2] == n.z_lo[2]  # clipped to the most extreme demonstrated request
@@ -160,3 +160,90 @@ def test_arc_target_is_a_feasible_turn_back_towards_the_path(bmw):
     assert out[3] < 0 and out[2] < 0
     assert out[2] == pytest.approx(out[3] * 12.0 * 0.3 / 2, rel=1e-2)
     assert abs(out[2]) < 0.4 * 0.5  # only part of the error is asked for within the window
+
+
+def test_predicted_pose_stays_on_the_circle_the_vehicle_drives():
+    from llpl.data.features import predicted_pose
+
+    # at 12 m/s and 0.2 rad/s a point drives a circle of radius 60 m around (0, 60); after 0.5 s it has
+    # turned by 0.1 rad and is still on that circle, 6 m further along
+    x, y, course, s = predicted_pose(0.0, 0.0, 0.0, 10.0, 12.0, 0.2, 0.5)
+    assert course == pytest.approx(0.1)
+    assert (x, y) == pytest.approx((60 * math.sin(0.1), 60 * (1 - math.cos(0.1))), abs=1e-12)
+    assert s == pytest.approx(16.0)
+    # straight ahead with no yaw rate; standing still goes nowhere
+    want = (1.0, 4.0, math.pi / 2, 2.0)
+    assert predicted_pose(1.0, 2.0, math.pi / 2, 0.0, 10.0, 0.0, 0.2) == pytest.approx(want)
+    assert predicted_pose(1.0, 2.0, 0.3, 5.0, 0.0, 0.1, 0.2)[:2] == pytest.approx((1.0, 2.0))
+
+
+def test_course_slip_is_heading_minus_the_direction_of_motion():
+    from llpl.data.features import course_slip
+
+    # moving along +x while pointing 0.02 rad to the left of it: slip 0.02 rad; heading taken between steps
+    assert course_slip(0.0, 0.0, 0.01, 0.12, 0.0, 0.03, 0.0) == pytest.approx(0.02)
+    # across the +-pi seam
+    assert course_slip(0.0, 0.0, math.pi - 0.01, -0.12, 0.0, -math.pi + 0.03, 0.0) == pytest.approx(0.01)
+    assert course_slip(1.0, 1.0, 0.0, 1.0, 1.0, 0.0, 0.005) == 0.005  # did not move: keeps the last value
+
+
+def test_controller_sees_the_path_from_the_rear_axles_course(bmw):
+    # the rear axle moves along +x, the heading points 0.03 rad to the left of that: on the second step
+    # the controller measures the slip and its target equals the one seen from a vehicle heading along +x
+    path, pol = _straight(), _spy()
+    b, beta = bmw.p.b, 0.03
+
+    def obs_at(rx):
+        return _obs(path, x=rx + b * math.cos(beta), y=b * math.sin(beta), yaw=beta)
+
+    ctrl = PolicyController(pol, bmw, clip_to_training_range=False, predict=0.0)
+    ctrl(obs_at(50.0))
+    ctrl(obs_at(50.12))
+    assert ctrl.slip == pytest.approx(beta)
+    ref = PolicyController(pol, bmw, clip_to_training_range=False, predict=0.0)
+    ref(_obs(path, x=50.12 + b, y=0.0, yaw=0.0))
+    np.testing.assert_allclose(ctrl.last_z[2:], ref.last_z[2:], atol=1e-9)
+    heading = PolicyController(pol, bmw, clip_to_training_range=False, predict=0.0, course_frame=False)
+    heading(obs_at(50.0))
+    heading(obs_at(50.12))
+    assert heading.slip == 0.0 and abs(heading.last_z[3] - ref.last_z[3]) > 1e-3
+
+
+def test_delay_compensation_changes_nothing_on_a_circle_with_no_error(bmw):
+    # on a constant-curvature path, driven exactly, the predicted pose is on the path again: the target
+    # with prediction equals the target without it
+    th = np.linspace(0, np.pi, 600)
+    circle = Path.from_points(60 * np.sin(th), 60 * (1 - np.cos(th)), speed=12.0)
+    s0 = 40.0
+    x_r, y_r, psi = circle.pose_at(s0 - bmw.p.b)
+    x, y = x_r + bmw.p.b * np.cos(psi), y_r + bmw.p.b * np.sin(psi)
+    pol = _spy()
+    obs = Observation(0.0, x, y, psi, 12.0, 12.0 / 60.0, 0.0, 0.0, 0.0, s0, 0.0, 0.0, 1 / 60, 12.0, 0, 0,
+                      circle)  # fmt: skip
+    seen = []
+    for predict in (0.0, 0.2):
+        ctrl = PolicyController(pol, bmw, clip_to_training_range=False, predict=predict)
+        ctrl(obs)
+        seen.append(ctrl.last_input * pol.normaliser.std + pol.normaliser.mean)
+    np.testing.assert_allclose(seen[1], seen[0], atol=2e-3)
+
+
+def test_delay_compensation_turns_earlier_towards_a_curve(bmw):
+    # on a straight that turns left 4 m ahead, heading along it at 12 m/s: from the rear axle the look-ahead
+    # point (0.3 s, 3.6 m) is still on the straight, from the rear axle 0.2 s later it is in the curve
+    xs = np.linspace(0, 55, 111)
+    th = np.linspace(0, 1.0, 200)[1:]
+    path = Path.from_points(np.r_[xs, 55 + 30 * np.sin(th)], np.r_[np.zeros_like(xs), 30 * (1 - np.cos(th))],
+                            speed=12.0)  # fmt: skip
+    obs = _obs(path, x=51.0, speed=12.0)
+    d_yaw = []
+    for predict in (0.0, 0.2):
+        ctrl = PolicyController(_spy(), bmw, clip_to_training_range=False, predict=predict)
+        ctrl(obs)
+        d_yaw.append((ctrl.last_input * ctrl.policy.normaliser.std + ctrl.policy.normaliser.mean)[3])
+    assert abs(d_yaw[0]) < 1e-6 < d_yaw[1]
+
+
+def test_negative_prediction_horizon_is_refused(bmw):
+    with pytest.raises(ValueError, match="predict"):
+        PolicyController(_spy(), bmw, predict=-0.1)

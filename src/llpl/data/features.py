@@ -5,11 +5,15 @@ dx*_k = (d_lat [m], d_yaw [rad]): where the vehicle went within the window dt, e
         frame at k: lateral displacement of the rear axle and heading change.
 
 Why the rear axle: with only IMU and speed there is no measurement of side slip, and dead reckoning must
-assume the measured point moves along the heading. That holds well at the rear axle (its slip angle is
-the rear tyres' slip angle, small at normal lateral accelerations) and badly at the centre of gravity. The
-same point is used when driving: the target is the reference path's pose `window` seconds ahead at the
-current speed, seen from the rear axle (`target_from_path`). Training (from logs) and driving (from the
-path) share `window_displacement`, so they cannot drift apart.
+assume the measured point moves along the heading. That holds well at the rear axle (its slip angle is the
+rear tyres' slip angle, small at normal lateral accelerations) and badly at the centre of gravity. The same
+point is used when driving: the target is the reference path's pose `window` seconds ahead at the current
+speed, seen from the rear axle (`target_from_path`). Training (from logs) and driving (from the path) share
+`window_displacement`, so they cannot drift apart. Small is not nothing, though: the controller sees the
+path from the rear axle's course (heading minus the slip angle it measures from successive poses,
+`course_slip`), which is how dead reckoning saw the demonstration. Seen from the heading instead, every
+curve asks for too little steering (measured: the policy kept 0.06 m to the outside of the curved road's
+curves, 0.024 m per m/s^2 of lateral acceleration).
 
 The longitudinal displacement (about v * dt) is left out: it repeats the speed. The lateral acceleration is
 left out of x_k: it responds to the steering within a few tens of milliseconds and so leaks the label
@@ -183,6 +187,31 @@ def arc_target(xs, ys, psis, x, y, yaw, s, speed, yaw_rate, rear_offset, window,
     out = np.empty(4)
     out[0], out[1], out[2], out[3] = speed, yaw_rate, d_lat, ka
     return out
+
+
+@numba.njit(cache=True)
+def predicted_pose(x, y, course, s, speed, yaw_rate, horizon):
+    """(x, y, course, s) of a point moving along `course` at `speed`, turning at `yaw_rate`, `horizon`
+    seconds from now: a circular arc, whose chord is v h sinc(r h / 2) long at the mean course; s is
+    advanced by v h. The controller applies it to the rear axle (delay compensation, see
+    `llpl.policy.controller`)."""
+    v = max(speed, 0.0)
+    half = 0.5 * yaw_rate * horizon
+    chord = v * horizon * (math.sin(half) / half if abs(half) > 1e-9 else 1.0)
+    heading = course + half
+    return x + chord * math.cos(heading), y + chord * math.sin(heading), course + 2.0 * half, s + v * horizon
+
+
+@numba.njit(cache=True)
+def course_slip(px, py, pyaw, x, y, yaw, previous):
+    """The rear axle's slip angle [rad]: heading minus course, the course being the direction in which the
+    rear axle moved from (px, py) to (x, y) and the heading the mean of pyaw and yaw. `previous` is kept
+    when it moved less than a millimetre (standing still, or the first step)."""
+    dx, dy = x - px, y - py
+    if dx * dx + dy * dy < 1e-6:
+        return previous
+    mean_yaw = pyaw + 0.5 * ((yaw - pyaw + np.pi) % (2.0 * np.pi) - np.pi)
+    return (mean_yaw - math.atan2(dy, dx) + np.pi) % (2.0 * np.pi) - np.pi
 
 
 def target_from_path(path, x, y, yaw, s, speed, yaw_rate, rear_offset, window=DEFAULT_WINDOW):

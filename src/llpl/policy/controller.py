@@ -2,18 +2,36 @@
 
 Per control step:
 1. s = target_from_path(...): speed and yaw rate now, and the reference pose `window` seconds ahead at the
-   current speed seen from the rear axle. This is `llpl.data.features`' own code, the one that made the
-   training samples from logs, so training and driving cannot drift apart.
+   current speed seen from the rear axle, in the frame of its course (heading minus the slip angle that
+   `course_slip` measures between this step's pose and the last; `llpl.data.features` says why). This is
+   `llpl.data.features`' own code, the one that made the training samples from logs, so training and
+   driving cannot drift apart.
 1b. The amended target (paper Fig. 2; `llpl.data.features.arc_target`, on by default): the pose `window`
-   ahead along the arc that rejoins the path at `lookahead` (0.5 s) ahead, instead of the path's own pose
-   `window` ahead. The plain target asks the vehicle to be back on the path within the window: a lateral
-   gain of ~2 L / (v dt)^2, three times Stanley's, and a (d_lat, d_yaw) pair no vehicle can make (a lateral
-   offset with no heading change), far from every demonstrated transition. Measured (human demonstrator,
-   dt = 0.3 s, MB plant, IL seeds 0/2; mean |e_y| on the DLC at 12 m/s, S1, S4, S7): plain target lost the
-   path; lateral-error fading over T_c = 2 s gave 0.047/0.148/0.178/0.175 m (seed 0) and
-   0.047/0.152/0.086/0.163 m (seed 2); the arc with a 0.5 s look-ahead 0.030/0.044/0.043/0.048 m and
+   ahead along the arc that rejoins the path at `lookahead` (0.3 s by default, see 1c) ahead, instead of the
+   path's own pose `window` ahead. The plain target asks the vehicle to be back on the path within the
+   window: a lateral gain of ~2 L / (v dt)^2, three times Stanley's, and a (d_lat, d_yaw) pair no vehicle
+   can make (a lateral offset with no heading change), far from every demonstrated transition. Measured
+   (human demonstrator, dt = 0.3 s, MB plant, IL seeds 0/2; mean |e_y| on the DLC at 12 m/s, S1, S4, S7):
+   plain target lost the path; lateral-error fading over T_c = 2 s gave 0.047/0.148/0.178/0.175 m (seed 0)
+   and 0.047/0.152/0.086/0.163 m (seed 2); the arc with a 0.5 s look-ahead 0.030/0.044/0.043/0.048 m and
    0.038/0.045/0.032/0.039 m (a 0.7 s look-ahead: smoother, 20-50 % larger errors). An IL seed that drives
    badly (seed 1 of that run) stays bad under every target.
+1c. Delay compensation (on by default, `predict` = 0.2 s): the target is formed from where the rear axle
+   will be `predict` seconds from now at its current speed, course and yaw rate (`predicted_pose`), not
+   from where it is. A command acts through the servo's lag (0.1 s), so pure pursuit from the current pose
+   reacts late and needs a long look-ahead to stay stable, and a long look-ahead cuts the corners. With
+   the prediction a shorter look-ahead stays stable.
+   Measured (paper's demonstration, IL seeds 0-4, MB plant; median mean |e_y| in the DLC's lane-change
+   part at 12 m/s / over the whole curved road; MPC: 0.005 / 0.005 m):
+   - heading frame, look-ahead 0.5 s, no prediction (the design before): 0.040 / 0.039 m;
+   - course frame, 0.5 s, no prediction: one seed lost the DLC / 0.0067 m;
+   - course frame, predict 0.2 s, look-ahead 0.25 s: 0.0155 / 0.0046 m; 0.3 s (the defaults): 0.022 /
+     0.0053 m, every seed;
+   - course frame, predict 0.1 s, 0.25-0.3 s: 0.006-0.01 m for four seeds, the fifth lost the DLC;
+   - course frame, 0.3 s without prediction: every seed lost the road.
+   Against a plant the policy was not trained on (a 50 ms dead time; a 0.2 s servo), the defaults kept 4
+   and 4 of the 5 seeds on the DLC, look-ahead 0.25 s only 2 and 4, the design before 4 and 2.
+   Field-grade sensor noise changed none of these. (Scripts not in the tree.)
 2. Far off the path. With a large tracking error the reference pose `window` ahead is unreachable within the
    window, and the target (d_lat, d_yaw) lies far outside anything the demonstration contains; what an MLP
    outputs there is an accident of extrapolation (it can saturate the wrong way). The design: standardise
@@ -32,12 +50,13 @@ a background updater can publish a new policy while the loop drives and a step n
 
 from __future__ import annotations
 
+import math
 from pathlib import Path as FsPath
 
 import numba
 import numpy as np
 
-from llpl.data.features import arc_target, path_target
+from llpl.data.features import arc_target, course_slip, path_target, predicted_pose
 from llpl.policy.mlp import Policy, mlp_forward
 from llpl.policy.safety import SafetyConfig, SafetyFilter, out_of_distribution
 from llpl.types import Controller, Observation
@@ -45,14 +64,19 @@ from llpl.vehicle.params import Vehicle
 
 
 @numba.njit(cache=True)
-def policy_step(xs, ys, psis, x, y, yaw, s, speed, yaw_rate, rear, window, lookahead, mean, inv_std,
-                z_lo, z_hi, clip, margin, ws, bs, steer_max):  # fmt: skip
+def policy_step(xs, ys, psis, x, y, yaw, s, speed, yaw_rate, rear, slip, window, lookahead, predict, mean,
+                inv_std, z_lo, z_hi, clip, margin, ws, bs, steer_max):  # fmt: skip
     """Steps 1-3 in one compiled call: (raw command [rad], out of distribution, standardised input z,
-    the input the network saw (z clipped to the training range))."""
+    the input the network saw (z clipped to the training range)). `slip`: the rear axle's slip angle
+    (heading minus course) [rad]."""
+    rx, ry, course, sr = x - rear * math.cos(yaw), y - rear * math.sin(yaw), yaw - slip, s - rear
+    if predict > 0.0:
+        rx, ry, course, sr = predicted_pose(rx, ry, course, sr, speed, yaw_rate, predict)
+    # the targets take the rear axle itself (rear offset 0)
     if lookahead > 0.0:
-        f = arc_target(xs, ys, psis, x, y, yaw, s, speed, yaw_rate, rear, window, lookahead)
+        f = arc_target(xs, ys, psis, rx, ry, course, sr, speed, yaw_rate, 0.0, window, lookahead)
     else:
-        f = path_target(xs, ys, psis, x, y, yaw, s, speed, yaw_rate, rear, window)
+        f = path_target(xs, ys, psis, rx, ry, course, sr, speed, yaw_rate, 0.0, window)
     z = (f - mean) * inv_std
     ood = out_of_distribution(z, z_lo, z_hi, margin)
     zc = np.minimum(np.maximum(z, z_lo), z_hi) if clip else z
@@ -69,7 +93,9 @@ class PolicyController:
         safety: SafetyConfig | None = None,
         fallback: Controller | None = None,
         clip_to_training_range: bool = True,
-        lookahead: float | None = 0.5,
+        lookahead: float | None = 0.3,
+        predict: float = 0.2,
+        course_frame: bool = True,
     ):
         self.vehicle = vehicle
         self.rear_offset = vehicle.p.b  # CoG to rear axle [m]: the point the features describe
@@ -79,6 +105,12 @@ class PolicyController:
         if lookahead is not None and not lookahead > 0:
             raise ValueError(f"lookahead must be > 0 s or None (the plain target), got {lookahead}")
         self.lookahead = lookahead  # [s]; see step 1b
+        if not predict >= 0:
+            raise ValueError(f"predict must be >= 0 s (0: no delay compensation), got {predict}")
+        self.predict = float(predict)  # [s]; see step 1c
+        self.course_frame = course_frame  # see step 1; False: the heading frame (no slip)
+        self.slip = 0.0  # the rear axle's slip angle at the last step [rad]
+        self._last_pose: tuple[float, float, float] | None = None  # rear axle x, y and yaw at the last step
         self._policy = policy
         self._first = True
         self.last_z = np.zeros(4)  # standardised input of the last step (unclipped), for inspection
@@ -95,6 +127,7 @@ class PolicyController:
 
     def reset(self) -> None:
         self._first = True
+        self.slip, self._last_pose = 0.0, None
         self.safety.reset(0.0)
         if self.fallback is not None and hasattr(self.fallback, "reset"):
             self.fallback.reset()
@@ -106,10 +139,16 @@ class PolicyController:
         if self._first:  # start the rate limiter from the measured wheel angle, not from zero
             self.safety.reset(obs.steer)
             self._first = False
+        if self.course_frame:
+            b = self.rear_offset
+            pose = (obs.x - b * math.cos(obs.yaw), obs.y - b * math.sin(obs.yaw), obs.yaw)
+            if self._last_pose is not None:
+                self.slip = course_slip(*self._last_pose, *pose, self.slip)
+            self._last_pose = pose
         p, path = policy, obs.path
         raw, ood, z, zc = policy_step(
-            path.x, path.y, path.psi, obs.x, obs.y, obs.yaw, obs.s, obs.speed, obs.yaw_rate,
-            self.rear_offset, p.window, self.lookahead or 0.0, p._mean, p._inv_std, p._z_lo, p._z_hi,
+            path.x, path.y, path.psi, obs.x, obs.y, obs.yaw, obs.s, obs.speed, obs.yaw_rate, self.rear_offset,
+            self.slip, p.window, self.lookahead or 0.0, self.predict, p._mean, p._inv_std, p._z_lo, p._z_hi,
             self.clip, self.safety.config.ood_margin, p._wt, p._bt, p.steer_max,
         )  # fmt: skip
         self.last_z, self.last_input = z, zc
