@@ -77,8 +77,9 @@ def test_non_finite_labels_are_refused_naming_the_row():
 def test_initial_policy_tracks_the_dlc_at_12_mps_for_at_least_9_of_10_seeds(bmw):
     """Issue 4's robustness claim: one 10-minute synthetic human demonstration (5/10/15/20 m/s, seed 0),
     IL seeds 0-9, the double lane change at 12 m/s (absent from the demonstration) on the MB plant.
-    Measured: 10 of 10 in the lane, mean |e_y| 0.038-0.054 m (median 0.042), max |e_y| 0.18-0.29 m;
-    about 1.5 min of training per seed on this machine."""
+    Measured: 10 of 10 in the lane, mean |e_y| 0.0195-0.0224 m (median 0.021), max |e_y| 0.076-0.083 m
+    (before the controller's course frame and delay compensation: 0.038-0.054 m, max 0.18-0.29 m); about
+    1.5 min of training per seed on this machine."""
     from llpl.data.features import samples_from_log
     from llpl.policy.controller import PolicyController
     from llpl.sim.drivers import record_demonstration

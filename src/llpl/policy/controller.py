@@ -5,7 +5,9 @@ Per control step:
    current speed seen from the rear axle, in the frame of its course (heading minus the slip angle that
    `course_slip` measures between this step's pose and the last; `llpl.data.features` says why). This is
    `llpl.data.features`' own code, the one that made the training samples from logs, so training and
-   driving cannot drift apart.
+   driving cannot drift apart. The slip comes from two poses 10 ms apart, so it needs a localisation that
+   is precise from one step to the next (the simulation's, an INS); with raw GNSS fixes, turn it off
+   (`course_frame=False`) or give the controller a filtered pose.
 1b. The amended target (paper Fig. 2; `llpl.data.features.arc_target`, on by default): the pose `window`
    ahead along the arc that rejoins the path at `lookahead` (0.3 s by default, see 1c) ahead, instead of the
    path's own pose `window` ahead. The plain target asks the vehicle to be back on the path within the
