@@ -475,12 +475,15 @@ class EvolveConfig:
 
 
 def closed_loop_check(
-    path, vehicle, sim_config, seed: int, tol: float = 0.10, abs_tol: float = 0.01, s_start=0.0, s_end=None
+    path, vehicle, sim_config, seed: int, tol: float = 0.05, abs_tol: float = 0.001, s_start=0.0, s_end=None
 ):
     """A gate check: candidate and incumbent drive `path` from s_start to s_end (short: the stretch just
     driven); the candidate passes if it does not lose the path or leave the lane where the incumbent did
     not, and its mean |e_lat| is at most (1 + tol) * incumbent's + abs_tol [m]. A policy's drive is
-    computed once (the simulation is deterministic)."""
+    computed once (the simulation is deterministic).
+
+    The bound is +5 % and 1 mm: the incumbents drive the scenarios at 5-25 mm mean |e_lat|, so the 1 cm
+    of an earlier bound let a candidate through that was up to three times worse."""
     from llpl.sim.rollout import rollout
 
     cache: dict[int, tuple[Policy, dict]] = {}  # id -> (the policy itself, so the id is not reused, result)
