@@ -44,6 +44,22 @@ def test_same_seed_same_weights_different_seed_different_weights():
     assert not np.array_equal(a.predict(s), c.predict(s))
 
 
+def test_retraining_continues_from_given_weights_with_their_standardisation():
+    # the `il` comparison scheme: eq. (8) on more data, starting from a trained policy's weights; the
+    # normaliser stays the one those weights were trained with, and one without the other is refused
+    data = _kinematic_arcs(3000, np.random.default_rng(3))
+    first, _ = train_il(data, ILConfig(max_epochs=20), torch.Generator().manual_seed(0))
+    start = first.copy()
+    more = Samples.concat([data, _kinematic_arcs(3000, np.random.default_rng(4))])
+    again, stats = train_il(more, ILConfig(max_epochs=1), torch.Generator().manual_seed(1), net=start.net,
+                            normaliser=start.normaliser)  # fmt: skip
+    assert again.normaliser is start.normaliser
+    # one epoch from trained weights is already as good as the first training, not a fresh start
+    assert stats["val_rmse"] < 1.5 * first.meta["il"]["val_rmse"]
+    with pytest.raises(ValueError, match="normaliser"):
+        train_il(more, ILConfig(max_epochs=1), net=start.net)
+
+
 def test_time_blocks_hand_computed_and_restart_with_a_new_log():
     t = np.array([0.0, 4.9, 5.0, 12.0, 0.0, 6.0])  # second log starts at index 4
     ids = time_blocks(t, 5.0)

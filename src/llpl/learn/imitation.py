@@ -85,12 +85,14 @@ def train_il(
     steer_max: float | None = None,
     window: float | None = None,
     net: PolicyNet | None = None,
+    normaliser: Normaliser | None = None,
 ) -> tuple[Policy, dict]:
     """Eq. (8) on `samples`; returns the policy and training statistics.
 
     steer_max: output limit [rad] (default: the largest |delta| in the data, the demonstrator's range);
     window: the features' dt [s] (default: samples.meta["window"]). `net` continues from existing weights
-    (the `il` comparison scheme retrains from the initial policy); otherwise weights start from `generator`.
+    (the `il` comparison scheme retrains from the initial policy) with `normaliser`, the standardisation
+    those weights were trained with; otherwise weights start from `generator` and the normaliser is fitted.
     """
     torch.set_num_threads(1)  # 2 shared cores: one thread is faster than two fighting (architecture.md)
     g = generator if generator is not None else torch.Generator().manual_seed(0)
@@ -105,7 +107,9 @@ def train_il(
     t0 = time.perf_counter()
     tr, va = block_split(samples.t, config, g)
     tr = tr[:: config.stride]
-    norm = Normaliser.fit(samples.s[tr])
+    if (net is None) != (normaliser is None):
+        raise ValueError("continuing from weights needs both net and the normaliser they were trained with")
+    norm = normaliser if normaliser is not None else Normaliser.fit(samples.s[tr])
     z = torch.as_tensor(norm(samples.s), dtype=torch.float32)  # (N, 4)
     y = torch.as_tensor(samples.delta, dtype=torch.float32)  # (N,)
     z_tr, y_tr, z_va, y_va = z[tr], y[tr], z[va], y[va]

@@ -12,7 +12,8 @@ as the demonstration, and `Updater.update` runs lines 9-12:
   - method "llpl": D_i* = screen(D_i, M) (eq. 12-13, `learn.knowledge`), A-GEM on D_i* against M
     (eq. 9-11, 14-15, `learn.agem`), M <- update_memory(M, D_i*) (eq. 16-20);
   - method "lll" (the paper's direct LLL): A-GEM on all of D_i, M <- M + a random 10 % of D_i;
-  - method "il" (the paper's offline IL retraining): eq. (8) on the demonstration plus everything driven;
+  - method "il" (the paper's offline IL retraining): eq. (8) on the demonstration plus everything driven,
+    from the initial policy's weights (a cut-down schedule from scratch drove out of the lane);
   - the gate (`learn.gate`) compares candidate and incumbent on the held-out data and the memory (and an
     optional closed-loop check); the knowledge store records the accepted version with its memory and data
     in one transaction, or records the rejection with its reasons (`learn.store`);
@@ -136,6 +137,7 @@ class Updater:
         self.rng = np.random.default_rng(int(torch.randint(0, 2**31 - 1, (1,), generator=self.generator)))
         self.store = store
         self.demo = demo  # needed by "il" (retraining on all data)
+        self.initial = policy.copy()  # "il" retrains from its weights
         self.driven: list[Samples] = []  # everything driven so far ("il")
         # optional closed-loop check for the gate: closed_loop(candidate, incumbent) -> (ok, details)
         self.closed_loop = closed_loop
@@ -199,8 +201,10 @@ class Updater:
             kept = train
             self.driven.append(train)
             everything = Samples.concat(([self.demo] if self.demo is not None else []) + self.driven)
+            start = self.initial.copy()  # retrained from the initial policy's weights, on all data
             retrained, fit = train_il(everything, c.il, self.generator, steer_max=incumbent.steer_max,
-                                      window=incumbent.window)  # fmt: skip
+                                      window=incumbent.window, net=start.net,
+                                      normaliser=widen(start.normaliser, everything.s))  # fmt: skip
             candidate = retrained
             new_memory = memory
         if c.method != "il":
