@@ -463,13 +463,17 @@ def open_lineage(folder) -> tuple[object, Policy]:
     return store, policy
 
 
+# the closed-loop gate check's bound (`closed_loop_check`): +5 % and 1 mm of the incumbent's mean |e_lat|
+CLOSED_LOOP_TOL, CLOSED_LOOP_ABS = 0.05, 0.001
+
+
 @dataclass(frozen=True)
 class EvolveConfig:
     iterations: int = 2  # revisits after the initial drive (the paper's DLC: 1st and 2nd revisit)
     update_every: str = "revisit"  # "revisit": after each full drive; "section": at every section boundary
     closed_loop: bool = True  # the gate's closed-loop check: the candidate re-drives the last stretch
-    closed_loop_tol: float = 0.10  # it may be this much worse in mean |e_lat| than the incumbent [-]
-    closed_loop_abs: float = 0.01  # ... plus this [m]
+    closed_loop_tol: float = CLOSED_LOOP_TOL  # it may be this much worse in mean |e_lat| than the incumbent
+    closed_loop_abs: float = CLOSED_LOOP_ABS  # ... plus this [m]
 
     def __post_init__(self):
         if self.update_every not in ("revisit", "section"):
@@ -479,8 +483,9 @@ class EvolveConfig:
 
 
 def closed_loop_check(
-    path, vehicle, sim_config, seed: int, tol: float = 0.05, abs_tol: float = 0.001, s_start=0.0, s_end=None
-):
+    path, vehicle, sim_config, seed: int, tol: float = CLOSED_LOOP_TOL, abs_tol: float = CLOSED_LOOP_ABS,
+    s_start=0.0, s_end=None,
+):  # fmt: skip
     """A gate check: candidate and incumbent drive `path` from s_start to s_end (short: the stretch just
     driven); the candidate passes if it does not lose the path or leave the lane where the incumbent did
     not, and its mean |e_lat| is at most (1 + tol) * incumbent's + abs_tol [m]. A policy's drive is
