@@ -32,6 +32,13 @@ def test_toml_loads_into_frozen_nested_dataclasses(tmp_path):
         cfg["lifelong"].method = "il"
 
 
+def test_the_controllers_target_is_an_evolve_setting(tmp_path):
+    from llpl.policy.controller import TargetConfig
+
+    fn = _write(tmp_path, "c.toml", "[evolve.target]\npredict = 0.3\ncourse_frame = false\n")
+    assert load_config(fn, learn_schema())["evolve"].target == TargetConfig(predict=0.3, course_frame=False)
+
+
 def test_json_and_toml_give_the_same_config(tmp_path):
     a = load_config(_write(tmp_path, "a.json", '{"lifelong": {"agem": {"lr": 0.001}}}'), learn_schema())
     b = load_config(_write(tmp_path, "b.toml", "[lifelong.agem]\nlr = 0.001\n"), learn_schema())
@@ -49,6 +56,7 @@ def test_json_and_toml_give_the_same_config(tmp_path):
         ("[gate]\nspeed_edges = [0.0, 'x']\n", "'gate.speed_edges[1]': expected a number"),
         ("[gate]\nspeed_edges = [10.0, 0.0]\n", "key 'gate': speed_edges must be increasing"),
         ("[lifelong]\nmethod = 'magic'\n", "key 'lifelong': method must be one of"),
+        ("[evolve.target]\npredict = 5.0\n", "'evolve.target.predict' = 5.0 is outside [0, 2]"),
         ("[nope]\n", "unknown section 'nope'"),
         ("lifelong = 3\n", "'lifelong': expected a table of LifelongConfig settings"),
     ],

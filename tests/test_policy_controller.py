@@ -8,10 +8,12 @@ import pytest
 import torch
 
 from llpl.data.features import Samples, target_from_path
-from llpl.policy.controller import PolicyController
+from llpl.policy.controller import PolicyController, TargetConfig
 from llpl.policy.mlp import Normaliser, Policy, PolicyNet
 from llpl.track.path import Path
 from llpl.types import Observation
+
+PLAIN = TargetConfig(lookahead=0.0, predict=0.0)  # the plain target of llpl.data.features, no prediction
 
 
 def _straight():
@@ -35,7 +37,7 @@ def test_controller_feeds_the_training_features_hand_computed_on_a_straight(bmw)
     # vehicle 0.4 m left of a straight path, heading along it: the rear axle sees the reference pose
     # v * window ahead at lateral -0.4 m and heading change 0 (eq. 5-6 in the vehicle frame)
     path, pol = _straight(), _spy()
-    ctrl = PolicyController(pol, bmw, lookahead=None, predict=0.0)  # the plain target of llpl.data.features
+    ctrl = PolicyController(pol, bmw, target=PLAIN)
     ctrl(_obs(path, y=0.4, yaw_rate=0.02))
     s = ctrl.last_input * pol.normaliser.std + pol.normaliser.mean
     np.testing.assert_allclose(s, [10.0, 0.02, -0.4, 0.0], atol=1e-9)
@@ -46,7 +48,7 @@ def test_controller_features_equal_target_from_path_on_a_curve(bmw):
     path = Path.from_points(60 * np.sin(th), 60 * (1 - np.cos(th)), speed=12.0, name="arc")
     pol = _spy(window=0.5)
     obs = _obs(path, x=20.0, y=3.6, yaw=0.3, speed=12.0, yaw_rate=0.2)
-    ctrl = PolicyController(pol, bmw, clip_to_training_range=False, lookahead=None, predict=0.0)
+    ctrl = PolicyController(pol, bmw, clip_to_training_range=False, target=PLAIN)
     ctrl(obs)
     want = target_from_path(path, obs.x, obs.y, obs.yaw, obs.s, obs.speed, obs.yaw_rate, bmw.p.b, 0.5)
     np.testing.assert_allclose(ctrl.last_input * pol.normaliser.std + pol.normaliser.mean, want, atol=1e-12)
@@ -61,7 +63,7 @@ def test_policy_trained_on_a_known_function_gets_the_right_inputs(bmw):
 
     data = Samples(s, -0.1 * s[:, 2], np.arange(6000) * 0.01, {"window": 0.3})
     pol, _ = train_il(data, ILConfig(max_epochs=30), torch.Generator().manual_seed(0), steer_max=0.5)
-    ctrl = PolicyController(pol, bmw, lookahead=None, predict=0.0)
+    ctrl = PolicyController(pol, bmw, target=PLAIN)
     ctrl.safety.reset(0.05)  # no rate limit in the way
     ctrl._first = False
     assert ctrl(_obs(_straight(), y=0.5)) == pytest.approx(0.05, abs=0.004)
@@ -69,7 +71,7 @@ def test_policy_trained_on_a_known_function_gets_the_right_inputs(bmw):
 
 def test_far_off_path_target_is_clipped_to_the_training_range_and_flagged(bmw):
     path, pol = _straight(), _spy()
-    ctrl = PolicyController(pol, bmw, lookahead=None, predict=0.0)
+    ctrl = PolicyController(pol, bmw, target=PLAIN)
     ctrl(_obs(path, y=5.0))  # d_lat = -5 m, far beyond the training range of +-2 m
     n = pol.normaliser
     assert ctrl.last_input[2] == n.z_lo[2]  # clipped to the most extreme demonstrated request
@@ -79,7 +81,7 @@ def test_far_off_path_target_is_clipped_to_the_training_range_and_flagged(bmw):
 
 def test_out_of_distribution_hands_over_to_the_fallback(bmw):
     path = _straight()
-    ctrl = PolicyController(_spy(), bmw, fallback=lambda obs: 0.3, lookahead=None)
+    ctrl = PolicyController(_spy(), bmw, fallback=lambda obs: 0.3, target=PLAIN)
     ctrl(_obs(path, y=0.0, steer=0.3))
     assert ctrl.safety.counts["fallback"] == 0
     assert ctrl(_obs(path, y=6.0, steer=0.3)) == pytest.approx(0.3)
@@ -196,14 +198,16 @@ def test_controller_sees_the_path_from_the_rear_axles_course(bmw):
     def obs_at(rx):
         return _obs(path, x=rx + b * math.cos(beta), y=b * math.sin(beta), yaw=beta)
 
-    ctrl = PolicyController(pol, bmw, clip_to_training_range=False, predict=0.0)
+    ctrl = PolicyController(pol, bmw, clip_to_training_range=False, target=TargetConfig(predict=0.0))
     ctrl(obs_at(50.0))
     ctrl(obs_at(50.12))
     assert ctrl.slip == pytest.approx(beta)
-    ref = PolicyController(pol, bmw, clip_to_training_range=False, predict=0.0)
+    ref = PolicyController(pol, bmw, clip_to_training_range=False, target=TargetConfig(predict=0.0))
     ref(_obs(path, x=50.12 + b, y=0.0, yaw=0.0))
     np.testing.assert_allclose(ctrl.last_z[2:], ref.last_z[2:], atol=1e-9)
-    heading = PolicyController(pol, bmw, clip_to_training_range=False, predict=0.0, course_frame=False)
+    heading = PolicyController(
+        pol, bmw, clip_to_training_range=False, target=TargetConfig(predict=0.0, course_frame=False)
+    )
     heading(obs_at(50.0))
     heading(obs_at(50.12))
     assert heading.slip == 0.0 and abs(heading.last_z[3] - ref.last_z[3]) > 1e-3
@@ -222,7 +226,7 @@ def test_delay_compensation_changes_nothing_on_a_circle_with_no_error(bmw):
                       circle)  # fmt: skip
     seen = []
     for predict in (0.0, 0.2):
-        ctrl = PolicyController(pol, bmw, clip_to_training_range=False, predict=predict)
+        ctrl = PolicyController(pol, bmw, clip_to_training_range=False, target=TargetConfig(predict=predict))
         ctrl(obs)
         seen.append(ctrl.last_input * pol.normaliser.std + pol.normaliser.mean)
     np.testing.assert_allclose(seen[1], seen[0], atol=2e-3)
@@ -238,12 +242,14 @@ def test_delay_compensation_turns_earlier_towards_a_curve(bmw):
     obs = _obs(path, x=51.0, speed=12.0)
     d_yaw = []
     for predict in (0.0, 0.2):
-        ctrl = PolicyController(_spy(), bmw, clip_to_training_range=False, predict=predict)
+        ctrl = PolicyController(
+            _spy(), bmw, clip_to_training_range=False, target=TargetConfig(predict=predict)
+        )
         ctrl(obs)
         d_yaw.append((ctrl.last_input * ctrl.policy.normaliser.std + ctrl.policy.normaliser.mean)[3])
     assert abs(d_yaw[0]) < 1e-6 < d_yaw[1]
 
 
-def test_negative_prediction_horizon_is_refused(bmw):
+def test_negative_prediction_horizon_is_refused():
     with pytest.raises(ValueError, match="predict"):
-        PolicyController(_spy(), bmw, predict=-0.1)
+        TargetConfig(predict=-0.1)

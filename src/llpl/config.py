@@ -47,6 +47,9 @@ RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "EvolveConfig.iterations": (0, 1000, False, False),
     "EvolveConfig.closed_loop_tol": (0.0, 10.0, False, False),
     "EvolveConfig.closed_loop_abs": (0.0, 10.0, False, False),  # [m]
+    # policy.controller
+    "TargetConfig.lookahead": (0.0, 10.0, False, False),  # [s]
+    "TargetConfig.predict": (0.0, 2.0, False, False),  # [s]
     # learn.agem
     "AgemConfig.epochs": (0, 10_000, False, False),
     "AgemConfig.batch_size": (1, 1 << 20, False, False),

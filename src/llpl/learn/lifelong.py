@@ -38,7 +38,7 @@ import torch
 from llpl.data.features import Samples, samples_from_log
 from llpl.learn.agem import AgemConfig, agem_fit
 from llpl.learn.imitation import ILConfig, block_split, train_il
-from llpl.policy.controller import PolicyController
+from llpl.policy.controller import PolicyController, TargetConfig
 from llpl.policy.mlp import Normaliser, Policy
 from llpl.types import Log, Observation
 
@@ -474,6 +474,9 @@ class EvolveConfig:
     closed_loop: bool = True  # the gate's closed-loop check: the candidate re-drives the last stretch
     closed_loop_tol: float = CLOSED_LOOP_TOL  # it may be this much worse in mean |e_lat| than the incumbent
     closed_loop_abs: float = CLOSED_LOOP_ABS  # ... plus this [m]
+    target: TargetConfig = field(
+        default_factory=TargetConfig
+    )  # how the policy sees the path, also in the check
 
     def __post_init__(self):
         if self.update_every not in ("revisit", "section"):
@@ -484,7 +487,7 @@ class EvolveConfig:
 
 def closed_loop_check(
     path, vehicle, sim_config, seed: int, tol: float = CLOSED_LOOP_TOL, abs_tol: float = CLOSED_LOOP_ABS,
-    s_start=0.0, s_end=None,
+    s_start=0.0, s_end=None, target: TargetConfig = TargetConfig(),
 ):  # fmt: skip
     """A gate check: candidate and incumbent drive `path` from s_start to s_end (short: the stretch just
     driven); the candidate passes if it does not lose the path or leave the lane where the incumbent did
@@ -500,8 +503,8 @@ def closed_loop_check(
     def drive(policy: Policy) -> dict:
         hit = cache.get(id(policy))
         if hit is None or hit[0] is not policy:
-            r = rollout(path, vehicle, PolicyController(policy, vehicle), sim_config, seed=seed,
-                        s_start=s_start, s_end=s_end)  # fmt: skip
+            ctrl = PolicyController(policy, vehicle, target=target)
+            r = rollout(path, vehicle, ctrl, sim_config, seed=seed, s_start=s_start, s_end=s_end)
             m = r.metrics["all"]
             hit = policy, {"completed": r.completed, "lateral_mean_abs": m["lateral_mean_abs"],
                            "left_lane": m["left_lane"]}  # fmt: skip
@@ -547,10 +550,16 @@ def evolve(
     check = None
     if config.closed_loop:
         check = closed_loop_check(
-            path, vehicle, sim_config, seed, config.closed_loop_tol, config.closed_loop_abs
+            path,
+            vehicle,
+            sim_config,
+            seed,
+            config.closed_loop_tol,
+            config.closed_loop_abs,
+            target=config.target,
         )
     updater = Updater(policy, memory, lifelong, generator, store, demo, check)
-    ctrl = LifelongController(PolicyController(policy, vehicle), updater)
+    ctrl = LifelongController(PolicyController(policy, vehicle, target=config.target), updater)
     results, logs = [], []
     for it in range(config.iterations + 1):
         version = ctrl.controller.policy.meta.get("version")

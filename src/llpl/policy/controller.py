@@ -7,7 +7,7 @@ Per control step:
    `llpl.data.features`' own code, the one that made the training samples from logs, so training and
    driving cannot drift apart. The slip comes from two poses 10 ms apart, so it needs a localisation that
    is precise from one step to the next (the simulation's, an INS); with raw GNSS fixes, turn it off
-   (`course_frame=False`) or give the controller a filtered pose.
+   (`TargetConfig(course_frame=False)`) or give the controller a filtered pose.
 1b. The amended target (paper Fig. 2; `llpl.data.features.arc_target`, on by default): the pose `window`
    ahead along the arc that rejoins the path at `lookahead` (0.3 s by default, see 1c) ahead, instead of the
    path's own pose `window` ahead. The plain target asks the vehicle to be back on the path within the
@@ -53,6 +53,7 @@ a background updater can publish a new policy while the loop drives and a step n
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from pathlib import Path as FsPath
 
 import numba
@@ -85,6 +86,20 @@ def policy_step(xs, ys, psis, x, y, yaw, s, speed, yaw_rate, rear, slip, window,
     return mlp_forward(zc, ws, bs, steer_max), ood, z, zc
 
 
+@dataclass(frozen=True)
+class TargetConfig:
+    """How the controller forms the policy's target from the path (steps 1-1c); settings of the vehicle
+    that drives, not of the policy (a slower actuator wants a longer `predict`)."""
+
+    lookahead: float = 0.3  # where the arc rejoins the path [s]; 0: the plain target (step 1b)
+    predict: float = 0.2  # delay compensation horizon [s]; 0: none (step 1c)
+    course_frame: bool = True  # see the path from the rear axle's course (step 1); False: from the heading
+
+    def __post_init__(self):
+        if not self.lookahead >= 0 or not self.predict >= 0:
+            raise ValueError(f"lookahead and predict must be >= 0 s, got {self.lookahead}, {self.predict}")
+
+
 class PolicyController:
     """A learned policy driving along `obs.path`. Statistics of the safety layer in `self.safety.counts`."""
 
@@ -95,22 +110,14 @@ class PolicyController:
         safety: SafetyConfig | None = None,
         fallback: Controller | None = None,
         clip_to_training_range: bool = True,
-        lookahead: float | None = 0.3,
-        predict: float = 0.2,
-        course_frame: bool = True,
+        target: TargetConfig = TargetConfig(),
     ):
         self.vehicle = vehicle
         self.rear_offset = vehicle.p.b  # CoG to rear axle [m]: the point the features describe
         self.safety = SafetyFilter(safety or SafetyConfig.for_vehicle(vehicle))
         self.fallback = fallback
         self.clip = clip_to_training_range
-        if lookahead is not None and not lookahead > 0:
-            raise ValueError(f"lookahead must be > 0 s or None (the plain target), got {lookahead}")
-        self.lookahead = lookahead  # [s]; see step 1b
-        if not predict >= 0:
-            raise ValueError(f"predict must be >= 0 s (0: no delay compensation), got {predict}")
-        self.predict = float(predict)  # [s]; see step 1c
-        self.course_frame = course_frame  # see step 1; False: the heading frame (no slip)
+        self.target = target
         self.slip = 0.0  # the rear axle's slip angle at the last step [rad]
         self._last_pose: tuple[float, float, float] | None = None  # rear axle x, y and yaw at the last step
         self._policy = policy
@@ -141,7 +148,8 @@ class PolicyController:
         if self._first:  # start the rate limiter from the measured wheel angle, not from zero
             self.safety.reset(obs.steer)
             self._first = False
-        if self.course_frame:
+        target = self.target
+        if target.course_frame:
             b = self.rear_offset
             pose = (obs.x - b * math.cos(obs.yaw), obs.y - b * math.sin(obs.yaw), obs.yaw)
             if self._last_pose is not None:
@@ -150,7 +158,7 @@ class PolicyController:
         p, path = policy, obs.path
         raw, ood, z, zc = policy_step(
             path.x, path.y, path.psi, obs.x, obs.y, obs.yaw, obs.s, obs.speed, obs.yaw_rate, self.rear_offset,
-            self.slip, p.window, self.lookahead or 0.0, self.predict, p._mean, p._inv_std, p._z_lo, p._z_hi,
+            self.slip, p.window, target.lookahead, target.predict, p._mean, p._inv_std, p._z_lo, p._z_hi,
             self.clip, self.safety.config.ood_margin, p._wt, p._bt, p.steer_max,
         )  # fmt: skip
         self.last_z, self.last_input = z, zc
