@@ -474,9 +474,8 @@ class EvolveConfig:
     closed_loop: bool = True  # the gate's closed-loop check: the candidate re-drives the last stretch
     closed_loop_tol: float = CLOSED_LOOP_TOL  # it may be this much worse in mean |e_lat| than the incumbent
     closed_loop_abs: float = CLOSED_LOOP_ABS  # ... plus this [m]
-    target: TargetConfig = field(
-        default_factory=TargetConfig
-    )  # how the policy sees the path, also in the check
+    # how the policy sees the path, in the drives and in the closed-loop check
+    target: TargetConfig = field(default_factory=TargetConfig)
 
     def __post_init__(self):
         if self.update_every not in ("revisit", "section"):
@@ -549,15 +548,8 @@ def evolve(
     lifelong = replace(lifelong, update_at_sections=config.update_every == "section")
     check = None
     if config.closed_loop:
-        check = closed_loop_check(
-            path,
-            vehicle,
-            sim_config,
-            seed,
-            config.closed_loop_tol,
-            config.closed_loop_abs,
-            target=config.target,
-        )
+        tol, abs_tol = config.closed_loop_tol, config.closed_loop_abs
+        check = closed_loop_check(path, vehicle, sim_config, seed, tol, abs_tol, target=config.target)
     updater = Updater(policy, memory, lifelong, generator, store, demo, check)
     ctrl = LifelongController(PolicyController(policy, vehicle, target=config.target), updater)
     results, logs = [], []

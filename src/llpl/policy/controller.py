@@ -67,12 +67,18 @@ from llpl.vehicle.params import Vehicle
 
 
 @numba.njit(cache=True)
-def policy_step(xs, ys, psis, x, y, yaw, s, speed, yaw_rate, rear, slip, window, lookahead, predict, mean,
-                inv_std, z_lo, z_hi, clip, margin, ws, bs, steer_max):  # fmt: skip
+def policy_step(xs, ys, psis, x, y, yaw, s, speed, yaw_rate, rear, course_frame, last, slip, window,
+                lookahead, predict, mean, inv_std, z_lo, z_hi, clip, margin, ws, bs, steer_max):  # fmt: skip
     """Steps 1-3 in one compiled call: (raw command [rad], out of distribution, standardised input z,
-    the input the network saw (z clipped to the training range)). `slip`: the rear axle's slip angle
-    (heading minus course) [rad]."""
-    rx, ry, course, sr = x - rear * math.cos(yaw), y - rear * math.sin(yaw), yaw - slip, s - rear
+    the input the network saw (z clipped to the training range), the rear axle's slip angle [rad]).
+    `last`: the rear axle's (x, y, yaw) at the last step (NaN: none), overwritten with this step's; `slip`:
+    the last step's slip angle (heading minus course), kept while the vehicle does not move."""
+    rx, ry = x - rear * math.cos(yaw), y - rear * math.sin(yaw)
+    if course_frame:
+        if not math.isnan(last[0]):
+            slip = course_slip(last[0], last[1], last[2], rx, ry, yaw, slip)
+        last[0], last[1], last[2] = rx, ry, yaw
+    course, sr = yaw - slip, s - rear
     if predict > 0.0:
         rx, ry, course, sr = predicted_pose(rx, ry, course, sr, speed, yaw_rate, predict)
     # the targets take the rear axle itself (rear offset 0)
@@ -83,7 +89,7 @@ def policy_step(xs, ys, psis, x, y, yaw, s, speed, yaw_rate, rear, slip, window,
     z = (f - mean) * inv_std
     ood = out_of_distribution(z, z_lo, z_hi, margin)
     zc = np.minimum(np.maximum(z, z_lo), z_hi) if clip else z
-    return mlp_forward(zc, ws, bs, steer_max), ood, z, zc
+    return mlp_forward(zc, ws, bs, steer_max), ood, z, zc, slip
 
 
 @dataclass(frozen=True)
@@ -119,7 +125,7 @@ class PolicyController:
         self.clip = clip_to_training_range
         self.target = target
         self.slip = 0.0  # the rear axle's slip angle at the last step [rad]
-        self._last_pose: tuple[float, float, float] | None = None  # rear axle x, y and yaw at the last step
+        self._last_pose = np.full(3, np.nan)  # rear axle x, y and yaw at the last step (NaN: none yet)
         self._policy = policy
         self._first = True
         self.last_z = np.zeros(4)  # standardised input of the last step (unclipped), for inspection
@@ -136,7 +142,8 @@ class PolicyController:
 
     def reset(self) -> None:
         self._first = True
-        self.slip, self._last_pose = 0.0, None
+        self.slip = 0.0
+        self._last_pose[:] = np.nan
         self.safety.reset(0.0)
         if self.fallback is not None and hasattr(self.fallback, "reset"):
             self.fallback.reset()
@@ -148,18 +155,12 @@ class PolicyController:
         if self._first:  # start the rate limiter from the measured wheel angle, not from zero
             self.safety.reset(obs.steer)
             self._first = False
-        target = self.target
-        if target.course_frame:
-            b = self.rear_offset
-            pose = (obs.x - b * math.cos(obs.yaw), obs.y - b * math.sin(obs.yaw), obs.yaw)
-            if self._last_pose is not None:
-                self.slip = course_slip(*self._last_pose, *pose, self.slip)
-            self._last_pose = pose
-        p, path = policy, obs.path
-        raw, ood, z, zc = policy_step(
+        p, path, target = policy, obs.path, self.target
+        raw, ood, z, zc, self.slip = policy_step(
             path.x, path.y, path.psi, obs.x, obs.y, obs.yaw, obs.s, obs.speed, obs.yaw_rate, self.rear_offset,
-            self.slip, p.window, target.lookahead, target.predict, p._mean, p._inv_std, p._z_lo, p._z_hi,
-            self.clip, self.safety.config.ood_margin, p._wt, p._bt, p.steer_max,
+            target.course_frame, self._last_pose, self.slip, p.window, target.lookahead, target.predict,
+            p._mean, p._inv_std, p._z_lo, p._z_hi, self.clip, self.safety.config.ood_margin, p._wt, p._bt,
+            p.steer_max,
         )  # fmt: skip
         self.last_z, self.last_input = z, zc
         self.last_ood = ood
