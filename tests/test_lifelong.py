@@ -198,6 +198,12 @@ def test_closed_loop_check_rule_and_one_drive_per_policy(monkeypatch, rough_poli
         assert check(cand, inc)[0] is expected, result
     assert sum(c[0] is inc for c in calls) == 1  # the incumbent drove once for four candidates
     assert {(c[1], c[2]) for c in calls} == {(5.0, 50.0)}
+    # the default bound has no slack: equal passes, a tenth of a per cent worse does not
+    strict = closed_loop_check("path", bmw, None, 0)
+    for e, expected in ((0.050, True), (0.04995, True), (0.05005, False)):
+        cand = pol.copy()
+        outcome[id(cand)] = (True, e, False)
+        assert strict(cand, inc)[0] is expected, e
     lost_inc = pol.copy()
     outcome[id(lost_inc)] = (False, 3.0, True)
     cand = pol.copy()

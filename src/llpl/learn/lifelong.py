@@ -463,8 +463,8 @@ def open_lineage(folder) -> tuple[object, Policy]:
     return store, policy
 
 
-# the closed-loop gate check's bound (`closed_loop_check`): +5 % and 1 mm of the incumbent's mean |e_lat|
-CLOSED_LOOP_TOL, CLOSED_LOOP_ABS = 0.05, 0.001
+# the closed-loop gate check's bound (`closed_loop_check`): no worse than the incumbent's mean |e_lat|
+CLOSED_LOOP_TOL, CLOSED_LOOP_ABS = 0.0, 0.0
 
 
 @dataclass(frozen=True)
@@ -493,8 +493,12 @@ def closed_loop_check(
     not, and its mean |e_lat| is at most (1 + tol) * incumbent's + abs_tol [m]. A policy's drive is
     computed once (the simulation is deterministic).
 
-    The bound is +5 % and 1 mm: the incumbents drive the scenarios at 5-25 mm mean |e_lat|, so the 1 cm
-    of an earlier bound let a candidate through that was up to three times worse."""
+    The default bound is no slack at all: both drives are the same deterministic simulation (same seed,
+    same sensor noise), so a candidate that drives the stretch worse is worse there, not unlucky. A bound
+    of +5 % and 1 mm let updates through that made the next drive of the DLC up to 1.7 % worse (paper's
+    demonstration), and 2-3 % worse twice in a row on a vehicle with 30 % less cornering stiffness than
+    the demonstration's; an earlier +10 % and 1 cm let a candidate through that was up to three times
+    worse (the incumbents drive the scenarios at 5-25 mm mean |e_lat|). `EvolveConfig` can loosen it."""
     from llpl.sim.rollout import rollout
 
     cache: dict[int, tuple[Policy, dict]] = {}  # id -> (the policy itself, so the id is not reused, result)
