@@ -161,7 +161,7 @@ def test_prepare_caches_the_initial_policy_per_seed(cache):
     assert len(first.memory(TINY)) == round(0.1 * len(first.demo))
 
 
-def test_dlc_revisits_miniature(cache):
+def test_dlc_revisits_miniature(cache, tmp_path):
     cfg = dlc_revisits.RevisitConfig(
         setup=TINY,
         revisits=1,
@@ -189,6 +189,29 @@ def test_dlc_revisits_miniature(cache):
     assert r["summary"]["lateral_mean_abs"]["initial"]["n"] == 1
     lat = [d["metrics"]["lateral_mean_abs"] for d in r["per_seed"][0]["drives"]]
     assert r["per_seed"][0]["reduction_last_vs_initial"] == pytest.approx(common.reduction(lat[1], lat[0]))
+    # the same result as the gap variant: its own report section and figure, and its own paper row
+    from llpl.experiments import paper
+    from llpl.report.html import build_report
+
+    rows = {row["key"]: row for row in paper.compare({"dlc_gap": r})}
+    assert rows["dlc_gap_2nd_vs_initial"]["status"] != "n/a" and rows["dlc_2nd_vs_initial"]["status"] == "n/a"
+    doc = {"meta": {"seeds": [0]}, "results": {"dlc_gap": r}, "comparison": list(rows.values())}
+    _, md_fn = build_report(tmp_path, doc)
+    assert "1b. Double lane change, from a demonstration at 15 and 20 m/s only" in md_fn.read_text()
+    assert (tmp_path / "figures" / "dlc_gap.png").stat().st_size > 1000
+
+
+def test_the_gap_variant_is_the_dlc_experiment_with_a_15_20_demonstration():
+    from dataclasses import replace
+
+    from llpl.experiments import EXPERIMENTS, configs
+
+    cfgs = configs("default")
+    assert EXPERIMENTS["dlc_gap"] == EXPERIMENTS["dlc_revisits"]
+    assert cfgs["dlc_gap"].setup.demo_speeds == dlc_revisits.GAP_SPEEDS == (15.0, 20.0)
+    base = cfgs["dlc_revisits"]
+    assert cfgs["dlc_gap"] == replace(base, setup=replace(base.setup, demo_speeds=(15.0, 20.0)))
+    assert configs("quick")["dlc_gap"].setup.demo_minutes == 3.0
 
 
 def test_six_epochs_miniature(cache):

@@ -21,6 +21,7 @@ from llpl.learn.imitation import ILConfig
 
 EXPERIMENTS = {
     "dlc_revisits": (dlc_revisits.RevisitConfig, dlc_revisits.run),
+    "dlc_gap": (dlc_revisits.RevisitConfig, dlc_revisits.run),  # demonstration at GAP_SPEEDS only
     "six_epochs": (six_epochs.SixEpochConfig, six_epochs.run),
     "curved_road": (curved_road.CurvedRoadConfig, curved_road.run),
     "fixed_scenario": (fixed_scenario.FixedScenarioConfig, fixed_scenario.run),
@@ -44,6 +45,9 @@ def configs(
     rd = {"track": road} if road else {}
     out = {
         "dlc_revisits": dlc_revisits.RevisitConfig(setup=base, **dlc),
+        "dlc_gap": dlc_revisits.RevisitConfig(
+            setup=replace(base, demo_speeds=dlc_revisits.GAP_SPEEDS), **dlc
+        ),
         "six_epochs": six_epochs.SixEpochConfig(
             setup=base, **dlc, il_retrain=ILConfig(stride=8, max_epochs=30, patience=10)
         ),

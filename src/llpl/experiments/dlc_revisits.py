@@ -37,6 +37,12 @@ from llpl.sim.rollout import rollout
 from llpl.track.path import Path
 
 NAME = "dlc_revisits"
+# the demonstration of the gap variant (`llpl reproduce` runs it as "dlc_gap"): cruise speeds of 15 and
+# 20 m/s only, so the test speed of 12 m/s lies outside the demonstrated range instead of between 10 and 15
+# m/s. With the paper's demonstration the initial policy already drives the DLC as well as a policy
+# imitated from complete data of the scenario (the ceiling), and there is nothing left to learn; the gap
+# variant gives the updates something to learn and shows how much of it they learn.
+GAP_SPEEDS = (15.0, 20.0)
 
 
 # (Stanley cross-track gain [1/s], start offset [m]) of the ceiling's drives: varied, so the data cover the

@@ -84,6 +84,15 @@ CLAIMS: tuple[Claim, ...] = (
         _seeds("reduction_last_vs_previous"),
     ),
     Claim(
+        "dlc_gap_2nd_vs_initial",
+        "dlc_gap",
+        "DLC, demonstration at 15/20 m/s only (ours; the paper's covers 5-20): 2nd revisit vs initial",
+        -66.76,
+        "%",
+        "reduction",
+        _seeds("reduction_last_vs_initial"),
+    ),
+    Claim(
         "llpl_update_seconds",
         "six_epochs",
         "DLC: LLPL update time per iteration (Fig. 8, paper: < 4 s)",

@@ -16,6 +16,7 @@ from llpl.report import tables as T
 
 SECTIONS = (
     ("dlc_revisits", "1. Double lane change: initial policy and two revisits (paper Fig. 4-5)"),
+    ("dlc_gap", "1b. Double lane change, from a demonstration at 15 and 20 m/s only"),
     ("six_epochs", "2. Six iterations: IL, direct LLL and LLPL (paper Fig. 6-8)"),
     ("curved_road", "3. Curved road, seven sections (paper Fig. 9-11)"),
     ("fixed_scenario", "4. Fixed scenario, repeated (paper Fig. 12)"),
@@ -27,8 +28,8 @@ SECTIONS = (
 def _figures(name: str, result: dict) -> list[tuple[str, object]]:
     from llpl.report import figures as F
 
-    if name == "dlc_revisits":
-        return [("dlc_revisits", F.dlc_revisits_figure(result))]
+    if name in ("dlc_revisits", "dlc_gap"):
+        return [(name, F.dlc_revisits_figure(result))]
     if name == "six_epochs":
         return [("six_epochs", F.six_epochs_figure(result))]
     if name == "curved_road":
@@ -49,7 +50,7 @@ def _figures(name: str, result: dict) -> list[tuple[str, object]]:
 def _tables(name: str, result: dict) -> list[dict]:
     import math
 
-    if name == "dlc_revisits":
+    if name in ("dlc_revisits", "dlc_gap"):
         return [T.dlc_revisits(result)]
     if name == "six_epochs":
         return [T.six_epochs(result)]
