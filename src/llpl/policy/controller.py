@@ -33,7 +33,12 @@ Per control step:
    - course frame, 0.3 s without prediction: every seed lost the road.
    Against a plant the policy was not trained on (a 50 ms dead time; a 0.2 s servo), the defaults kept 4
    and 4 of the 5 seeds on the DLC, look-ahead 0.25 s only 2 and 4, the design before 4 and 2.
-   Field-grade sensor noise changed none of these. (Scripts not in the tree.)
+   Field-grade sensor noise changed none of these.
+   Also tried, a feed-forward target: the path's mean curvature over the window plus pure pursuit on the
+   lateral and heading error alone (so a long, robust look-ahead need not cut corners). With predict
+   0.2 s and look-ahead 0.3 / 0.5 / 0.8 s it drove the DLC at 0.028 / 0.054 / 0.084 m, worse than the arc;
+   with 0.5 s and predict 0.1 / 0.05 s at 0.022 / 0.014 m median, but seeds spread to 0.033 m, and with
+   0.3 s and 0.1 s one seed lost the DLC. Not taken. (Scripts not in the tree.)
 2. Far off the path. With a large tracking error the reference pose `window` ahead is unreachable within the
    window, and the target (d_lat, d_yaw) lies far outside anything the demonstration contains; what an MLP
    outputs there is an accident of extrapolation (it can saturate the wrong way). The design: standardise
