@@ -182,6 +182,9 @@ def test_gate_rejects_when_the_closed_loop_check_fails_and_skips_it_when_offline
         closed_loop=lambda: (False, {"left_lane": True}),
     )
     assert not d.accepted and d.reasons == ("closed-loop check failed: {'left_lane': True}",)
+    d = evaluate_gate(_candidate(0.8), _incumbent, heldout, memory, STEER_MAX,
+                      closed_loop=lambda: (False, {"reason": "it drove worse"}))  # fmt: skip
+    assert d.reasons == ("closed-loop check failed: it drove worse",)
     calls = []
     evaluate_gate(
         _candidate(2.0),

@@ -203,7 +203,12 @@ def test_closed_loop_check_rule_and_one_drive_per_policy(monkeypatch, rough_poli
     for e, expected in ((0.050, True), (0.04995, True), (0.05005, False)):
         cand = pol.copy()
         outcome[id(cand)] = (True, e, False)
-        assert strict(cand, inc)[0] is expected, e
+        ok, details = strict(cand, inc)
+        assert ok is expected and bool(details["reason"]) is not expected, e
+    assert details["reason"] == "mean |e_lat| 0.05005 m against the incumbent's 0.05 m (bound 0.05 m)"
+    cand = pol.copy()
+    outcome[id(cand)] = (True, 0.01, True)
+    assert strict(cand, inc)[1]["reason"] == "the candidate left the lane, the incumbent did not"
     lost_inc = pol.copy()
     outcome[id(lost_inc)] = (False, 3.0, True)
     cand = pol.copy()

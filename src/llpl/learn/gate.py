@@ -10,7 +10,8 @@ finished update is better where it matters. The gate checks that, on data the ca
    markedly worse (a larger tolerance: a slice is a small sample, but a candidate that trades one regime
    for the average must not pass);
 4. when a closed-loop check is given (a short drive in simulation: `closed_loop() -> (ok, details)`), it
-   passes. It runs only after the offline checks pass, since it is the expensive one.
+   passes; a failure's reason is `details["reason"]` (or the details themselves). It runs only after the
+   offline checks pass, since it is the expensive one.
 
 Which memory: pass the memory the candidate was constrained by (M_{i-1}), not the one updated with the new
 data. Its labels, demonstration ones included, are true inverse-dynamics examples (eq. 5-6), so a better
@@ -175,5 +176,6 @@ def evaluate_gate(
         ok, details = closed_loop()
         stats["closed_loop"] = details
         if not ok:
-            reasons.append(f"closed-loop check failed: {details}")
+            why = details.get("reason") if isinstance(details, dict) else None
+            reasons.append(f"closed-loop check failed: {why or details}")
     return GateDecision(not reasons, tuple(reasons), stats)

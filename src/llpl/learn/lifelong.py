@@ -517,9 +517,17 @@ def closed_loop_check(
     def check(candidate: Policy, incumbent: Policy) -> tuple[bool, dict]:
         c, i = drive(candidate), drive(incumbent)
         # no worse than the incumbent: a failure the incumbent also has is no reason to keep the incumbent
-        ok = (c["completed"] or not i["completed"]) and (not c["left_lane"] or i["left_lane"])
-        ok = ok and c["lateral_mean_abs"] <= (1 + tol) * i["lateral_mean_abs"] + abs_tol
-        return bool(ok), {"candidate": c, "incumbent": i}
+        bound = (1 + tol) * i["lateral_mean_abs"] + abs_tol
+        if not c["completed"] and i["completed"]:
+            reason = "the candidate lost the path, the incumbent did not"
+        elif c["left_lane"] and not i["left_lane"]:
+            reason = "the candidate left the lane, the incumbent did not"
+        elif not c["lateral_mean_abs"] <= bound:
+            reason = (f"mean |e_lat| {c['lateral_mean_abs']:.4g} m against the incumbent's "
+                      f"{i['lateral_mean_abs']:.4g} m (bound {bound:.4g} m)")  # fmt: skip
+        else:
+            reason = ""
+        return not reason, {"candidate": c, "incumbent": i, "reason": reason}
 
     return check
 
