@@ -127,6 +127,7 @@ def run(
                             "lateral_rmse": m["lateral_rmse"],
                             "completed": d.completed,
                             "accepted": u.get("accepted"),
+                            "gate_reasons": u.get("gate_reasons", []),
                             "kept": u.get("kept"),
                         }
                     )

@@ -199,12 +199,16 @@ CLAIMS: tuple[Claim, ...] = (
 def diagnostics(result: dict) -> dict:
     """Accepted/total updates, drives completed, the initial error: from any experiment's result."""
     name = result.get("name")
-    d = {"updates": 0, "accepted": 0, "drives": 0, "completed": 0, "initial_error": float("nan")}
+    d = {"updates": 0, "accepted": 0, "drives": 0, "completed": 0, "initial_error": float("nan"),
+         "rejected_by": {}}  # fmt: skip
 
     def count(u):
         if u:
             d["updates"] += 1
             d["accepted"] += bool(u.get("accepted"))
+            if not u.get("accepted"):
+                why = rejection_kind((u.get("gate_reasons") or [""])[0])
+                d["rejected_by"][why] = d["rejected_by"].get(why, 0) + 1
 
     for s in result.get("per_seed", []):
         if name == "dlc_revisits":
@@ -260,6 +264,19 @@ def diagnostics(result: dict) -> dict:
     return d
 
 
+# an update's first rejection reason (`llpl.learn.gate`, `llpl.learn.lifelong`) -> what the report says
+REJECTIONS = (
+    ("no A-GEM epoch improved", "where no epoch improved the new data's validation blocks"),
+    ("closed-loop check failed", "worse in the closed-loop re-drive of the stretch"),
+    ("update skipped", "skipped for too little data"),
+)
+OFFLINE = "worse on held-out or memory data"
+
+
+def rejection_kind(reason: str) -> str:
+    return next((text for start, text in REJECTIONS if reason.startswith(start)), OFFLINE if reason else "")
+
+
 def verdict(claim: Claim, ours: dict, diag: dict) -> tuple[str, str]:
     """(status, sentence): status is "matches", "short" or "n/a"; the sentence is generated."""
     med = ours["median"]
@@ -307,10 +324,15 @@ def _cause(d: dict, claim: Claim) -> str:
                 f"{d['ceiling_vs_initial']:+.1f} % against the initial policy."
             )
     if d["updates"] and d["accepted"] < d["updates"] / 2:
+        kinds = sorted(d.get("rejected_by", {}).items(), key=lambda kv: -kv[1])
+        why = (
+            "; ".join(f"{n} {text or 'with no reason recorded'}" for text, n in kinds)
+            or "no reasons recorded"
+        )
+        rejected = d["updates"] - d["accepted"]
         return (
-            f"{d['updates'] - d['accepted']} of {d['updates']} updates were rejected (no epoch improved the "
-            "validation data, or the gate found the candidate worse on held-out or memory data), so the "
-            "policy mostly stayed the initial one."
+            f"{rejected} of {d['updates']} updates were rejected ({why}), so the policy mostly stayed the "
+            "initial one."
         )
     if d["drives"] and d["completed"] < d["drives"]:
         return (
