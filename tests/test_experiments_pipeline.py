@@ -212,20 +212,23 @@ def test_dlc_revisits_miniature(cache, tmp_path):
     assert (tmp_path / "figures" / "dlc_gap.png").stat().st_size > 1000
 
 
-def test_the_gap_variant_is_the_dlc_experiment_with_a_15_20_demonstration():
+def test_the_gap_variants_are_their_experiments_with_a_15_20_demonstration():
     from dataclasses import replace
 
-    from llpl.experiments import EXPERIMENTS, configs
+    from llpl.experiments import EXPERIMENTS, GAP_VARIANTS, configs
 
-    cfgs = configs("default")
-    assert EXPERIMENTS["dlc_gap"] == EXPERIMENTS["dlc_revisits"]
-    assert cfgs["dlc_gap"].setup.demo_speeds == dlc_revisits.GAP_SPEEDS == (15.0, 20.0)
-    base = cfgs["dlc_revisits"]
-    assert cfgs["dlc_gap"] == replace(base, setup=replace(base.setup, demo_speeds=(15.0, 20.0)))
-    assert configs("quick")["dlc_gap"].setup.demo_minutes == 3.0
+    assert dlc_revisits.GAP_SPEEDS == (15.0, 20.0)
+    for scale in ("quick", "default"):
+        cfgs = configs(scale)
+        assert list(cfgs) == list(EXPERIMENTS)
+        for gap, source in GAP_VARIANTS.items():
+            assert EXPERIMENTS[gap] == EXPERIMENTS[source]
+            base = cfgs[source]
+            assert cfgs[gap] == replace(base, setup=replace(base.setup, demo_speeds=(15.0, 20.0)))
+    assert configs("quick")["six_gap"].iterations == 3  # the quick scale's cuts apply to the variants too
 
 
-def test_six_epochs_miniature(cache):
+def test_six_epochs_miniature(cache, tmp_path):
     cfg = six_epochs.SixEpochConfig(
         setup=TINY, iterations=2, il_retrain=ILConfig(max_epochs=2, stride=8), lifelong=SHORT_DRIVES
     )
@@ -238,6 +241,12 @@ def test_six_epochs_miniature(cache):
     lll = r["per_seed"][0]["methods"]["lll"][0]
     # direct LLL adds a random 10 % of what it trained on to the memory
     assert lll["stored_increment"] == round(0.1 * lll["screened"])
+    # a variant's result gets the experiment's table and figure under the variant's own name
+    from llpl.report.html import build_report
+
+    _, md_fn = build_report(tmp_path, {"meta": {"seeds": [0]}, "results": {"six_gap": r}})
+    assert "2b. Six iterations, from a demonstration at 15 and 20 m/s only" in md_fn.read_text()
+    assert (tmp_path / "figures" / "six_gap.png").stat().st_size > 1000
 
 
 def test_curved_road_miniature(cache):

@@ -52,7 +52,7 @@ def reproduce(
     seeds: int = typer.Option(None, help="number of seeds (default 3, quick 1)"),
     only: str = typer.Option(
         None,
-        help="comma-separated experiments (dlc_revisits, dlc_gap, six_epochs, curved_road, "
+        help="comma-separated experiments (dlc_revisits, dlc_gap, six_epochs, six_gap, curved_road, "
         "fixed_scenario, field_logs)",
     ),
     vehicle: VehicleName = typer.Option(VehicleName.bmw_320i, help="CommonRoad parameter set"),
@@ -65,7 +65,7 @@ def reproduce(
     demo_speeds: str = typer.Option(
         None,
         help="cruise speeds of the synthetic demonstration, comma-separated [m/s] (default 5,10,15,20; "
-        "dlc_gap always uses 15,20)",
+        "dlc_gap and six_gap always use 15,20)",
     ),
 ):
     """The main job: every experiment of the paper's section IV, measured; writes OUT/report.html and .md."""

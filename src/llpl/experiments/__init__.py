@@ -19,10 +19,14 @@ from llpl.experiments import curved_road, dlc_revisits, field_logs, fixed_scenar
 from llpl.experiments.common import Setup, save_json, save_result, to_jsonable, versions
 from llpl.learn.imitation import ILConfig
 
+# the gap variants: the same experiment from a demonstration at dlc_revisits.GAP_SPEEDS only (the test
+# speed outside its range), so that the updates have something to learn (the README says why)
+GAP_VARIANTS = {"dlc_gap": "dlc_revisits", "six_gap": "six_epochs"}
 EXPERIMENTS = {
     "dlc_revisits": (dlc_revisits.RevisitConfig, dlc_revisits.run),
-    "dlc_gap": (dlc_revisits.RevisitConfig, dlc_revisits.run),  # demonstration at GAP_SPEEDS only
+    "dlc_gap": (dlc_revisits.RevisitConfig, dlc_revisits.run),
     "six_epochs": (six_epochs.SixEpochConfig, six_epochs.run),
+    "six_gap": (six_epochs.SixEpochConfig, six_epochs.run),
     "curved_road": (curved_road.CurvedRoadConfig, curved_road.run),
     "fixed_scenario": (fixed_scenario.FixedScenarioConfig, fixed_scenario.run),
     "field_logs": (field_logs.FieldConfig, field_logs.run),
@@ -45,9 +49,6 @@ def configs(
     rd = {"track": road} if road else {}
     out = {
         "dlc_revisits": dlc_revisits.RevisitConfig(setup=base, **dlc),
-        "dlc_gap": dlc_revisits.RevisitConfig(
-            setup=replace(base, demo_speeds=dlc_revisits.GAP_SPEEDS), **dlc
-        ),
         "six_epochs": six_epochs.SixEpochConfig(
             setup=base, **dlc, il_retrain=ILConfig(stride=8, max_epochs=30, patience=10)
         ),
@@ -81,7 +82,10 @@ def configs(
             out["fixed_scenario"], section_fraction=1.0, iterations=20, ac_iterations=100
         )
         out["field_logs"] = replace(out["field_logs"], initial_minutes=36.0, updates=10)
-    return out
+    for gap, source in GAP_VARIANTS.items():
+        cfg = out[source]
+        out[gap] = replace(cfg, setup=replace(cfg.setup, demo_speeds=dlc_revisits.GAP_SPEEDS))
+    return {name: out[name] for name in EXPERIMENTS}
 
 
 def _first_section(road: str) -> str:

@@ -18,6 +18,7 @@ SECTIONS = (
     ("dlc_revisits", "1. Double lane change: initial policy and two revisits (paper Fig. 4-5)"),
     ("dlc_gap", "1b. Double lane change, from a demonstration at 15 and 20 m/s only"),
     ("six_epochs", "2. Six iterations: IL, direct LLL and LLPL (paper Fig. 6-8)"),
+    ("six_gap", "2b. Six iterations, from a demonstration at 15 and 20 m/s only"),
     ("curved_road", "3. Curved road, seven sections (paper Fig. 9-11)"),
     ("fixed_scenario", "4. Fixed scenario, repeated (paper Fig. 12)"),
     ("field_logs", "5. Synthetic field logs (paper Fig. 13-14; simulated logs, not real ones)"),
@@ -26,23 +27,26 @@ SECTIONS = (
 
 
 def _figures(name: str, result: dict) -> list[tuple[str, object]]:
+    """(file name, figure) for the experiment `name`; what is drawn follows the result's own kind
+    (`result["name"]`), so a variant of an experiment (dlc_gap, six_gap) gets its figures under its name."""
     from llpl.report import figures as F
 
-    if name in ("dlc_revisits", "dlc_gap"):
+    kind = result.get("name", name)
+    if kind == "dlc_revisits":
         return [(name, F.dlc_revisits_figure(result))]
-    if name == "six_epochs":
-        return [("six_epochs", F.six_epochs_figure(result))]
-    if name == "curved_road":
+    if kind == "six_epochs":
+        return [(name, F.six_epochs_figure(result))]
+    if kind == "curved_road":
         return [
             ("road_map", F.road_map_figure(result)),
             ("curved_road_traces", F.curved_road_traces_figure(result)),
             ("curved_road_sections", F.curved_road_sections_figure(result)),
         ]
-    if name == "fixed_scenario":
+    if kind == "fixed_scenario":
         return [("fixed_scenario", F.fixed_scenario_figure(result))]
-    if name == "field_logs":
+    if kind == "field_logs":
         return [("field_logs", F.field_logs_figure(result))]
-    if name == "sweep":
+    if kind == "sweep":
         return [("sweep", F.sweep_figure(result["rows"]))]
     return []
 
@@ -50,22 +54,23 @@ def _figures(name: str, result: dict) -> list[tuple[str, object]]:
 def _tables(name: str, result: dict) -> list[dict]:
     import math
 
-    if name in ("dlc_revisits", "dlc_gap"):
+    kind = result.get("name", name)
+    if kind == "dlc_revisits":
         return [T.dlc_revisits(result)]
-    if name == "six_epochs":
+    if kind == "six_epochs":
         return [T.six_epochs(result)]
-    if name == "curved_road":
+    if kind == "curved_road":
         return [
             T.curved_road_overall(result),
             T.curved_road_sections(result),
             T.curved_road_sections(result, "heading_mean_abs", 180 / math.pi, "deg"),
             T.curved_road_sections(result, "steer_rate_rms", 180 / math.pi, "deg/s"),
         ]
-    if name == "fixed_scenario":
+    if kind == "fixed_scenario":
         return [T.fixed_scenario(result)]
-    if name == "field_logs":
+    if kind == "field_logs":
         return [T.field_logs(result)]
-    if name == "sweep":
+    if kind == "sweep":
         return [T.sweep(result["rows"])]
     return []
 
