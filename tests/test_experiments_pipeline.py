@@ -148,12 +148,12 @@ def test_verdict_matches_or_names_the_cause_from_the_numbers():
         c, common.spread([-1.0]), {**base, "ceiling_vs_initial": -80.0, "ceiling_error": 0.01}
     )
     assert "3 of 4 updates were rejected" in reachable[1]
-    # the rejections are named by kind, from the updates' first gate reason
+    # the rejections are named by the check that refused them (the records' `rejected_by`)
     result = {"name": "field_logs", "per_seed": [{"eval": {}, "updates": [
-        {"accepted": False, "gate_reasons": ["closed-loop check failed: mean |e_lat| 0.01 m against ..."]},
-        {"accepted": False, "gate_reasons": ["closed-loop check failed: the candidate left the lane, ..."]},
-        {"accepted": False, "gate_reasons": ["memory: MSE 1e-05 vs incumbent 1e-06 rad^2 (+900 %)"]},
-        {"accepted": True, "gate_reasons": []}]}]}  # fmt: skip
+        {"accepted": False, "rejected_by": "closed_loop"},
+        {"accepted": False, "rejected_by": "closed_loop"},
+        {"accepted": False, "rejected_by": "offline"},
+        {"accepted": True, "rejected_by": ""}]}]}  # fmt: skip
     d = paper.diagnostics(result)
     assert d["updates"] == 4 and d["accepted"] == 1
     text = paper.verdict(c, common.spread([-1.0]), d)[1]

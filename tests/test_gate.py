@@ -56,7 +56,7 @@ def data():
 def test_gate_rejects_candidates_worse_overall(data, worse):
     heldout, memory = data
     d = evaluate_gate(_candidate(math.sqrt(1 + worse)), _incumbent, heldout, memory, STEER_MAX)
-    assert not d.accepted
+    assert not d.accepted and d.rejected_by == "offline"
     assert any(r.startswith("held-out: MSE") for r in d.reasons)
     assert any(r.startswith("memory: MSE") for r in d.reasons)
     st = d.stats["held-out"]
@@ -112,7 +112,7 @@ def test_gate_accepts_a_genuinely_better_candidate(data):
         return True, {"lateral_rmse": 0.1}
 
     d = evaluate_gate(_candidate(0.8), _incumbent, heldout, memory, STEER_MAX, closed_loop=closed_loop)
-    assert d.accepted and d.reasons == ()
+    assert d.accepted and d.reasons == () and d.rejected_by == ""
     assert calls == [1] and d.stats["closed_loop"] == {"lateral_rmse": 0.1}
     assert d.stats["memory"]["mse_candidate"] / d.stats["memory"]["mse_incumbent"] == pytest.approx(0.64)
 
@@ -134,6 +134,7 @@ def test_gate_rejects_non_finite_outputs(data):
     d = evaluate_gate(nan_at_row_7, _incumbent, heldout, memory, STEER_MAX)
     assert not d.accepted
     assert "held-out: 1 non-finite candidate outputs (first at row 7)" in d.reasons
+    assert d.rejected_by == "outputs"
 
 
 def test_gate_rejects_outputs_beyond_the_steering_limit(data):
@@ -145,7 +146,7 @@ def test_gate_rejects_outputs_beyond_the_steering_limit(data):
         return out
 
     d = evaluate_gate(too_far, _incumbent, heldout, memory, STEER_MAX)
-    assert not d.accepted and any("beyond +-0.5 rad" in r for r in d.reasons)
+    assert not d.accepted and any("beyond +-0.5 rad" in r for r in d.reasons) and d.rejected_by == "outputs"
 
 
 def test_gate_rejects_better_on_average_but_much_worse_on_one_slice(data):
@@ -182,6 +183,7 @@ def test_gate_rejects_when_the_closed_loop_check_fails_and_skips_it_when_offline
         closed_loop=lambda: (False, {"left_lane": True}),
     )
     assert not d.accepted and d.reasons == ("closed-loop check failed: {'left_lane': True}",)
+    assert d.rejected_by == "closed_loop"
     d = evaluate_gate(_candidate(0.8), _incumbent, heldout, memory, STEER_MAX,
                       closed_loop=lambda: (False, {"reason": "it drove worse"}))  # fmt: skip
     assert d.reasons == ("closed-loop check failed: it drove worse",)
@@ -200,7 +202,7 @@ def test_gate_rejects_when_the_closed_loop_check_fails_and_skips_it_when_offline
 def test_gate_without_evaluation_data_rejects():
     empty = Samples(np.zeros((0, 4)), np.zeros(0), np.zeros(0))
     d = evaluate_gate(_incumbent, _incumbent, empty, Memory.empty(), STEER_MAX)
-    assert not d.accepted and "no held-out data" in d.reasons[0]
+    assert not d.accepted and "no held-out data" in d.reasons[0] and d.rejected_by == "no_data"
 
 
 def test_slices_are_speed_by_curvature_bins():

@@ -6,6 +6,7 @@ import torch
 
 from llpl.data.features import Samples
 from llpl.learn.agem import AgemConfig
+from llpl.learn.gate import REJECTED_BY
 from llpl.learn.imitation import ILConfig, train_il
 from llpl.learn.lifelong import LifelongConfig, LifelongController, ObservationRecorder, Updater, new_lineage
 from llpl.policy.controller import PolicyController
@@ -46,7 +47,7 @@ def test_an_update_on_consistent_data_is_accepted_and_committed_as_the_new_incum
     m0 = len(store.memory())
     res = up.update(_arcs(1600, np.random.default_rng(1), t0=100.0))  # 16 s of data at 100 Hz
     rec = res.record
-    assert res.accepted, rec["gate_reasons"]
+    assert res.accepted and rec["rejected_by"] == "", rec["gate_reasons"]
     assert rec["screened"] + rec["heldout"] == rec["samples"] == 1600 and 0 < rec["kept"] <= rec["screened"]
     vid, _, _ = store.incumbent()
     assert vid == res.version == 2 and up.policy is res.policy
@@ -63,6 +64,7 @@ def test_an_update_on_contradicting_labels_is_rejected_and_the_incumbent_stays(r
     out_before = before.predict(s_probe)
     res = up.update(_arcs(1600, np.random.default_rng(2), t0=100.0, sign=-1.0))
     assert not res.accepted and res.record["gate_reasons"]
+    assert res.record["rejected_by"] in (*REJECTED_BY, "nothing_learned")
     assert up.policy is before and store.incumbent()[0] == 1
     np.testing.assert_array_equal(before.predict(s_probe), out_before)  # trained on a copy, never in place
     assert store.updates()[-1]["decision"] == "rejected"

@@ -176,7 +176,31 @@ def skipped_update(updater, samples: int, reason: str) -> dict:
         "seconds": 0.0,
         "accepted": False,
         "gate_reasons": [f"update skipped: {reason}"],
+        "rejected_by": "skipped",
     }
+
+
+def update_summary(record: dict | None) -> dict | None:
+    """What the results keep of an update record (`Updater.update`, `skipped_update`)."""
+    if record is None:
+        return None
+    keep = (
+        "method",
+        "samples",
+        "screened",
+        "kept",
+        "memory_size",
+        "train_seconds",
+        "seconds",
+        "accepted",
+        "gate_reasons",
+        "rejected_by",
+    )
+    out = {k: record.get(k) for k in keep}
+    # the incumbent's RMS steering error [rad] on the held-out part of its own execution data
+    mse = ((record.get("gate") or {}).get("held-out") or {}).get("mse_incumbent")
+    out["inverse_residual"] = math.sqrt(mse) if mse is not None and math.isfinite(mse) else None
+    return out
 
 
 def trace(log: Log, every: int = 5) -> dict:

@@ -29,6 +29,7 @@ from llpl.experiments.common import (
     reduction,
     spread,
     trace,
+    update_summary,
 )
 from llpl.learn.lifelong import LifelongConfig
 from llpl.sim.rollout import rollout
@@ -124,19 +125,7 @@ def run_method(
             if keep_trace:
                 traces.append(trace(d.log, every))
             if d.update is not None:
-                updates.append(
-                    {
-                        k2: d.update.get(k2)
-                        for k2 in (
-                            "screened",
-                            "kept",
-                            "memory_size",
-                            "train_seconds",
-                            "accepted",
-                            "gate_reasons",
-                        )
-                    }
-                )
+                updates.append(update_summary(d.update))
     else:  # actor-critic
         from dataclasses import replace as _replace
 

@@ -31,6 +31,7 @@ from llpl.experiments.common import (
     reduction,
     spread,
     trace,
+    update_summary,
 )
 from llpl.learn.lifelong import LifelongConfig
 from llpl.sim.rollout import rollout
@@ -168,7 +169,7 @@ def run(config: RevisitConfig = RevisitConfig(), seeds=(0,), cache=None, progres
                     "completed": d.completed,
                     "metrics": m,
                     "trace": trace(d.log),
-                    "update": _update_summary(d.update),
+                    "update": update_summary(d.update),
                     "convergence": convergence(d.policy_before, vehicle, sim, config, seed),
                 }
             )
@@ -236,24 +237,3 @@ def run(config: RevisitConfig = RevisitConfig(), seeds=(0,), cache=None, progres
         "per_seed": per_seed,
         "summary": summary,
     }
-
-
-def _update_summary(record: dict | None) -> dict | None:
-    if record is None:
-        return None
-    keep = (
-        "method",
-        "samples",
-        "screened",
-        "kept",
-        "memory_size",
-        "train_seconds",
-        "seconds",
-        "accepted",
-        "gate_reasons",
-    )
-    out = {k: record.get(k) for k in keep}
-    # the incumbent's RMS steering error [rad] on the held-out part of its own execution data
-    mse = ((record.get("gate") or {}).get("held-out") or {}).get("mse_incumbent")
-    out["inverse_residual"] = math.sqrt(mse) if mse is not None and math.isfinite(mse) else None
-    return out

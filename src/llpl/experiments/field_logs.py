@@ -28,7 +28,7 @@ from pathlib import Path as FsPath
 import numpy as np
 import torch
 
-from llpl.experiments.common import Progress, Setup, lifelong_updater, spread, trace
+from llpl.experiments.common import Progress, Setup, lifelong_updater, spread, trace, update_summary
 from llpl.learn.lifelong import LifelongConfig
 from llpl.sim.rollout import rollout
 from llpl.types import Log
@@ -275,12 +275,7 @@ def run(config: FieldConfig = FieldConfig(), seeds=(0,), cache=None, progress: P
             if len(chunk) < 200:
                 continue
             res = updater.update(chunk)
-            records.append(
-                {
-                    k: res.record.get(k)
-                    for k in ("screened", "kept", "memory_size", "train_seconds", "accepted", "gate_reasons")
-                }
-            )
+            records.append(update_summary(res.record))
         tick()
         path = extract_path(logs["further"], config.eval_seconds, config.path_smoothing)
         evals = {}

@@ -128,6 +128,7 @@ def run(
                             "completed": d.completed,
                             "accepted": u.get("accepted"),
                             "gate_reasons": u.get("gate_reasons", []),
+                            "rejected_by": u.get("rejected_by", ""),
                             "kept": u.get("kept"),
                         }
                     )

@@ -207,7 +207,7 @@ def diagnostics(result: dict) -> dict:
             d["updates"] += 1
             d["accepted"] += bool(u.get("accepted"))
             if not u.get("accepted"):
-                why = rejection_kind((u.get("gate_reasons") or [""])[0])
+                why = REJECTIONS.get(u.get("rejected_by") or "", "")
                 d["rejected_by"][why] = d["rejected_by"].get(why, 0) + 1
 
     for s in result.get("per_seed", []):
@@ -265,16 +265,16 @@ def diagnostics(result: dict) -> dict:
 
 
 # an update's first rejection reason (`llpl.learn.gate`, `llpl.learn.lifelong`) -> what the report says
-REJECTIONS = (
-    ("no A-GEM epoch improved", "where no epoch improved the new data's validation blocks"),
-    ("closed-loop check failed", "worse in the closed-loop re-drive of the stretch"),
-    ("update skipped", "skipped for too little data"),
-)
-OFFLINE = "worse on held-out or memory data"
-
-
-def rejection_kind(reason: str) -> str:
-    return next((text for start, text in REJECTIONS if reason.startswith(start)), OFFLINE if reason else "")
+# an update record's `rejected_by` (the check that refused it: `learn.gate.REJECTED_BY`, the updater's
+# "nothing_learned", the experiments' "skipped") in words
+REJECTIONS = {
+    "nothing_learned": "where no epoch improved the new data's validation blocks",
+    "closed_loop": "worse in the closed-loop re-drive of the stretch",
+    "offline": "worse on held-out or memory data",
+    "outputs": "with non-finite or out-of-range outputs",
+    "no_data": "with no data to judge on",
+    "skipped": "skipped for too little data",
+}
 
 
 def verdict(claim: Claim, ours: dict, diag: dict) -> tuple[str, str]:

@@ -94,6 +94,7 @@ def run(config: SixEpochConfig = SixEpochConfig(), seeds=(0,), cache=None, progr
                             "memory_size": memory_after,
                             "accepted": u["accepted"],
                             "gate_reasons": u["gate_reasons"],
+                            "rejected_by": u["rejected_by"],
                         }
                     )
                     memory_before = memory_after

@@ -78,6 +78,13 @@ class GateDecision:
     accepted: bool
     reasons: tuple[str, ...]  # why it was rejected (empty when accepted)
     stats: dict = field(default_factory=dict)
+    # which check refused first, one of REJECTED_BY ("" when accepted)
+    rejected_by: str = ""
+
+
+# the kinds of refusal: nothing to judge on; non-finite, missing or out-of-range outputs; worse on held-out
+# or memory data (overall or in a slice); worse in the closed-loop drive
+REJECTED_BY = ("no_data", "outputs", "offline", "closed_loop")
 
 
 def slice_ids(s: np.ndarray, config: GateConfig) -> np.ndarray:
@@ -152,18 +159,22 @@ def evaluate_gate(
     reasons: list[str] = []
     stats: dict = {"steer_max": float(steer_max)}
     if not sets:
-        return GateDecision(False, ("no held-out data or memory to judge the candidate on",), stats)
+        why = ("no held-out data or memory to judge the candidate on",)
+        return GateDecision(False, why, stats, "no_data")
+    kind = ""
     for name, s, d in sets:
         cand = np.asarray(candidate_predict(s), dtype=float).reshape(-1)
         inc = np.asarray(incumbent_predict(s), dtype=float).reshape(-1)
         if len(cand) != len(d):
             reasons.append(f"{name}: candidate returned {len(cand)} outputs for {len(d)} inputs")
+            kind = kind or "outputs"
             continue
         bad = ~np.isfinite(cand)
         if bad.any():
             reasons.append(
                 f"{name}: {int(bad.sum())} non-finite candidate outputs (first at row {int(np.argmax(bad))})"
             )
+            kind = kind or "outputs"
             continue
         over = np.abs(cand) > steer_max + config.steer_margin
         if over.any():
@@ -171,11 +182,14 @@ def evaluate_gate(
                 f"{name}: {int(over.sum())} candidate outputs beyond +-{steer_max:.4g} rad "
                 f"(largest {float(np.abs(cand).max()):.4g} rad)"
             )
+            kind = kind or "outputs"
         _check_set(name, s, d, cand, inc, config, reasons, stats)
+        kind = kind or ("offline" if reasons else "")
     if not reasons and closed_loop is not None:
         ok, details = closed_loop()
         stats["closed_loop"] = details
         if not ok:
             why = details.get("reason") if isinstance(details, dict) else None
             reasons.append(f"closed-loop check failed: {why or details}")
-    return GateDecision(not reasons, tuple(reasons), stats)
+            kind = "closed_loop"
+    return GateDecision(not reasons, tuple(reasons), stats, kind)

@@ -225,12 +225,14 @@ class Updater:
         )
         # no epoch beat the incumbent on the validation blocks: nothing was learned, nothing to publish
         if c.use_gate and fit.get("best_epoch") == 0:
-            accepted, gate_stats = False, {}
+            accepted, gate_stats, rejected_by = False, {}, "nothing_learned"
             reasons = [f"no A-GEM epoch improved the validation blocks of the new data (MSE "
                        f"{fit['val_mse'][0]:.4g} rad^2 unchanged) within the memory bound"]  # fmt: skip
         else:  # the gate judges on the memory the candidate was constrained by, M_{i-1} (see learn.gate)
-            accepted, reasons, gate_stats = self._gate(candidate, incumbent, heldout, memory)
-        record.update({"accepted": accepted, "gate_reasons": reasons, "gate": _jsonable(gate_stats)})
+            d = self._gate(candidate, incumbent, heldout, memory)
+            accepted, reasons, gate_stats, rejected_by = d.accepted, list(d.reasons), d.stats, d.rejected_by
+        record.update({"accepted": accepted, "gate_reasons": reasons, "rejected_by": rejected_by,
+                       "gate": _jsonable(gate_stats)})  # fmt: skip
         version = None
         if accepted:
             if self.store is not None:
@@ -276,9 +278,10 @@ class Updater:
         return self.gate_config or GateConfig(**GATE_DEFAULTS)
 
     def _gate(self, candidate: Policy, incumbent: Policy, heldout: Samples, memory):
+        from llpl.learn.gate import GateDecision, evaluate_gate
+
         if not self.config.use_gate:
-            return True, [], {}
-        from llpl.learn.gate import evaluate_gate
+            return GateDecision(True, ())
 
         closed = None
         if self.closed_loop is not None:  # run lazily: the gate calls it only after the offline checks pass
@@ -286,11 +289,10 @@ class Updater:
             def closed():
                 return self.closed_loop(candidate, incumbent)
 
-        d = evaluate_gate(
+        return evaluate_gate(
             candidate.predict, incumbent.predict, heldout, memory, incumbent.steer_max,
             closed_loop=closed, config=self._gate_settings(),
         )  # fmt: skip
-        return bool(d.accepted), list(d.reasons), dict(d.stats)
 
 
 def _jsonable(obj):
