@@ -29,6 +29,31 @@ def test_median_and_range_are_printed_from_the_spread():
     assert tables.med(spread([])) == "–"
 
 
+def test_the_settling_distance_says_how_many_seeds_settled():
+    """A median over the seeds that settled alone would hide the ones that lost the road."""
+    labels = ["initial", "revisit 1"]
+    one = {lab: spread([0.02, 0.03, 0.025]) for lab in labels}
+    summary = {
+        "lateral_mean_abs": one,
+        "lateral_rmse": one,
+        "heading_mean_abs": one,
+        "settling_distance": {
+            "initial": spread([33.7, float("nan"), float("nan")]),
+            "revisit 1": spread([30.0, 31.0, 32.0]),
+        },
+        "reduction_last_vs_initial": spread([0.0]),
+        "heading_reduction_last_vs_initial": spread([0.0]),
+        "reduction_last_vs_previous": spread([0.0]),
+        "updates": 3,
+        "updates_accepted": 1,
+        "completed": 3,
+    }
+    result = {"summary": summary, "labels": labels, "seeds": [0, 1, 2], "track": "dlc", "per_seed": []}
+    rows = {row[0]: row for row in tables.dlc_revisits(result)["rows"]}
+    assert rows["initial"][4] == "33.7 (1 of 3 seeds settled)"
+    assert rows["revisit 1"][4] == "31 [30, 32]"
+
+
 def test_markdown_table_escapes_cell_separators():
     md = tables.markdown(tables.table("T", ["a", "b"], [["x|y", "1"]]))
     assert "| x\\|y | 1 |" in md and md.count("\n") == 5

@@ -76,13 +76,19 @@ def headline(comparison: list[dict]) -> dict:
 
 def dlc_revisits(result: dict) -> dict:
     s = result["summary"]
+    seeds = len(result["seeds"])
+
+    def settling(stats: dict) -> str:  # over the seeds that settled; says so when some did not
+        n = stats.get("n", 0)
+        return med(stats) if n == seeds else f"{med(stats)} ({n} of {seeds} seeds settled)"
+
     rows = [
         [
             lab,
             med(s["lateral_mean_abs"][lab]),
             med(s["lateral_rmse"][lab]),
             med(s["heading_mean_abs"][lab], 3, 180 / math.pi),
-            med(s["settling_distance"][lab]),
+            settling(s["settling_distance"][lab]),
         ]
         for lab in result["labels"]
     ]
