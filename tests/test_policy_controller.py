@@ -79,6 +79,76 @@ def test_far_off_path_target_is_clipped_to_the_training_range_and_flagged(bmw):
     assert ctrl.last_z[2] == pytest.approx((-5.0 - n.mean[2]) / n.std[2])
 
 
+def _norm():
+    """A training range: speed 10-20 m/s, yaw rate +-0.5 rad/s, d_lat +-0.2 m, d_yaw +-0.1 rad."""
+    lo, hi = np.array([10.0, -0.5, -0.2, -0.1]), np.array([20.0, 0.5, 0.2, 0.1])
+    return Normaliser((lo + hi) / 2, (hi - lo) / 4, lo, hi)  # the range is +-2 std
+
+
+def _arc(n, f, margin=1.0):
+    from llpl.policy.controller import demonstrated_arc
+
+    return demonstrated_arc(np.asarray(f, float), 0.3, n.mean, 1 / n.std, n.z_lo, n.z_hi, margin)
+
+
+def test_a_demonstrated_request_passes_unchanged():
+    from llpl.data.features import arc_features
+
+    f = arc_features(15.0, 0.1, 0.01, 0.3)  # d_lat 0.10 m, d_yaw 0.045 rad: inside the range
+    np.testing.assert_allclose(_arc(_norm(), f), f)
+
+
+def test_at_a_speed_outside_the_demonstration_the_same_arc_is_asked_at_the_nearest_speed():
+    from llpl.data.features import arc_features
+
+    n, kappa = _norm(), 0.02
+    g = _arc(n, arc_features(6.0, 0.1, kappa, 0.3))  # below the demonstrated 10-20 m/s
+    np.testing.assert_allclose(g, arc_features(10.0, 0.1, kappa, 0.3))  # the same curvature at 10 m/s
+    assert g[3] / (g[0] * 0.3) == pytest.approx(kappa)
+
+
+def test_a_request_far_beyond_the_range_is_flattened_to_the_sharpest_demonstrated_arc():
+    from llpl.data.features import arc_features
+
+    n = _norm()
+    f = arc_features(15.0, 0.0, -0.2, 0.3)  # a hard right turn: d_lat -1.9 m, far beyond -0.2 m
+    g = _arc(n, f)
+    z = (g - n.mean) / n.std
+    assert g[2] < 0 and g[3] < 0  # the same direction
+    assert (
+        np.all(z[2:] >= n.z_lo[2:] - 1e-6) and np.isclose(z[2:], n.z_lo[2:], atol=1e-6).any()
+    )  # at the edge
+    np.testing.assert_allclose(g, arc_features(15.0, 0.0, g[3] / (15.0 * 0.3), 0.3))  # still one arc
+    # beyond the range by less than the margin: left to the clip, so d_lat may stand at its edge alone
+    near = arc_features(15.0, 0.0, 0.022, 0.3)  # d_lat 0.22 m: 0.2 std beyond
+    np.testing.assert_allclose(_arc(n, near), near)
+
+
+def test_from_far_beside_the_path_the_policy_is_asked_for_one_arc_within_its_range(bmw):
+    """5 m beside a straight: the box clip alone would put d_lat and d_yaw both at their edges, a pair no
+    arc makes; the controller asks for the sharpest demonstrated arc instead."""
+    pol = Policy(PolicyNet(0.5), _norm(), window=0.3)
+    ctrl = PolicyController(pol, bmw, target=TargetConfig(predict=0.0))
+    ctrl(_obs(_straight(), y=5.0, speed=15.0))
+    n, zc = pol.normaliser, ctrl.last_input
+    s = zc * n.std + n.mean
+    assert ctrl.last_ood and s[2] < 0 and s[3] < 0
+    assert np.all(zc >= n.z_lo - 1e-9) and np.all(zc <= n.z_hi + 1e-9)
+    kappa = s[3] / (15.0 * 0.3)
+    assert s[2] == pytest.approx((1 - math.cos(s[3])) / kappa, rel=1e-6)
+
+
+def test_the_look_ahead_is_never_shorter_than_its_minimum(bmw):
+    from llpl.data.features import arc_target
+
+    line = Path.from_points(np.linspace(0, 200, 201), np.zeros(201))
+    # at 5 m/s, 0.3 s is 1.5 m; with a 3.5 m minimum the arc aims 3.5 m ahead: a gentler turn back
+    args = (line.x, line.y, line.psi, 50.0, 0.4, 0.0, 50.0, 5.0, 0.0, 0.0, 0.3, 0.3)
+    short, floor = arc_target(*args, 0.0), arc_target(*args, 3.5)
+    chord2 = (3.5**2 + 0.4**2) / (1.5**2 + 0.4**2)  # kappa = 2 y_L / L^2, L the chord to the point aimed at
+    assert short[3] / floor[3] == pytest.approx(chord2, rel=1e-3)
+
+
 def test_out_of_distribution_hands_over_to_the_fallback(bmw):
     path = _straight()
     ctrl = PolicyController(_spy(), bmw, fallback=lambda obs: 0.3, target=PLAIN)
@@ -146,7 +216,7 @@ def test_arc_target_equals_the_paths_own_target_on_a_circle_with_no_error(bmw):
     x, y = x_r + bmw.p.b * np.cos(psi), y_r + bmw.p.b * np.sin(psi)
     args = (x, y, psi, s0, 12.0, 0.2, bmw.p.b, 0.3)
     plain = target_from_path(circle, *args)
-    arc = arc_target(circle.x, circle.y, circle.psi, *args, 0.5)
+    arc = arc_target(circle.x, circle.y, circle.psi, *args, 0.5, 0.0)
     np.testing.assert_allclose(arc, plain, atol=2e-3)
     assert arc[3] == pytest.approx(12.0 * 0.3 / 60.0, rel=1e-2)  # heading change = v dt kappa
 
@@ -158,7 +228,7 @@ def test_arc_target_is_a_feasible_turn_back_towards_the_path(bmw):
     line = Path.from_points(np.linspace(0, 200, 201), np.zeros(201))
     # 0.4 m left of a straight, parallel: the arc turns right, heading change and offset of the same sign,
     # d_lat = d_yaw * a / 2 (a circle), unlike the plain target's pure offset with no heading change
-    out = arc_target(line.x, line.y, line.psi, 50.0, 0.4, 0.0, 50.0, 12.0, 0.0, bmw.p.b, 0.3, 0.5)
+    out = arc_target(line.x, line.y, line.psi, 50.0, 0.4, 0.0, 50.0, 12.0, 0.0, bmw.p.b, 0.3, 0.5, 0.0)
     assert out[3] < 0 and out[2] < 0
     assert out[2] == pytest.approx(out[3] * 12.0 * 0.3 / 2, rel=1e-2)
     assert abs(out[2]) < 0.4 * 0.5  # only part of the error is asked for within the window

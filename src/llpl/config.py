@@ -49,6 +49,7 @@ RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "EvolveConfig.closed_loop_abs": (0.0, 10.0, False, False),  # [m]
     # policy.controller
     "TargetConfig.lookahead": (0.0, 10.0, False, False),  # [s]
+    "TargetConfig.min_lookahead": (0.0, 100.0, False, False),  # [m]
     "TargetConfig.predict": (0.0, 2.0, False, False),  # [s]
     # learn.agem
     "AgemConfig.epochs": (0, 10_000, False, False),

@@ -165,23 +165,31 @@ def path_target(xs, ys, psis, x, y, yaw, s, speed, yaw_rate, rear_offset, window
 
 
 @numba.njit(cache=True)
-def arc_target(xs, ys, psis, x, y, yaw, s, speed, yaw_rate, rear_offset, window, lookahead):
+def arc_target(xs, ys, psis, x, y, yaw, s, speed, yaw_rate, rear_offset, window, lookahead, min_distance):
     """The amended tracking target (paper Fig. 2), compiled: the pose `window` ahead along the arc that
     rejoins the path.
 
-    From the rear axle, the circle through the path point `lookahead` seconds ahead (pure pursuit's arc,
-    curvature kappa = 2 y_L / L^2 with y_L that point's lateral offset in the vehicle frame) is a path the
-    vehicle can actually follow; the target is where that arc puts the rear axle after `window` seconds at
-    the current speed: d_lat = (1 - cos(kappa a)) / kappa, d_yaw = kappa a, a = v window. On a path of
-    constant curvature with no error the arc is the path itself, so the target equals `path_target`.
+    From the rear axle, the circle through the path point `lookahead` seconds ahead, but at least
+    `min_distance` metres (pure pursuit's arc, curvature kappa = 2 y_L / L^2 with y_L that point's lateral
+    offset in the vehicle frame) is a path the vehicle can actually follow; the target is where that arc
+    puts the rear axle after `window` seconds at the current speed (`arc_features`). On a path of constant
+    curvature with no error the arc is the path itself, so the target equals `path_target`.
     """
     rx = x - rear_offset * math.cos(yaw)
     ry = y - rear_offset * math.sin(yaw)
     v = max(speed, 0.0)
-    gx, gy, gpsi = pose_at_arrays(xs, ys, psis, s - rear_offset + max(v, 1.0) * lookahead)
+    ahead = max(v * lookahead, min_distance, 1e-3)
+    gx, gy, gpsi = pose_at_arrays(xs, ys, psis, s - rear_offset + ahead)
     y_l, _ = window_displacement(rx, ry, yaw, gx, gy, gpsi)
     kappa = 2.0 * y_l / max((gx - rx) ** 2 + (gy - ry) ** 2, 1e-6)
-    a = v * window
+    return arc_features(speed, yaw_rate, kappa, window)
+
+
+@numba.njit(cache=True)
+def arc_features(speed, yaw_rate, kappa, window):
+    """The target (v, r, d_lat, d_yaw) of driving an arc of curvature kappa [1/m] for `window` seconds at
+    `speed`: d_lat = (1 - cos(kappa a)) / kappa, d_yaw = kappa a, a = v window."""
+    a = max(speed, 0.0) * window
     ka = kappa * a
     d_lat = a * ka / 2.0 if abs(ka) < 1e-6 else (1.0 - math.cos(ka)) / kappa
     out = np.empty(4)

@@ -198,8 +198,7 @@ def update_summary(record: dict | None) -> dict | None:
     )
     out = {k: record.get(k) for k in keep}
     # the incumbent's RMS steering error [rad] on the held-out part of its own execution data
-    mse = ((record.get("gate") or {}).get("held-out") or {}).get("mse_incumbent")
-    out["inverse_residual"] = math.sqrt(mse) if mse is not None and math.isfinite(mse) else None
+    out["inverse_residual"] = record.get("incumbent_residual")
     return out
 
 

@@ -216,6 +216,10 @@ class Updater:
                 "screened": len(train),
                 "kept": len(kept),
                 "heldout": len(heldout),
+                # how well the incumbent already predicts its own drive: its RMS error on the held-out blocks
+                "incumbent_residual": _rms(incumbent.predict(heldout.s) - heldout.delta)
+                if len(heldout)
+                else None,
                 "memory_size": len(new_memory.delta),
                 "fit": _jsonable(
                     {k: v for k, v in fit.items() if k not in ("loss_new", "loss_mem", "config")}
@@ -293,6 +297,10 @@ class Updater:
             candidate.predict, incumbent.predict, heldout, memory, incumbent.steer_max,
             closed_loop=closed, config=self._gate_settings(),
         )  # fmt: skip
+
+
+def _rms(x: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.square(x))))
 
 
 def _jsonable(obj):

@@ -9,8 +9,12 @@ Per control step:
    is precise from one step to the next (the simulation's, an INS); with raw GNSS fixes, turn it off
    (`TargetConfig(course_frame=False)`) or give the controller a filtered pose.
 1b. The amended target (paper Fig. 2; `llpl.data.features.arc_target`, on by default): the pose `window`
-   ahead along the arc that rejoins the path at `lookahead` (0.3 s by default, see 1c) ahead, instead of the
-   path's own pose `window` ahead. The plain target asks the vehicle to be back on the path within the
+   ahead along the arc that rejoins the path at `lookahead` (0.3 s by default, see 1c) ahead, but at least
+   `min_lookahead` (3.5 m) ahead, instead of the path's own pose `window` ahead. The minimum matters below
+   12 m/s: from 1 m beside a straight at 5 and 7.5 m/s, 0.3 s alone (1.5 and 2.25 m) oscillated, and with
+   the design before (step 2, clip alone) lost the road in 1 and 2 of 5 seeds; with step 2 as it is, a
+   minimum of 3.0 m lost one seed at 7.5 m/s, 3.5 m none. It costs 1 mm (+10 %) in S7 of the curved road,
+   driven at 10 m/s. The plain target asks the vehicle to be back on the path within the
    window: a lateral gain of ~2 L / (v dt)^2, three times Stanley's, and a (d_lat, d_yaw) pair no vehicle
    can make (a lateral offset with no heading change), far from every demonstrated transition. Measured
    (human demonstrator, dt = 0.3 s, MB plant, IL seeds 0/2; mean |e_y| on the DLC at 12 m/s, S1, S4, S7):
@@ -39,14 +43,31 @@ Per control step:
    0.2 s and look-ahead 0.3 / 0.5 / 0.8 s it drove the DLC at 0.028 / 0.054 / 0.084 m, worse than the arc;
    with 0.5 s and predict 0.1 / 0.05 s at 0.022 / 0.014 m median, but seeds spread to 0.033 m, and with
    0.3 s and 0.1 s one seed lost the DLC. Not taken. (Scripts not in the tree.)
-2. Far off the path. With a large tracking error the reference pose `window` ahead is unreachable within the
-   window, and the target (d_lat, d_yaw) lies far outside anything the demonstration contains; what an MLP
-   outputs there is an accident of extrapolation (it can saturate the wrong way). The design: standardise
-   z = (s - mean) / std and clip every feature to the range the policy was trained on, [z_lo, z_hi]
-   (the normaliser stores it). The policy then sees the most extreme *demonstrated* request in the right
-   direction, steers as hard as it ever saw a human steer for it, and the error shrinks until the target is
-   reachable again and the clip no longer acts. The unclipped z is what the out-of-distribution flag
-   looks at (beyond the range by more than `SafetyConfig.ood_margin`).
+2. Outside the demonstration. With a large tracking error the reference pose `window` ahead is
+   unreachable within the window, and the target (d_lat, d_yaw) lies far outside anything the
+   demonstration contains; at a speed the demonstration lacks, every target does. What an MLP outputs there
+   is an accident of extrapolation (it can steer the wrong way). The request is made one the policy knows,
+   in three steps, on z = (s - mean) / std and the training range [z_lo, z_hi] the normaliser stores
+   (`demonstrated_arc`):
+   a. at a speed outside the range, the same arc (the same curvature, so the same path) at the nearest
+      speed inside it;
+   b. an arc whose d_lat or d_yaw lies beyond the range by more than `SafetyConfig.ood_margin` (1 std) is
+      flattened, in the same direction, to the sharpest arc within the range: a (d_lat, d_yaw) pair one arc
+      makes, as in the demonstration;
+   c. every feature clipped to the range. Within the margin this lets d_lat or d_yaw stand at its edge
+      while the other goes on, which is how a demanding manoeuvre asks for more than the edge.
+   The policy steers as hard as it saw a human steer for such a request, and the error shrinks until the
+   target is reachable again. The unclipped z is what the out-of-distribution flag looks at.
+   Why (IL seeds 0-4, MB plant; from 1 m beside a straight at 5 / 7.5 / 12 / 20 m/s, and the DLC at
+   12 m/s starting 0.8 m off): with the clip alone (the design before) the paper's demonstration lost the
+   road in 1 / 2 / 3 / 1 of 5 seeds and 2 DLCs. The clip put (d_lat, d_yaw) at a corner of the range no
+   arc reaches from the vehicle's yaw rate, and there the network steered nothing, or the wrong way. With
+   a-c (and the minimum look-ahead of 1b) none was lost; the DLC from the path is unchanged (0.0195-0.0235
+   m). The 15 / 20 m/s demonstration drives the DLC at 12 m/s at 0.022-0.029 m instead of 0.038-0.046 m
+   (step a), and lost none of the 20 drives from an offset. Flattening every request into the range (b
+   with no margin) drove that DLC at 0.028-0.044 m; flattening only to the margin and then clipping lost
+   one paper seed at 20 m/s, again from a corner; widening the clip by 0.5-1 std (without a) lost more.
+   (Scripts not in the tree.)
 3. delta = policy.act_z(z_clipped)  (numpy copy of the weights, microseconds).
 4. Out of distribution with a `fallback` controller (e.g. Stanley): the fallback's command is used instead.
 5. The safety filter (angle, rate, NaN hold) always has the last word.
@@ -64,7 +85,7 @@ from pathlib import Path as FsPath
 import numba
 import numpy as np
 
-from llpl.data.features import arc_target, course_slip, path_target, predicted_pose
+from llpl.data.features import arc_features, arc_target, course_slip, path_target, predicted_pose
 from llpl.policy.mlp import Policy, mlp_forward
 from llpl.policy.safety import SafetyConfig, SafetyFilter, out_of_distribution
 from llpl.types import Controller, Observation
@@ -72,8 +93,44 @@ from llpl.vehicle.params import Vehicle
 
 
 @numba.njit(cache=True)
+def _beyond(f, mean, inv_std, z_lo, z_hi, margin):
+    """Whether the target's d_lat or d_yaw lies beyond the training range by more than `margin` [std]."""
+    for i in (2, 3):
+        z = (f[i] - mean[i]) * inv_std[i]
+        if z < z_lo[i] - margin or z > z_hi[i] + margin:
+            return True
+    return False
+
+
+@numba.njit(cache=True)
+def demonstrated_arc(f, window, mean, inv_std, z_lo, z_hi, margin):
+    """The arc target f = (v, r, d_lat, d_yaw) made one the demonstration contains (step 2a-b): at a speed
+    outside the training range the same arc at the nearest speed in it; an arc beyond the range by more
+    than `margin` [std] in d_lat or d_yaw flattened, in the same direction, to the sharpest one within it."""
+    v = max(f[0], 0.0)
+    if v * window <= 1e-6:
+        return f
+    kappa = f[3] / (v * window)
+    v_lo, v_hi = mean[0] + z_lo[0] / inv_std[0], mean[0] + z_hi[0] / inv_std[0]
+    g = arc_features(min(max(v, v_lo), v_hi), f[1], kappa, window)
+    if not _beyond(g, mean, inv_std, z_lo, z_hi, margin):
+        return g
+    lo, hi = 0.0, 1.0  # fractions of kappa: within the range at lo, beyond it at hi
+    if _beyond(arc_features(g[0], g[1], 0.0, window), mean, inv_std, z_lo, z_hi, 0.0):
+        return g  # even straight on is outside the range: nothing to flatten towards
+    for _ in range(30):
+        mid = 0.5 * (lo + hi)
+        if _beyond(arc_features(g[0], g[1], mid * kappa, window), mean, inv_std, z_lo, z_hi, 0.0):
+            hi = mid
+        else:
+            lo = mid
+    return arc_features(g[0], g[1], lo * kappa, window)
+
+
+@numba.njit(cache=True)
 def policy_step(xs, ys, psis, x, y, yaw, s, speed, yaw_rate, rear, course_frame, last, slip, window,
-                lookahead, predict, mean, inv_std, z_lo, z_hi, clip, margin, ws, bs, steer_max):  # fmt: skip
+                lookahead, min_lookahead, predict, mean, inv_std, z_lo, z_hi, clip, margin, ws, bs,
+                steer_max):  # fmt: skip
     """Steps 1-3 in one compiled call: (raw command [rad], out of distribution, standardised input z,
     the input the network saw (z clipped to the training range), the rear axle's slip angle [rad]).
     `last`: the rear axle's (x, y, yaw) at the last step (NaN: none), overwritten with this step's; `slip`:
@@ -88,12 +145,18 @@ def policy_step(xs, ys, psis, x, y, yaw, s, speed, yaw_rate, rear, course_frame,
         rx, ry, course, sr = predicted_pose(rx, ry, course, sr, speed, yaw_rate, predict)
     # the targets take the rear axle itself (rear offset 0)
     if lookahead > 0.0:
-        f = arc_target(xs, ys, psis, rx, ry, course, sr, speed, yaw_rate, 0.0, window, lookahead)
+        f = arc_target(
+            xs, ys, psis, rx, ry, course, sr, speed, yaw_rate, 0.0, window, lookahead, min_lookahead
+        )
     else:
         f = path_target(xs, ys, psis, rx, ry, course, sr, speed, yaw_rate, 0.0, window)
     z = (f - mean) * inv_std
     ood = out_of_distribution(z, z_lo, z_hi, margin)
-    zc = np.minimum(np.maximum(z, z_lo), z_hi) if clip else z
+    zc = z
+    if clip:
+        if lookahead > 0.0:
+            zc = (demonstrated_arc(f, window, mean, inv_std, z_lo, z_hi, margin) - mean) * inv_std
+        zc = np.minimum(np.maximum(zc, z_lo), z_hi)
     return mlp_forward(zc, ws, bs, steer_max), ood, z, zc, slip
 
 
@@ -103,12 +166,15 @@ class TargetConfig:
     that drives, not of the policy (a slower actuator wants a longer `predict`)."""
 
     lookahead: float = 0.3  # where the arc rejoins the path [s]; 0: the plain target (step 1b)
+    min_lookahead: float = 3.5  # ... but at least this far ahead [m] (step 1b)
     predict: float = 0.2  # delay compensation horizon [s]; 0: none (step 1c)
     course_frame: bool = True  # see the path from the rear axle's course (step 1); False: from the heading
 
     def __post_init__(self):
         if not self.lookahead >= 0 or not self.predict >= 0:
             raise ValueError(f"lookahead and predict must be >= 0 s, got {self.lookahead}, {self.predict}")
+        if not self.min_lookahead >= 0:
+            raise ValueError(f"min_lookahead must be >= 0 m, got {self.min_lookahead}")
 
 
 class PolicyController:
@@ -163,7 +229,8 @@ class PolicyController:
         p, path, target = policy, obs.path, self.target
         raw, ood, z, zc, self.slip = policy_step(
             path.x, path.y, path.psi, obs.x, obs.y, obs.yaw, obs.s, obs.speed, obs.yaw_rate, self.rear_offset,
-            target.course_frame, self._last_pose, self.slip, p.window, target.lookahead, target.predict,
+            target.course_frame, self._last_pose, self.slip, p.window, target.lookahead, target.min_lookahead,
+            target.predict,
             p._mean, p._inv_std, p._z_lo, p._z_hi, self.clip, self.safety.config.ood_margin, p._wt, p._bt,
             p.steer_max,
         )  # fmt: skip
