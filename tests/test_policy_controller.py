@@ -86,9 +86,12 @@ def _norm():
 
 
 def _arc(n, f, margin=1.0):
-    from llpl.policy.controller import demonstrated_arc
+    """Step 2a-b as the control step does them."""
+    from llpl.policy.controller import _beyond, at_demonstrated_speed, flatten_into_range
 
-    return demonstrated_arc(np.asarray(f, float), 0.3, n.mean, 1 / n.std, n.z_lo, n.z_hi, margin)
+    args = (0.3, n.mean, 1 / n.std, n.z_lo, n.z_hi)
+    g = at_demonstrated_speed(np.asarray(f, float), *args)
+    return flatten_into_range(g, *args) if _beyond(g, n.mean, 1 / n.std, n.z_lo, n.z_hi, margin) else g
 
 
 def test_a_demonstrated_request_passes_unchanged():
@@ -147,6 +150,26 @@ def test_the_look_ahead_is_never_shorter_than_its_minimum(bmw):
     short, floor = arc_target(*args, 0.0), arc_target(*args, 3.5)
     chord2 = (3.5**2 + 0.4**2) / (1.5**2 + 0.4**2)  # kappa = 2 y_L / L^2, L the chord to the point aimed at
     assert short[3] / floor[3] == pytest.approx(chord2, rel=1e-3)
+
+
+def test_the_minimum_look_ahead_grows_with_the_offset_and_leaves_tracking_on_the_path_alone(bmw):
+    from llpl.data.features import arc_target
+    from llpl.policy.controller import FULL_OFFSET
+
+    path, pol, target = _straight(), _spy(), TargetConfig(predict=0.0)
+    n = pol.normaliser
+
+    def seen(y):  # the controller's unclipped target, 5 m/s, y m beside the straight
+        ctrl = PolicyController(pol, bmw, target=target)
+        ctrl(_obs(path, y=y, speed=5.0))
+        return ctrl.last_z * n.std + n.mean
+
+    def arc(y, ahead):
+        x_r = 50.0 - bmw.p.b
+        return arc_target(path.x, path.y, path.psi, x_r, y, 0.0, x_r, 5.0, 0.0, 0.0, 0.3, 0.3, ahead)
+
+    np.testing.assert_allclose(seen(0.01), arc(0.01, 3.5 * 0.01 / FULL_OFFSET), atol=1e-9)  # < 1.5 m: none
+    np.testing.assert_allclose(seen(1.0), arc(1.0, 3.5), atol=1e-9)  # in full
 
 
 def test_out_of_distribution_hands_over_to_the_fallback(bmw):

@@ -10,18 +10,22 @@ Per control step:
    (`TargetConfig(course_frame=False)`) or give the controller a filtered pose.
 1b. The amended target (paper Fig. 2; `llpl.data.features.arc_target`, on by default): the pose `window`
    ahead along the arc that rejoins the path at `lookahead` (0.3 s by default, see 1c) ahead, but at least
-   `min_lookahead` (3.5 m) ahead, instead of the path's own pose `window` ahead. The minimum matters below
-   12 m/s: from 1 m beside a straight at 5 and 7.5 m/s, 0.3 s alone (1.5 and 2.25 m) oscillated, and with
-   the design before (step 2, clip alone) lost the road in 1 and 2 of 5 seeds; with step 2 as it is, a
-   minimum of 3.0 m lost one seed at 7.5 m/s, 3.5 m none. It costs 1 mm (+10 %) in S7 of the curved road,
-   driven at 10 m/s. The plain target asks the vehicle to be back on the path within the
-   window: a lateral gain of ~2 L / (v dt)^2, three times Stanley's, and a (d_lat, d_yaw) pair no vehicle
-   can make (a lateral offset with no heading change), far from every demonstrated transition. Measured
-   (human demonstrator, dt = 0.3 s, MB plant, IL seeds 0/2; mean |e_y| on the DLC at 12 m/s, S1, S4, S7):
-   plain target lost the path; lateral-error fading over T_c = 2 s gave 0.047/0.148/0.178/0.175 m (seed 0)
-   and 0.047/0.152/0.086/0.163 m (seed 2); the arc with a 0.5 s look-ahead 0.030/0.044/0.043/0.048 m and
-   0.038/0.045/0.032/0.039 m (a 0.7 s look-ahead: smoother, 20-50 % larger errors). An IL seed that drives
-   badly (seed 1 of that run) stays bad under every target.
+   `min_lookahead` (3.5 m) ahead once the vehicle is `FULL_OFFSET` (0.25 m) or more off the path (in
+   proportion below that), instead of the path's own pose `window` ahead. The minimum matters below 12 m/s:
+   from 1 m beside a straight at 5 and 7.5 m/s, 0.3 s alone (1.5 and 2.25 m) oscillated across the path
+   and lost it in 2 and 2 of 5 seeds. A minimum that always applies kept all seeds, but cut the corners
+   of curvy paths at low speed (the field-log path +73 % for the IL policy, S7 of the curved road +10 %);
+   one that applies only when the request is beyond the training range lost 1 and 1 seeds; in proportion
+   to the offset, in full from 0.5 m, none, but one seed still swayed 1.5 m at 7.5 m/s; from 0.25 m none
+   did, and on the path nothing changes (field logs, curved road and DLC as with 0.3 s alone).
+   The plain target asks the vehicle to be back on the path within the window: a lateral gain of ~2 L /
+   (v dt)^2, three times Stanley's, and a (d_lat, d_yaw) pair no vehicle can make (a lateral offset with no
+   heading change), far from every demonstrated transition. Measured (human demonstrator, dt = 0.3 s, MB
+   plant, IL seeds 0/2; mean |e_y| on the DLC at 12 m/s, S1, S4, S7): plain target lost the path;
+   lateral-error fading over T_c = 2 s gave 0.047/0.148/0.178/0.175 m (seed 0) and 0.047/0.152/0.086/0.163
+   m (seed 2); the arc with a 0.5 s look-ahead 0.030/0.044/0.043/0.048 m and 0.038/0.045/0.032/0.039 m (a
+   0.7 s look-ahead: smoother, 20-50 % larger errors). An IL seed that drives badly (seed 1 of that run)
+   stays bad under every target.
 1c. Delay compensation (on by default, `predict` = 0.2 s): the target is formed from where the rear axle
    will be `predict` seconds from now at its current speed, course and yaw rate (`predicted_pose`), not
    from where it is. A command acts through the servo's lag (0.1 s), so pure pursuit from the current pose
@@ -85,11 +89,23 @@ from pathlib import Path as FsPath
 import numba
 import numpy as np
 
-from llpl.data.features import arc_features, arc_target, course_slip, path_target, predicted_pose
+from llpl.data.features import (
+    arc_features,
+    arc_target,
+    course_slip,
+    path_target,
+    predicted_pose,
+    window_displacement,
+)
 from llpl.policy.mlp import Policy, mlp_forward
 from llpl.policy.safety import SafetyConfig, SafetyFilter, out_of_distribution
+from llpl.track.path import pose_at_arrays
 from llpl.types import Controller, Observation
 from llpl.vehicle.params import Vehicle
+
+# the arc's minimum look-ahead (`TargetConfig.min_lookahead`) grows with the offset from the path and applies
+# in full from this offset on [m] (step 1b)
+FULL_OFFSET = 0.25
 
 
 @numba.njit(cache=True)
@@ -103,21 +119,26 @@ def _beyond(f, mean, inv_std, z_lo, z_hi, margin):
 
 
 @numba.njit(cache=True)
-def demonstrated_arc(f, window, mean, inv_std, z_lo, z_hi, margin):
-    """The arc target f = (v, r, d_lat, d_yaw) made one the demonstration contains (step 2a-b): at a speed
-    outside the training range the same arc at the nearest speed in it; an arc beyond the range by more
-    than `margin` [std] in d_lat or d_yaw flattened, in the same direction, to the sharpest one within it."""
+def at_demonstrated_speed(f, window, mean, inv_std, z_lo, z_hi):
+    """The arc target f = (v, r, d_lat, d_yaw) at the nearest speed of the training range: the same arc (the
+    same curvature), so the same path (step 2a). f itself at a speed within the range, or standing still."""
     v = max(f[0], 0.0)
-    if v * window <= 1e-6:
-        return f
-    kappa = f[3] / (v * window)
     v_lo, v_hi = mean[0] + z_lo[0] / inv_std[0], mean[0] + z_hi[0] / inv_std[0]
-    g = arc_features(min(max(v, v_lo), v_hi), f[1], kappa, window)
-    if not _beyond(g, mean, inv_std, z_lo, z_hi, margin):
+    vc = min(max(v, v_lo), v_hi)
+    if vc == v or v * window <= 1e-6:
+        return f
+    return arc_features(vc, f[1], f[3] / (v * window), window)
+
+
+@numba.njit(cache=True)
+def flatten_into_range(g, window, mean, inv_std, z_lo, z_hi):
+    """The arc target g flattened, in the same direction, to the sharpest arc whose d_lat and d_yaw lie in the
+    training range (step 2b); g itself when even straight on does not, or standing still."""
+    a = max(g[0], 0.0) * window
+    if a <= 1e-6 or _beyond(arc_features(g[0], g[1], 0.0, window), mean, inv_std, z_lo, z_hi, 0.0):
         return g
+    kappa = g[3] / a
     lo, hi = 0.0, 1.0  # fractions of kappa: within the range at lo, beyond it at hi
-    if _beyond(arc_features(g[0], g[1], 0.0, window), mean, inv_std, z_lo, z_hi, 0.0):
-        return g  # even straight on is outside the range: nothing to flatten towards
     for _ in range(30):
         mid = 0.5 * (lo + hi)
         if _beyond(arc_features(g[0], g[1], mid * kappa, window), mean, inv_std, z_lo, z_hi, 0.0):
@@ -145,17 +166,23 @@ def policy_step(xs, ys, psis, x, y, yaw, s, speed, yaw_rate, rear, course_frame,
         rx, ry, course, sr = predicted_pose(rx, ry, course, sr, speed, yaw_rate, predict)
     # the targets take the rear axle itself (rear offset 0)
     if lookahead > 0.0:
-        f = arc_target(
-            xs, ys, psis, rx, ry, course, sr, speed, yaw_rate, 0.0, window, lookahead, min_lookahead
-        )
+        ahead = 0.0
+        if min_lookahead > 0.0:  # step 1b: the minimum in proportion to the offset from the path
+            px, py, ppsi = pose_at_arrays(xs, ys, psis, sr)
+            off, _ = window_displacement(rx, ry, course, px, py, ppsi)
+            ahead = min_lookahead * min(1.0, abs(off) / FULL_OFFSET)
+        f = arc_target(xs, ys, psis, rx, ry, course, sr, speed, yaw_rate, 0.0, window, lookahead, ahead)
     else:
         f = path_target(xs, ys, psis, rx, ry, course, sr, speed, yaw_rate, 0.0, window)
     z = (f - mean) * inv_std
     ood = out_of_distribution(z, z_lo, z_hi, margin)
     zc = z
     if clip:
-        if lookahead > 0.0:
-            zc = (demonstrated_arc(f, window, mean, inv_std, z_lo, z_hi, margin) - mean) * inv_std
+        if lookahead > 0.0:  # step 2a-b: a request the demonstration contains
+            g = at_demonstrated_speed(f, window, mean, inv_std, z_lo, z_hi)
+            if _beyond(g, mean, inv_std, z_lo, z_hi, margin):
+                g = flatten_into_range(g, window, mean, inv_std, z_lo, z_hi)
+            zc = (g - mean) * inv_std
         zc = np.minimum(np.maximum(zc, z_lo), z_hi)
     return mlp_forward(zc, ws, bs, steer_max), ood, z, zc, slip
 
