@@ -193,7 +193,7 @@ class TargetConfig:
     that drives, not of the policy (a slower actuator wants a longer `predict`)."""
 
     lookahead: float = 0.3  # where the arc rejoins the path [s]; 0: the plain target (step 1b)
-    min_lookahead: float = 3.5  # ... but at least this far ahead [m] (step 1b)
+    min_lookahead: float = 3.5  # ... but at least this far ahead [m] once FULL_OFFSET off the path (step 1b)
     predict: float = 0.2  # delay compensation horizon [s]; 0: none (step 1c)
     course_frame: bool = True  # see the path from the rear axle's course (step 1); False: from the heading
 
