@@ -94,8 +94,9 @@ def test_initial_policy_tracks_the_dlc_at_12_mps_for_at_least_9_of_10_seeds(bmw)
     """Issue 4's robustness claim: one 10-minute synthetic human demonstration (5/10/15/20 m/s, seed 0),
     IL seeds 0-9, the double lane change at 12 m/s (absent from the demonstration) on the MB plant.
     Measured: 10 of 10 in the lane, mean |e_y| 0.0195-0.0224 m (median 0.021), max |e_y| 0.076-0.083 m
-    (before the controller's course frame and delay compensation: 0.038-0.054 m, max 0.18-0.29 m); about
-    1.5 min of training per seed on this machine."""
+    (before the controller's course frame and delay compensation: 0.038-0.054 m, max 0.18-0.29 m), the same
+    after its handling of requests outside the demonstration; under a minute of training per seed on this
+    machine."""
     from llpl.data.features import samples_from_log
     from llpl.policy.controller import PolicyController
     from llpl.sim.drivers import record_demonstration
@@ -103,9 +104,13 @@ def test_initial_policy_tracks_the_dlc_at_12_mps_for_at_least_9_of_10_seeds(bmw)
     from llpl.track import double_lane_change
 
     demo = samples_from_log(record_demonstration(10, bmw, seed=0))
-    inside = []
+    inside, mean, peak = [], [], []
     for seed in range(10):
         pol, _ = train_il(demo, ILConfig(), torch.Generator().manual_seed(seed), steer_max=bmw.steer_max)
         r = rollout(double_lane_change(12.0, bmw.width), bmw, PolicyController(pol, bmw))
         inside.append(r.completed and not r.metrics["dlc"]["left_lane"])
+        mean.append(r.metrics["dlc"]["lateral_mean_abs"])
+        peak.append(r.metrics["dlc"]["lateral_max_abs"])
+    print(f"\n{sum(inside)} of 10 in the lane; mean |e_y| {min(mean):.4f}-{max(mean):.4f} m (median "
+          f"{np.median(mean):.4f}), max |e_y| {min(peak):.3f}-{max(peak):.3f} m")  # fmt: skip
     assert sum(inside) >= 9
