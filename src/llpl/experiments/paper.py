@@ -264,7 +264,6 @@ def diagnostics(result: dict) -> dict:
     return d
 
 
-# an update's first rejection reason (`llpl.learn.gate`, `llpl.learn.lifelong`) -> what the report says
 # an update record's `rejected_by` (the check that refused it: `learn.gate.REJECTED_BY`, the updater's
 # "nothing_learned", the experiments' "skipped") in words
 REJECTIONS = {

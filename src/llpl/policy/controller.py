@@ -52,7 +52,7 @@ Per control step:
    demonstration contains; at a speed the demonstration lacks, every target does. What an MLP outputs there
    is an accident of extrapolation (it can steer the wrong way). The request is made one the policy knows,
    in three steps, on z = (s - mean) / std and the training range [z_lo, z_hi] the normaliser stores
-   (`demonstrated_arc`):
+   (`at_demonstrated_speed`, `flatten_into_range`):
    a. at a speed outside the range, the same arc (the same curvature, so the same path) at the nearest
       speed inside it;
    b. an arc whose d_lat or d_yaw lies beyond the range by more than `SafetyConfig.ood_margin` (1 std) is
