@@ -127,6 +127,75 @@ def test_a_request_far_beyond_the_range_is_flattened_to_the_sharpest_demonstrate
     np.testing.assert_allclose(_arc(n, near), near)
 
 
+def _linear_policy():
+    """A policy whose command is, to 1e-3 relative, linear in its standardised input (tanh layers used
+    near zero): delta = c . z, so extrapolating along an arc from two points of it is exact."""
+    net = PolicyNet(0.5)
+    lin = [m for m in net.body if isinstance(m, torch.nn.Linear)]
+    g = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        lin[0].weight.copy_(1e-3 * torch.randn(lin[0].weight.shape, generator=g))
+        lin[1].weight.copy_(torch.eye(lin[1].weight.shape[0]))
+        lin[2].weight.copy_(0.5 * torch.randn(lin[2].weight.shape, generator=g))
+        for m in lin:
+            m.bias.zero_()
+    return Policy(net, _norm(), window=0.3)
+
+
+def _along_arc(pol, f, extrapolate):
+    from llpl.policy.controller import along_arc
+
+    return along_arc(np.asarray(f, float), pol.window, pol._mean, pol._inv_std, pol._z_lo, pol._z_hi, pol._wt,
+                     pol._bt, pol.steer_max, extrapolate)  # fmt: skip
+
+
+def test_near_the_path_a_request_beyond_the_range_is_extrapolated_along_its_arc():
+    from llpl.data.features import arc_features
+    from llpl.policy.controller import flatten_into_range
+
+    pol = _linear_policy()
+    n = pol.normaliser
+    kappa = 0.03  # at 15 m/s: d_lat 0.30 m, beyond the range's 0.2 m; the sharpest arc in range ~0.0198 1/m
+    f = arc_features(15.0, 0.0, kappa, 0.3)
+    edge = flatten_into_range(f, 0.3, pol._mean, pol._inv_std, pol._z_lo, pol._z_hi)
+    frac = edge[3] / f[3]
+    assert 0.6 < frac < 0.7
+
+    def network_at(k):  # the (linear) network's own command for the arc of curvature k, unclipped
+        return pol.act(arc_features(15.0, 0.0, k, 0.3))
+
+    d, ok = _along_arc(pol, f, 0.0)  # no extrapolation: the sharpest arc in range
+    assert ok and d == pytest.approx(network_at(frac * kappa), rel=3e-3)
+    d, ok = _along_arc(pol, f, 0.2)  # up to 1.2 x that arc's curvature
+    assert ok and d == pytest.approx(network_at(1.2 * frac * kappa), rel=3e-3)
+    d, ok = _along_arc(pol, f, 1.0)  # 2 x reaches the request itself
+    assert ok and d == pytest.approx(network_at(kappa), rel=3e-3)
+    assert abs(d) > abs(network_at(frac * kappa)) * 1.4
+    assert not _along_arc(pol, arc_features(15.0, 0.0, 0.01, 0.3), 1.0)[1]  # within the range: not used
+    assert n.z_hi[2] < ((f - n.mean) / n.std)[2]
+
+
+def test_the_extrapolation_fades_out_with_the_offset_from_the_path(bmw):
+    from llpl.policy.controller import FULL_OFFSET
+    from llpl.policy.safety import SafetyConfig
+
+    pol = _linear_policy()
+    th = np.linspace(0.0, 2.0, 800)
+    circle = Path.from_points(20 * np.sin(th), 20 * (1 - np.cos(th)), speed=15.0, name="circle")  # beyond
+
+    def command(extrapolate, off):
+        safety = SafetyConfig(bmw.steer_max, 1e6, 0.01, 1.0)  # no rate limit: the raw command
+        target = TargetConfig(predict=0.0, extrapolate=extrapolate)
+        ctrl = PolicyController(pol, bmw, safety=safety, target=target)
+        t = 0.6
+        x, y = (20 - off) * math.sin(t), 20 - (20 - off) * math.cos(t)
+        return ctrl(_obs(circle, x=x, y=y, yaw=t, speed=15.0, yaw_rate=0.45))
+
+    assert abs(command(1.0, 0.0)) > 1.2 * abs(command(0.0, 0.0))  # on the path: beyond the edge's command
+    far = 1.2 * FULL_OFFSET
+    assert command(1.0, far) == pytest.approx(command(0.0, far), abs=1e-12)  # off the path: as without
+
+
 def test_from_far_beside_the_path_the_policy_is_asked_for_one_arc_within_its_range(bmw):
     """5 m beside a straight: the box clip alone would put d_lat and d_yaw both at their edges, a pair no
     arc makes; the controller asks for the sharpest demonstrated arc instead."""

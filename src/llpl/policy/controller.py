@@ -51,27 +51,46 @@ Per control step:
    unreachable within the window, and the target (d_lat, d_yaw) lies far outside anything the
    demonstration contains; at a speed the demonstration lacks, every target does. What an MLP outputs there
    is an accident of extrapolation (it can steer the wrong way). The request is made one the policy knows,
-   in three steps, on z = (s - mean) / std and the training range [z_lo, z_hi] the normaliser stores
-   (`at_demonstrated_speed`, `flatten_into_range`):
+   on z = (s - mean) / std and the training range [z_lo, z_hi] the normaliser stores
+   (`at_demonstrated_speed`, `along_arc`, `flatten_into_range`):
    a. at a speed outside the range, the same arc (the same curvature, so the same path) at the nearest
       speed inside it;
-   b. an arc whose d_lat or d_yaw lies beyond the range by more than `SafetyConfig.ood_margin` (1 std) is
+   b. near the path, an arc beyond the range is steered by extrapolating the policy along the arc:
+      linearly in the curvature, from its commands for straight on and for the sharpest arc within the
+      range, up to (1 + `TargetConfig.extrapolate`) times that arc's curvature (default 1: twice). The
+      network itself only ever sees requests within its range. The command is blended with that of c-d
+      by the same weight as 1b: all of b on the path, none from `FULL_OFFSET` off it. On the path a request
+      beyond the range comes from the path's own curvature, which a short demonstration may not reach (its
+      demonstrator never turned as hard); off it, from the error, and there a steering beyond the
+      demonstrated one overshoots;
+   c. an arc whose d_lat or d_yaw lies beyond the range by more than `SafetyConfig.ood_margin` (1 std) is
       flattened, in the same direction, to the sharpest arc within the range: a (d_lat, d_yaw) pair one arc
       makes, as in the demonstration;
-   c. every feature clipped to the range. Within the margin this lets d_lat or d_yaw stand at its edge
+   d. every feature clipped to the range. Within the margin this lets d_lat or d_yaw stand at its edge
       while the other goes on, which is how a demanding manoeuvre asks for more than the edge.
-   The policy steers as hard as it saw a human steer for such a request, and the error shrinks until the
-   target is reachable again. The unclipped z is what the out-of-distribution flag looks at.
-   Why (IL seeds 0-4, MB plant; from 1 m beside a straight at 5 / 7.5 / 12 / 20 m/s, and the DLC at
-   12 m/s starting 0.8 m off): with the clip alone (the design before) the paper's demonstration lost the
-   road in 1 / 2 / 3 / 1 of 5 seeds and 2 DLCs. The clip put (d_lat, d_yaw) at a corner of the range no
-   arc reaches from the vehicle's yaw rate, and there the network steered nothing, or the wrong way. With
-   a-c (and the minimum look-ahead of 1b) none was lost; the DLC from the path is unchanged (0.0195-0.0235
-   m). The 15 / 20 m/s demonstration drives the DLC at 12 m/s at 0.022-0.029 m instead of 0.038-0.046 m
-   (step a), and lost none of the 20 drives from an offset. Flattening every request into the range (b
-   with no margin) drove that DLC at 0.028-0.044 m; flattening only to the margin and then clipping lost
-   one paper seed at 20 m/s, again from a corner; widening the clip by 0.5-1 std (without a) lost more.
-   (Scripts not in the tree.)
+   Off the path the policy steers as hard as it saw a human steer for such a request, and the error
+   shrinks until the target is reachable again. The unclipped z is what the out-of-distribution flag
+   looks at. Why (IL seeds 0-4, MB plant; from 1 m beside a straight at 5 / 7.5 / 12 / 20 m/s, and the
+   DLC at 12 m/s starting 0.8 m off): with the clip alone (the design before) the paper's demonstration
+   lost the road in 1 / 2 / 3 / 1 of 5 seeds and 2 DLCs. The clip put (d_lat, d_yaw) at a corner of the
+   range no arc reaches from the vehicle's yaw rate, and there the network steered nothing, or the wrong
+   way. With a, c, d (and the minimum look-ahead of 1b) none was lost; the DLC from the path is unchanged
+   (0.0195-0.0235 m). The 15 / 20 m/s demonstration drives the DLC at 12 m/s at 0.022-0.029 m instead of
+   0.038-0.046 m (step a), and lost none of the 20 drives from an offset. Flattening every request into
+   the range (c with no margin) drove that DLC at 0.028-0.044 m; flattening only to the margin and then
+   clipping lost one paper seed at 20 m/s, again from a corner; widening the clip by 0.5-1 std (without
+   a) lost more.
+   Step b, on the same drives: a 2-minute demonstration (its demonstrator's lateral acceleration stays
+   below ~3.9 m/s^2, the DLC needs 4.3) drove the DLC at 0.22 / 1.27 (off the road) / 0.056 / 0.14 / 2.2 m
+   (off) without b, at 0.019 / 1.28 (off) / 0.017 / 0.017 / 0.41 m with it, at the 0.016-0.018 m of a
+   policy imitated from data of the scenario itself; the paper's demonstration is unchanged, the 15 / 20
+   m/s one drove at 0.020-0.021 m (4 seeds), and no drive from an offset was lost that was not lost
+   without b. With 0.5: extrapolating at every offset (no fading) lost 4 of 5 paper DLCs from 0.8 m off
+   and 3 of 5 straights at 12 m/s; only within the margin of c, a paper seed swayed at 20 m/s and the
+   2-minute seeds gained little (0.20 / 0.094 m); fading as b does, but the factor rather than the
+   command, gained less than 1 (seed 0: 0.050 m). Seed 1 of the
+   2-minute demonstration steers the wrong way under every variant: at a yaw rate to one side and a
+   request to the other, a pair its 2 minutes lack. (Scripts not in the tree.)
 3. delta = policy.act_z(z_clipped)  (numpy copy of the weights, microseconds).
 4. Out of distribution with a `fallback` controller (e.g. Stanley): the fallback's command is used instead.
 5. The safety filter (angle, rate, NaN hold) always has the last word.
@@ -131,12 +150,14 @@ def at_demonstrated_speed(f, window, mean, inv_std, z_lo, z_hi):
 
 
 @numba.njit(cache=True)
-def flatten_into_range(g, window, mean, inv_std, z_lo, z_hi):
-    """The arc target g flattened, in the same direction, to the sharpest arc whose d_lat and d_yaw lie in the
-    training range (step 2b); g itself when even straight on does not, or standing still."""
+def edge_fraction(g, window, mean, inv_std, z_lo, z_hi):
+    """The largest fraction of the arc target g's curvature whose arc has its d_lat and d_yaw in the training
+    range: 1 when g's own does, -1 when even straight on does not, or standing still."""
     a = max(g[0], 0.0) * window
     if a <= 1e-6 or _beyond(arc_features(g[0], g[1], 0.0, window), mean, inv_std, z_lo, z_hi, 0.0):
-        return g
+        return -1.0
+    if not _beyond(g, mean, inv_std, z_lo, z_hi, 0.0):
+        return 1.0
     kappa = g[3] / a
     lo, hi = 0.0, 1.0  # fractions of kappa: within the range at lo, beyond it at hi
     for _ in range(30):
@@ -145,13 +166,41 @@ def flatten_into_range(g, window, mean, inv_std, z_lo, z_hi):
             hi = mid
         else:
             lo = mid
-    return arc_features(g[0], g[1], lo * kappa, window)
+    return lo
+
+
+@numba.njit(cache=True)
+def flatten_into_range(g, window, mean, inv_std, z_lo, z_hi):
+    """The arc target g flattened, in the same direction, to the sharpest arc whose d_lat and d_yaw lie in the
+    training range (step 2c); g itself when even straight on does not, or standing still."""
+    frac = edge_fraction(g, window, mean, inv_std, z_lo, z_hi)
+    if frac < 0.0:
+        return g
+    return arc_features(g[0], g[1], frac * g[3] / (g[0] * window), window)
+
+
+@numba.njit(cache=True)
+def along_arc(g, window, mean, inv_std, z_lo, z_hi, ws, bs, steer_max, extrapolate):
+    """Step 2b: the command for an arc target g beyond the training range, extrapolated along its arc from
+    the policy's commands for straight on and for the sharpest arc within the range (linear in the
+    curvature), up to (1 + extrapolate) times that arc's curvature. (command [rad], whether g was beyond
+    the range with straight on within it: otherwise the command is meaningless)."""
+    frac = edge_fraction(g, window, mean, inv_std, z_lo, z_hi)
+    if not 0.0 < frac < 1.0:
+        return 0.0, False
+    kappa = g[3] / (g[0] * window)
+    edge = (arc_features(g[0], g[1], frac * kappa, window) - mean) * inv_std
+    flat = (arc_features(g[0], g[1], 0.0, window) - mean) * inv_std
+    d_edge = mlp_forward(np.minimum(np.maximum(edge, z_lo), z_hi), ws, bs, steer_max)
+    d_flat = mlp_forward(np.minimum(np.maximum(flat, z_lo), z_hi), ws, bs, steer_max)
+    d = d_flat + (d_edge - d_flat) * min(1.0, frac * (1.0 + extrapolate)) / frac
+    return min(max(d, -steer_max), steer_max), True
 
 
 @numba.njit(cache=True)
 def policy_step(xs, ys, psis, x, y, yaw, s, speed, yaw_rate, rear, course_frame, last, slip, window,
-                lookahead, min_lookahead, predict, mean, inv_std, z_lo, z_hi, clip, margin, ws, bs,
-                steer_max):  # fmt: skip
+                lookahead, min_lookahead, predict, extrapolate, mean, inv_std, z_lo, z_hi, clip, margin, ws,
+                bs, steer_max):  # fmt: skip
     """Steps 1-3 in one compiled call: (raw command [rad], out of distribution, standardised input z,
     the input the network saw (z clipped to the training range), the rear axle's slip angle [rad]).
     `last`: the rear axle's (x, y, yaw) at the last step (NaN: none), overwritten with this step's; `slip`:
@@ -165,26 +214,31 @@ def policy_step(xs, ys, psis, x, y, yaw, s, speed, yaw_rate, rear, course_frame,
     if predict > 0.0:
         rx, ry, course, sr = predicted_pose(rx, ry, course, sr, speed, yaw_rate, predict)
     # the targets take the rear axle itself (rear offset 0)
+    near = 0.0  # 1 on the path, 0 from FULL_OFFSET off it (steps 1b, 2b)
     if lookahead > 0.0:
-        ahead = 0.0
-        if min_lookahead > 0.0:  # step 1b: the minimum in proportion to the offset from the path
-            px, py, ppsi = pose_at_arrays(xs, ys, psis, sr)
-            off, _ = window_displacement(rx, ry, course, px, py, ppsi)
-            ahead = min_lookahead * min(1.0, abs(off) / FULL_OFFSET)
+        px, py, ppsi = pose_at_arrays(xs, ys, psis, sr)
+        off, _ = window_displacement(rx, ry, course, px, py, ppsi)
+        near = max(0.0, 1.0 - abs(off) / FULL_OFFSET)
+        ahead = min_lookahead * (1.0 - near)  # step 1b: the minimum in proportion to the offset
         f = arc_target(xs, ys, psis, rx, ry, course, sr, speed, yaw_rate, 0.0, window, lookahead, ahead)
     else:
         f = path_target(xs, ys, psis, rx, ry, course, sr, speed, yaw_rate, 0.0, window)
     z = (f - mean) * inv_std
     ood = out_of_distribution(z, z_lo, z_hi, margin)
     zc = z
+    beyond, weight = 0.0, 0.0
     if clip:
-        if lookahead > 0.0:  # step 2a-b: a request the demonstration contains
+        if lookahead > 0.0:  # step 2a-d: a request the demonstration contains
             g = at_demonstrated_speed(f, window, mean, inv_std, z_lo, z_hi)
+            if extrapolate > 0.0 and near > 0.0:
+                beyond, ok = along_arc(g, window, mean, inv_std, z_lo, z_hi, ws, bs, steer_max, extrapolate)
+                weight = near if ok else 0.0
             if _beyond(g, mean, inv_std, z_lo, z_hi, margin):
                 g = flatten_into_range(g, window, mean, inv_std, z_lo, z_hi)
             zc = (g - mean) * inv_std
         zc = np.minimum(np.maximum(zc, z_lo), z_hi)
-    return mlp_forward(zc, ws, bs, steer_max), ood, z, zc, slip
+    raw = mlp_forward(zc, ws, bs, steer_max)
+    return weight * beyond + (1.0 - weight) * raw, ood, z, zc, slip
 
 
 @dataclass(frozen=True)
@@ -195,11 +249,14 @@ class TargetConfig:
     lookahead: float = 0.3  # where the arc rejoins the path [s]; 0: the plain target (step 1b)
     min_lookahead: float = 3.5  # ... but at least this far ahead [m] once FULL_OFFSET off the path (step 1b)
     predict: float = 0.2  # delay compensation horizon [s]; 0: none (step 1c)
+    extrapolate: float = 1.0  # near the path, up to (1 + this) x the sharpest known arc; 0: never (step 2b)
     course_frame: bool = True  # see the path from the rear axle's course (step 1); False: from the heading
 
     def __post_init__(self):
         if not self.lookahead >= 0 or not self.predict >= 0:
             raise ValueError(f"lookahead and predict must be >= 0 s, got {self.lookahead}, {self.predict}")
+        if not self.extrapolate >= 0:
+            raise ValueError(f"extrapolate must be >= 0, got {self.extrapolate}")
         if not self.min_lookahead >= 0:
             raise ValueError(f"min_lookahead must be >= 0 m, got {self.min_lookahead}")
 
@@ -257,7 +314,7 @@ class PolicyController:
         raw, ood, z, zc, self.slip = policy_step(
             path.x, path.y, path.psi, obs.x, obs.y, obs.yaw, obs.s, obs.speed, obs.yaw_rate, self.rear_offset,
             target.course_frame, self._last_pose, self.slip, p.window, target.lookahead, target.min_lookahead,
-            target.predict,
+            target.predict, target.extrapolate,
             p._mean, p._inv_std, p._z_lo, p._z_hi, self.clip, self.safety.config.ood_margin, p._wt, p._bt,
             p.steer_max,
         )  # fmt: skip
