@@ -412,6 +412,8 @@ def test_delay_compensation_turns_earlier_towards_a_curve(bmw):
     assert abs(d_yaw[0]) < 1e-6 < d_yaw[1]
 
 
-def test_negative_prediction_horizon_is_refused():
+def test_negative_prediction_horizon_or_extrapolation_is_refused():
     with pytest.raises(ValueError, match="predict"):
         TargetConfig(predict=-0.1)
+    with pytest.raises(ValueError, match="extrapolate"):
+        TargetConfig(extrapolate=-1.0)
