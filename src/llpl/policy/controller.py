@@ -202,7 +202,8 @@ def policy_step(xs, ys, psis, x, y, yaw, s, speed, yaw_rate, rear, course_frame,
                 lookahead, min_lookahead, predict, extrapolate, mean, inv_std, z_lo, z_hi, clip, margin, ws,
                 bs, steer_max):  # fmt: skip
     """Steps 1-3 in one compiled call: (raw command [rad], out of distribution, standardised input z,
-    the input the network saw (z clipped to the training range), the rear axle's slip angle [rad]).
+    the input the network saw after steps 2a, c and d (near the path, step 2b also asks it about two arcs
+    within its range and blends in their extrapolation), the rear axle's slip angle [rad]).
     `last`: the rear axle's (x, y, yaw) at the last step (NaN: none), overwritten with this step's; `slip`:
     the last step's slip angle (heading minus course), kept while the vehicle does not move."""
     rx, ry = x - rear * math.cos(yaw), y - rear * math.sin(yaw)
