@@ -88,9 +88,9 @@ Per control step:
    without b. With 0.5: extrapolating at every offset (no fading) lost 4 of 5 paper DLCs from 0.8 m off
    and 3 of 5 straights at 12 m/s; only within the margin of c, a paper seed swayed at 20 m/s and the
    2-minute seeds gained little (0.20 / 0.094 m); fading as b does, but the factor rather than the
-   command, gained less than 1 (seed 0: 0.050 m). Seed 1 of the
-   2-minute demonstration steers the wrong way under every variant: at a yaw rate to one side and a
-   request to the other, a pair its 2 minutes lack. (Scripts not in the tree.)
+   command, gained less than 1 (seed 0: 0.050 m). Seed 1 of the 2-minute demonstration steers the wrong
+   way under every variant: at a yaw rate to one side and a request to the other, a pair its 2 minutes
+   lack. (Scripts not in the tree.)
 3. delta = policy.act_z(z_clipped)  (numpy copy of the weights, microseconds).
 4. Out of distribution with a `fallback` controller (e.g. Stanley): the fallback's command is used instead.
 5. The safety filter (angle, rate, NaN hold) always has the last word.
@@ -173,7 +173,12 @@ def edge_fraction(g, window, mean, inv_std, z_lo, z_hi):
 def flatten_into_range(g, window, mean, inv_std, z_lo, z_hi):
     """The arc target g flattened, in the same direction, to the sharpest arc whose d_lat and d_yaw lie in the
     training range (step 2c); g itself when even straight on does not, or standing still."""
-    frac = edge_fraction(g, window, mean, inv_std, z_lo, z_hi)
+    return _arc_at(g, edge_fraction(g, window, mean, inv_std, z_lo, z_hi), window)
+
+
+@numba.njit(cache=True)
+def _arc_at(g, frac, window):
+    """The arc target g with `frac` of its curvature (`edge_fraction`); g itself when frac < 0."""
     if frac < 0.0:
         return g
     return arc_features(g[0], g[1], frac * g[3] / (g[0] * window), window)
@@ -188,13 +193,19 @@ def along_arc(g, window, mean, inv_std, z_lo, z_hi, ws, bs, steer_max, extrapola
     frac = edge_fraction(g, window, mean, inv_std, z_lo, z_hi)
     if not 0.0 < frac < 1.0:
         return 0.0, False
+    return _extrapolated(g, frac, window, mean, inv_std, z_lo, z_hi, ws, bs, steer_max, extrapolate), True
+
+
+@numba.njit(cache=True)
+def _extrapolated(g, frac, window, mean, inv_std, z_lo, z_hi, ws, bs, steer_max, extrapolate):
+    """`along_arc`'s command, for the edge fraction 0 < frac < 1 of g's curvature."""
     kappa = g[3] / (g[0] * window)
     edge = (arc_features(g[0], g[1], frac * kappa, window) - mean) * inv_std
     flat = (arc_features(g[0], g[1], 0.0, window) - mean) * inv_std
     d_edge = mlp_forward(np.minimum(np.maximum(edge, z_lo), z_hi), ws, bs, steer_max)
     d_flat = mlp_forward(np.minimum(np.maximum(flat, z_lo), z_hi), ws, bs, steer_max)
     d = d_flat + (d_edge - d_flat) * min(1.0, frac * (1.0 + extrapolate)) / frac
-    return min(max(d, -steer_max), steer_max), True
+    return min(max(d, -steer_max), steer_max)
 
 
 @numba.njit(cache=True)
@@ -217,9 +228,10 @@ def policy_step(xs, ys, psis, x, y, yaw, s, speed, yaw_rate, rear, course_frame,
     # the targets take the rear axle itself (rear offset 0)
     near = 0.0  # 1 on the path, 0 from FULL_OFFSET off it (steps 1b, 2b)
     if lookahead > 0.0:
-        px, py, ppsi = pose_at_arrays(xs, ys, psis, sr)
-        off, _ = window_displacement(rx, ry, course, px, py, ppsi)
-        near = max(0.0, 1.0 - abs(off) / FULL_OFFSET)
+        if min_lookahead > 0.0 or extrapolate > 0.0:
+            px, py, ppsi = pose_at_arrays(xs, ys, psis, sr)
+            off, _ = window_displacement(rx, ry, course, px, py, ppsi)
+            near = max(0.0, 1.0 - abs(off) / FULL_OFFSET)
         ahead = min_lookahead * (1.0 - near)  # step 1b: the minimum in proportion to the offset
         f = arc_target(xs, ys, psis, rx, ry, course, sr, speed, yaw_rate, 0.0, window, lookahead, ahead)
     else:
@@ -231,11 +243,15 @@ def policy_step(xs, ys, psis, x, y, yaw, s, speed, yaw_rate, rear, course_frame,
     if clip:
         if lookahead > 0.0:  # step 2a-d: a request the demonstration contains
             g = at_demonstrated_speed(f, window, mean, inv_std, z_lo, z_hi)
-            if extrapolate > 0.0 and near > 0.0:
-                beyond, ok = along_arc(g, window, mean, inv_std, z_lo, z_hi, ws, bs, steer_max, extrapolate)
-                weight = near if ok else 0.0
-            if _beyond(g, mean, inv_std, z_lo, z_hi, margin):
-                g = flatten_into_range(g, window, mean, inv_std, z_lo, z_hi)
+            explore = extrapolate > 0.0 and near > 0.0
+            far = _beyond(g, mean, inv_std, z_lo, z_hi, margin)
+            frac = edge_fraction(g, window, mean, inv_std, z_lo, z_hi) if explore or far else 1.0  # once
+            if explore and 0.0 < frac < 1.0:  # step 2b (`along_arc`)
+                beyond = _extrapolated(g, frac, window, mean, inv_std, z_lo, z_hi, ws, bs, steer_max,
+                                       extrapolate)  # fmt: skip
+                weight = near
+            if far:  # step 2c (`flatten_into_range`)
+                g = _arc_at(g, frac, window)
             zc = (g - mean) * inv_std
         zc = np.minimum(np.maximum(zc, z_lo), z_hi)
     raw = mlp_forward(zc, ws, bs, steer_max)
