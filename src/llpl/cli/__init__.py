@@ -9,11 +9,17 @@ from enum import StrEnum
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
+# markdown, not rich markup: rich would take the help texts' units and sections ("[m/s]", "[lifelong]") for
+# style tags and drop them
 app = typer.Typer(
-    add_completion=False, no_args_is_help=True, help="Life-long policy learning for path tracking."
+    add_completion=False,
+    no_args_is_help=True,
+    rich_markup_mode="markdown",
+    help="Life-long policy learning for path tracking.",
 )
 console = Console()
 
@@ -66,7 +72,7 @@ def metrics_table(metrics: dict[str, dict], title: str = "") -> Table:
 
 
 def _fail(message: str) -> None:
-    console.print(f"[red]error:[/red] {message}")
+    console.print(f"[red]error:[/red] {escape(message)}")  # a message may hold [units] or [sections]
     raise typer.Exit(2)
 
 

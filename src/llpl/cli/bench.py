@@ -8,7 +8,7 @@ from pathlib import Path as FsPath
 import typer
 from rich.table import Table
 
-from llpl.cli import app, console
+from llpl.cli import _fail, app, console
 
 
 @app.command()
@@ -25,8 +25,7 @@ def bench(
 
     unknown = [p for p in part or [] if p not in [*PARTS, "whole_job"]]
     if unknown:
-        console.print(f"[red]error:[/red] unknown part(s) {unknown}; choose from {[*PARTS, 'whole_job']}")
-        raise typer.Exit(2)
+        _fail(f"unknown part(s) {unknown}; choose from {[*PARTS, 'whole_job']}")
     config = BenchConfig.make(quick, full_job)
     with console.status("benchmarking") as status:
         results = run_bench(config, out, part, lambda n, k, total: status.update(f"[{k + 1}/{total}] {n}"))

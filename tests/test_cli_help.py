@@ -1,0 +1,44 @@
+"""The command line's help shows what its texts say: units and section names in square brackets ("[m/s]",
+"[lifelong]") are not taken for markup and dropped, and an error message keeps them too."""
+
+import re
+
+import typer
+from typer.testing import CliRunner
+
+from llpl.cli import _fail, app, console
+
+
+def commands(group, prefix=()):
+    """(argv prefix, command) of every leaf command."""
+    if hasattr(group, "commands"):  # a group
+        for name, cmd in group.commands.items():
+            yield from commands(cmd, (*prefix, name))
+    else:
+        yield prefix, group
+
+
+def test_every_bracketed_unit_of_an_option_help_is_shown():
+    root = typer.main.get_command(app)
+    runner = CliRunner()
+    checked = 0
+    for argv, cmd in commands(root):
+        wanted = [t for p in cmd.params for t in re.findall(r"\[[^\]]+\]", getattr(p, "help", None) or "")]
+        if not wanted:
+            continue
+        r = runner.invoke(app, [*argv, "--help"], terminal_width=250, env={"COLUMNS": "250"})
+        assert r.exit_code == 0, (argv, r.output)
+        shown = " ".join(r.output.split())
+        for token in wanted:
+            assert token in shown, f"llpl {' '.join(argv)} --help lost {token}"
+            checked += 1
+    assert checked >= 20  # units of demo-data, train, evolve, import ... (not vacuous)
+
+
+def test_an_error_message_keeps_its_brackets():
+    with console.capture() as cap:
+        try:
+            _fail("key 'evolve.target' of [evolve] in [m/s]")
+        except typer.Exit as e:
+            assert e.exit_code == 2
+    assert "[evolve] in [m/s]" in cap.get()
