@@ -8,7 +8,16 @@ import math
 import numpy as np
 import pytest
 
-from llpl.experiments import common, curved_road, dlc_revisits, field_logs, fixed_scenario, paper, six_epochs
+from llpl.experiments import (
+    common,
+    curved_road,
+    dlc_revisits,
+    field_logs,
+    fixed_scenario,
+    paper,
+    robustness,
+    six_epochs,
+)
 from llpl.learn.imitation import ILConfig
 from llpl.learn.lifelong import LifelongConfig
 from llpl.sim.rollout import rollout
@@ -210,6 +219,58 @@ def test_dlc_revisits_miniature(cache, tmp_path):
     _, md_fn = build_report(tmp_path, doc)
     assert "1b. Double lane change, from a demonstration at 15 and 20 m/s only" in md_fn.read_text()
     assert (tmp_path / "figures" / "dlc_gap.png").stat().st_size > 1000
+
+
+def test_robustness_miniature(cache, tmp_path):
+    from llpl.report.html import build_report
+
+    cfg = robustness.RobustnessConfig(
+        setup=TINY, dlc_offsets=(0.0, 0.5), straight_speeds=(5.0, 12.0), straight_length=40.0
+    )
+    r = _json_round_trip(robustness.run(cfg, seeds=(0,), cache=cache))
+    assert r["cases"] == [
+        "track from the path",
+        "track from 0.5 m off",
+        "1 m beside a straight at 5 m/s",
+        "1 m beside a straight at 12 m/s",
+        "track, servo 0.2 s, dead time 0 ms",
+        "track, servo 0.1 s, dead time 50 ms",
+    ]
+    drives = r["per_seed"][0]["drives"]
+    assert [d["case"] for d in drives] == r["cases"] and r["drives"] == 6
+    for d in drives:  # what counts as a failure, as the docstring says
+        if d["kind"] == "track":
+            assert d["failed"] == (not d["completed"] or d["left_lane"])
+        else:
+            assert d["failed"] == (not d["settled"]) and d["trace"]["e_lat"][0] == pytest.approx(
+                1.0, abs=0.05
+            )
+    assert drives[1]["trace"]["e_lat"][0] == pytest.approx(0.5, abs=0.05)  # the start offset applies
+    assert drives[4]["actuator"] == [0.2, 0.0] and drives[5]["actuator"] == [0.1, 0.05]
+    assert drives[4]["trace"]["delta"] != drives[0]["trace"]["delta"]  # another plant, another drive
+    assert r["failed"] == sum(d["failed"] for d in drives) == r["per_seed"][0]["failed"]
+    assert r["summary"]["track from the path"]["failed"] == int(drives[0]["failed"])
+    assert r["summary"]["track from the path"]["lateral_mean_abs"]["n"] == 1
+    _, md_fn = build_report(tmp_path, {"meta": {"seeds": [0]}, "results": {"robustness": r}})
+    assert "1c. Initial policies from an offset and on other plants" in md_fn.read_text()
+    assert (tmp_path / "figures" / "robustness.png").stat().st_size > 1000
+
+
+def test_robustness_refuses_a_negative_actuator_and_a_zero_offset():
+    with pytest.raises(ValueError, match="tau"):
+        robustness.RobustnessConfig(actuators=((-0.1, 0.0),))
+    with pytest.raises(ValueError, match="perturbation"):
+        robustness.RobustnessConfig(perturbation=0.0)
+
+
+def test_reproduce_help_lists_every_experiment():
+    from typer.testing import CliRunner
+
+    from llpl.cli import app
+    from llpl.experiments import EXPERIMENTS
+
+    out = " ".join(CliRunner().invoke(app, ["reproduce", "--help"], terminal_width=250).output.split())
+    assert all(name in out for name in EXPERIMENTS)
 
 
 def test_the_gap_variants_are_their_experiments_with_a_15_20_demonstration():

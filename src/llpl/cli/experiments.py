@@ -52,12 +52,14 @@ def reproduce(
     seeds: int = typer.Option(None, help="number of seeds (default 3, quick 1)"),
     only: str = typer.Option(
         None,
-        help="comma-separated experiments (dlc_revisits, dlc_gap, six_epochs, six_gap, curved_road, "
-        "fixed_scenario, field_logs)",
+        help="comma-separated experiments (dlc_revisits, dlc_gap, robustness, six_epochs, six_gap, "
+        "curved_road, fixed_scenario, field_logs)",
     ),
     vehicle: VehicleName = typer.Option(VehicleName.bmw_320i, help="CommonRoad parameter set"),
     model: ModelName = typer.Option(ModelName.mb, help="the plant"),
-    track: str = typer.Option(None, help="CSV track for experiments 1-2 instead of the double lane change"),
+    track: str = typer.Option(
+        None, help="CSV track for experiments 1-2 and robustness instead of the double lane change"
+    ),
     road: str = typer.Option(
         None, help="CSV track with sections for experiments 3-4 instead of the curved road"
     ),

@@ -15,7 +15,15 @@ from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path as FsPath
 
-from llpl.experiments import curved_road, dlc_revisits, field_logs, fixed_scenario, paper, six_epochs
+from llpl.experiments import (
+    curved_road,
+    dlc_revisits,
+    field_logs,
+    fixed_scenario,
+    paper,
+    robustness,
+    six_epochs,
+)
 from llpl.experiments.common import Setup, save_json, save_result, to_jsonable, versions
 from llpl.learn.imitation import ILConfig
 
@@ -25,6 +33,7 @@ GAP_VARIANTS = {"dlc_gap": "dlc_revisits", "six_gap": "six_epochs"}
 EXPERIMENTS = {
     "dlc_revisits": (dlc_revisits.RevisitConfig, dlc_revisits.run),
     "dlc_gap": (dlc_revisits.RevisitConfig, dlc_revisits.run),
+    "robustness": (robustness.RobustnessConfig, robustness.run),
     "six_epochs": (six_epochs.SixEpochConfig, six_epochs.run),
     "six_gap": (six_epochs.SixEpochConfig, six_epochs.run),
     "curved_road": (curved_road.CurvedRoadConfig, curved_road.run),
@@ -49,6 +58,7 @@ def configs(
     rd = {"track": road} if road else {}
     out = {
         "dlc_revisits": dlc_revisits.RevisitConfig(setup=base, **dlc),
+        "robustness": robustness.RobustnessConfig(setup=base, **dlc),
         "six_epochs": six_epochs.SixEpochConfig(
             setup=base, **dlc, il_retrain=ILConfig(stride=8, max_epochs=30, patience=10)
         ),

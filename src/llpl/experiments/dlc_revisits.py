@@ -20,8 +20,6 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-import numpy as np
-
 from llpl.experiments.common import (
     Progress,
     Setup,
@@ -33,9 +31,9 @@ from llpl.experiments.common import (
     trace,
     update_summary,
 )
+from llpl.experiments.robustness import from_offset
 from llpl.learn.lifelong import LifelongConfig
 from llpl.sim.rollout import rollout
-from llpl.track.path import Path
 
 NAME = "dlc_revisits"
 # the demonstration of the gap variant (`llpl reproduce` runs it as "dlc_gap"): cruise speeds of 15 and
@@ -77,42 +75,10 @@ def section_metrics(metrics: dict, section: str) -> dict:
     return metrics.get(section, metrics["all"])
 
 
-def straight(length: float, speed: float) -> Path:
-    """A straight road along x of `length` [m] driven at `speed` [m/s]."""
-    x = np.linspace(0.0, length, max(int(length), 2))
-    return Path.from_points(x, np.zeros_like(x), speed=speed, name="straight")
-
-
 def convergence(policy, vehicle, sim_config, config: RevisitConfig, seed: int) -> dict:
     """Fig. 5: start `perturbation` m off a straight road; the decay of the lateral error."""
-    from llpl.policy.controller import PolicyController
-
-    v = config.speed or 12.0
-    road = straight(config.perturbation_length, v)
-    r = rollout(
-        road,
-        vehicle,
-        PolicyController(policy, vehicle),
-        sim_config,
-        seed=seed,
-        lateral_offset=config.perturbation,
-    )
-    c = r.log["control"]
-    e = np.abs(c["e_lat"])
-    outside = np.flatnonzero(e > config.settle_band)
-    settled = bool(len(outside) == 0 or outside[-1] < len(e) - 1)
-    settle = float(c["s"][outside[-1] + 1]) if len(outside) and settled else 0.0
-    sign = np.sign(config.perturbation)
-    overshoot = float(max(0.0, -np.min(sign * c["e_lat"])))  # beyond the centre line, opposite side [m]
-    tail = e[c["s"] > c["s"][-1] - 20.0]
-    return {
-        "completed": r.completed,
-        "settled": settled,
-        "settling_distance": settle if settled else float("nan"),
-        "overshoot": overshoot,
-        "final_abs": float(np.mean(tail)) if len(tail) else float("nan"),
-        "trace": trace(r.log, every=5),
-    }
+    return from_offset(policy, vehicle, sim_config, config.speed or 12.0, config.perturbation,
+                       config.perturbation_length, config.settle_band, seed)  # fmt: skip
 
 
 def ceiling(prepared, setup, path, vehicle, sim_config, config: RevisitConfig, seed: int) -> dict:

@@ -177,6 +177,29 @@ def dlc_revisits_figure(result: dict):
     return _finish(fig, ax)
 
 
+def robustness_figure(result: dict):
+    """The initial policies' lateral deviation over distance: from an offset beside a straight road at each
+    speed (left) and on the track from the path, from an offset and on the other plants (right); every seed,
+    one colour per case, a failed drive dashed."""
+    from matplotlib.lines import Line2D
+
+    fig, ax = plt.subplots(1, 2, figsize=(13, 4.5))
+    colours = [{}, {}]  # per axis: case -> colour
+    for s in result["per_seed"]:
+        for d in s["drives"]:
+            k = 0 if d["kind"] == "straight" else 1
+            line = ax[k].plot(d["trace"]["s"], d["trace"]["e_lat"], "--" if d["failed"] else "-", lw=0.8,
+                              color=colours[k].get(d["case"]))[0]  # fmt: skip
+            colours[k].setdefault(d["case"], line.get_color())
+    n = len(result["seeds"])
+    for a, title, cs in zip(ax, ("beside a straight road", result["track"]), colours, strict=True):
+        a.set(xlabel="s [m]", ylabel="lateral deviation [m]", title=f"{title} ({n} seeds; dashed: failed)")
+        a.grid(alpha=0.3)
+        a.legend(handles=[Line2D([], [], color=c, label=case) for case, c in cs.items()], fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
 def six_epochs_figure(result: dict):
     """Fig. 6-8: lateral RMSE per iteration, samples stored per update, update time per update (median and
     min-max over seeds) for IL, LLL and LLPL."""

@@ -17,6 +17,7 @@ from llpl.report import tables as T
 SECTIONS = (
     ("dlc_revisits", "1. Double lane change: initial policy and two revisits (paper Fig. 4-5)"),
     ("dlc_gap", "1b. Double lane change, from a demonstration at 15 and 20 m/s only"),
+    ("robustness", "1c. Initial policies from an offset and on other plants (paper Fig. 5, extended)"),
     ("six_epochs", "2. Six iterations: IL, direct LLL and LLPL (paper Fig. 6-8)"),
     ("six_gap", "2b. Six iterations, from a demonstration at 15 and 20 m/s only"),
     ("curved_road", "3. Curved road, seven sections (paper Fig. 9-11)"),
@@ -34,6 +35,8 @@ def _figures(name: str, result: dict) -> list[tuple[str, object]]:
     kind = result.get("name", name)
     if kind == "dlc_revisits":
         return [(name, F.dlc_revisits_figure(result))]
+    if kind == "robustness":
+        return [(name, F.robustness_figure(result))]
     if kind == "six_epochs":
         return [(name, F.six_epochs_figure(result))]
     if kind == "curved_road":
@@ -57,6 +60,8 @@ def _tables(name: str, result: dict) -> list[dict]:
     kind = result.get("name", name)
     if kind == "dlc_revisits":
         return [T.dlc_revisits(result)]
+    if kind == "robustness":
+        return [T.robustness(result)]
     if kind == "six_epochs":
         return [T.six_epochs(result)]
     if kind == "curved_road":

@@ -125,6 +125,36 @@ def dlc_revisits(result: dict) -> dict:
     )
 
 
+def robustness(result: dict) -> dict:
+    n = len(result["seeds"])
+    rows = []
+    for case in result["cases"]:
+        s = result["summary"][case]
+        rows.append(
+            [
+                case,
+                f"{s['failed']} of {n}",
+                med(s.get("lateral_mean_abs")),
+                med(s.get("lateral_max_abs")),
+                med(s.get("settling_distance")),
+                med(s.get("overshoot")),
+            ]
+        )
+    return table(
+        f"Initial policies from an offset and on other plants ({result['track']}, {result['failed']} of "
+        f"{result['drives']} drives failed; {result['seeds_without_failure']} of {n} seeds failed none)",
+        [
+            "drive",
+            "failed",
+            "mean |e_lat| [m]",
+            "max |e_lat| [m]",
+            f"settling distance to {num(result['settle_band'])} m [m]",
+            "overshoot [m]",
+        ],
+        rows,
+    )
+
+
 def six_epochs(result: dict) -> dict:
     rows = []
     for m in result["methods"]:
