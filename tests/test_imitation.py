@@ -1,11 +1,21 @@
 """Imitation learning, eq. (8): it learns a hand-made inverse dynamics; splits and determinism."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
 
-from llpl.data.features import Samples
-from llpl.learn.imitation import ILConfig, block_split, time_blocks, train_il
+from llpl.data.features import Samples, arc_features
+from llpl.learn.imitation import (
+    ILConfig,
+    arc_probes,
+    block_split,
+    monotone_penalty,
+    time_blocks,
+    train_il,
+)
+from llpl.policy.mlp import Normaliser, PolicyNet
 
 L, T = 2.58, 0.3  # wheelbase [m], window [s]
 
@@ -58,6 +68,64 @@ def test_retraining_continues_from_given_weights_with_their_standardisation():
     assert stats["val_rmse"] < 1.5 * first.meta["il"]["val_rmse"]
     with pytest.raises(ValueError, match="normaliser"):
         train_il(more, ILConfig(max_epochs=1), net=start.net)
+
+
+def test_arc_probes_are_pairs_of_arcs_at_the_same_speed_and_yaw_rate():
+    data = _kinematic_arcs(2000, np.random.default_rng(7))
+    norm = Normaliser.fit(data.s)
+    z_a, z_b = arc_probes(norm, T, 500, 0.5, np.random.default_rng(0))
+    a = z_a.double().numpy() * norm.std + norm.mean
+    b = z_b.double().numpy() * norm.std + norm.mean
+    np.testing.assert_allclose(a[:, :2], b[:, :2], rtol=1e-5, atol=1e-5)  # same v, r
+    span = norm.hi - norm.lo
+    np.testing.assert_allclose(
+        b[:, 3] - a[:, 3], 0.02 * span[3], rtol=1e-3, atol=1e-6
+    )  # sharper, to the left
+    for row in (a[0], b[7], a[123]):  # each d_lat is its arc's own
+        np.testing.assert_allclose(row, arc_features(row[0], row[1], row[3] / (row[0] * T), T), rtol=1e-4,
+                                   atol=1e-6)  # fmt: skip
+    # widened by half the span on each side: beyond the data, but not further
+    for k in (1, 3):
+        assert a[:, k].min() < norm.lo[k] and a[:, k].max() > norm.hi[k]
+        assert (
+            a[:, k].min() >= norm.lo[k] - 0.5 * span[k] - 1e-6
+            and a[:, k].max() <= norm.hi[k] + 0.5 * span[k] + 1e-6
+        )
+    assert a[:, 0].min() >= 1.0 - 1e-6
+
+
+def test_monotone_penalty_hand_computed():
+    net = PolicyNet(0.5, n_in=4, hidden=(1,))
+    with torch.no_grad():  # pi(z) = 0.5 tanh(w2 tanh(z . w1)) with w1 on z[3] only, w2 = -1: decreasing
+        for m in net.body:
+            if isinstance(m, torch.nn.Linear):
+                m.weight.zero_()
+                m.bias.zero_()
+        net.body[0].weight[0, 3] = 1.0
+        net.body[2].weight[0, 0] = -1.0
+    z_a = torch.tensor([[0.0, 0, 0, 0.0], [0.0, 0, 0, 1.0]])
+    z_b = z_a + torch.tensor([0.0, 0, 0, 0.5])
+    pi = lambda x: 0.5 * np.tanh(-np.tanh(x))  # noqa: E731
+    want = np.mean([(pi(0.0) - pi(0.5)) ** 2, (pi(1.0) - pi(1.5)) ** 2])
+    assert float(monotone_penalty(net, z_a, z_b).detach()) == pytest.approx(want, rel=1e-5)
+    assert float(monotone_penalty(net, z_b, z_a).detach()) == 0.0  # the other way round it is monotone
+
+
+def test_the_monotone_prior_makes_a_short_demonstrations_policy_monotone(bmw):
+    # one minute of the synthetic human on the MB plant: without the prior its policy steers less to the
+    # left for the sharper arc on many probe pairs (the 2-minute policies of the study: 13-35 %)
+    from llpl.data.features import samples_from_log
+    from llpl.sim.drivers import record_demonstration
+
+    demo = samples_from_log(record_demonstration(1.0, bmw, seed=0), window=T)
+    cfg = ILConfig(max_epochs=60, stride=2)
+    _, plain = train_il(demo, replace(cfg, monotone=0.0), torch.Generator().manual_seed(0), steer_max=0.6)
+    _, prior = train_il(demo, cfg, torch.Generator().manual_seed(0), steer_max=0.6)
+    assert plain["monotone_violation"] > 0.05
+    assert prior["monotone_violation"] < 0.3 * plain["monotone_violation"]
+    assert prior["val_rmse"] < 1.5 * plain["val_rmse"]  # at little cost on the data itself
+    with pytest.raises(ValueError, match="monotone"):
+        ILConfig(monotone=-1.0)
 
 
 def test_time_blocks_hand_computed_and_restart_with_a_new_log():

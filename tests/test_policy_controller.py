@@ -237,8 +237,9 @@ def test_the_minimum_look_ahead_grows_with_the_offset_and_leaves_tracking_on_the
         x_r = 50.0 - bmw.p.b
         return arc_target(path.x, path.y, path.psi, x_r, y, 0.0, x_r, 5.0, 0.0, 0.0, 0.3, 0.3, ahead)
 
-    np.testing.assert_allclose(seen(0.01), arc(0.01, 3.5 * 0.01 / FULL_OFFSET), atol=1e-9)  # < 1.5 m: none
-    np.testing.assert_allclose(seen(1.0), arc(1.0, 3.5), atol=1e-9)  # in full
+    ahead = target.min_lookahead  # 7 m
+    np.testing.assert_allclose(seen(0.01), arc(0.01, ahead * 0.01 / FULL_OFFSET), atol=1e-9)  # < 1.5 m: none
+    np.testing.assert_allclose(seen(1.0), arc(1.0, ahead), atol=1e-9)  # in full
 
 
 def test_out_of_distribution_hands_over_to_the_fallback(bmw):

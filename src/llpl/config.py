@@ -60,7 +60,6 @@ RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "AgemConfig.weight_decay": (0.0, 1.0, False, False),
     # learn.imitation
     "ILConfig.lr": (0.0, 1.0, True, False),
-    "ILConfig.lr_final": (0.0, 1.0, False, False),
     "ILConfig.batch": (1, 1 << 20, False, False),
     "ILConfig.max_epochs": (1, 100_000, False, False),
     "ILConfig.patience": (1, 100_000, False, False),
@@ -68,6 +67,8 @@ RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "ILConfig.val_fraction": (0.0, 1.0, True, True),
     "ILConfig.block": (0.0, INF, True, True),  # [s]
     "ILConfig.weight_decay": (0.0, 1.0, False, False),
+    "ILConfig.monotone": (0.0, 1e6, False, False),
+    "ILConfig.monotone_extent": (0.0, 10.0, False, False),
     # learn.gate
     "GateConfig.overall_rel_tol": (0.0, 1.0, False, False),
     "GateConfig.overall_abs_tol": (0.0, 1.0, False, False),  # [rad^2]

@@ -7,6 +7,18 @@ early stopping on the validation loss, restore the best weights.
 
 Why time blocks for validation: consecutive samples 10 ms apart are nearly identical, so a random split
 would validate on copies of the training data and never stop early.
+
+The monotone prior (`ILConfig.monotone`, on by default; 0 gives eq. 8 alone). A demonstration covers a
+thin part of the input space, and between and beyond its samples an MLP's output is an accident of
+extrapolation: a short demonstration's policy steered the wrong way at a yaw rate to one side and a request
+to the other, a pair its two minutes lacked. One thing is known everywhere without a vehicle parameter: at
+the same speed and yaw rate, a sharper arc to the left never takes less steering to the left. The loss adds
+`monotone` x the mean squared violation of that on probe pairs, the same (v, r) with two arcs a small step
+apart (`arc_probes`), drawn over the training range widened by `monotone_extent` of its span on each side.
+Every request the controller makes is such an arc (`llpl.policy.controller`), so the prior shapes exactly
+the inputs the policy is asked about. Measured (IL seeds 0-4, MB plant, `llpl reproduce --only robustness`:
+the DLC from the path and 0.8 m off, 1 m beside a straight at 5 / 7.5 / 12 / 20 m/s, the DLC on a 0.2 s
+servo and with a 50 ms dead time; drives failed of 40): see docs/architecture.md.
 """
 
 from __future__ import annotations
@@ -35,12 +47,16 @@ class ILConfig:
     block: float = 10.0  # validation block length [s]
     weight_decay: float = 0.0
     hidden: tuple[int, ...] = HIDDEN
+    monotone: float = 100.0  # weight of the monotone prior (module doc); 0: eq. (8) alone
+    monotone_extent: float = 0.5  # probes reach this share of the training range beyond it on each side
 
     def __post_init__(self):
         if not 0.0 < self.val_fraction < 1.0:
             raise ValueError(f"val_fraction must be in (0, 1), got {self.val_fraction}")
         if self.batch < 1 or self.max_epochs < 1 or self.patience < 1 or self.stride < 1:
             raise ValueError("batch, max_epochs, patience and stride must be >= 1")
+        if not (self.monotone >= 0 and self.monotone_extent >= 0):
+            raise ValueError("monotone and monotone_extent must be >= 0")
 
 
 def time_blocks(t: np.ndarray, block: float) -> np.ndarray:
@@ -67,6 +83,37 @@ def block_split(t: np.ndarray, config: ILConfig, generator: torch.Generator) -> 
     val_blocks = uniq[perm[:n_val]]
     is_val = np.isin(ids, val_blocks)
     return np.flatnonzero(~is_val), np.flatnonzero(is_val)
+
+
+def arc_probes(
+    normaliser: Normaliser, window: float, n: int, extent: float, rng: np.random.Generator
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """n probe pairs (z_a, z_b), standardised: the same speed and yaw rate, drawn uniformly over the
+    training range widened by `extent` of its span on each side (speed at least 1 m/s), with the arc whose
+    heading change d_yaw is drawn likewise (z_a) and the arc 2 % of the d_yaw span sharper to the left (z_b).
+    d_lat is each arc's own (`llpl.data.features.arc_features`)."""
+    lo, hi = normaliser.lo, normaliser.hi
+    span = hi - lo
+    a, b = lo - extent * span, hi + extent * span
+    v = rng.uniform(max(a[0], 1.0), max(b[0], 1.0 + 1e-6), n)
+    r = rng.uniform(a[1], b[1], n)
+    d_yaw = rng.uniform(a[3], b[3], n)
+    length = v * window
+    pairs = []
+    for dy in (d_yaw, d_yaw + 0.02 * span[3]):
+        kappa = dy / length
+        ka = dy  # kappa * length
+        small = np.abs(ka) < 1e-6
+        d_lat = np.where(small, length * ka / 2.0, (1.0 - np.cos(ka)) / np.where(small, 1.0, kappa))
+        s = np.stack([v, r, d_lat, dy], axis=1)
+        pairs.append(torch.as_tensor(normaliser(s), dtype=torch.float32))
+    return pairs[0], pairs[1]
+
+
+def monotone_penalty(net: PolicyNet, z_a: torch.Tensor, z_b: torch.Tensor) -> torch.Tensor:
+    """Mean squared violation [rad^2] of "the sharper arc to the left takes at least as much steering to
+    the left": relu(pi(z_a) - pi(z_b))^2."""
+    return torch.relu(net(z_a) - net(z_b)).square().mean()
 
 
 def mse(net: PolicyNet, z: torch.Tensor, y: torch.Tensor, batch: int = 8192) -> float:
@@ -117,21 +164,32 @@ def train_il(
         torch.manual_seed(int(torch.randint(0, 2**31 - 1, (1,), generator=g)))  # nn.Linear init draws here
         net = PolicyNet(steer_max, hidden=config.hidden)
     opt = torch.optim.Adam(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
-    best, best_state, best_epoch, history = float("inf"), None, 0, []
+    probe_rng = np.random.default_rng(int(torch.randint(0, 2**31 - 1, (1,), generator=g)))
+    if config.monotone > 0:  # a fixed set for the validation objective
+        val_probes = arc_probes(norm, window, 4096, config.monotone_extent, probe_rng)
+    best, best_state, best_epoch, best_mse, history = float("inf"), None, 0, float("inf"), []
     for epoch in range(config.max_epochs):
         net.train()
         perm = torch.randperm(len(y_tr), generator=g)
+        if config.monotone > 0:  # one probe pair per training sample of the epoch
+            z_a, z_b = arc_probes(norm, window, len(perm), config.monotone_extent, probe_rng)
         for i in range(0, len(perm), config.batch):
             b = perm[i : i + config.batch]
             loss = ((net(z_tr[b]) - y_tr[b]) ** 2).mean()  # eq. (8)
+            if config.monotone > 0:
+                loss = loss + config.monotone * monotone_penalty(net, z_a[i : i + config.batch],
+                                                                 z_b[i : i + config.batch])  # fmt: skip
             opt.zero_grad()
             loss.backward()
             opt.step()
         net.eval()
         val = mse(net, z_va, y_va)
         history.append(val)
+        if config.monotone > 0:  # early stopping on the objective trained: held-out MSE plus the prior
+            with torch.no_grad():
+                val = val + config.monotone * float(monotone_penalty(net, *val_probes))
         if val < best:
-            best, best_epoch = val, epoch
+            best, best_epoch, best_mse = val, epoch, history[-1]
             best_state = {k: v.clone() for k, v in net.state_dict().items()}
         elif epoch - best_epoch >= config.patience:
             break
@@ -139,13 +197,15 @@ def train_il(
     net.eval()
     stats = {
         "samples": len(samples),
+        "monotone_violation": _violation(net, norm, window, config),
         "train_samples": len(tr),
         "val_samples": len(va),
         "epochs": len(history),
         "best_epoch": best_epoch,
-        "val_mse": best,
+        "val_mse": best_mse,  # at the best epoch
+        "val_objective": best,  # what chose it: val_mse plus the prior's penalty on held-out probes
         "history": history,  # validation MSE per epoch
-        "val_rmse": float(np.sqrt(best)),
+        "val_rmse": float(np.sqrt(best_mse)),
         "train_mse": mse(net, z_tr, y_tr),
         "seconds": time.perf_counter() - t0,
         "config": asdict(config),
@@ -153,3 +213,13 @@ def train_il(
     il_meta = {k: v for k, v in stats.items() if k != "history"}
     policy = Policy(net, norm, window, {"trained_by": "imitation", "il": il_meta})
     return policy, stats
+
+
+def _violation(net: PolicyNet, norm: Normaliser, window: float, config: ILConfig) -> float:
+    """The share of 4096 fresh probe pairs (over the range widened by the configured extent, or by 0.5
+    with the prior off) where the trained policy steers less to the left for the sharper arc by more than
+    1 mrad: how far it is from monotone."""
+    extent = config.monotone_extent if config.monotone > 0 else 0.5
+    z_a, z_b = arc_probes(norm, window, 4096, extent, np.random.default_rng(0))
+    with torch.no_grad():
+        return float((net(z_a) - net(z_b) > 1e-3).float().mean())

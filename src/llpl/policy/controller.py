@@ -10,14 +10,19 @@ Per control step:
    (`TargetConfig(course_frame=False)`) or give the controller a filtered pose.
 1b. The amended target (paper Fig. 2; `llpl.data.features.arc_target`, on by default): the pose `window`
    ahead along the arc that rejoins the path at `lookahead` (0.3 s by default, see 1c) ahead, but at least
-   `min_lookahead` (3.5 m) ahead once the vehicle is `FULL_OFFSET` (0.25 m) or more off the path (in
-   proportion below that), instead of the path's own pose `window` ahead. The minimum matters below 12 m/s:
-   from 1 m beside a straight at 5 and 7.5 m/s, 0.3 s alone (1.5 and 2.25 m) oscillated across the path
-   and lost it in 2 and 2 of 5 seeds. A minimum that always applies kept all seeds, but cut the corners
-   of curvy paths at low speed (the field-log path +73 % for the IL policy, S7 of the curved road +10 %);
-   one that applies only when the request is beyond the training range lost 1 and 1 seeds; in proportion
-   to the offset, in full from 0.5 m, none, but one seed still swayed 1.5 m at 7.5 m/s; from 0.25 m none
-   did, and on the path nothing changes (field logs, curved road and DLC as with 0.3 s alone).
+   `min_lookahead` (7 m) ahead once the vehicle is `FULL_OFFSET` (0.25 m) or more off the path (in
+   proportion below that), instead of the path's own pose `window` ahead. The minimum matters off the path
+   up to about 20 m/s: from 1 m beside a straight at 5 and 7.5 m/s, 0.3 s alone (1.5 and 2.25 m)
+   oscillated across the path and lost it in 2 and 2 of 5 seeds. A minimum that always applies kept all
+   seeds, but cut the corners of curvy paths at low speed (the field-log path +73 % for the IL policy, S7
+   of the curved road +10 %); one that applies only when the request is beyond the training range lost 1
+   and 1 seeds; in proportion to the offset, in full from 0.5 m, none, but one seed still swayed 1.5 m at
+   7.5 m/s; from 0.25 m none did, and on the path nothing changes (field logs, curved road and DLC as with
+   0.3 s alone). 3.5 m (the design before) is still shorter than 0.3 s at 12 m/s, and there the policies
+   overshot by 0.45-0.6 m from 1 m off; with the monotone prior (`llpl.learn.imitation`), which steers such
+   a request harder, one of 5 paper seeds swayed off the straight and lost the DLC from 0.8 m off. 7 m:
+   overshoot 0.01-0.05 m at 5-20 m/s, settled within 0.1 m in 11-20 m, no drive of the robustness matrix
+   lost (`llpl reproduce --only robustness --seeds 5`, paper's demonstration; 10 m settled in 15-24 m).
    The plain target asks the vehicle to be back on the path within the window: a lateral gain of ~2 L /
    (v dt)^2, three times Stanley's, and a (d_lat, d_yaw) pair no vehicle can make (a lateral offset with no
    heading change), far from every demonstrated transition. Measured (human demonstrator, dt = 0.3 s, MB
@@ -264,7 +269,7 @@ class TargetConfig:
     that drives, not of the policy (a slower actuator wants a longer `predict`)."""
 
     lookahead: float = 0.3  # where the arc rejoins the path [s]; 0: the plain target (step 1b)
-    min_lookahead: float = 3.5  # ... but at least this far ahead [m] once FULL_OFFSET off the path (step 1b)
+    min_lookahead: float = 7.0  # ... but at least this far ahead [m] once FULL_OFFSET off the path (step 1b)
     predict: float = 0.2  # delay compensation horizon [s]; 0: none (step 1c)
     extrapolate: float = 1.0  # near the path, up to (1 + this) x the sharpest known arc; 0: never (step 2b)
     course_frame: bool = True  # see the path from the rear axle's course (step 1); False: from the heading
