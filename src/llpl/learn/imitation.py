@@ -164,9 +164,9 @@ def train_il(
         torch.manual_seed(int(torch.randint(0, 2**31 - 1, (1,), generator=g)))  # nn.Linear init draws here
         net = PolicyNet(steer_max, hidden=config.hidden)
     opt = torch.optim.Adam(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
-    probe_rng = np.random.default_rng(int(torch.randint(0, 2**31 - 1, (1,), generator=g)))
-    if config.monotone > 0:  # a fixed set for the validation objective
-        val_probes = arc_probes(norm, window, 4096, config.monotone_extent, probe_rng)
+    if config.monotone > 0:  # (drawn only then: with the prior off, training is eq. 8's alone, bit for bit)
+        probe_rng = np.random.default_rng(int(torch.randint(0, 2**31 - 1, (1,), generator=g)))
+        val_probes = arc_probes(norm, window, 4096, config.monotone_extent, probe_rng)  # fixed: validation
     best, best_state, best_epoch, best_mse, history = float("inf"), None, 0, float("inf"), []
     for epoch in range(config.max_epochs):
         net.train()
