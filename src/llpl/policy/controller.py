@@ -46,7 +46,8 @@ Per control step:
    - course frame, 0.3 s without prediction: every seed lost the road.
    Against a plant the policy was not trained on (a 50 ms dead time; a 0.2 s servo), the defaults kept 4
    and 4 of the 5 seeds on the DLC, look-ahead 0.25 s only 2 and 4, the design before 4 and 2.
-   Field-grade sensor noise changed none of these.
+   Field-grade sensor noise changed none of these. (With the monotone prior and the 7 m minimum of 1b,
+   5 and 5: `llpl reproduce --only robustness --seeds 5`, which drives exactly these two plants.)
    Also tried, a feed-forward target: the path's mean curvature over the window plus pure pursuit on the
    lateral and heading error alone (so a long, robust look-ahead need not cut corners). With predict
    0.2 s and look-ahead 0.3 / 0.5 / 0.8 s it drove the DLC at 0.028 / 0.054 / 0.084 m, worse than the arc;
