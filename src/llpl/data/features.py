@@ -198,6 +198,15 @@ def arc_features(speed, yaw_rate, kappa, window):
 
 
 @numba.njit(cache=True)
+def arc_features_batch(speed, yaw_rate, kappa, window):
+    """`arc_features` for arrays of speed, yaw rate and curvature: (N, 4)."""
+    out = np.empty((len(speed), 4))
+    for k in range(len(speed)):
+        out[k] = arc_features(speed[k], yaw_rate[k], kappa[k], window)
+    return out
+
+
+@numba.njit(cache=True)
 def predicted_pose(x, y, course, s, speed, yaw_rate, horizon):
     """(x, y, course, s) of a point moving along `course` at `speed`, turning at `yaw_rate`, `horizon`
     seconds from now: a circular arc, whose chord is v h sinc(r h / 2) long at the mean course; s is

@@ -202,6 +202,11 @@ def update_summary(record: dict | None) -> dict | None:
     return out
 
 
+def section_metrics(metrics: dict, section: str) -> dict:
+    """The metrics of `section`, or of the whole drive when the track has no such section."""
+    return metrics.get(section, metrics["all"])
+
+
 def trace(log: Log, every: int = 5) -> dict:
     """A log thinned for figures and JSON: s, x, y, e_lat, e_psi, steering every `every` control steps."""
     c, tr = log["control"], log["truth"]

@@ -27,6 +27,7 @@ from llpl.experiments.common import (
     lifelong_updater,
     prepare,
     reduction,
+    section_metrics,
     spread,
     trace,
     update_summary,
@@ -68,11 +69,6 @@ class RevisitConfig:
             raise ValueError(
                 f"ceiling_drives must be in [0, {len(CEILING_DRIVES)}], got {self.ceiling_drives}"
             )
-
-
-def section_metrics(metrics: dict, section: str) -> dict:
-    """The metrics of `section`, or of the whole drive when the track has no such section."""
-    return metrics.get(section, metrics["all"])
 
 
 def convergence(policy, vehicle, sim_config, config: RevisitConfig, seed: int) -> dict:

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from llpl.experiments.common import Progress, Setup, prepare, spread, trace
+from llpl.experiments.common import Progress, Setup, prepare, section_metrics, spread, trace
 from llpl.sim.rollout import SimConfig, rollout
 from llpl.track.path import Path
 from llpl.vehicle.actuator import ActuatorConfig
@@ -114,7 +114,7 @@ def _drive(case: dict, policy, vehicle, path: Path, sim: SimConfig, config: Robu
 
     ctrl = PolicyController(policy, vehicle)
     r = rollout(path, vehicle, ctrl, sim, seed=seed, lateral_offset=case["offset"])
-    m = r.metrics.get(config.section, r.metrics["all"])
+    m = section_metrics(r.metrics, config.section)
     return {
         **case,
         "completed": r.completed,

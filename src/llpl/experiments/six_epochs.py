@@ -13,8 +13,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 
-from llpl.experiments.common import Progress, Setup, drive_and_update, lifelong_updater, prepare, spread
-from llpl.experiments.dlc_revisits import section_metrics
+from llpl.experiments.common import (
+    Progress,
+    Setup,
+    drive_and_update,
+    lifelong_updater,
+    prepare,
+    section_metrics,
+    spread,
+)
 from llpl.learn.imitation import ILConfig
 from llpl.learn.lifelong import LifelongConfig
 

@@ -29,7 +29,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import torch
 
-from llpl.data.features import DEFAULT_WINDOW, Samples
+from llpl.data.features import DEFAULT_WINDOW, Samples, arc_features_batch
 from llpl.policy.mlp import HIDDEN, Normaliser, Policy, PolicyNet
 
 
@@ -98,14 +98,9 @@ def arc_probes(
     v = rng.uniform(max(a[0], 1.0), max(b[0], 1.0 + 1e-6), n)
     r = rng.uniform(a[1], b[1], n)
     d_yaw = rng.uniform(a[3], b[3], n)
-    length = v * window
     pairs = []
-    for dy in (d_yaw, d_yaw + 0.02 * span[3]):
-        kappa = dy / length
-        ka = dy  # kappa * length
-        small = np.abs(ka) < 1e-6
-        d_lat = np.where(small, length * ka / 2.0, (1.0 - np.cos(ka)) / np.where(small, 1.0, kappa))
-        s = np.stack([v, r, d_lat, dy], axis=1)
+    for dy in (d_yaw, d_yaw + 0.02 * span[3]):  # the arc of heading change dy over v * window
+        s = arc_features_batch(v, r, dy / (v * window), window)
         pairs.append(torch.as_tensor(normaliser(s), dtype=torch.float32))
     return pairs[0], pairs[1]
 
@@ -216,10 +211,9 @@ def train_il(
 
 
 def _violation(net: PolicyNet, norm: Normaliser, window: float, config: ILConfig) -> float:
-    """The share of 4096 fresh probe pairs (over the range widened by the configured extent, or by 0.5
-    with the prior off) where the trained policy steers less to the left for the sharper arc by more than
-    1 mrad: how far it is from monotone."""
-    extent = config.monotone_extent if config.monotone > 0 else 0.5
-    z_a, z_b = arc_probes(norm, window, 4096, extent, np.random.default_rng(0))
+    """The share of 4096 fresh probe pairs (over the range widened by `monotone_extent`, also with the
+    prior off) where the trained policy steers less to the left for the sharper arc by more than 1 mrad:
+    how far it is from monotone."""
+    z_a, z_b = arc_probes(norm, window, 4096, config.monotone_extent, np.random.default_rng(0))
     with torch.no_grad():
         return float((net(z_a) - net(z_b) > 1e-3).float().mean())
