@@ -42,3 +42,27 @@ def test_an_error_message_keeps_its_brackets():
         except typer.Exit as e:
             assert e.exit_code == 2
     assert "[evolve] in [m/s]" in cap.get()
+
+
+def test_list_options_take_commas_and_repeats_alike():
+    from llpl.cli import _csv_list
+
+    assert _csv_list("a, b", "only") == ("a", "b")
+    assert _csv_list(["a,b", "c"], "only") == ("a", "b", "c")
+    try:
+        _csv_list([" , "], "only")
+        raise AssertionError("an empty list was accepted")
+    except typer.Exit as e:
+        assert e.exit_code == 2
+    runner = CliRunner()
+    # every command with a list option names each unknown item, however the list was given
+    for argv in (
+        ["check", "--only", "corpus,nosuch"],
+        ["check", "--only", "corpus", "--only", "nosuch"],
+        ["bench", "--part", "update,nosuch"],
+        ["reproduce", "--only", "dlc_revisits", "--only", "nosuch"],
+    ):
+        r = runner.invoke(app, argv)
+        assert r.exit_code == 2, (argv, r.output)
+        assert "nosuch" in r.output and "unknown" in r.output, (argv, r.output)
+        assert "corpus,nosuch" not in r.output and "update,nosuch" not in r.output

@@ -76,6 +76,15 @@ def _fail(message: str) -> None:
     raise typer.Exit(2)
 
 
+def _csv_list(values: str | list[str], what: str) -> tuple[str, ...]:
+    """The items of a list option, given comma-separated, repeated (`--only a --only b`) or both."""
+    texts = [values] if isinstance(values, str) else list(values)
+    items = tuple(s.strip() for text in texts for s in text.split(",") if s.strip())
+    if not items:
+        _fail(f"--{what} needs at least one value (comma-separated or repeated)")
+    return items
+
+
 # Command groups register themselves on import. One line each; keep them sorted.
 from llpl.cli import bench  # noqa: E402,F401
 from llpl.cli import check  # noqa: E402,F401

@@ -8,7 +8,7 @@ from pathlib import Path as FsPath
 import typer
 from rich.table import Table
 
-from llpl.cli import _fail, app, console
+from llpl.cli import _csv_list, _fail, app, console
 
 
 @app.command()
@@ -16,16 +16,17 @@ def bench(
     quick: bool = typer.Option(False, help="fewer repeats, a shorter demonstration, smaller sizes"),
     json_out: FsPath = typer.Option(None, "--json", help="also write the results to this JSON file"),
     out: FsPath = typer.Option(FsPath("results/bench"), help="folder for bench.json and the plots"),
-    part: list[str] = typer.Option(None, help="run only these parts (repeatable)"),
+    part: list[str] = typer.Option(None, help="run only these parts, comma-separated or repeated"),
     full_job: bool = typer.Option(False, "--full-job", help="also time the full default `llpl reproduce`"),
 ):
     """Measure control-step, update, plant and knowledge-evaluation costs; print figures and ratios."""
     from llpl.bench import PARTS, BenchConfig, run_bench
     from llpl.report.figures import bench_scaling_figure, save
 
+    part = list(_csv_list(part, "part")) if part else None
     unknown = [p for p in part or [] if p not in [*PARTS, "whole_job"]]
     if unknown:
-        _fail(f"unknown part(s) {unknown}; choose from {[*PARTS, 'whole_job']}")
+        _fail(f"unknown part(s) {', '.join(unknown)}; choose from {', '.join([*PARTS, 'whole_job'])}")
     config = BenchConfig.make(quick, full_job)
     with console.status("benchmarking") as status:
         results = run_bench(config, out, part, lambda n, k, total: status.update(f"[{k + 1}/{total}] {n}"))

@@ -19,7 +19,7 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
-from llpl.cli import app, console
+from llpl.cli import _csv_list, _fail, app, console
 
 SECTIONS = ("corpus", "crash", "faults", "safety", "checkpoints", "soak", "determinism")
 
@@ -314,19 +314,19 @@ def check(
         False, "--quick", help="shorter runs: corpus subset, 12 kills, 5 seeds, 5 min soak"
     ),
     out: FsPath = typer.Option(FsPath("results/check"), help="folder for the JSON figures"),
-    only: list[str] = typer.Option(None, "--only", help=f"run only these sections ({', '.join(SECTIONS)})"),
+    only: list[str] = typer.Option(
+        None, "--only", help=f"run only these sections, comma-separated or repeated ({', '.join(SECTIONS)})"
+    ),
 ):
     """Reliability and security figures: malformed logs, kill -9, gate faults, safety filter, checkpoints,
     soak, determinism (issue 7)."""
     import torch
 
     torch.set_num_threads(1)
-    chosen = list(only or SECTIONS)
+    chosen = list(_csv_list(only, "only") if only else SECTIONS)
     bad = [s for s in chosen if s not in CHECKS]
     if bad:
-        from llpl.cli import _fail
-
-        _fail(f"unknown section(s) {bad}; choose from {', '.join(SECTIONS)}")
+        _fail(f"unknown section(s) {', '.join(bad)}; choose from {', '.join(SECTIONS)}")
     # the tables have up to 8 columns: when printing to a file or pipe (80 columns by default) use 132
     wide = console if console.is_terminal else Console(width=132)
     summary = {"quick": quick, "sections": {}}

@@ -9,7 +9,7 @@ from pathlib import Path as FsPath
 
 import typer
 
-from llpl.cli import ModelName, VehicleName, _fail, app, console, progress_bar
+from llpl.cli import ModelName, VehicleName, _csv_list, _fail, app, console, progress_bar
 
 
 def _setup(vehicle: str, model: str, demo_minutes: float | None, demo_speeds: str | None = None):
@@ -31,13 +31,6 @@ def _setup(vehicle: str, model: str, demo_minutes: float | None, demo_speeds: st
     return setup
 
 
-def _csv_list(text: str, what: str) -> tuple[str, ...]:
-    items = tuple(s.strip() for s in text.split(",") if s.strip())
-    if not items:
-        _fail(f"--{what} needs at least one comma-separated value")
-    return items
-
-
 @app.command()
 def reproduce(
     out: FsPath = typer.Option(
@@ -50,10 +43,10 @@ def reproduce(
         "100 actor-critic iterations); takes hours",
     ),
     seeds: int = typer.Option(None, help="number of seeds (default 3, quick 1)"),
-    only: str = typer.Option(
+    only: list[str] = typer.Option(
         None,
-        help="comma-separated experiments (dlc_revisits, dlc_gap, robustness, six_epochs, six_gap, "
-        "curved_road, fixed_scenario, field_logs)",
+        help="experiments, comma-separated or repeated (dlc_revisits, dlc_gap, robustness, six_epochs, "
+        "six_gap, curved_road, fixed_scenario, field_logs)",
     ),
     vehicle: VehicleName = typer.Option(VehicleName.bmw_320i, help="CommonRoad parameter set"),
     model: ModelName = typer.Option(ModelName.mb, help="the plant"),
