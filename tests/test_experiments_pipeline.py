@@ -4,6 +4,7 @@ small functions the experiments are made of."""
 
 import json
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -181,6 +182,15 @@ def test_prepare_caches_the_initial_policy_per_seed(cache):
     assert len(first.memory(TINY)) == round(0.1 * len(first.demo))
 
 
+def test_dlc_revisits_runs_the_scheme_its_lifelong_config_names(cache):
+    cfg = dlc_revisits.RevisitConfig(
+        setup=TINY, revisits=1, perturbation_length=40.0, ceiling_drives=0,
+        lifelong=replace(SHORT_DRIVES, method="lll"),
+    )  # fmt: skip
+    r = dlc_revisits.run(cfg, seeds=(0,), cache=cache)
+    assert r["method"] == "lll" and r["per_seed"][0]["drives"][0]["update"]["method"] == "lll"
+
+
 def test_dlc_revisits_miniature(cache, tmp_path):
     cfg = dlc_revisits.RevisitConfig(
         setup=TINY,
@@ -200,6 +210,7 @@ def test_dlc_revisits_miniature(cache, tmp_path):
     assert 0 < residual < 0.5  # rad RMS, within the steering range (the tiny 3-epoch policy is poor)
     assert r["labels"] == ["initial", "revisit 1"]
     d0 = r["per_seed"][0]["drives"][0]
+    assert r["method"] == "llpl" and d0["update"]["method"] == "llpl"
     assert d0["update"]["screened"] > 0 and set(d0["convergence"]) >= {
         "settling_distance",
         "overshoot",

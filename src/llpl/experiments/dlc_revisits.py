@@ -58,6 +58,7 @@ class RevisitConfig:
     section: str = "dlc"  # section the metrics are taken over ("all" if the track has no such section)
     revisits: int = 2  # paper: 1st and 2nd revisit
     closed_loop: bool = True  # the update gate re-drives the stretch with the candidate
+    # the updates; its `method` picks the scheme (the paper's Fig. 4 is "llpl"; "il" and "lll" compare)
     lifelong: LifelongConfig = field(default_factory=LifelongConfig)
     perturbation: float = 1.0  # initial lateral offset of the convergence test [m]
     perturbation_length: float = 120.0  # straight road of the convergence test [m]
@@ -117,7 +118,7 @@ def run(config: RevisitConfig = RevisitConfig(), seeds=(0,), cache=None, progres
     done = 0
     for seed in seeds:
         prepared = prepare(setup, seed, cache)
-        updater = lifelong_updater(prepared, setup, "llpl", config.lifelong, seed)
+        updater = lifelong_updater(prepared, setup, config.lifelong.method, config.lifelong, seed)
         drives = []
         for it in range(config.revisits + 1):
             last = it == config.revisits
@@ -192,6 +193,7 @@ def run(config: RevisitConfig = RevisitConfig(), seeds=(0,), cache=None, progres
     }
     return {
         "name": NAME,
+        "method": config.lifelong.method,
         "track": path.name,
         "vehicle": vehicle.name,
         "seeds": list(seeds),
