@@ -2,6 +2,7 @@
 key paths in every error; paths cannot leave their folder."""
 
 import os
+from dataclasses import replace
 
 import pytest
 
@@ -123,3 +124,26 @@ def test_llpl_evolve_and_train_refuse_a_bad_config_with_the_key_path(tmp_path):
     r = CliRunner().invoke(app, ["train", "--logs", str(tmp_path / "demo.parquet"), "--out",
                                  str(tmp_path / "p.safetensors"), "--config", str(bad)])  # fmt: skip
     assert r.exit_code == 2 and "il.max_epochs" in r.output
+
+
+def test_a_nested_table_overrides_its_fields_default_not_the_nested_class_defaults():
+    from dataclasses import dataclass, field
+
+    @dataclass(frozen=True)
+    class Inner:
+        a: int = 1
+        b: int = 1
+
+    @dataclass(frozen=True)
+    class Outer:
+        inner: Inner = field(default_factory=lambda: Inner(a=2))
+        other: Inner = Inner(b=7)
+
+    assert config_from_dict(Outer, {"inner": {"b": 3}}).inner == Inner(a=2, b=3)
+    assert config_from_dict(Outer, {"other": {"a": 5}}).other == Inner(a=5, b=7)
+    assert config_from_dict(Outer, {}) == Outer()
+    with pytest.raises(ConfigError, match="inner.c"):
+        config_from_dict(Outer, {"inner": {"c": 1}})
+    # the lineage's A-GEM settings: one key changed, the others are the lineage's
+    agem = config_from_dict(LifelongConfig, {"agem": {"epochs": 5}}).agem
+    assert agem == replace(LifelongConfig().agem, epochs=5)

@@ -153,8 +153,19 @@ def _convert(value, tp, file, path: str):
     raise ConfigError(f"{_where(file, path)}: type {tp} cannot be read from a config file")
 
 
-def _build(cls, data, file, path: str = ""):
-    """A frozen dataclass `cls` from a mapping, checking keys, types and RANGES."""
+def _field_default(f: dataclasses.Field):
+    if f.default is not dataclasses.MISSING:
+        return f.default
+    if f.default_factory is not dataclasses.MISSING:
+        return f.default_factory()
+    return None
+
+
+def _build(cls, data, file, path: str = "", base=None):
+    """A frozen dataclass `cls` from a mapping, checking keys, types and RANGES. Keys the mapping leaves out
+    keep `base`'s values (None: the class defaults). A nested table overrides its field's default in the
+    enclosing class, not the nested class's own defaults: `[lifelong.agem] epochs = 5` changes the epochs
+    of the lineage's A-GEM settings and keeps the rest of them."""
     if not isinstance(data, dict):
         raise ConfigError(f"{_where(file, path)}: expected a table of {cls.__name__} settings, got {data!r}")
     hints = typing.get_type_hints(cls)
@@ -168,14 +179,18 @@ def _build(cls, data, file, path: str = ""):
     kwargs = {}
     for name, value in data.items():
         key = f"{path}.{name}" if path else name
-        v = _convert(value, hints[name], file, key)
+        default = getattr(base, name) if base is not None else _field_default(fields[name])
+        if isinstance(value, dict) and dataclasses.is_dataclass(default) and not isinstance(default, type):
+            v = _build(type(default), value, file, key, base=default)
+        else:
+            v = _convert(value, hints[name], file, key)
         spec = RANGES.get(f"{cls.__name__}.{name}")
         if spec is not None and isinstance(v, int | float) and not isinstance(v, bool):
             if not _in_range(v, spec):
                 raise ConfigError(f"{file}: key '{key}' = {v!r} is outside {_range_text(spec)}")
         kwargs[name] = v
     try:
-        return cls(**kwargs)
+        return dataclasses.replace(base, **kwargs) if base is not None else cls(**kwargs)
     except (ValueError, TypeError) as e:  # the dataclass's own checks (__post_init__)
         raise ConfigError(f"{_where(file, path)}: {e}") from e
 

@@ -13,10 +13,10 @@ closed-form solution, eq. (11), projects g onto the half-space where it does not
 `project_gradient` is that formula on flat tensors; `agem_fit` is a thin loop around it.
 
 Optimiser: the paper's A-GEM is a projected *gradient* step. Here the projected gradient g~ is written into
-the parameters' .grad and handed to the configured optimiser. With "sgd" that is exactly A-GEM; with "adam"
-(the default, as in the feasibility runs recorded in docs/architecture.md) Adam rescales g~ per parameter with
-its moment estimates, so the step actually taken is not guaranteed to satisfy g~ . g_ref >= 0 - only its
-input is. Adam was kept because plain SGD on this small tanh network needed many more epochs.
+the parameters' .grad and handed to the configured optimiser. With "sgd" (the default) that is exactly
+A-GEM; with "adam" Adam rescales g~ per parameter with its moment estimates, so the step actually taken is
+not guaranteed to satisfy g~ . g_ref >= 0 - only its input is (the feasibility runs recorded in
+docs/architecture.md used it; it needs fewer epochs, and forgets: see `AgemConfig.optimiser`).
 """
 
 from __future__ import annotations
@@ -47,9 +47,15 @@ def project_gradient(g: torch.Tensor, g_ref: torch.Tensor, eps: float = 1e-12) -
 class AgemConfig:
     epochs: int = 30  # passes over the new data D_t
     batch_size: int = 256  # new-data minibatch [samples]
-    memory_batch_size: int = 256  # memory batch for g_ref, drawn afresh every step [samples]
-    lr: float = 3e-4  # optimiser step size
-    optimiser: str = "adam"  # "adam" (projected gradient fed to Adam; see module doc) or "sgd" (exact A-GEM)
+    memory_batch_size: int = 1024  # memory batch for g_ref, drawn afresh every step [samples]
+    lr: float = 0.02  # optimiser step size
+    # "sgd": exact A-GEM (the step is the projected gradient); "adam": the projected gradient fed to Adam,
+    # which rescales it per parameter (see the module doc). Measured on a DLC drive's data (16 s): Adam at lr
+    # 3e-4 halved the held-out error but tripled the memory's (even lr 1e-5 doubled it); SGD at 0.02 with a
+    # memory batch of 1024 cut the held-out error by a third for +18 % on the memory. On the 15/20 m/s
+    # demonstration's policies, Adam's first steps at 1e-3 raised the memory's MSE 5,000-fold (1.4e-7 to 7e-4
+    # rad^2) even with the projection applied to Adam's own step.
+    optimiser: str = "sgd"
     weight_decay: float = 0.0
 
     def __post_init__(self):

@@ -69,13 +69,8 @@ class LifelongConfig:
     # without (4 of 10 updates rejected), 0.56 [0.42, 0.73] with (3 of 10 rejected; also `llpl reproduce
     # --only dlc_revisits --seeds 5 --demo-speeds 15,20`)
     select_epoch: bool = True
-    # exact A-GEM (SGD on the projected gradient) with a large memory batch for g_ref. Measured on a DLC
-    # drive's data (16 s): Adam at lr 3e-4 halved the held-out error but tripled the memory's (Adam's
-    # per-parameter scaling undoes the projection; even lr 1e-5 doubled it); SGD at 0.02 cut the held-out
-    # error by a third for +18 % on the memory. docs: report of the core engineer.
-    agem: AgemConfig = field(
-        default_factory=lambda: AgemConfig(optimiser="sgd", lr=0.02, memory_batch_size=1024)
-    )
+    # exact A-GEM (SGD on the projected gradient) with a large memory batch for g_ref (see AgemConfig)
+    agem: AgemConfig = field(default_factory=AgemConfig)
     # the gate (None: GATE_DEFAULTS below). Measured on DLC updates: exact A-GEM kept the memory's overall MSE
     # unchanged (2.520e-6 vs 2.525e-6 rad^2) while the held-out MSE fell 24x, yet the gate's default slice
     # check rejected it for slices going from 1.3 to 2.2 mrad RMS. A slice is "markedly worse" here only

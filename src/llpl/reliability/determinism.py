@@ -100,7 +100,7 @@ def update_case(seed: int = 0, other: int = 1) -> dict:
         mem = initial_memory(demo, fraction=0.1, rng=np.random.default_rng(0))
         # without the gate the result is always the trained candidate (a rejection would hand back the
         # incumbent, identical for every seed); the gate's own determinism shows in the record
-        cfg = LifelongConfig(method="llpl", agem=AgemConfig(epochs=5, lr=1e-3), use_gate=False)
+        cfg = LifelongConfig(method="llpl", agem=AgemConfig(epochs=5), use_gate=False)
         up = Updater(policy.copy(), mem, cfg, torch.Generator().manual_seed(sd))
         res = up.update(data)
         rec = json.dumps(_strip_timing(res.record), sort_keys=True, default=str)
