@@ -373,3 +373,17 @@ def test_reproduce_demo_speeds_option_sets_the_demonstration_and_refuses_bad_val
     for bad in ("fast", "10,-5"):
         r = CliRunner().invoke(app, ["reproduce", "--only", "dlc_revisits", "--demo-speeds", bad])
         assert r.exit_code != 0 and "--demo-speeds" in r.output
+
+
+def test_the_update_option_reaches_every_lifelong_lineage_and_refuses_unknown_ones():
+    from typer.testing import CliRunner
+
+    from llpl.cli import app
+    from llpl.experiments import configs
+
+    cfgs = configs(update="rehearsal")
+    lineages = {n: c.lifelong.update for n, c in cfgs.items() if hasattr(c, "lifelong")}
+    assert len(lineages) == len(cfgs) - 1 and set(lineages.values()) == {"rehearsal"}  # all but robustness
+    assert {c.lifelong.update for c in configs().values() if hasattr(c, "lifelong")} == {"agem"}
+    r = CliRunner().invoke(app, ["reproduce", "--only", "dlc_revisits", "--update", "replay"])
+    assert r.exit_code == 2 and "--update must be one of agem, rehearsal" in r.output

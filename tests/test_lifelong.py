@@ -71,6 +71,32 @@ def test_an_update_on_contradicting_labels_is_rejected_and_the_incumbent_stays(r
     store.close()
 
 
+def test_rehearsal_trains_on_the_memory_and_the_kept_data_and_goes_through_the_gate(rough_policy, tmp_path):
+    from dataclasses import replace
+
+    pol, demo = rough_policy
+    up, store = _updater(pol, demo, tmp_path / "ks")
+    schedule = ILConfig(max_epochs=5, patience=5, block=2.0)
+    up.config = replace(up.config, update="rehearsal", rehearsal=schedule)
+    memory, before = up.memory, up.policy
+
+    def mse(p):
+        return float(np.mean((p.predict(memory.s) - memory.delta) ** 2))
+
+    res = up.update(_arcs(1600, np.random.default_rng(1), t0=100.0))
+    rec = res.record
+    assert res.accepted, rec["gate_reasons"]
+    # eq. (8) ran on M_{i-1} plus the kept data (not A-GEM on the kept data alone), epochs counted from 1
+    assert rec["fit"]["samples"] == len(memory.delta) + rec["kept"] and rec["fit"]["best_epoch"] >= 1
+    assert "projections" not in rec["fit"]
+    # the under-trained incumbent's memory error falls: the memory is trained on, not only protected
+    assert mse(res.policy) < 0.5 * mse(before)
+    assert store.incumbent()[0] == res.version == 2
+    store.close()
+    with pytest.raises(ValueError, match="update must be one of"):
+        LifelongConfig(update="replay")
+
+
 def test_lll_adds_a_random_tenth_of_each_execution_to_the_memory(rough_policy, tmp_path):
     pol, demo = rough_policy
     cfg = LifelongConfig(method="lll", use_gate=False, agem=AgemConfig(epochs=1))

@@ -62,6 +62,11 @@ def reproduce(
         help="cruise speeds of the synthetic demonstration, comma-separated [m/s] (default 5,10,15,20; "
         "dlc_gap and six_gap always use 15,20)",
     ),
+    update: str = typer.Option(
+        None,
+        help="how the lifelong updates train a candidate: agem (the paper's, default) or rehearsal "
+        "(eq. 8 on the memory plus the new data)",
+    ),
 ):
     """The main job: every experiment of the paper's section IV, measured; writes OUT/report.html and .md."""
     from llpl.experiments import EXPERIMENTS
@@ -73,6 +78,10 @@ def reproduce(
     n = seeds if seeds is not None else (1 if quick else 3)
     if n < 1:
         _fail("--seeds must be >= 1")
+    from llpl.learn.lifelong import UPDATES
+
+    if update is not None and update not in UPDATES:
+        _fail(f"--update must be one of {', '.join(UPDATES)}, got {update!r}")
     names = _csv_list(only, "only") if only else None
     bad = [x for x in names or () if x not in EXPERIMENTS]
     if bad:
@@ -99,6 +108,7 @@ def reproduce(
                 road,
                 progress,
                 command=" ".join(["llpl", *sys.argv[1:]]),
+                update=update,
             )
         except (ValueError, FileNotFoundError) as exc:
             _fail(str(exc))

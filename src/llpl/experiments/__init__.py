@@ -44,11 +44,15 @@ SCALES = ("quick", "default", "full")
 
 
 def configs(
-    scale: str = "default", setup: Setup | None = None, track: str | None = None, road: str | None = None
+    scale: str = "default",
+    setup: Setup | None = None,
+    track: str | None = None,
+    road: str | None = None,
+    update: str | None = None,
 ) -> dict:
     """The frozen config of every experiment at a scale. `setup` changes the vehicle/plant/demonstration,
     `track` the double-lane-change experiments' track (a CSV), `road` the sectioned road of experiments
-    3-4."""
+    3-4, `update` how every lifelong lineage trains its candidates (`LifelongConfig.update`)."""
     if scale not in SCALES:
         raise ValueError(f"scale must be one of {SCALES}, got {scale!r}")
     base = setup or Setup()
@@ -92,6 +96,10 @@ def configs(
             out["fixed_scenario"], section_fraction=1.0, iterations=20, ac_iterations=100
         )
         out["field_logs"] = replace(out["field_logs"], initial_minutes=36.0, updates=10)
+    if update is not None:
+        for name, cfg in out.items():
+            if hasattr(cfg, "lifelong"):
+                out[name] = replace(cfg, lifelong=replace(cfg.lifelong, update=update))
     for gap, source in GAP_VARIANTS.items():
         cfg = out[source]
         out[gap] = replace(cfg, setup=replace(cfg.setup, demo_speeds=dlc_revisits.GAP_SPEEDS))
@@ -114,6 +122,7 @@ def reproduce(
     road: str | None = None,
     progress: Callable[[str], Callable[[float], None]] | None = None,
     command: str = "",
+    update: str | None = None,
 ) -> dict:
     """Run the experiments, write out/<name>/{config,result}.json, out/results.json and the report.
     `progress(name)` returns the callback for that experiment's fraction done."""
@@ -121,7 +130,7 @@ def reproduce(
 
     out = FsPath(out)
     out.mkdir(parents=True, exist_ok=True)
-    cfgs = configs(scale, setup, track, road)
+    cfgs = configs(scale, setup, track, road, update)
     names = [n for n in EXPERIMENTS if only is None or n in only]
     unknown = [n for n in (only or ()) if n not in EXPERIMENTS]
     if unknown:

@@ -12,6 +12,8 @@ as the demonstration, and `Updater.update` runs lines 9-12:
   - method "llpl": D_i* = screen(D_i, M) (eq. 12-13, `learn.knowledge`), A-GEM on D_i* against M
     (eq. 9-11, 14-15, `learn.agem`), M <- update_memory(M, D_i*) (eq. 16-20);
   - method "lll" (the paper's direct LLL): A-GEM on all of D_i, M <- M + a random 10 % of D_i;
+  - with `update="rehearsal"` either of the two trains on M plus the kept data instead (eq. 8 from the
+    incumbent's weights), the memory trained on rather than only protected;
   - method "il" (the paper's offline IL retraining): eq. (8) on the demonstration plus everything driven,
     from the initial policy's weights (a cut-down schedule from scratch drove out of the lane);
   - the gate (`learn.gate`) compares candidate and incumbent on the held-out data and the memory (and an
@@ -43,6 +45,7 @@ from llpl.policy.mlp import Normaliser, Policy
 from llpl.types import Log, Observation
 
 METHODS = ("llpl", "lll", "il")
+UPDATES = ("agem", "rehearsal")
 GATE_DEFAULTS = {
     "memory_rel_tol": 0.25,
     "memory_abs_tol": 1e-6,
@@ -82,10 +85,21 @@ class LifelongConfig:
     # |e_lat| fell from 0.191 to 0.081 m.
     gate: object = None  # llpl.learn.gate.GateConfig
     il: ILConfig = field(default_factory=ILConfig)
+    # how "llpl" and "lll" train the candidate on the kept data: "agem" (the paper's eq. 9-11: the memory
+    # only constrains the step) or "rehearsal" (eq. 8 on the memory plus the kept data, from the incumbent's
+    # weights, with Adam and the `rehearsal` schedule: the memory is trained on, not only protected).
+    # Measured (15/20 m/s demonstration, DLC at 12 m/s on MB, 5 seeds, one update on the first drive, no
+    # gate): A-GEM -3 % [-12, +2.6] in 0.3 s, rehearsal -22 % [-14.8, -34.3] in 1.1-1.3 s; README, issue 4
+    update: str = "agem"
+    rehearsal: ILConfig = field(
+        default_factory=lambda: ILConfig(max_epochs=30, patience=30, block=2.0, monotone=0.0)
+    )
 
     def __post_init__(self):
         if self.method not in METHODS:
             raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
+        if self.update not in UPDATES:
+            raise ValueError(f"update must be one of {UPDATES}, got {self.update!r}")
         if not 0.0 <= self.holdout_fraction < 1.0:
             raise ValueError(f"holdout_fraction must be in [0, 1), got {self.holdout_fraction}")
 
@@ -251,6 +265,8 @@ class Updater:
         """A-GEM on the kept data (eq. 9-11). With `select_epoch`, a share of the kept data's time blocks
         picks the epoch to keep, among those the gate would not call forgetting (`agem_fit`)."""
         c, norm = self.config, candidate.normaliser
+        if c.update == "rehearsal":
+            return self._rehearse(candidate, kept, memory)
         fit_part, validation, tolerance = kept, None, None
         if c.select_epoch:
             try:
@@ -263,6 +279,20 @@ class Updater:
                 tolerance = self._gate_settings().tolerance("memory")
         return agem_fit(candidate.net, norm(fit_part.s), fit_part.delta, norm(memory.s), memory.delta, c.agem,
                         self.generator, validation, tolerance)  # fmt: skip
+
+    def _rehearse(self, candidate: Policy, kept: Samples, memory) -> dict:
+        """Eq. (8) on M + the kept data, continuing from the incumbent's weights (`candidate.net`, trained in
+        place); the memory's rows, which carry no time, stand in as consecutive 10 ms samples so its
+        validation blocks are whole groups of them. Early stopping on held-out blocks of both."""
+        c = self.config
+        t_mem = np.arange(len(memory.delta)) * 0.01
+        rows = Samples(memory.s, memory.delta, t_mem, {"window": candidate.window})
+        both = Samples.concat([rows, kept]) if len(kept) else rows
+        _, stats = train_il(both, c.rehearsal, self.generator, steer_max=candidate.steer_max,
+                            window=candidate.window, net=candidate.net,
+                            normaliser=widen(candidate.normaliser, kept.s))  # fmt: skip
+        # epochs counted from 1, as agem_fit's (0 would read as "nothing learned"); the gate judges
+        return {**stats, "best_epoch": stats["best_epoch"] + 1, "val_mse": stats["history"]}
 
     def _blocks(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(rest, held out): a `holdout_fraction` of whole `holdout_block` time blocks held out."""
