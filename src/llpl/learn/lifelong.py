@@ -88,8 +88,10 @@ class LifelongConfig:
     # how "llpl" and "lll" train the candidate on the kept data: "agem" (the paper's eq. 9-11: the memory
     # only constrains the step) or "rehearsal" (eq. 8 on the memory plus the kept data, from the incumbent's
     # weights, with Adam and the `rehearsal` schedule: the memory is trained on, not only protected).
-    # Measured (15/20 m/s demonstration, DLC at 12 m/s on MB, 5 seeds, one update on the first drive, no
-    # gate): A-GEM -3 % [-12, +2.6] in 0.3 s, rehearsal -22 % [-14.8, -34.3] in 1.1-1.3 s; README, issue 4
+    # Measured (experiments.dlc_revisits, 15/20 m/s demonstration, DLC at 12 m/s on MB, 5 seeds, 2nd revisit
+    # against the initial policy, median [min, max], with the gate): A-GEM 0 % [-12, 0], 3 of 10 updates
+    # accepted; rehearsal -26 % [-30, -21], 7 of 10, 0.5-0.8 s per update; IL retraining -23 % [-32, -19]
+    # at 30-71 s. With the paper's demonstration (nothing to learn) rehearsal -0.4 % [-0.7, 0]. README
     update: str = "agem"
     rehearsal: ILConfig = field(
         default_factory=lambda: ILConfig(max_epochs=30, patience=30, block=2.0, monotone=0.0)
