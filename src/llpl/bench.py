@@ -21,7 +21,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path as FsPath
 
 import numpy as np
@@ -238,6 +238,12 @@ def bench_update(config: BenchConfig) -> dict:
     result = updater.update(data)
     t_llpl = time.perf_counter() - t0
     candidate = result.policy
+    # the same update trained by rehearsal (LifelongConfig.update): eq. (8) on the memory plus the kept data
+    rehearsal = replace(lifelong, update="rehearsal")
+    rehearsing = Updater(policy, memory, rehearsal, torch.Generator().manual_seed(1))
+    t0 = time.perf_counter()
+    rehearsing.update(data)
+    t_rehearsal = time.perf_counter() - t0
     # IL retraining on all data, timed until its validation loss reaches the LLPL candidate's loss on the
     # very same validation blocks (the split is reproduced from the same generator seed)
     everything = Samples.concat([demo, Samples(data.s, data.delta, data.t + demo.t[-1] + 1.0, data.meta)])
@@ -254,13 +260,14 @@ def bench_update(config: BenchConfig) -> dict:
         "incremental_samples": len(data),
         "llpl_update_s": t_llpl,
         "llpl_kept": result.record.get("kept"),
+        "rehearsal_update_s": t_rehearsal,
         "il_retrain_s": t_il,
         "il_reached_llpl_loss": reached is not None,
         "il_full_training_s": stats["seconds"],
         "validation_mse": {"llpl_candidate": target, "il_best": stats["val_mse"]},
         "ratio_il_over_llpl": t_il / t_llpl,
         "demonstration_samples": len(demo),
-        "targets": {"llpl_update_s_max": 1.0, "ratio_il_over_llpl_min": 100.0},
+        "targets": {"llpl_update_s_max": 1.0, "rehearsal_update_s_max": 1.0, "ratio_il_over_llpl_min": 100.0},
     }
 
 

@@ -326,6 +326,13 @@ class PolicyController:
         if self.fallback is not None and hasattr(self.fallback, "reset"):
             self.fallback.reset()
 
+    def warm_up(self, obs: Observation) -> None:
+        """Run the control step once on `obs` and forget it (state and safety counts as after `reset`). The
+        step is compiled code: the first call compiles it, or loads it from numba's cache, which took 3.9 s
+        with a cold cache (0.1 ms after). A real-time loop calls this before its first period."""
+        self(obs)
+        self.reset()
+
     def __call__(self, obs: Observation) -> float:
         if obs.path is None:
             raise ValueError("PolicyController needs a reference path (obs.path is None)")

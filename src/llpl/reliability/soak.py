@@ -112,6 +112,9 @@ def run_soak(config: SoakConfig = SoakConfig(), cache: FsPath | None = None, pro
         steps, laps, lost, broken, t_off = 0, 0, 0, 0, 0.0
         every = int(round(config.sample_every / PERIOD))
         ctrl.reset()
+        # compiled before the vehicle moves, as at a vehicle's start-up: else the first timed step is the
+        # one that compiles (3.3 s measured with a cold numba cache)
+        ctrl.controller.warm_up(Simulation(path, vehicle, sim_config, config.seed).reset())
         t_start = time.perf_counter()
         while steps < n_max:
             sim = Simulation(path, vehicle, sim_config, config.seed + laps)
