@@ -93,6 +93,10 @@ def evolve(
     policy: FsPath = typer.Option(..., help="a policy file (then --logs is needed) or a knowledge store"),
     track: str = typer.Option("dlc", help="dlc, curved-road, or a CSV file (x, y[, speed, section])"),
     method: str = typer.Option("llpl", help="llpl (knowledge evaluation + A-GEM), lll (A-GEM), il"),
+    update: str = typer.Option(
+        "agem",
+        help="how llpl and lll train a candidate: agem (the paper's) or rehearsal (eq. 8 on memory + new)",
+    ),
     iterations: int = typer.Option(2, help="revisits after the initial drive"),
     update_every: str = typer.Option("revisit", help="revisit | section"),
     logs: list[FsPath] = typer.Option(None, "--logs", help="demonstration log(s) for the initial memory"),
@@ -121,7 +125,7 @@ def evolve(
     try:
         path = load_track(track, speed)
         veh = load_vehicle(vehicle.value)
-        lifelong = LifelongConfig(method=method, use_gate=gate)
+        lifelong = LifelongConfig(method=method, use_gate=gate, update=update)
         config = EvolveConfig(iterations=iterations, update_every=update_every, closed_loop=closed_loop)
         if config_file is not None:  # the file's [lifelong] and [evolve] replace the flags' settings
             settings = _settings(config_file)
