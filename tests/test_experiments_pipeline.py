@@ -189,6 +189,9 @@ def test_dlc_revisits_runs_the_scheme_its_lifelong_config_names(cache):
     )  # fmt: skip
     r = dlc_revisits.run(cfg, seeds=(0,), cache=cache)
     assert r["method"] == "lll" and r["per_seed"][0]["drives"][0]["update"]["method"] == "lll"
+    from llpl.report.tables import dlc_revisits as revisit_table
+
+    assert "LLL by A-GEM" in revisit_table(r)["title"]  # the report names the scheme that ran
 
 
 def test_dlc_revisits_miniature(cache, tmp_path):

@@ -194,6 +194,7 @@ def run(config: RevisitConfig = RevisitConfig(), seeds=(0,), cache=None, progres
     return {
         "name": NAME,
         "method": config.lifelong.method,
+        "update": config.lifelong.update,
         "track": path.name,
         "vehicle": vehicle.name,
         "seeds": list(seeds),

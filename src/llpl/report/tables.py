@@ -111,9 +111,13 @@ def dlc_revisits(result: dict) -> dict:
         rows.append(
             [f"{lab}: incumbent's RMS error on its own drive [mrad]", med(spread, 3, 1e3), "", "", ""]
         )
+    scheme = result.get("method", "llpl").upper()  # results from before the field: LLPL with A-GEM
+    if scheme != "IL":
+        scheme += f" by {'A-GEM' if result.get('update', 'agem') == 'agem' else result['update']}"
     return table(
-        f"Double lane change revisits ({result['track']}, {s['updates_accepted']} of {s['updates']} updates "
-        f"accepted, {s['completed']} of {len(result['seeds'])} seeds completed every drive)",
+        f"Double lane change revisits ({result['track']}, {scheme}, {s['updates_accepted']} of "
+        f"{s['updates']} updates accepted, {s['completed']} of {len(result['seeds'])} seeds completed every "
+        "drive)",
         [
             "drive",
             "mean |e_lat| [m]",
