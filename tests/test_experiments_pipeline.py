@@ -353,11 +353,23 @@ def test_fixed_scenario_miniature(cache):
     assert s["actor-critic"]["running_mean"][0] == pytest.approx(s["actor-critic"]["rmse"][0])
 
 
-def test_field_logs_miniature(tmp_path):
+def test_field_logs_miniature(tmp_path, monkeypatch):
+    import llpl.learn.lifelong as lifelong
+
+    stretches = []  # the gate's closed-loop check re-drives the logged stretch of each update
+
+    def spy(path, *args, **kwargs):
+        stretches.append(path)
+        return real(path, *args, **kwargs)
+
+    real = lifelong.closed_loop_check
+    monkeypatch.setattr(lifelong, "closed_loop_check", spy)
     cfg = field_logs.FieldConfig(
         setup=TINY, initial_minutes=0.5, updates=1, update_seconds=15.0, eval_seconds=10.0
     )
     r = _json_round_trip(field_logs.run(cfg, seeds=(0,), cache=tmp_path))
+    assert len(stretches) == len(r["per_seed"][0]["updates"]) == 1
+    assert 100.0 < stretches[0].length < 15.0 * 25.0  # about 15 s of logged driving
     s = r["per_seed"][0]
     assert (tmp_path / s["bags"]["initial"].split("/")[-2] / "initial" / "metadata.yaml").exists()
     assert s["initial_samples"] > 1000 and s["further_samples"] > 500

@@ -56,6 +56,10 @@ class FieldConfig:
     # dead-reckoned trajectory is an integral of speed and yaw rate, already smooth; a smoothing spline
     # (smooth > 0) picks few knots and put the curvature of an exact 100 m circle 10-15 % off (measured)
     lifelong: LifelongConfig = field(default_factory=LifelongConfig)
+    # the gate's closed-loop check: the candidate and the incumbent drive, on the simulated vehicle, the path
+    # dead-reckoned from the logged stretch the update learns from (as the other experiments re-drive the
+    # stretch just driven); off: the gate judges on held-out blocks of the same noisy logs alone
+    closed_loop: bool = True
 
 
 def field_overrides(setup: Setup, config: FieldConfig) -> dict[str, float]:
@@ -274,6 +278,12 @@ def run(config: FieldConfig = FieldConfig(), seeds=(0,), cache=None, progress: P
             )
             if len(chunk) < 200:
                 continue
+            if config.closed_loop:
+                from llpl.learn.lifelong import closed_loop_check
+
+                stretch = extract_path(logs["further"], config.update_seconds, config.path_smoothing,
+                                       start=i * config.update_seconds)  # fmt: skip
+                updater.closed_loop = closed_loop_check(stretch, vehicle, sim, seed)
             res = updater.update(chunk)
             records.append(update_summary(res.record))
         tick()

@@ -92,8 +92,9 @@ class LifelongConfig:
     # against the initial policy, median [min, max], with the gate): A-GEM 0 % [-12, 0], 3 of 10 updates
     # accepted; rehearsal -26 % [-30, -21], 7 of 10, 0.5-0.8 s per update; IL retraining -23 % [-32, -19]
     # at 30-71 s. With the paper's demonstration (nothing to learn) rehearsal -0.4 % [-0.7, 0]. On the noisy
-    # synthetic field logs (6 seeds, LLPL vs IL-only) +10.3 % against A-GEM's -0.9 %: it fits the noise too,
-    # so A-GEM stays the default. README, "Rehearsal in every experiment"
+    # synthetic field logs (6 seeds, LLPL vs IL-only) +10.3 % against A-GEM's -0.9 %, and with the gate's
+    # closed-loop check there -0.5 % against -6.0 %: it fits the noise too, so A-GEM stays the default.
+    # README, "Rehearsal in every experiment"
     update: str = "agem"
     rehearsal: ILConfig = field(
         default_factory=lambda: ILConfig(max_epochs=30, patience=30, block=2.0, monotone=0.0)
