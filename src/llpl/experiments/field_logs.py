@@ -221,6 +221,7 @@ def run(config: FieldConfig = FieldConfig(), seeds=(0,), cache=None, progress: P
     from llpl.data.features import samples_from_log
     from llpl.experiments.common import Prepared
     from llpl.learn.imitation import train_il
+    from llpl.learn.lifelong import closed_loop_check
     from llpl.policy.controller import PolicyController
     from llpl.sim.rollout import SimConfig
 
@@ -279,8 +280,6 @@ def run(config: FieldConfig = FieldConfig(), seeds=(0,), cache=None, progress: P
             if len(chunk) < 200:
                 continue
             if config.closed_loop:
-                from llpl.learn.lifelong import closed_loop_check
-
                 stretch = extract_path(logs["further"], config.update_seconds, config.path_smoothing,
                                        start=i * config.update_seconds)  # fmt: skip
                 updater.closed_loop = closed_loop_check(stretch, vehicle, sim, seed)

@@ -90,7 +90,7 @@ class LifelongConfig:
     # weights, with Adam and the `rehearsal` schedule: the memory is trained on, not only protected).
     # Measured (experiments.dlc_revisits, 15/20 m/s demonstration, DLC at 12 m/s on MB, 5 seeds, 2nd revisit
     # against the initial policy, median [min, max], with the gate): A-GEM 0 % [-12, 0], 3 of 10 updates
-    # accepted; rehearsal -26 % [-30, -21], 7 of 10, 0.5-0.8 s per update; IL retraining -23 % [-32, -19]
+    # accepted; rehearsal -26 % [-30, -21], 7 of 10, 0.5-0.7 s per update; IL retraining -23 % [-32, -19]
     # at 30-71 s. With the paper's demonstration (nothing to learn) rehearsal -0.4 % [-0.7, 0]. On the noisy
     # synthetic field logs (6 seeds, LLPL vs IL-only) +10.3 % against A-GEM's -0.9 %, and with the gate's
     # closed-loop check there -0.5 % against -6.0 %: it fits the noise too, so A-GEM stays the default.
@@ -267,8 +267,9 @@ class Updater:
         return UpdateResult(accepted, version, self.policy, record)
 
     def _fit(self, candidate: Policy, kept: Samples, memory) -> dict:
-        """A-GEM on the kept data (eq. 9-11). With `select_epoch`, a share of the kept data's time blocks
-        picks the epoch to keep, among those the gate would not call forgetting (`agem_fit`)."""
+        """A-GEM on the kept data (eq. 9-11), or rehearsal (`_rehearse`) when `update` says so. With
+        `select_epoch`, a share of the kept data's time blocks picks the A-GEM epoch to keep, among those
+        the gate would not call forgetting (`agem_fit`)."""
         c, norm = self.config, candidate.normaliser
         if c.update == "rehearsal":
             return self._rehearse(candidate, kept, memory)
@@ -292,9 +293,8 @@ class Updater:
         c = self.config
         t_mem = np.arange(len(memory.delta)) * 0.01
         rows = Samples(memory.s, memory.delta, t_mem, {"window": candidate.window})
-        both = Samples.concat([rows, kept]) if len(kept) else rows
-        _, stats = train_il(both, c.rehearsal, self.generator, steer_max=candidate.steer_max,
-                            window=candidate.window, net=candidate.net,
+        _, stats = train_il(Samples.concat([rows, kept]), c.rehearsal, self.generator,
+                            steer_max=candidate.steer_max, window=candidate.window, net=candidate.net,
                             normaliser=widen(candidate.normaliser, kept.s))  # fmt: skip
         # epochs counted from 1, as agem_fit's (0 would read as "nothing learned"); the gate judges
         return {**stats, "best_epoch": stats["best_epoch"] + 1, "val_mse": stats["history"]}
