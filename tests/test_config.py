@@ -122,6 +122,8 @@ def test_llpl_evolve_and_train_refuse_a_bad_config_with_the_key_path(tmp_path):
     assert r.exit_code == 2 and "lifelong.agem.lrr" in r.output
     r = CliRunner().invoke(app, [*args[:5], "--update", "replay", "--out", str(tmp_path / "o")])
     assert r.exit_code == 2 and "update must be one of" in r.output
+    r = CliRunner().invoke(app, [*args[:5], "--update", "best", "--no-gate", "--out", str(tmp_path / "o")])
+    assert r.exit_code == 2 and "needs the gate" in r.output
     bad = _write(tmp_path, "bad2.toml", "[il]\nmax_epochs = 0\n")
     r = CliRunner().invoke(app, ["train", "--logs", str(tmp_path / "demo.parquet"), "--out",
                                  str(tmp_path / "p.safetensors"), "--config", str(bad)])  # fmt: skip

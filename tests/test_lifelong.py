@@ -97,6 +97,45 @@ def test_rehearsal_trains_on_the_memory_and_the_kept_data_and_goes_through_the_g
         LifelongConfig(update="replay")
 
 
+@pytest.mark.parametrize("refuse", ["", "rehearsal"])
+def test_update_best_trains_both_candidates_and_keeps_the_gate_s_best(rough_policy, tmp_path, refuse):
+    from dataclasses import replace
+
+    pol, demo = rough_policy
+    up, store = _updater(pol, demo, tmp_path / "ks")
+    up.config = replace(up.config, update="best", rehearsal=ILConfig(max_epochs=5, patience=5, block=2.0))
+    lateral = {"agem": 0.02, "rehearsal": 0.01}  # the closed-loop drive: rehearsal's drives better ...
+    judged = []
+
+    def closed_loop(candidate, incumbent):
+        how = candidate.meta["update"]
+        judged.append(how)
+        ok = how != refuse  # ... unless it is refused
+        drive = {"lateral_mean_abs": lateral[how]}
+        return ok, {
+            "candidate": drive,
+            "incumbent": {"lateral_mean_abs": 0.03},
+            "reason": "" if ok else "worse",
+        }
+
+    up.closed_loop = closed_loop
+    res = up.update(_arcs(1600, np.random.default_rng(1), t0=100.0))
+    rec = res.record
+    kept = "agem" if refuse == "rehearsal" else "rehearsal"
+    assert res.accepted and rec["update"] == kept == res.policy.meta["update"], rec["gate_reasons"]
+    assert sorted(judged) == ["agem", "rehearsal"]  # each candidate went through the gate on its own
+    verdicts = {c["update"]: (c["accepted"], c["closed_loop_lateral"]) for c in rec["candidates"]}
+    assert verdicts == {"agem": (True, 0.02), "rehearsal": (refuse != "rehearsal", 0.01)}
+    # the kept one is the incumbent in memory and in the store
+    assert up.policy is res.policy and store.incumbent()[0] == res.version == 2
+    from llpl.policy.mlp import Policy
+
+    stored = Policy.from_bytes(store.incumbent()[1], "store")
+    assert stored.meta["update"] == kept
+    np.testing.assert_array_equal(stored.predict(demo.s[:50]), res.policy.predict(demo.s[:50]))
+    store.close()
+
+
 def test_lll_adds_a_random_tenth_of_each_execution_to_the_memory(rough_policy, tmp_path):
     pol, demo = rough_policy
     cfg = LifelongConfig(method="lll", use_gate=False, agem=AgemConfig(epochs=1))

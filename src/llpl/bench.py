@@ -244,6 +244,13 @@ def bench_update(config: BenchConfig) -> dict:
     t0 = time.perf_counter()
     rehearsing.update(data)
     t_rehearsal = time.perf_counter() - t0
+    # both candidates, the gate keeping the better (update "best"; gate on, without its closed-loop drives)
+    both = Updater(
+        policy, memory, replace(lifelong, update="best", use_gate=True), torch.Generator().manual_seed(1)
+    )
+    t0 = time.perf_counter()
+    both.update(data)
+    t_best = time.perf_counter() - t0
     # IL retraining on all data, timed until its validation loss reaches the LLPL candidate's loss on the
     # very same validation blocks (the split is reproduced from the same generator seed)
     everything = Samples.concat([demo, Samples(data.s, data.delta, data.t + demo.t[-1] + 1.0, data.meta)])
@@ -261,6 +268,7 @@ def bench_update(config: BenchConfig) -> dict:
         "llpl_update_s": t_llpl,
         "llpl_kept": result.record.get("kept"),
         "rehearsal_update_s": t_rehearsal,
+        "best_update_s": t_best,
         "il_retrain_s": t_il,
         "il_reached_llpl_loss": reached is not None,
         "il_full_training_s": stats["seconds"],

@@ -59,6 +59,8 @@ def bench_table(r: dict) -> Table:
         row(f"LLPL update on {seconds:.0f} s of data", f"{u['llpl_update_s']:.2f} s", "< 1 s")
         if "rehearsal_update_s" in u:
             row("  the same by rehearsal (--update rehearsal)", f"{u['rehearsal_update_s']:.2f} s", "< 1 s")
+        if "best_update_s" in u:
+            row("  both, the gate keeping one (--update best)", f"{u['best_update_s']:.2f} s")
         reached = "" if u["il_reached_llpl_loss"] else " (never reached the LLPL loss)"
         row("IL retraining to the same loss" + reached, f"{u['il_retrain_s']:.1f} s")
         row("IL / LLPL", f"{u['ratio_il_over_llpl']:.0f}x", ">= 100x")

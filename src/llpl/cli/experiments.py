@@ -64,8 +64,8 @@ def reproduce(
     ),
     update: str = typer.Option(
         None,
-        help="how the lifelong updates train a candidate: agem (the paper's, default) or rehearsal "
-        "(eq. 8 on the memory plus the new data)",
+        help="how the lifelong updates train a candidate: agem (the paper's, default), rehearsal "
+        "(eq. 8 on the memory plus the new data) or best (both; the gate keeps the better)",
     ),
 ):
     """The main job: every experiment of the paper's section IV, measured; writes OUT/report.html and .md."""

@@ -95,7 +95,8 @@ def evolve(
     method: str = typer.Option("llpl", help="llpl (knowledge evaluation + A-GEM), lll (A-GEM), il"),
     update: str = typer.Option(
         "agem",
-        help="how llpl and lll train a candidate: agem (the paper's) or rehearsal (eq. 8 on memory + new)",
+        help="how llpl and lll train a candidate: agem (the paper's), rehearsal (eq. 8 on memory + new) "
+        "or best (both; the gate keeps the one that re-drives the stretch best)",
     ),
     iterations: int = typer.Option(2, help="revisits after the initial drive"),
     update_every: str = typer.Option("revisit", help="revisit | section"),
@@ -164,6 +165,8 @@ def evolve(
         console.print(metrics_table(it["metrics"], f"{it['label']} (policy version {it['policy_version']})"))
         for u in it["updates"]:
             gate = "[green]accepted" if u["accepted"] else f"[red]rejected: {'; '.join(u['gate_reasons'])}"
+            if u["accepted"] and "candidates" in u:  # --update best: which one the gate kept
+                gate += f" (the {u['update']} candidate)"
             console.print(
                 f"  update: screened {u['screened']}, kept {u['kept']}, memory {u['memory_size']}, "
                 f"{u['seconds']:.2f} s; {gate}"

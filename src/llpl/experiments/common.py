@@ -195,8 +195,11 @@ def update_summary(record: dict | None) -> dict | None:
         "accepted",
         "gate_reasons",
         "rejected_by",
+        "update",  # how the kept candidate was trained (agem | rehearsal | il)
     )
     out = {k: record.get(k) for k in keep}
+    if "candidates" in record:  # update "best": each candidate's verdict
+        out["candidates"] = record["candidates"]
     # the incumbent's RMS steering error [rad] on the held-out part of its own execution data
     out["inverse_residual"] = record.get("incumbent_residual")
     return out

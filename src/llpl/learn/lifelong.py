@@ -13,7 +13,9 @@ as the demonstration, and `Updater.update` runs lines 9-12:
     (eq. 9-11, 14-15, `learn.agem`), M <- update_memory(M, D_i*) (eq. 16-20);
   - method "lll" (the paper's direct LLL): A-GEM on all of D_i, M <- M + a random 10 % of D_i;
   - with `update="rehearsal"` either of the two trains on M plus the kept data instead (eq. 8 from the
-    incumbent's weights), the memory trained on rather than only protected;
+    incumbent's weights), the memory trained on rather than only protected; with `update="best"` both
+    candidates are trained, each goes to the gate, and the accepted one that re-drives the stretch best
+    is kept (`_merit`);
   - method "il" (the paper's offline IL retraining): eq. (8) on the demonstration plus everything driven,
     from the initial policy's weights (a cut-down schedule from scratch drove out of the lane);
   - the gate (`learn.gate`) compares candidate and incumbent on the held-out data and the memory (and an
@@ -29,6 +31,7 @@ assignment taken at the next control step.
 
 from __future__ import annotations
 
+import math
 import sys
 import threading
 import time
@@ -45,7 +48,7 @@ from llpl.policy.mlp import Normaliser, Policy
 from llpl.types import Log, Observation
 
 METHODS = ("llpl", "lll", "il")
-UPDATES = ("agem", "rehearsal")
+UPDATES = ("agem", "rehearsal", "best")
 GATE_DEFAULTS = {
     "memory_rel_tol": 0.25,
     "memory_abs_tol": 1e-6,
@@ -94,7 +97,9 @@ class LifelongConfig:
     # at 30-71 s. With the paper's demonstration (nothing to learn) rehearsal -0.4 % [-0.7, 0]. On the noisy
     # synthetic field logs (6 seeds, LLPL vs IL-only) +10.3 % against A-GEM's -0.9 %, and with the gate's
     # closed-loop check there -0.5 % against -6.0 %: it fits the noise too, so A-GEM stays the default.
-    # README, "Rehearsal in every experiment"
+    # "best": both candidates, the gate keeping the accepted one that re-drives the stretch best; the same
+    # runs: -23.8 % [-33, -21] (9 of 10 accepted, 8 of them rehearsal's), field logs -5.4 % [-38, +12]
+    # (12 of 36), at the cost of both trainings. README, "Rehearsal in every experiment"
     update: str = "agem"
     rehearsal: ILConfig = field(
         default_factory=lambda: ILConfig(max_epochs=30, patience=30, block=2.0, monotone=0.0)
@@ -105,6 +110,8 @@ class LifelongConfig:
             raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
         if self.update not in UPDATES:
             raise ValueError(f"update must be one of {UPDATES}, got {self.update!r}")
+        if self.update == "best" and not self.use_gate:
+            raise ValueError("update 'best' needs the gate (use_gate=True): the gate chooses the candidate")
         if not 0.0 <= self.holdout_fraction < 1.0:
             raise ValueError(f"holdout_fraction must be in [0, 1), got {self.holdout_fraction}")
 
@@ -195,36 +202,23 @@ class Updater:
         else:
             tr, ho = np.arange(len(data)), np.zeros(0, dtype=int)
         train, heldout = data.subset(tr), data.subset(ho)
-        candidate = incumbent.copy()
         memory = self.memory
         if c.method == "llpl":
             eta_d, eta_m = self.thresholds()
             mask = knowledge.screen(train.s, train.delta, memory, norm.mean, norm.std, eta_d)  # eq. (12)-(13)
             kept = train.subset(np.flatnonzero(mask))
-            fit = self._fit(candidate, kept, memory)
             new_memory, mem_stats = knowledge.update_memory(
                 memory, kept.s, kept.delta, norm.mean, norm.std, eta_m
             )
             record.update({"eta_D": eta_d, "eta_M": eta_m, "memory_update": _jsonable(mem_stats)})
         elif c.method == "lll":
             kept = train
-            fit = self._fit(candidate, kept, memory)
             extra = knowledge.random_memory(train, c.memory_fraction, self.rng)
             new_memory = _memory_cls().concat([memory, extra])
         else:  # "il": offline retraining on the demonstration plus all data driven so far
             kept = train
             self.driven.append(train)
-            everything = Samples.concat(([self.demo] if self.demo is not None else []) + self.driven)
-            start = self.initial.copy()  # retrained from the initial policy's weights, on all data
-            retrained, fit = train_il(everything, c.il, self.generator, steer_max=incumbent.steer_max,
-                                      window=incumbent.window, net=start.net,
-                                      normaliser=widen(start.normaliser, everything.s))  # fmt: skip
-            candidate = retrained
             new_memory = memory
-        if c.method != "il":
-            candidate.normaliser = widen(norm, kept.s)
-        candidate.meta = {**incumbent.meta, "trained_by": c.method, "parent": incumbent.meta.get("version")}
-        candidate.refresh()
         record.update(
             {
                 "screened": len(train),
@@ -235,22 +229,34 @@ class Updater:
                 if len(heldout)
                 else None,
                 "memory_size": len(new_memory.delta),
+            }
+        )
+        screening = time.perf_counter() - t0
+        # one candidate per update ("best": A-GEM's and rehearsal's), each trained and judged on its own
+        tried = [self._candidate(how, incumbent, kept, memory, heldout) for how in self._updates()]
+        passed = [t for t in tried if t["accepted"]]
+        chosen = min(passed, key=_merit) if passed else tried[0]
+        candidate, fit, accepted = chosen["policy"], chosen["fit"], chosen["accepted"]
+        if accepted or len(tried) == 1:
+            reasons, rejected_by = chosen["reasons"], chosen["rejected_by"]
+        else:  # every candidate refused: all their reasons; the first's kind of refusal
+            reasons = [f"{t['update']}: {r}" for t in tried for r in t["reasons"]]
+            rejected_by = tried[0]["rejected_by"]
+        record.update(
+            {
+                "update": chosen["update"],
                 "fit": _jsonable(
                     {k: v for k, v in fit.items() if k not in ("loss_new", "loss_mem", "config")}
                 ),
-                "train_seconds": time.perf_counter() - t0,
+                "train_seconds": screening + sum(t["train_seconds"] for t in tried),
+                "accepted": accepted,
+                "gate_reasons": reasons,
+                "rejected_by": rejected_by,
+                "gate": _jsonable(chosen["gate"]),
             }
         )
-        # no epoch beat the incumbent on the validation blocks: nothing was learned, nothing to publish
-        if c.use_gate and fit.get("best_epoch") == 0:
-            accepted, gate_stats, rejected_by = False, {}, "nothing_learned"
-            reasons = [f"no A-GEM epoch improved the validation blocks of the new data (MSE "
-                       f"{fit['val_mse'][0]:.4g} rad^2 unchanged) within the memory bound"]  # fmt: skip
-        else:  # the gate judges on the memory the candidate was constrained by, M_{i-1} (see learn.gate)
-            d = self._gate(candidate, incumbent, heldout, memory)
-            accepted, reasons, gate_stats, rejected_by = d.accepted, list(d.reasons), d.stats, d.rejected_by
-        record.update({"accepted": accepted, "gate_reasons": reasons, "rejected_by": rejected_by,
-                       "gate": _jsonable(gate_stats)})  # fmt: skip
+        if len(tried) > 1:
+            record["candidates"] = [_jsonable(_summary(t)) for t in tried]
         version = None
         if accepted:
             if self.store is not None:
@@ -266,12 +272,47 @@ class Updater:
         self.history.append(record)
         return UpdateResult(accepted, version, self.policy, record)
 
-    def _fit(self, candidate: Policy, kept: Samples, memory) -> dict:
+    def _updates(self) -> tuple[str, ...]:
+        """The ways the candidates are trained: "il" retrains; the others by `update` ("best": both)."""
+        if self.config.method == "il":
+            return ("il",)
+        return ("agem", "rehearsal") if self.config.update == "best" else (self.config.update,)
+
+    def _candidate(self, how: str, incumbent: Policy, kept: Samples, memory, heldout: Samples) -> dict:
+        """Train one candidate from the incumbent (`how`: agem | rehearsal | il) and put it to the gate."""
+        c, t0 = self.config, time.perf_counter()
+        if how == "il":  # offline retraining from the initial policy's weights on all data
+            everything = Samples.concat(([self.demo] if self.demo is not None else []) + self.driven)
+            start = self.initial.copy()
+            candidate, fit = train_il(everything, c.il, self.generator, steer_max=incumbent.steer_max,
+                                      window=incumbent.window, net=start.net,
+                                      normaliser=widen(start.normaliser, everything.s))  # fmt: skip
+        else:
+            candidate = incumbent.copy()
+            fit = self._fit(candidate, kept, memory, how)
+            candidate.normaliser = widen(incumbent.normaliser, kept.s)
+        candidate.meta = {**incumbent.meta, "trained_by": c.method, "parent": incumbent.meta.get("version")}
+        if how != "il":
+            candidate.meta["update"] = how
+        candidate.refresh()
+        seconds = time.perf_counter() - t0
+        # no epoch beat the incumbent on the validation blocks: nothing was learned, nothing to publish
+        if c.use_gate and fit.get("best_epoch") == 0:
+            accepted, gate, rejected_by = False, {}, "nothing_learned"
+            reasons = [f"no {how} epoch improved the validation blocks of the new data (MSE "
+                       f"{fit['val_mse'][0]:.4g} rad^2 unchanged) within the memory bound"]  # fmt: skip
+        else:  # the gate judges on the memory the candidate was constrained by, M_{i-1} (see learn.gate)
+            d = self._gate(candidate, incumbent, heldout, memory)
+            accepted, reasons, gate, rejected_by = d.accepted, list(d.reasons), d.stats, d.rejected_by
+        return {"update": how, "policy": candidate, "fit": fit, "train_seconds": seconds, "gate": gate,
+                "accepted": accepted, "reasons": reasons, "rejected_by": rejected_by}  # fmt: skip
+
+    def _fit(self, candidate: Policy, kept: Samples, memory, how: str) -> dict:
         """A-GEM on the kept data (eq. 9-11), or rehearsal (`_rehearse`) when `update` says so. With
         `select_epoch`, a share of the kept data's time blocks picks the A-GEM epoch to keep, among those
         the gate would not call forgetting (`agem_fit`)."""
         c, norm = self.config, candidate.normaliser
-        if c.update == "rehearsal":
+        if how == "rehearsal":
             return self._rehearse(candidate, kept, memory)
         fit_part, validation, tolerance = kept, None, None
         if c.select_epoch:
@@ -327,6 +368,29 @@ class Updater:
             candidate.predict, incumbent.predict, heldout, memory, incumbent.steer_max,
             closed_loop=closed, config=self._gate_settings(),
         )  # fmt: skip
+
+
+def _merit(tried: dict) -> float:
+    """How an accepted candidate ranks among several (lower is better): its mean |e_lat| in the gate's
+    closed-loop drive where there was one, else its MSE on the held-out data, else on the memory."""
+    gate = tried["gate"]
+    if isinstance(gate.get("closed_loop"), dict) and "candidate" in gate["closed_loop"]:
+        return float(gate["closed_loop"]["candidate"]["lateral_mean_abs"])
+    for name in ("held-out", "memory"):
+        if name in gate:
+            return float(gate[name]["mse_candidate"])
+    return math.inf
+
+
+def _summary(tried: dict) -> dict:
+    """What an update record keeps of each candidate when there were several."""
+    out = {k: tried[k] for k in ("update", "accepted", "rejected_by", "train_seconds")}
+    gate = tried["gate"]
+    out["heldout_mse"] = gate.get("held-out", {}).get("mse_candidate")
+    loop = gate.get("closed_loop")
+    out["closed_loop_lateral"] = loop["candidate"]["lateral_mean_abs"] if isinstance(loop, dict) and \
+        "candidate" in loop else None  # fmt: skip
+    return out
 
 
 def _rms(x: np.ndarray) -> float:
