@@ -66,3 +66,26 @@ def test_list_options_take_commas_and_repeats_alike():
         assert r.exit_code == 2, (argv, r.output)
         assert "nosuch" in r.output and "unknown" in r.output, (argv, r.output)
         assert "corpus,nosuch" not in r.output and "update,nosuch" not in r.output
+
+
+def test_bench_table_prints_every_update_figure_from_the_json_it_wrote():
+    import json
+
+    from rich.console import Console
+
+    from llpl.cli.bench import bench_table
+
+    update = {"incremental_seconds": 16.0, "llpl_update_s": 0.4, "memory_samples": 5000,
+              "rehearsal_update_s": 0.6, "rehearsal_update_s_by_memory": {5000: 0.6, 20000: 2.1},
+              "best_update_s": 1.1, "il_reached_llpl_loss": True, "il_retrain_s": 50.0,
+              "ratio_il_over_llpl": 125.0}  # fmt: skip
+    for r in ({"update": update}, json.loads(json.dumps({"update": update}))):  # in memory, and read back
+        console = Console(width=200, record=True)
+        console.print(bench_table(r))
+        cells = [ln.split("│") for ln in console.export_text().splitlines() if ln.count("│") == 4]
+        lines = {c[1].strip(): c[2].strip() for c in cells}
+        assert lines["rehearsal with a memory of 20,000"] == "2.10 s"
+        assert (
+            lines["both, the gate keeping one (--update best)"] == "1.10 s" and lines["IL / LLPL"] == "125x"
+        )
+        assert not any("memory of 5,000" in name for name in lines)  # the main row's size is not repeated

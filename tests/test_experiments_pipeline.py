@@ -192,6 +192,7 @@ def test_dlc_revisits_runs_the_scheme_its_lifelong_config_names(cache):
     from llpl.report.tables import dlc_revisits as revisit_table
 
     assert "LLL by A-GEM" in revisit_table(r)["title"]  # the report names the scheme that ran
+    assert "LLL by A-GEM or rehearsal, the gate's pick" in revisit_table({**r, "update": "best"})["title"]
 
 
 def test_dlc_revisits_miniature(cache, tmp_path):
@@ -304,10 +305,11 @@ def test_the_gap_variants_are_their_experiments_with_a_15_20_demonstration():
 
 
 def test_six_epochs_miniature(cache, tmp_path):
-    cfg = six_epochs.SixEpochConfig(
-        setup=TINY, iterations=2, il_retrain=ILConfig(max_epochs=2, stride=8), lifelong=SHORT_DRIVES
-    )
+    # update "best" needs the gate to choose: the ungated LLL lineage trains A-GEM's candidate alone
+    cfg = six_epochs.SixEpochConfig(setup=TINY, iterations=2, il_retrain=ILConfig(max_epochs=2, stride=8),
+                                    lifelong=replace(SHORT_DRIVES, update="best"))  # fmt: skip
     r = _json_round_trip(six_epochs.run(cfg, seeds=(0,), cache=cache))
+    assert r["per_seed"][0]["methods"]["lll"][0]["update"] == "agem"
     for m in ("il", "lll", "llpl"):
         rows = r["per_seed"][0]["methods"][m]
         assert [x["iteration"] for x in rows] == [1, 2]

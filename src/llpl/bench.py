@@ -238,12 +238,16 @@ def bench_update(config: BenchConfig) -> dict:
     result = updater.update(data)
     t_llpl = time.perf_counter() - t0
     candidate = result.policy
-    # the same update trained by rehearsal (LifelongConfig.update): eq. (8) on the memory plus the kept data
+    # the same update trained by rehearsal (LifelongConfig.update): eq. (8) on the memory plus the kept data;
+    # each epoch passes over all of M, so it is timed on a memory four times larger too
     rehearsal = replace(lifelong, update="rehearsal")
-    rehearsing = Updater(policy, memory, rehearsal, torch.Generator().manual_seed(1))
-    t0 = time.perf_counter()
-    rehearsing.update(data)
-    t_rehearsal = time.perf_counter() - t0
+    t_rehearsal = {}
+    for size in sorted({len(memory), min(4 * len(memory), len(demo))}):
+        m = memory if size == len(memory) else initial_memory(demo, size, np.random.default_rng(config.seed))
+        rehearsing = Updater(policy, m, rehearsal, torch.Generator().manual_seed(1))
+        t0 = time.perf_counter()
+        rehearsing.update(data)
+        t_rehearsal[size] = time.perf_counter() - t0
     # both candidates, the gate keeping the better (update "best"; gate on, without its closed-loop drives)
     both = Updater(
         policy, memory, replace(lifelong, update="best", use_gate=True), torch.Generator().manual_seed(1)
@@ -267,7 +271,9 @@ def bench_update(config: BenchConfig) -> dict:
         "incremental_samples": len(data),
         "llpl_update_s": t_llpl,
         "llpl_kept": result.record.get("kept"),
-        "rehearsal_update_s": t_rehearsal,
+        "memory_samples": len(memory),
+        "rehearsal_update_s": t_rehearsal[len(memory)],
+        "rehearsal_update_s_by_memory": t_rehearsal,
         "best_update_s": t_best,
         "il_retrain_s": t_il,
         "il_reached_llpl_loss": reached is not None,

@@ -59,6 +59,9 @@ def bench_table(r: dict) -> Table:
         row(f"LLPL update on {seconds:.0f} s of data", f"{u['llpl_update_s']:.2f} s", "< 1 s")
         if "rehearsal_update_s" in u:
             row("  the same by rehearsal (--update rehearsal)", f"{u['rehearsal_update_s']:.2f} s", "< 1 s")
+        for size, took in u.get("rehearsal_update_s_by_memory", {}).items():
+            if int(size) != u.get("memory_samples"):
+                row(f"  rehearsal with a memory of {int(size):,}", f"{took:.2f} s")
         if "best_update_s" in u:
             row("  both, the gate keeping one (--update best)", f"{u['best_update_s']:.2f} s")
         reached = "" if u["il_reached_llpl_loss"] else " (never reached the LLPL loss)"

@@ -209,8 +209,9 @@ def policy_list(store: FsPath = typer.Argument(..., help="knowledge store folder
         table.add_column(col)
     for v in st.versions():
         created = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(v["created"]))
-        table.add_row(str(v["id"]), str(v["parent"]), v["status"], created,
-                      str(v["meta"].get("trained_by", "")), v["sha256"][:12])  # fmt: skip
+        how = v["meta"].get("update")  # agem | rehearsal (versions before it was recorded: none)
+        trained = str(v["meta"].get("trained_by", "")) + (f" ({how})" if how else "")
+        table.add_row(str(v["id"]), str(v["parent"]), v["status"], created, trained, v["sha256"][:12])
     console.print(table)
     table = Table(title="updates")
     for col in ("id", "kind", "decision", "version", "screened", "kept", "memory", "time [s]", "reasons"):

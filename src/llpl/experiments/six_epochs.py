@@ -37,7 +37,7 @@ class SixEpochConfig:
     iterations: int = 6  # drives per method (paper: six)
     methods: tuple[str, ...] = ("il", "lll", "llpl")
     gated: tuple[str, ...] = ("llpl",)  # methods whose updates pass the update gate (the paper's baselines
-    # have none: IL retrains, direct LLL takes every update)
+    # have none: IL retrains, direct LLL takes every update; with update "best" those train A-GEM's alone)
     closed_loop: bool = True  # the gate's closed-loop check (gated methods only)
     lifelong: LifelongConfig = field(default_factory=LifelongConfig)
     il_retrain: ILConfig = field(default_factory=lambda: ILConfig(stride=4, max_epochs=40, patience=10))
@@ -60,7 +60,10 @@ def run(config: SixEpochConfig = SixEpochConfig(), seeds=(0,), cache=None, progr
         methods = {}
         for method in config.methods:
             gated = method in config.gated
-            lifelong = replace(config.lifelong, use_gate=gated, il=config.il_retrain)
+            update = config.lifelong.update
+            if not gated and update == "best":  # no gate to choose a candidate: the paper's A-GEM alone
+                update = "agem"
+            lifelong = replace(config.lifelong, use_gate=gated, il=config.il_retrain, update=update)
             updater = lifelong_updater(prepared, setup, method, lifelong, seed)
             rows = []
             memory_before = len(updater.memory)
@@ -102,6 +105,7 @@ def run(config: SixEpochConfig = SixEpochConfig(), seeds=(0,), cache=None, progr
                             "accepted": u["accepted"],
                             "gate_reasons": u["gate_reasons"],
                             "rejected_by": u["rejected_by"],
+                            "update": u.get("update"),  # how the kept candidate was trained
                         }
                     )
                     memory_before = memory_after

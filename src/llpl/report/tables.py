@@ -8,6 +8,9 @@ import math
 
 import numpy as np
 
+# how the lifelong candidates were trained (LifelongConfig.update), in a table title
+UPDATE_NAMES = {"agem": "A-GEM", "rehearsal": "rehearsal", "best": "A-GEM or rehearsal, the gate's pick"}
+
 
 def num(x, digits: int = 3) -> str:
     if x is None:
@@ -113,7 +116,7 @@ def dlc_revisits(result: dict) -> dict:
         )
     scheme = result.get("method", "llpl").upper()  # results from before the field: LLPL with A-GEM
     if scheme != "IL":
-        scheme += f" by {'A-GEM' if result.get('update', 'agem') == 'agem' else result['update']}"
+        scheme += f" by {UPDATE_NAMES.get(result.get('update', 'agem'), result.get('update'))}"
     return table(
         f"Double lane change revisits ({result['track']}, {scheme}, {s['updates_accepted']} of "
         f"{s['updates']} updates accepted, {s['completed']} of {len(result['seeds'])} seeds completed every "
