@@ -160,6 +160,27 @@ def test_il_method_retrains_on_demonstration_plus_everything_driven(rough_policy
     assert res.record["fit"]["samples"] == len(demo) + 2 * res.record["screened"]
 
 
+def test_an_il_retraining_best_at_its_first_epoch_goes_to_the_gate(rough_policy, monkeypatch):
+    # train_il counts epochs from 0: its best epoch 0 is a trained candidate, not "nothing learned"
+    import llpl.learn.lifelong as lifelong
+    from llpl.learn.knowledge import initial_memory
+
+    real = lifelong.train_il
+
+    def first_epoch_best(*args, **kwargs):
+        policy, stats = real(*args, **kwargs)
+        return policy, {**stats, "best_epoch": 0}
+
+    monkeypatch.setattr(lifelong, "train_il", first_epoch_best)
+    pol, demo = rough_policy
+    cfg = LifelongConfig(method="il", il=ILConfig(max_epochs=2))
+    up = Updater(
+        pol.copy(), initial_memory(demo, fraction=0.1), cfg, torch.Generator().manual_seed(0), demo=demo
+    )
+    rec = up.update(_arcs(1600, np.random.default_rng(4), t0=50.0)).record
+    assert rec["rejected_by"] != "nothing_learned" and "held-out" in rec["gate"], rec["gate_reasons"]
+
+
 def _obs(t, steer, section=0, speed=10.0):
     return Observation(
         t, 0.0, 0.0, 0.0, speed, 0.01, 0.0, 0.0, steer, 0.0, 0.0, 0.0, 0.0, 10.0, section, 0, None

@@ -296,10 +296,11 @@ class Updater:
             candidate.meta["update"] = how
         candidate.refresh()
         seconds = time.perf_counter() - t0
-        # no epoch beat the incumbent on the validation blocks: nothing was learned, nothing to publish
-        if c.use_gate and fit.get("best_epoch") == 0:
+        # no A-GEM epoch beat the incumbent on the validation blocks: nothing was learned, nothing to publish
+        # (agem_fit's epochs count from 1; rehearsal's are counted so too; train_il's from 0, the first one)
+        if c.use_gate and how == "agem" and fit.get("best_epoch") == 0:
             accepted, gate, rejected_by = False, {}, "nothing_learned"
-            reasons = [f"no {how} epoch improved the validation blocks of the new data (MSE "
+            reasons = [f"no A-GEM epoch improved the validation blocks of the new data (MSE "
                        f"{fit['val_mse'][0]:.4g} rad^2 unchanged) within the memory bound"]  # fmt: skip
         else:  # the gate judges on the memory the candidate was constrained by, M_{i-1} (see learn.gate)
             d = self._gate(candidate, incumbent, heldout, memory)
