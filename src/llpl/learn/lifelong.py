@@ -371,12 +371,23 @@ class Updater:
         )  # fmt: skip
 
 
+def _loop_lateral(gate: dict) -> float | None:
+    """The candidate's mean |e_lat| [m] in the gate's closed-loop drive (None: it was not driven)."""
+    loop = gate.get("closed_loop")
+    return (
+        float(loop["candidate"]["lateral_mean_abs"])
+        if isinstance(loop, dict) and "candidate" in loop
+        else None
+    )
+
+
 def _merit(tried: dict) -> float:
     """How an accepted candidate ranks among several (lower is better): its mean |e_lat| in the gate's
     closed-loop drive where there was one, else its MSE on the held-out data, else on the memory."""
     gate = tried["gate"]
-    if isinstance(gate.get("closed_loop"), dict) and "candidate" in gate["closed_loop"]:
-        return float(gate["closed_loop"]["candidate"]["lateral_mean_abs"])
+    lateral = _loop_lateral(gate)
+    if lateral is not None:
+        return lateral
     for name in ("held-out", "memory"):
         if name in gate:
             return float(gate[name]["mse_candidate"])
@@ -386,11 +397,8 @@ def _merit(tried: dict) -> float:
 def _summary(tried: dict) -> dict:
     """What an update record keeps of each candidate when there were several."""
     out = {k: tried[k] for k in ("update", "accepted", "rejected_by", "train_seconds")}
-    gate = tried["gate"]
-    out["heldout_mse"] = gate.get("held-out", {}).get("mse_candidate")
-    loop = gate.get("closed_loop")
-    out["closed_loop_lateral"] = loop["candidate"]["lateral_mean_abs"] if isinstance(loop, dict) and \
-        "candidate" in loop else None  # fmt: skip
+    out["heldout_mse"] = tried["gate"].get("held-out", {}).get("mse_candidate")
+    out["closed_loop_lateral"] = _loop_lateral(tried["gate"])
     return out
 
 
