@@ -103,7 +103,7 @@ def test_path_extracted_from_a_constant_turn_has_its_curvature():
     np.testing.assert_allclose(inner, r / v, rtol=1e-3)
 
 
-def test_bag_written_by_the_experiment_imports_to_the_same_values(tmp_path):
+def test_bag_written_by_the_experiment_imports_to_the_same_values(tmp_path, monkeypatch):
     from llpl.types import Log
 
     ti = np.arange(0.0, 3.0, 0.01) + 1e-4 * np.sin(np.arange(300))  # jittered stamps
@@ -120,6 +120,21 @@ def test_bag_written_by_the_experiment_imports_to_the_same_values(tmp_path):
     np.testing.assert_allclose(got["speed"]["speed"], 10 + ti, atol=1e-12)
     with pytest.raises(FileExistsError):
         field_logs.write_bag(log, bag)
+    # published through a folder of its own: when another run sharing the cache publishes the same bag
+    # first, this one keeps that bag and drops its own copy instead of failing or mixing the two
+    real = field_logs.write_bag
+
+    def another_run_finishes_first(log, folder, **kw):
+        real(log, tmp_path / "winner", **kw)
+        (tmp_path / "winner").rename(tmp_path / "shared")
+        return real(log, folder, **kw)
+
+    field_logs.publish_bag(log, tmp_path / "mine")
+    assert (tmp_path / "mine" / "metadata.yaml").exists()
+    monkeypatch.setattr(field_logs, "write_bag", another_run_finishes_first)
+    field_logs.publish_bag(log, tmp_path / "shared")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bag", "mine", "shared"]
+    assert field_logs.import_bag(tmp_path / "shared", common.Setup())["imu"]["t"].size == ti.size
 
 
 def test_a_plant_breakdown_ends_the_run_as_lost_instead_of_raising(bmw):
@@ -367,8 +382,9 @@ def test_field_logs_miniature(tmp_path, monkeypatch):
     real = lifelong.closed_loop_check
     monkeypatch.setattr(lifelong, "closed_loop_check", spy)
     cfg = field_logs.FieldConfig(
-        setup=TINY, initial_minutes=0.5, updates=1, update_seconds=15.0, eval_seconds=10.0
-    )
+        setup=TINY, initial_minutes=0.5, updates=1, update_seconds=15.0, eval_seconds=10.0,
+        heldout_seconds=10.0,
+    )  # fmt: skip
     r = _json_round_trip(field_logs.run(cfg, seeds=(0,), cache=tmp_path))
     assert len(stretches) == len(r["per_seed"][0]["updates"]) == 1
     assert 100.0 < stretches[0].length < 15.0 * 25.0  # about 15 s of logged driving
@@ -376,6 +392,25 @@ def test_field_logs_miniature(tmp_path, monkeypatch):
     assert (tmp_path / s["bags"]["initial"].split("/")[-2] / "initial" / "metadata.yaml").exists()
     assert s["initial_samples"] > 1000 and s["further_samples"] > 500
     assert set(s["eval"]) == {"il", "llpl"} and "synthetic" in r["note"]
+    # the held-out path: a log of its own (its own bag), driven by both policies, another road than the first
+    assert (tmp_path / s["bags"]["heldout"].split("/")[-2] / "heldout-10s" / "metadata.yaml").exists()
+    assert set(s["eval_heldout"]) == {"il", "llpl"}
+    held, logged = s["eval_heldout"]["il"], s["eval"]["il"]
+    assert math.isfinite(held["lateral_mean_abs"]) and held["lateral_mean_abs"] != logged["lateral_mean_abs"]
+    want = 100 * (s["eval_heldout"]["llpl"]["lateral_mean_abs"] / held["lateral_mean_abs"] - 1)
+    assert s["reduction_lateral_heldout"] == pytest.approx(want)
+    assert r["summary"]["reduction_lateral_heldout"]["n"] == 1
+    # the report's table has both evaluations; a result from before the held-out path has the first alone
+    from llpl.report.tables import field_logs as field_table
+
+    assert [row[0] for row in field_table(r)["rows"]] == [
+        "il", "llpl", "LLPL vs IL [%]",
+        "il, held-out path", "llpl, held-out path", "LLPL vs IL, held-out path [%]",
+    ]  # fmt: skip
+    old = {**r, "per_seed": [{k: v for k, v in s.items() if "heldout" not in k}]}
+    assert len(field_table(old)["rows"]) == 3 and "held-out" not in field_table(old)["title"]
+    row = next(c for c in paper.compare({"field_logs": old}) if c["key"] == "field_lateral_heldout")
+    assert row["status"] == "n/a"
     assert len(s["raw"]["t"]) > 100 and len(s["raw"]["steer_t"]) < len(s["raw"]["t"])  # 10 Hz vs 100 Hz
 
 

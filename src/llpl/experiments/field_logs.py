@@ -17,18 +17,34 @@ IL trains on the first `initial_minutes`; LLPL starts from the same policy and i
 nominal (simulated) vehicle, along a path extracted from the logs: the dead-reckoned trajectory (speed and
 IMU yaw rate) of a stretch of the further driving, smoothed into a `Path`. Paper: LLPL -23.30 % lateral and
 -21.64 % heading deviation against IL.
+
+That path lies in the stretch the first update learned from (and its gate re-drove), as in the paper. So
+both are also evaluated on a held-out path (`heldout_seconds`): one dead-reckoned from a field log of its
+own, recorded with a seed of its own, that neither policy learned from and no gate drove: whether what the
+updates learned holds on a road they did not see.
 """
 
 from __future__ import annotations
 
 import math
+import os
+import shutil
 from dataclasses import dataclass, field, replace
 from pathlib import Path as FsPath
 
 import numpy as np
 import torch
 
-from llpl.experiments.common import Progress, Setup, lifelong_updater, spread, trace, update_summary
+from llpl.experiments.common import (
+    Prepared,
+    Progress,
+    Setup,
+    lifelong_updater,
+    reduction,
+    spread,
+    trace,
+    update_summary,
+)
 from llpl.learn.lifelong import LifelongConfig
 from llpl.sim.rollout import rollout
 from llpl.types import Log
@@ -60,6 +76,8 @@ class FieldConfig:
     # dead-reckoned from the logged stretch the update learns from (as the other experiments re-drive the
     # stretch just driven); off: the gate judges on held-out blocks of the same noisy logs alone
     closed_loop: bool = True
+    # the held-out evaluation path: this many seconds of a field log that no policy learns from [s]; 0: none
+    heldout_seconds: float = 60.0
 
 
 def field_overrides(setup: Setup, config: FieldConfig) -> dict[str, float]:
@@ -181,6 +199,22 @@ def write_bag(log: Log, folder: str | FsPath, latency: float = 0.004, seed: int 
     return folder
 
 
+def publish_bag(log: Log, bag: FsPath, seed: int = 0) -> None:
+    """`write_bag` into a folder of this process's own, then renamed to `bag`: a bag appears complete or not
+    at all, and two runs sharing a cache never write into one folder (the first to finish wins; the other
+    drops its copy)."""
+    tmp = bag.with_name(f".{bag.name}.{os.getpid()}.tmp")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    write_bag(log, tmp, seed=seed)
+    try:
+        tmp.rename(bag)
+    except OSError:
+        if not bag.exists():
+            raise
+        shutil.rmtree(tmp)
+
+
 def import_bag(folder: FsPath, setup: Setup) -> Log:
     """The bag through the project's importer (what a user does with their own bag)."""
     from llpl.data.importers import import_rosbag
@@ -219,10 +253,8 @@ def extract_path(log: Log, seconds: float, smoothing: float, start: float = 5.0)
 
 def run(config: FieldConfig = FieldConfig(), seeds=(0,), cache=None, progress: Progress = None) -> dict:
     from llpl.data.features import samples_from_log
-    from llpl.experiments.common import Prepared
     from llpl.learn.imitation import train_il
     from llpl.learn.lifelong import closed_loop_check
-    from llpl.policy.controller import PolicyController
     from llpl.sim.rollout import SimConfig
 
     setup = config.setup
@@ -230,7 +262,7 @@ def run(config: FieldConfig = FieldConfig(), seeds=(0,), cache=None, progress: P
     sim = SimConfig(model=setup.model)
     work = FsPath(cache) if cache is not None else FsPath("out/field-logs")
     per_seed = []
-    steps = 4 * len(seeds)
+    steps = (4 + (config.heldout_seconds > 0)) * len(seeds)  # a tick per bag, training, updates, evaluation
     done = 0
 
     def tick():
@@ -248,17 +280,14 @@ def run(config: FieldConfig = FieldConfig(), seeds=(0,), cache=None, progress: P
             "further": config.updates * config.update_seconds / 60.0,
         }
         minutes["further"] = max(minutes["further"], (config.eval_seconds + 10.0) / 60.0)
+        if config.heldout_seconds > 0:  # its own seed (10_000 * 3 + seed): a road no policy learns from
+            bags["heldout"] = folder / f"heldout-{config.heldout_seconds:g}s"
+            minutes["heldout"] = (config.heldout_seconds + 10.0) / 60.0
         logs = {}
         for k, (name, bag) in enumerate(bags.items()):
             if not bag.exists():
                 log = record_field_log(minutes[name], setup, config, seed=10_000 * (k + 1) + seed)
-                tmp = bag.with_name(f".{bag.name}.tmp")
-                if tmp.exists():
-                    import shutil
-
-                    shutil.rmtree(tmp)
-                write_bag(log, tmp, seed=seed)
-                tmp.rename(bag)  # a bag appears complete or not at all
+                publish_bag(log, bag, seed)
             logs[name] = import_bag(bag, setup)
             tick()
         demo = samples_from_log(logs["initial"], window=setup.window)
@@ -286,22 +315,14 @@ def run(config: FieldConfig = FieldConfig(), seeds=(0,), cache=None, progress: P
             res = updater.update(chunk)
             records.append(update_summary(res.record))
         tick()
+        policies = {"il": policy, "llpl": updater.policy}
         path = extract_path(logs["further"], config.eval_seconds, config.path_smoothing)
-        evals = {}
-        for name, pol in (("il", policy), ("llpl", updater.policy)):
-            r = rollout(path, vehicle, PolicyController(pol, vehicle), sim, seed=seed)
-            m = r.metrics["all"]
-            evals[name] = {
-                "completed": r.completed,
-                "lateral_mean_abs": m["lateral_mean_abs"],
-                "heading_mean_abs": m["heading_mean_abs"],
-                "lateral_rmse": m["lateral_rmse"],
-                "steer_rate_rms": m["steer_rate_rms"],
-                "trace": trace(r.log, 5),
-            }
+        evals = evaluate(policies, path, vehicle, sim, seed)
+        heldout = None
+        if "heldout" in logs:
+            held_path = extract_path(logs["heldout"], config.heldout_seconds, config.path_smoothing)
+            heldout = evaluate(policies, held_path, vehicle, sim, seed)
         tick()
-        from llpl.experiments.common import reduction
-
         imu = logs["initial"]["imu"]
         sl = slice(0, min(len(imu["t"]), 3000))  # 30 s of the raw imported IMU for Fig. 13
         st = logs["initial"]["steering"]
@@ -327,6 +348,12 @@ def run(config: FieldConfig = FieldConfig(), seeds=(0,), cache=None, progress: P
                 "reduction_heading": reduction(
                     evals["llpl"]["heading_mean_abs"], evals["il"]["heading_mean_abs"]
                 ),
+                "eval_heldout": heldout,
+                "reduction_lateral_heldout": reduction(
+                    heldout["llpl"]["lateral_mean_abs"], heldout["il"]["lateral_mean_abs"]
+                )
+                if heldout
+                else math.nan,
                 "raw": {
                     "t": np.round(imu["t"][sl] - imu["t"][0], 3).tolist(),
                     "yaw_rate": np.round(imu["yaw_rate"][sl], 4).tolist(),
@@ -342,6 +369,9 @@ def run(config: FieldConfig = FieldConfig(), seeds=(0,), cache=None, progress: P
         "il_lateral": spread(s["eval"]["il"]["lateral_mean_abs"] for s in per_seed),
         "llpl_lateral": spread(s["eval"]["llpl"]["lateral_mean_abs"] for s in per_seed),
         "completed": {m: sum(s["eval"][m]["completed"] for s in per_seed) for m in ("il", "llpl")},
+        "reduction_lateral_heldout": spread(
+            s["reduction_lateral_heldout"] for s in per_seed if s["eval_heldout"] is not None
+        ),
         "updates_accepted": sum(bool(u["accepted"]) for s in per_seed for u in s["updates"]),
         "updates": sum(len(s["updates"]) for s in per_seed),
     }
@@ -354,6 +384,25 @@ def run(config: FieldConfig = FieldConfig(), seeds=(0,), cache=None, progress: P
         "summary": summary,
         "note": "synthetic field logs (simulated), not real ones",
     }
+
+
+def evaluate(policies: dict, path, vehicle, sim, seed: int) -> dict:
+    """Each policy drives `path` on the simulated vehicle: its metrics and a trace."""
+    from llpl.policy.controller import PolicyController
+
+    out = {}
+    for name, pol in policies.items():
+        r = rollout(path, vehicle, PolicyController(pol, vehicle), sim, seed=seed)
+        m = r.metrics["all"]
+        out[name] = {
+            "completed": r.completed,
+            "lateral_mean_abs": m["lateral_mean_abs"],
+            "heading_mean_abs": m["heading_mean_abs"],
+            "lateral_rmse": m["lateral_rmse"],
+            "steer_rate_rms": m["steer_rate_rms"],
+            "trace": trace(r.log, 5),
+        }
+    return out
 
 
 def to_small(stats: dict) -> dict:

@@ -183,6 +183,16 @@ CLAIMS: tuple[Claim, ...] = (
         _seeds("reduction_lateral"),
     ),
     Claim(
+        "field_lateral_heldout",
+        "field_logs",
+        "Synthetic field logs: lateral deviation on a held-out path, LLPL vs IL (ours; the paper evaluates "
+        "on the logged path)",
+        -23.30,
+        "%",
+        "reduction",
+        lambda r: [s.get("reduction_lateral_heldout", math.nan) for s in r["per_seed"]],
+    ),
+    Claim(
         "field_heading",
         "field_logs",
         "Synthetic field logs: heading deviation, LLPL vs IL (Fig. 14)",

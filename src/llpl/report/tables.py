@@ -252,25 +252,33 @@ def fixed_scenario(result: dict) -> dict:
 
 
 def field_logs(result: dict) -> dict:
-    rows = []
-    for m in ("il", "llpl"):
-        lat = [s["eval"][m]["lateral_mean_abs"] for s in result["per_seed"]]
-        head = [s["eval"][m]["heading_mean_abs"] for s in result["per_seed"]]
-        from llpl.experiments.common import spread
+    from llpl.experiments.common import reduction, spread
 
-        rows.append(
-            [
-                m,
-                med(spread(lat)),
-                med(spread(head), 3, 180 / math.pi),
-                f"{result['summary']['completed'][m]} of {len(result['seeds'])}",
-            ]
-        )
     s = result["summary"]
-    rows.append(["LLPL vs IL [%]", med(s["reduction_lateral"]), med(s["reduction_heading"]), ""])
+    rows = []
+    # the path from the logs the updates learned from, and (results since it was added) the held-out one
+    for key, where in (("eval", ""), ("eval_heldout", ", held-out path")):
+        evals = [x[key] for x in result["per_seed"] if x.get(key)]
+        if not evals:
+            continue
+        for m in ("il", "llpl"):
+            rows.append(
+                [
+                    m + where,
+                    med(spread(e[m]["lateral_mean_abs"] for e in evals)),
+                    med(spread(e[m]["heading_mean_abs"] for e in evals), 3, 180 / math.pi),
+                    f"{sum(e[m]['completed'] for e in evals)} of {len(evals)}",
+                ]
+            )
+        lat, head = (
+            spread(reduction(e["llpl"][k], e["il"][k]) for e in evals)
+            for k in ("lateral_mean_abs", "heading_mean_abs")
+        )
+        rows.append([f"LLPL vs IL{where} [%]", med(lat), med(head), ""])
     return table(
-        f"Synthetic field logs (simulated, not real): evaluation on the path extracted from the logs "
-        f"({s['updates_accepted']} of {s['updates']} updates accepted)",
+        "Synthetic field logs (simulated, not real): evaluation on the path extracted from the logs "
+        + ("and on a held-out path from a log no policy learned from " if len(rows) > 3 else "")
+        + f"({s['updates_accepted']} of {s['updates']} updates accepted)",
         ["policy", "mean |e_lat| [m]", "mean |e_psi| [deg]", "completed"],
         rows,
     )
