@@ -411,6 +411,11 @@ def test_field_logs_miniature(tmp_path, monkeypatch):
     assert len(field_table(old)["rows"]) == 3 and "held-out" not in field_table(old)["title"]
     row = next(c for c in paper.compare({"field_logs": old}) if c["key"] == "field_lateral_heldout")
     assert row["status"] == "n/a"
+    # the figure draws the held-out drives in a row of their own
+    from llpl.report.figures import field_logs_figure
+
+    assert s["heldout_path"]["length"] > 0 and len(s["heldout_path"]["x"]) > 2
+    assert len(field_logs_figure(r).axes) == 9 and len(field_logs_figure(old).axes) == 6
     assert len(s["raw"]["t"]) > 100 and len(s["raw"]["steer_t"]) < len(s["raw"]["t"])  # 10 Hz vs 100 Hz
 
 

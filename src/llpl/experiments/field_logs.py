@@ -336,12 +336,9 @@ def run(config: FieldConfig = FieldConfig(), seeds=(0,), cache=None, progress: P
                 "further_samples": len(further),
                 "il": to_small(stats),
                 "updates": records,
-                "path": {
-                    "x": np.round(path.x[::10], 2).tolist(),
-                    "y": np.round(path.y[::10], 2).tolist(),
-                    "length": path.length,
-                },
+                "path": path_points(path),
                 "eval": evals,
+                "heldout_path": path_points(held_path) if heldout else None,
                 "reduction_lateral": reduction(
                     evals["llpl"]["lateral_mean_abs"], evals["il"]["lateral_mean_abs"]
                 ),
@@ -384,6 +381,12 @@ def run(config: FieldConfig = FieldConfig(), seeds=(0,), cache=None, progress: P
         "summary": summary,
         "note": "synthetic field logs (simulated), not real ones",
     }
+
+
+def path_points(path) -> dict:
+    """Every 10th point of a path and its length, for the figures."""
+    x, y = np.round(path.x[::10], 2).tolist(), np.round(path.y[::10], 2).tolist()
+    return {"x": x, "y": y, "length": path.length}
 
 
 def evaluate(policies: dict, path, vehicle, sim, seed: int) -> dict:

@@ -306,30 +306,36 @@ def fixed_scenario_figure(result: dict):
 
 def field_logs_figure(result: dict):
     """Fig. 13-14: a stretch of the imported synthetic field log (IMU yaw rate, lateral acceleration, the
-    10 Hz steering), the path extracted from the logs, and the deviations of IL and LLPL along it."""
+    10 Hz steering), the path extracted from the logs, and the deviations of IL and LLPL along it; below,
+    the same on the held-out path (results that have one)."""
     seed = result["per_seed"][0]
     raw = seed["raw"]
-    fig, ax = plt.subplots(2, 3, figsize=(15, 7))
+    drives = [("path", "eval", "path from the logs (Fig. 14a)", " (Fig. 14b)", " (Fig. 14c)")]
+    if seed.get("eval_heldout"):
+        drives.append(("heldout_path", "eval_heldout", "held-out path (from a log nothing learned)", "", ""))
+    fig, ax = plt.subplots(1 + len(drives), 3, figsize=(15, 3.5 * (1 + len(drives))))
     ax[0, 0].plot(raw["t"], raw["yaw_rate"], lw=0.6)
     ax[0, 0].set(xlabel="t [s]", ylabel="yaw rate [rad/s]", title="synthetic field log: IMU 100 Hz (Fig. 13)")
     ax[0, 1].plot(raw["t"], raw["accel_y"], lw=0.6)
     ax[0, 1].set(xlabel="t [s]", ylabel="lateral accel. [m/s²]", title="IMU lateral acceleration")
     ax[0, 2].step(raw["steer_t"], raw["steer"], where="post", lw=0.8)
     ax[0, 2].set(xlabel="t [s]", ylabel="steering [rad]", title="steering 10 Hz")
-    ax[1, 0].plot(seed["path"]["x"], seed["path"]["y"], "k--", lw=1, label="extracted path")
-    for m, ev in seed["eval"].items():
-        tr = ev["trace"]
-        ax[1, 0].plot(tr["x"], tr["y"], lw=0.8, label=m)
-        ax[1, 1].plot(tr["s"], tr["e_lat"], lw=0.8, label=m)
-        ax[1, 2].plot(tr["s"], np.degrees(tr["e_psi"]), lw=0.8, label=m)
-    ax[1, 0].set(xlabel="x [m]", ylabel="y [m]", title="path from the logs (Fig. 14a)")
-    ax[1, 0].axis("equal")
-    ax[1, 1].set(xlabel="s [m]", ylabel="lateral dev. [m]", title="lateral (Fig. 14b)")
-    ax[1, 2].set(xlabel="s [m]", ylabel="heading dev. [deg]", title="heading (Fig. 14c)")
+    for row, (path_key, eval_key, title, lat, head) in enumerate(drives, start=1):
+        a = ax[row]
+        a[0].plot(seed[path_key]["x"], seed[path_key]["y"], "k--", lw=1, label="extracted path")
+        for m, ev in seed[eval_key].items():
+            tr = ev["trace"]
+            a[0].plot(tr["x"], tr["y"], lw=0.8, label=m)
+            a[1].plot(tr["s"], tr["e_lat"], lw=0.8, label=m)
+            a[2].plot(tr["s"], np.degrees(tr["e_psi"]), lw=0.8, label=m)
+        a[0].set(xlabel="x [m]", ylabel="y [m]", title=title)
+        a[0].axis("equal")
+        a[1].set(xlabel="s [m]", ylabel="lateral dev. [m]", title="lateral" + lat)
+        a[2].set(xlabel="s [m]", ylabel="heading dev. [deg]", title="heading" + head)
+        for b in a:
+            b.legend(fontsize=8)
     for a in ax.flat:
         a.grid(alpha=0.3)
-    for a in ax[1]:
-        a.legend(fontsize=8)
     fig.tight_layout()
     return fig
 
