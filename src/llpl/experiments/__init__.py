@@ -89,7 +89,12 @@ def configs(
             ac_steps_per_update=100,
         )
         out["field_logs"] = replace(
-            out["field_logs"], initial_minutes=2.0, updates=2, update_seconds=30.0, eval_seconds=30.0
+            out["field_logs"],
+            initial_minutes=2.0,
+            updates=2,
+            update_seconds=30.0,
+            eval_seconds=30.0,
+            heldout_seconds=30.0,
         )
     elif scale == "full":
         out["fixed_scenario"] = replace(
