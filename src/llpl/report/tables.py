@@ -256,7 +256,8 @@ def field_logs(result: dict) -> dict:
 
     s = result["summary"]
     rows = []
-    # the path from the logs the updates learned from, and (results since it was added) the held-out one
+    held = any(x.get("eval_heldout") for x in result["per_seed"])  # results from before it have none
+    # the path from the logs the updates learned from, and the held-out one
     for key, where in (("eval", ""), ("eval_heldout", ", held-out path")):
         evals = [x[key] for x in result["per_seed"] if x.get(key)]
         if not evals:
@@ -277,7 +278,7 @@ def field_logs(result: dict) -> dict:
         rows.append([f"LLPL vs IL{where} [%]", med(lat), med(head), ""])
     return table(
         "Synthetic field logs (simulated, not real): evaluation on the path extracted from the logs "
-        + ("and on a held-out path from a log no policy learned from " if len(rows) > 3 else "")
+        + ("and on a held-out path from a log no policy learned from " if held else "")
         + f"({s['updates_accepted']} of {s['updates']} updates accepted)",
         ["policy", "mean |e_lat| [m]", "mean |e_psi| [deg]", "completed"],
         rows,
