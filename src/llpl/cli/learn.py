@@ -178,9 +178,9 @@ def evolve(
     tmp.replace(out / "results.json")
     store.close()
     first, last = summary["iterations"][0]["metrics"]["all"], summary["iterations"][-1]["metrics"]["all"]
-    console.print(
-        f"mean |e_lat| {first['lateral_mean_abs']:.3f} m -> {last['lateral_mean_abs']:.3f} m; wrote {out}/"
-    )
+    a, b = first["lateral_mean_abs"], last["lateral_mean_abs"]
+    change = f" ({100 * (b / a - 1):+.1f} %)" if a > 0 else ""
+    console.print(f"mean |e_lat| {a:.4g} m -> {b:.4g} m{change}; wrote {out}/")
 
 
 def _open(store: FsPath):
@@ -193,11 +193,15 @@ def _open(store: FsPath):
 
 
 def _short(reasons: list[str], width: int = 60) -> str:
-    """The first reason, cut to `width`, and how many more (`llpl policy show` has them all)."""
+    """The first reason, cut to `width`, and how many more (`llpl policy show --update ID` has them all)."""
     if not reasons:
         return ""
     first = reasons[0] if len(reasons[0]) <= width else reasons[0][: width - 1] + "…"
     return first + (f" (+{len(reasons) - 1} more)" if len(reasons) > 1 else "")
+
+
+def _cell(value) -> str:
+    return "–" if value is None else str(value)
 
 
 @policy_app.command("list")
@@ -211,16 +215,19 @@ def policy_list(store: FsPath = typer.Argument(..., help="knowledge store folder
         created = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(v["created"]))
         how = v["meta"].get("update")  # agem | rehearsal (versions before it was recorded: none)
         trained = str(v["meta"].get("trained_by", "")) + (f" ({how})" if how else "")
-        table.add_row(str(v["id"]), str(v["parent"]), v["status"], created, trained, v["sha256"][:12])
+        table.add_row(str(v["id"]), _cell(v["parent"]), v["status"], created, trained, v["sha256"][:12])
     console.print(table)
-    table = Table(title="updates")
-    for col in ("id", "kind", "decision", "version", "screened", "kept", "memory", "time [s]", "reasons"):
+    table = Table(title="updates (llpl policy show STORE --update ID: one in full)")
+    for col in ("id", "decision", "version", "screened", "kept", "memory", "time [s]", "reasons"):
         table.add_column(col)
     for u in st.updates():
         t = u["update_time"]
-        table.add_row(str(u["id"]), u["kind"], u["decision"], str(u["version"]), str(u["screened"]),
-                      str(u["kept"]), str(u["memory_size"]), "" if t is None else f"{t:.2f}",
-                      _short(u["reasons"]))  # fmt: skip
+        rollback = [u["record"]["reason"]] if u["record"].get("reason") else []
+        cells = (u["version"], u["screened"], u["kept"], u["memory_size"])
+        time_s = "–" if t is None else f"{t:.2f}"
+        table.add_row(
+            str(u["id"]), u["decision"], *map(_cell, cells), time_s, _short(u["reasons"] or rollback)
+        )
     console.print(table)
     st.close()
 
@@ -229,27 +236,42 @@ def policy_list(store: FsPath = typer.Argument(..., help="knowledge store folder
 def policy_show(
     store: FsPath = typer.Argument(..., help="knowledge store folder"),
     version: int = typer.Option(None, help="version id (default: the incumbent)"),
+    update: int = typer.Option(None, help="an update id of `llpl policy list`: its whole record instead"),
 ):
-    """Settings, normaliser, metadata and memory size of one version."""
+    """Settings, normaliser, metadata and memory size of one version, or one update's whole record."""
     from llpl.policy.mlp import Policy
 
     st = _open(store)
+    if update is not None:
+        rows = [u for u in st.updates() if u["id"] == update]
+        st.close()
+        if not rows:
+            _fail(f"{store}: no update {update} (llpl policy list shows the ids)")
+        row = rows[0]
+        row["created"] = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(row["created"]))
+        console.print_json(json.dumps(row, default=str))
+        return
     try:
         if version is None:
-            version, data, _ = st.incumbent()
+            version, data, meta = st.incumbent()
         else:
-            data, _ = st.load_version(version)
+            data, meta = st.load_version(version)
         pol = Policy.from_bytes(data, f"{store} version {version}")
         mem = st.memory(version)
+        row = next(v for v in st.versions() if v["id"] == version)
     except Exception as exc:
         _fail(str(exc))
     n = pol.normaliser
     info = {
         "version": version,
+        "status": row["status"],
+        "parent": row["parent"],
+        "created": time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(row["created"])),
         "settings": pol.settings(),
         "normaliser": {k: getattr(n, k).round(6).tolist() for k in ("mean", "std", "lo", "hi")},
         "memory_samples": len(mem),
-        "meta": pol.meta,
+        "meta": {**pol.meta, **meta},  # the file's own and what the store recorded with it
+        "metrics": row["metrics"],
     }
     console.print_json(json.dumps(info, default=str))
     st.close()

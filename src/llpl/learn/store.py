@@ -149,7 +149,8 @@ class KnowledgeStore:
                 raise StoreError(f"cannot create knowledge store folder {self.folder}: {e.strerror}") from e
         elif not self.path.exists():
             raise StoreError(
-                f"no knowledge store at {self.folder} ({DB_NAME} missing; create it with create=True)"
+                f"no knowledge store at {self.folder} ({DB_NAME} missing; `llpl train --store` starts one, "
+                "KnowledgeStore(folder, create=True) in code)"
             )
         for name in (DB_NAME, DB_NAME + "-wal", DB_NAME + "-shm"):
             self._inside(self.folder / name)

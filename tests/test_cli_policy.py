@@ -1,0 +1,101 @@
+"""`llpl policy list|show|rollback|export` on a real lineage: an accepted update, a rejection, a rollback."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from llpl.cli import app
+from llpl.data.features import Samples
+from llpl.learn.knowledge import Memory
+from llpl.learn.lifelong import new_lineage, open_lineage
+from llpl.policy.mlp import Normaliser, Policy, PolicyNet
+
+REASON = (
+    "closed-loop check failed: mean |e_lat| 0.001556 m against the incumbent's 0.001359 m (bound 0.001359 m)"
+)
+
+
+def _policy(seed: int, s: np.ndarray) -> Policy:
+    torch.manual_seed(seed)
+    return Policy(PolicyNet(0.5), Normaliser.fit(s), window=0.3, meta={"trained_by": "imitation"})
+
+
+def _run(*argv):
+    r = CliRunner().invoke(app, list(argv), env={"COLUMNS": "250"})
+    return r.exit_code, r.output
+
+
+@pytest.fixture
+def lineage(tmp_path, rng):
+    s = rng.normal([12.0, 0.0, 0.0, 0.0], [5.0, 0.2, 0.3, 0.1], size=(2000, 4))
+    demo = Samples(s, 0.05 * rng.normal(size=2000), np.arange(2000) / 100.0, {"window": 0.3})
+    store = new_lineage(_policy(0, s), demo, tmp_path / "store")
+    new = Memory.from_samples(s[:300], demo.delta[:300])
+    second = _policy(1, s)
+    meta = {**second.meta, "settings": second.settings(), "update": "agem"}
+    store.commit_update(second.to_bytes(), meta, new, demo.subset(np.arange(2000) < 300),
+                        {"screened": 400, "kept": 300, "update_time": 0.25})  # fmt: skip
+    rejected = {"screened": 350, "kept": 200, "update_time": 0.31, "gate_reasons": [REASON, "more"]}
+    store.record_rejection(rejected, candidate_bytes=_policy(2, s).to_bytes(), meta={"update": "agem"})
+    store.close()
+    return tmp_path / "store", s
+
+
+def test_list_shows_versions_and_each_decision_with_its_reason(lineage):
+    folder, _ = lineage
+    code, out = _run("policy", "list", str(folder))
+    assert code == 0, out
+    rows = {ln.split("│")[1].strip(): [c.strip() for c in ln.split("│")[1:-1]] for ln in out.splitlines()
+            if ln.count("│") == 9}  # fmt: skip
+    assert [rows[i][1] for i in ("1", "2", "3")] == ["init", "accepted", "rejected"]
+    assert rows["2"][3:7] == ["400", "300", "300", "0.25"]
+    assert rows["3"][2] == "3" and rows["3"][5] == "300"  # the rejected candidate; the memory stayed
+    assert rows["3"][7].startswith("closed-loop check failed") and rows["3"][7].endswith("(+1 more)")
+    assert rows["1"][3] == "–" and "None" not in out
+    assert "incumbent" in out and "rejected" in out and "imitation" in out
+
+
+def test_show_a_version_and_an_update_in_full(lineage):
+    folder, _ = lineage
+    code, out = _run("policy", "show", str(folder))
+    assert code == 0, out
+    info = json.loads(out)
+    assert info["version"] == 2 and info["memory_samples"] == 300 and info["meta"]["update"] == "agem"
+    code, out = _run("policy", "show", str(folder), "--update", "3")
+    assert code == 0, out
+    row = json.loads(out)
+    assert (
+        row["decision"] == "rejected" and row["reasons"] == [REASON, "more"] and row["record"]["kept"] == 200
+    )
+    code, out = _run("policy", "show", str(folder), "--update", "9")
+    assert code == 2 and "no update 9" in out
+
+
+def test_rollback_and_export_round_trip(lineage, tmp_path):
+    folder, s = lineage
+    code, out = _run("policy", "rollback", str(folder), "--version", "1", "--reason", "drove worse on S3")
+    assert code == 0 and "version 1 is the incumbent" in out
+    store, incumbent = open_lineage(folder)
+    assert incumbent.meta["version"] == 1 and len(store.memory()) == 200  # 10 % of the demonstration
+    store.close()
+    code, out = _run("policy", "list", str(folder))
+    assert "rollback" in out and "drove worse on S3" in out
+    code, out = _run(
+        "policy", "export", str(folder), "--out", str(tmp_path / "v2.safetensors"), "--version", "2"
+    )
+    assert code == 0, out
+    np.testing.assert_array_equal(Policy.load(tmp_path / "v2.safetensors").predict(s[:50]),
+                                  _policy(1, s).predict(s[:50]))  # fmt: skip
+    # refusals name what is wrong and change nothing
+    code, out = _run("policy", "rollback", str(folder), "--version", "3")
+    assert code == 2 and "rejected by the gate" in out
+    code, out = _run("policy", "export", str(folder), "--out", str(tmp_path))
+    assert code == 2 and "is a folder" in out
+    code, out = _run("policy", "list", str(tmp_path / "nothing"))
+    assert code == 2 and "no knowledge store" in out and "llpl train --store" in out
+    store, incumbent = open_lineage(folder)
+    assert incumbent.meta["version"] == 1
+    store.close()
