@@ -105,3 +105,28 @@ def test_llpl_report_recomputes_the_verdicts_with_the_current_code(tmp_path):
     assert (tmp_path / "results.json").read_text() == record  # the run's record stays as it was
     r = CliRunner().invoke(app, ["report", str(tmp_path / "missing")])
     assert r.exit_code != 0 and "no results to build a report from" in r.output
+
+
+def test_evolve_figure_draws_every_drive_and_update_with_the_gate_decision():
+    import numpy as np
+
+    from llpl.report.figures import evolve_figure
+
+    def drive(label, version, e, updates):
+        metrics = {"all": {"lateral_mean_abs": e}, "S1": {"lateral_mean_abs": e * 0.9}, "S2": {}}
+        return {"label": label, "policy_version": version, "metrics": metrics, "updates": updates}
+
+    up = {"screened": 900, "kept": 400, "memory_size": 1400, "accepted": True}
+    no = {"screened": 800, "kept": 100, "memory_size": 1400, "accepted": False, "rejected_by": "closed_loop"}
+    summary = {"iterations": [drive("initial", 1, 0.03, [up]), drive("revisit 1", 2, 0.02, [no]),
+                              drive("revisit 2", 2, 0.02, [])]}  # fmt: skip
+    fig = evolve_figure(summary)
+    drives, updates = fig.axes
+    lines = {ln.get_label(): ln for ln in drives.get_lines()}
+    assert list(lines["all"].get_ydata()) == [0.03, 0.02, 0.02]
+    assert np.isnan(lines["section S2"].get_ydata()).all()  # a section the metrics lack: a gap, not an error
+    lines = {ln.get_label(): ln for ln in updates.get_lines()}
+    assert list(lines["memory after it"].get_ydata()) == [1400, 1400]
+    assert list(lines["accepted"].get_xdata()) == [1] and list(lines["rejected"].get_xdata()) == [2]
+    assert [p.get_height() for p in updates.patches] == [900, 800, 400, 100]
+    assert "1 of 2 accepted" in updates.get_title() and "closed_loop 1" in updates.get_title()

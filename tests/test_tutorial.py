@@ -77,7 +77,8 @@ def test_tutorial_commands_run(tmp_path, monkeypatch):
         if result.exit_code != 0:
             pytest.fail(f"`{cmd}` exited {result.exit_code}:\n{result.output}\n{result.exception!r}")
     assert (tmp_path / "my_store" / "store.db").exists()
-    assert (tmp_path / "my_evolve" / "results.json").exists()
+    for name in ("results.json", "drives.png", "progress.png", "drive_0.parquet"):
+        assert (tmp_path / "my_evolve" / name).stat().st_size > 0, name
     for c in ("mpc", "stanley", "policy"):
         assert (tmp_path / "compare" / c / "metrics.json").exists()
     html = (tmp_path / "my_report" / "report.html").read_text()

@@ -107,7 +107,10 @@ def evolve(
     gate: bool = typer.Option(True, help="gate every update (off: the paper's Algorithm 1 as written)"),
     closed_loop: bool = typer.Option(True, help="the gate re-drives the track with the candidate"),
     seed: int = typer.Option(0),
-    out: FsPath = typer.Option(FsPath("out/evolve"), help="output folder (results.json, logs, store)"),
+    out: FsPath = typer.Option(
+        FsPath("out/evolve"),
+        help="output folder (results.json, drive logs, drives.png, progress.png; the store of a policy file)",
+    ),
     config_file: FsPath = typer.Option(
         None, "--config", help="TOML/JSON settings; its [lifelong] and [evolve] replace the flags above"
     ),
@@ -177,10 +180,16 @@ def evolve(
     tmp.write_text(json.dumps(summary, indent=2, default=str))
     tmp.replace(out / "results.json")
     store.close()
+    from llpl.report.figures import evolve_figure, rollout_figure, save
+
+    drives = {f"{it['label']} (version {it['policy_version']})": log
+              for it, log in zip(summary["iterations"], run_logs, strict=True)}  # fmt: skip
+    save(rollout_figure(path, drives, f"{method} on {path.name}"), out / "drives.png")
+    save(evolve_figure(summary), out / "progress.png")
     first, last = summary["iterations"][0]["metrics"]["all"], summary["iterations"][-1]["metrics"]["all"]
     a, b = first["lateral_mean_abs"], last["lateral_mean_abs"]
     change = f" ({100 * (b / a - 1):+.1f} %)" if a > 0 else ""
-    console.print(f"mean |e_lat| {a:.4g} m -> {b:.4g} m{change}; wrote {out}/")
+    console.print(f"mean |e_lat| {a:.4g} m -> {b:.4g} m{change}; wrote {out}/: results.json, drives, figures")
 
 
 def _open(store: FsPath):

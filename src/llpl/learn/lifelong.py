@@ -228,7 +228,7 @@ class Updater:
                 "incumbent_residual": _rms(incumbent.predict(heldout.s) - heldout.delta)
                 if len(heldout)
                 else None,
-                "memory_size": len(new_memory.delta),
+                "candidate_memory_size": len(new_memory.delta),  # M_i if the gate accepts
             }
         )
         screening = time.perf_counter() - t0
@@ -250,6 +250,7 @@ class Updater:
                 ),
                 "train_seconds": screening + sum(t["train_seconds"] for t in tried),
                 "accepted": accepted,
+                "memory_size": len((new_memory if accepted else memory).delta),  # what the lineage holds now
                 "gate_reasons": reasons,
                 "rejected_by": rejected_by,
                 "gate": _jsonable(chosen["gate"]),

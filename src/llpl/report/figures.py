@@ -3,6 +3,7 @@ or write a PNG."""
 
 from __future__ import annotations
 
+from collections import Counter
 from pathlib import Path as FsPath
 
 import matplotlib
@@ -381,27 +382,35 @@ def seed_spread_figure(runs: dict[str, list[dict]], metric: str = "lateral_mean_
     return fig
 
 
-def evolve_figure(summaries: dict[str, list[dict]], section: str = "dlc", metric: str = "lateral_mean_abs"):
-    """`llpl evolve` results: the metric per drive (initial, revisit 1, ...), one thin line per seed and the
-    median in bold, one colour per method. summaries: method -> [results.json dicts]."""
-    fig, ax = plt.subplots(figsize=(6, 4))
-    for k, (method, runs) in enumerate(summaries.items()):
-        color = f"C{k}"
-        curves = []
-        for r in runs:
-            y = [it["metrics"].get(section, it["metrics"]["all"])[metric] for it in r["iterations"]]
-            curves.append(y)
-            ax.plot(range(len(y)), y, color=color, lw=0.7, alpha=0.5)
-        n = min(len(c) for c in curves)
-        med = np.median(np.array([c[:n] for c in curves]), axis=0)
-        ax.plot(range(n), med, "o-", color=color, lw=2, label=f"{method} (median of {len(curves)})")
-        labels = [it["label"] for it in runs[0]["iterations"]][:n]
-    ax.set_xticks(range(len(labels)), labels)
-    ax.set(ylabel=f"{section} {metric} [m]", yscale="log", title="lifelong learning over revisits")
-    ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    return fig
+def evolve_figure(summary: dict, metric: str = "lateral_mean_abs"):
+    """One `llpl evolve` run (its results.json): the metric of every drive, overall and per section, and
+    every update's screening (samples screened and kept, memory size) with the gate's decision."""
+    its = summary["iterations"]
+    fig, ax = plt.subplots(1, 2, figsize=(12, 4.2))
+    x = np.arange(len(its))
+    ax[0].plot(x, [it["metrics"]["all"][metric] for it in its], "o-", color="k", lw=2, label="all")
+    sections = [k for k in its[0]["metrics"] if k != "all"]
+    for k in sections if len(sections) > 1 else []:
+        y = [it["metrics"].get(k, {}).get(metric, np.nan) for it in its]
+        ax[0].plot(x, y, ".-", lw=1, label=f"section {k}")
+    ax[0].set_xticks(x, [f"{it['label']}\nversion {it['policy_version']}" for it in its], fontsize=8)
+    ax[0].set(ylabel=f"{metric} [m]", title="each drive")
+    updates = [u for it in its for u in it["updates"]]
+    n = np.arange(1, len(updates) + 1)
+    memory = [u["memory_size"] for u in updates]  # what the lineage holds after it (a rejection keeps M)
+    ax[1].bar(n - 0.2, [u["screened"] or 0 for u in updates], 0.4, color="C0", label="screened")
+    ax[1].bar(n + 0.2, [u["kept"] or 0 for u in updates], 0.4, color="C1", label="kept")
+    ax[1].plot(n, memory, "s-", color="C4", label="memory after it")
+    top = 1.08 * max([u["screened"] or 0 for u in updates] + memory + [1])
+    ok = np.array([u["accepted"] for u in updates], dtype=bool)
+    ax[1].plot(n[ok], np.full(ok.sum(), top), "o", color="C2", label="accepted")
+    ax[1].plot(n[~ok], np.full((~ok).sum(), top), "x", color="C3", label="rejected")
+    why = Counter(u.get("rejected_by") or "gate" for u in updates if not u["accepted"])
+    title = f"each update: {ok.sum()} of {len(updates)} accepted"
+    title += f" (refused: {', '.join(f'{k} {v}' for k, v in why.most_common())})" if why else ""
+    ax[1].set_xticks(n)
+    ax[1].set(xlabel="update", ylabel="samples", ylim=(0, 1.3 * top), title=title)
+    return _finish(fig, ax)
 
 
 def _finish(fig, ax, **legend):
