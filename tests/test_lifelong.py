@@ -234,6 +234,24 @@ def test_updates_fire_when_t_update_has_elapsed_and_at_section_boundaries():
     assert up.calls == pytest.approx([111, 161], abs=1)  # +-1: where the float clock falls
 
 
+def test_a_50hz_control_loop_collects_as_much_driving_before_an_update():
+    up = _CountingUpdater()
+    lc = LifelongController(_Ctrl(), up)
+    for k in range(250):  # the same 5 s and boundary, at 50 Hz: the thresholds count seconds, not steps
+        t = k * 0.02
+        lc(_obs(t, 0.0, section=0 if t < 1.5 else 1))
+    assert up.calls == pytest.approx([111, 161], abs=2)  # the samples are on the features' 100 Hz grid
+
+
+def test_the_recorder_keeps_the_imu_accelerations():
+    rec = ObservationRecorder()
+    for k in range(20):
+        rec.add(_obs(k * 0.01, 0.0)._replace(accel_x=0.1 * k, accel_y=-0.2))
+    imu = rec.log()["imu"]
+    np.testing.assert_allclose(imu["accel_x"], 0.1 * np.arange(20))
+    np.testing.assert_allclose(imu["accel_y"], -0.2)
+
+
 def test_background_update_publishes_a_complete_policy_and_leaves_the_incumbent_intact(rough_policy, bmw):
     pol, demo = rough_policy
     from llpl.learn.knowledge import initial_memory

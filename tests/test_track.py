@@ -150,3 +150,27 @@ def test_malformed_track_csv_is_rejected_naming_the_row(tmp_path, text, message)
 def test_missing_track_file_is_a_clear_error(tmp_path):
     with pytest.raises(TrackFileError, match="no such track file"):
         load_track(str(tmp_path / "nope.csv"))
+
+
+def test_observe_builds_the_observation_the_simulator_gives(bmw):
+    """A vehicle's own control loop calls Path.observe with its pose and sensors: the same Observation the
+    simulator hands a controller (projection, curvature, reference speed, section, hint)."""
+    from llpl.baselines.geometric import Stanley
+    from llpl.sim.rollout import rollout
+
+    path = curved_road(("S1", "S2"), lead_in=10.0).with_speed(15.0)
+    seen = []
+    stanley = Stanley(bmw)
+
+    def controller(obs):
+        seen.append(obs)
+        return stanley(obs)
+
+    rollout(path, bmw, controller, duration=8.0)
+    hint = -1
+    for obs in seen[::25]:
+        mine = path.observe(obs.t, obs.x, obs.y, obs.yaw, obs.speed, obs.yaw_rate, obs.steer, obs.accel_x,
+                            obs.accel_y, hint=hint)  # fmt: skip
+        assert mine._replace(path=None) == pytest.approx(obs._replace(path=None), abs=1e-9)
+        assert mine.path is path
+        hint = mine.index

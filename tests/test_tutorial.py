@@ -1,5 +1,6 @@
-"""docs/tutorial.md cannot rot: its `bash` blocks are run in order (smaller sizes substituted), on a small
-ROS 2 bag and CSV log that this test writes, with the tutorial's own JSON mapping and CSV track."""
+"""docs/tutorial.md cannot rot: its `bash` and `python` blocks are run in order (smaller sizes
+substituted), on a small ROS 2 bag and CSV log that this test writes, with the tutorial's own JSON mapping
+and CSV track."""
 
 import re
 import shlex
@@ -68,18 +69,26 @@ def test_tutorial_commands_run(tmp_path, monkeypatch):
         elif lang == "csv":
             (tmp_path / "my_track.csv").write_text(body)
     runner = CliRunner()
-    for cmd in commands(text):
-        for old, new in SMALLER:
-            cmd = cmd.replace(old, new)
-        args = shlex.split(cmd)
-        assert args[0] == "llpl", cmd
-        result = runner.invoke(app, args[1:])
-        if result.exit_code != 0:
-            pytest.fail(f"`{cmd}` exited {result.exit_code}:\n{result.output}\n{result.exception!r}")
+    python: dict = {}  # the python blocks share one namespace, as in one session
+    for lang, body in blocks(text):
+        if lang == "python":
+            exec(compile(body, str(TUTORIAL), "exec"), python)
+            continue
+        for cmd in commands(f"```{lang}\n{body}```"):
+            for old, new in SMALLER:
+                cmd = cmd.replace(old, new)
+            args = shlex.split(cmd)
+            assert args[0] == "llpl", cmd
+            result = runner.invoke(app, args[1:])
+            if result.exit_code != 0:
+                pytest.fail(f"`{cmd}` exited {result.exit_code}:\n{result.output}\n{result.exception!r}")
     assert (tmp_path / "my_store" / "store.db").exists()
     for name in ("results.json", "drives.png", "progress.png", "drive_0.parquet"):
         assert (tmp_path / "my_evolve" / name).stat().st_size > 0, name
     for c in ("mpc", "stanley", "policy"):
         assert (tmp_path / "compare" / c / "metrics.json").exists()
+    lifelong = python["lifelong"]  # section 7: the shadow-mode drive collected and updated in the background
+    assert len(python["commands"]) > 1000 and lifelong.results and not lifelong._busy()
+    assert all(np.isfinite(python["commands"]))
     html = (tmp_path / "my_report" / "report.html").read_text()
     assert "data:image/png;base64," in html and "Paper versus us" in html

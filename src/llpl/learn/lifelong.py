@@ -40,7 +40,7 @@ from dataclasses import asdict, dataclass, field, replace
 import numpy as np
 import torch
 
-from llpl.data.features import Samples, samples_from_log
+from llpl.data.features import DEFAULT_RATE, Samples, samples_from_log
 from llpl.learn.agem import AgemConfig, agem_fit
 from llpl.learn.imitation import ILConfig, block_split, train_il
 from llpl.policy.controller import PolicyController, TargetConfig
@@ -434,6 +434,8 @@ class ObservationRecorder:
         self.t: list[float] = []
         self.speed: list[float] = []
         self.yaw_rate: list[float] = []
+        self.accel_x: list[float] = []
+        self.accel_y: list[float] = []
         self.steer_t: list[float] = []
         self.steer: list[float] = []
 
@@ -444,6 +446,8 @@ class ObservationRecorder:
         self.t.append(obs.t)
         self.speed.append(obs.speed)
         self.yaw_rate.append(obs.yaw_rate)
+        self.accel_x.append(obs.accel_x)
+        self.accel_y.append(obs.accel_y)
         # the observation holds the 10 Hz steering sample between updates: record each sample once, at the
         # step it appeared, so interpolation does not see a staircase
         if (
@@ -454,11 +458,12 @@ class ObservationRecorder:
             self.steer_t.append(obs.t)
             self.steer.append(obs.steer)
 
-    def log(self, keep_last: float = 0.0) -> Log:
+    def log(self) -> Log:
         t = np.asarray(self.t)
-        z = np.zeros_like(t)
+        imu = {"t": t, "yaw_rate": np.asarray(self.yaw_rate)}
+        imu.update(accel_x=np.asarray(self.accel_x), accel_y=np.asarray(self.accel_y))
         streams = {
-            "imu": {"t": t, "yaw_rate": np.asarray(self.yaw_rate), "accel_x": z, "accel_y": z},
+            "imu": imu,
             "speed": {"t": t, "speed": np.asarray(self.speed)},
             "steering": {"t": np.asarray(self.steer_t), "angle": np.asarray(self.steer)},
         }
@@ -515,11 +520,12 @@ class LifelongController:
         update itself run in `_run` (in the background thread when `background`), so the control step that
         starts an update stays short."""
         window = self.controller.policy.window
-        steps = len(self.recorder)  # one recorded observation per 10 ms control step
-        if steps * 0.01 <= window + 0.5:
+        t = self.recorder.t  # one recorded observation per control step, at whatever rate the loop runs
+        span = t[-1] - t[0] if len(t) > 1 else 0.0
+        if span <= window + 0.5:
             self.recorder.clear()
             return None
-        if steps - window / 0.01 < self.config.min_samples:  # too little yet: keep collecting
+        if (span - window) * DEFAULT_RATE < self.config.min_samples:  # too little yet: keep collecting
             return None
         log = self.recorder.log()
         if self.background:

@@ -233,6 +233,19 @@ class Path:
     def section_of(self, s: float) -> int:
         return int(self.section[self.index_at(s)])
 
+    def observe(self, t, x, y, yaw, speed, yaw_rate, steer, accel_x=0.0, accel_y=0.0, hint: int = -1):
+        """The `Observation` a controller takes, from a vehicle's own pose (centre of gravity, from its
+        localisation) and sensors (wheel speed, IMU yaw rate and accelerations, steering angle): the pose
+        projected onto this path. Pass the last observation's `index` as `hint` (-1 searches the whole
+        path: once, at the start). What a vehicle's control loop calls every step instead of the simulator."""
+        from llpl.types import Observation
+
+        p = self.project(x, y, yaw, hint)
+        i = p.index
+        return Observation(float(t), float(x), float(y), float(yaw), float(speed), float(yaw_rate),
+                           float(accel_x), float(accel_y), float(steer), p.s, p.e_lat, p.e_psi, p.kappa,
+                           float(self.speed[i]), int(self.section[i]), i, self)  # fmt: skip
+
     def section_range(self, label: str) -> tuple[float, float]:
         """Arc-length interval [s0, s1] of a section label."""
         k = self.sections.index(label)
