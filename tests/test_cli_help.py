@@ -89,3 +89,12 @@ def test_bench_table_prints_every_update_figure_from_the_json_it_wrote():
             lines["both, the gate keeping one (--update best)"] == "1.10 s" and lines["IL / LLPL"] == "125x"
         )
         assert not any("memory of 5,000" in name for name in lines)  # the main row's size is not repeated
+
+
+def test_every_command_runs_blas_on_one_thread():
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    threadpool_limits(2, user_api="blas")  # as a 2-core machine starts
+    CliRunner().invoke(app, ["policy", "list", "no-such-store"])
+    blas = [lib["num_threads"] for lib in threadpool_info() if lib["user_api"] == "blas"]
+    assert blas and all(n == 1 for n in blas)

@@ -149,6 +149,18 @@ def test_zero_error_on_a_straight_path_gives_zero_steering(bmw):
     assert mpc(_obs(path)) == pytest.approx(0.0, abs=1e-6)
 
 
+def test_an_unconverged_qp_uses_its_last_iterate_and_a_failed_one_holds_the_command(bmw):
+    path = _circle(60.0)
+    mpc = MPC(bmw)
+    first = mpc(_obs(path, e_lat=0.3, t=0.0))
+    assert mpc.outcomes == {"solved": 1} and np.isfinite(first)
+    mpc.qp.solver.update_settings(max_iter=2)  # OSQP stops long before its tolerance
+    u = mpc(_obs(path, e_lat=-0.5, t=0.01))
+    assert mpc.outcomes == {"solved": 1, "max_iter": 1} and np.isfinite(u) and abs(u) <= bmw.steer_max
+    mpc.qp.solve = lambda: (None, "primal infeasible")  # no solution at all: the last command stays
+    assert mpc(_obs(path, e_lat=0.8, t=0.02)) == u and mpc.outcomes["primal infeasible"] == 1
+
+
 def test_a_left_curve_gives_left_steering_and_a_right_curve_the_mirror_image(bmw):
     left, right = _circle(50.0), _circle(-50.0)
     dl = MPC(bmw, MPCConfig(eps=1e-8))(_obs(left, s=100.0))

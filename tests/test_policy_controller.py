@@ -251,6 +251,32 @@ def test_out_of_distribution_hands_over_to_the_fallback(bmw):
     assert ctrl.safety.counts["fallback"] == 1
 
 
+def test_the_fallback_is_a_hot_standby_told_what_was_sent(bmw):
+    """It runs every step (its state stays current), and a stateful one hears the command the actuator got,
+    whoever decided it: the MPC's servo model then starts a handover from the real wheel angle."""
+    from llpl.baselines.mpc import MPC
+
+    class Standby:
+        def __init__(self):
+            self.calls, self.sent = 0, []
+
+        def __call__(self, obs):
+            self.calls += 1
+            return -0.2
+
+        def commanded(self, u):
+            self.sent.append(u)
+
+    path, standby = _straight(), Standby()
+    ctrl = PolicyController(_spy(), bmw, fallback=standby, target=PLAIN)
+    first = ctrl(_obs(path, y=0.0, steer=0.0))  # in distribution: the policy's command is sent
+    second = ctrl(_obs(path, y=6.0, steer=0.0))  # out of it: the fallback's (rate-limited)
+    assert standby.calls == 2 and standby.sent == [first, second] and second < first  # toward -0.2
+    mpc = MPC(bmw)
+    mpc.commanded(0.05)
+    assert mpc._cmd == 0.05  # what its servo model and rate bound go on from
+
+
 def test_first_command_is_rate_limited_from_the_measured_wheel_angle(bmw):
     net = PolicyNet(0.6)
     last = [m for m in net.body if isinstance(m, torch.nn.Linear)][-1]
@@ -429,3 +455,18 @@ def test_warm_up_leaves_the_controller_as_if_it_had_never_stepped(bmw):
     for k in range(3):  # the same commands, step by step (rate limiter and last pose included)
         o = obs._replace(t=0.01 * k, x=50.0 + 0.1 * k)
         assert warmed(o) == fresh(o)
+
+
+def test_controllers_by_name_take_a_fallback_for_a_policy_only(bmw, tmp_path):
+    from llpl.baselines.geometric import Stanley
+    from llpl.controllers import make_controller
+
+    path = _straight()
+    _spy().save(tmp_path / "p.safetensors")
+    ctrl = make_controller(str(tmp_path / "p.safetensors"), bmw, path, fallback="stanley")
+    assert isinstance(ctrl, PolicyController) and isinstance(ctrl.fallback, Stanley)
+    assert make_controller(str(tmp_path / "p.safetensors"), bmw, path).fallback is None
+    with pytest.raises(ValueError, match="unknown fallback controller 'nosuch'"):
+        make_controller(str(tmp_path / "p.safetensors"), bmw, path, fallback="nosuch")
+    with pytest.raises(ValueError, match="hands over from a learned policy"):
+        make_controller("mpc", bmw, path, fallback="stanley")

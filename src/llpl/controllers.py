@@ -35,13 +35,19 @@ REGISTRY: dict[str, Callable[[Vehicle, Path], Controller]] = {
 }
 
 
-def make_controller(name: str, vehicle: Vehicle, path: Path) -> Controller:
+def make_controller(name: str, vehicle: Vehicle, path: Path, fallback: str | None = None) -> Controller:
     """A controller by registry name (stanley, pure-pursuit, mpc), or a learned policy given as the path of
-    a policy file or knowledge store."""
+    a policy file or knowledge store; `fallback` (a registry name) takes over from a policy wherever its
+    input is out of distribution (`llpl.policy.controller`, step 4)."""
+    if fallback is not None and fallback not in REGISTRY:
+        raise ValueError(f"unknown fallback controller {fallback!r}; choose one of {', '.join(REGISTRY)}")
     if name in REGISTRY:
+        if fallback is not None:
+            raise ValueError(f"a fallback hands over from a learned policy; {name!r} is not one")
         return REGISTRY[name](vehicle, path)
     if FsPath(name).exists():
         from llpl.policy.controller import load_policy_controller
 
-        return load_policy_controller(name, vehicle)
+        backup = REGISTRY[fallback](vehicle, path) if fallback is not None else None
+        return load_policy_controller(name, vehicle, fallback=backup)
     raise ValueError(f"unknown controller {name!r}; choose one of {', '.join(REGISTRY)} or a policy path")

@@ -27,9 +27,11 @@ Cost (eq. 25): sum_{i=1..N} xi_i' Q xi_i + sum_{i=0..N-1} R u_i^2, with |u_i| <=
 
 The QP is in sparse form (states and inputs are variables, the dynamics are equality constraints), set up
 once in OSQP and updated in place each step: the dynamics matrix values (Ax), and the initial-state and
-disturbance right-hand sides (l, u); warm-started from the previous solution. Measured on this machine:
-sparse ~0.7 ms a solve and correct at moderate tolerances; the condensed form is faster but ill-conditioned
-(0.18 rad off at default tolerances with an active bound).
+disturbance right-hand sides (l, u); warm-started from the previous solution. A solve that runs out of
+iterations uses OSQP's last iterate; one with no finite solution holds the last command; `MPC.outcomes`
+counts both (seen at 20 m/s on the DLC, once in 784 solves, 0.85 m off the path, before it was lost).
+Measured on this machine: sparse ~0.7 ms a solve and correct at moderate tolerances; the condensed form is
+faster but ill-conditioned (0.18 rad off at default tolerances with an active bound).
 
 State estimation: e_y, e_psi come from the observation (ground-truth pose, like the paper's MPC);
 de_psi/dt = r - v kappa; de_y/dt is the backward difference of e_y between calls (exact in simulation; the
@@ -224,14 +226,17 @@ class _SparseQP:
             self.l[self.n_eq + N :], self.u[self.n_eq + N :] = rate_lo, rate_hi
         self.solver.update(Ax=vals[self.order], l=self.l, u=self.u)
 
-    def solve(self):
-        res = self.solver.solve(raise_error=False)  # the status check below names the failure
-        if res.info.status_val not in (
-            osqp.SolverStatus.OSQP_SOLVED,
-            osqp.SolverStatus.OSQP_SOLVED_INACCURATE,
-        ):
-            raise RuntimeError(f"MPC QP not solved: {res.info.status}")
-        return res.x
+    def solve(self) -> tuple[np.ndarray | None, str]:
+        """(solution, outcome): "solved"; "max_iter" when OSQP ran out of iterations (its last iterate is
+        finite, feasible to the tolerance it reached, and used); or OSQP's status with no solution."""
+        res = self.solver.solve(raise_error=False)
+        status = res.info.status_val
+        if status in (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE):
+            return res.x, "solved"
+        finite = res.x is not None and bool(np.all(np.isfinite(res.x)))
+        if status == osqp.SolverStatus.OSQP_MAX_ITER_REACHED and finite:
+            return res.x, "max_iter"
+        return None, str(res.info.status)
 
 
 def _nominal_model(vehicle: Vehicle, config: MPCConfig):
@@ -260,6 +265,9 @@ class MPC:
             self.nx, config.horizon, Q, config.r, _nominal_model(vehicle, config), rows, config.eps
         )
         self.solve_times: list[float] = []  # wall time of each QP solve [s]
+        self.outcomes: dict[
+            str, int
+        ] = {}  # QP outcomes of this run (`_SparseQP.solve`): solved, max_iter, ...
         self.reset()
 
     def reset(self) -> None:
@@ -304,6 +312,11 @@ class MPC:
         self._cmd = self.solve(z0, obs.speed, obs.s, obs.path.kappa, dt_call)
         return self._cmd
 
+    def commanded(self, u: float) -> None:
+        """The command the actuator got this step, when someone else decided it (the MPC as a policy's
+        fallback, `llpl.policy.controller` step 4): the servo model and the rate bound go on from it."""
+        self._cmd = float(u)
+
     def solve(self, z0: np.ndarray, v: float, s: float, kappa: np.ndarray, dt_call: float | None = None):
         """Solve the QP from state z0 at speed v [m/s] and arc length s [m]; returns u_0 [rad]."""
         c, N = self.c, self.c.horizon
@@ -317,8 +330,11 @@ class MPC:
             rate_lo[0], rate_hi[0] = self._cmd - step, self._cmd + step
         self.qp.update(Ad, Bd, Ed, z0, d, u_lo, u_hi, rate_lo, rate_hi)
         t0 = time.perf_counter()
-        x = self.qp.solve()
+        x, outcome = self.qp.solve()
         self.solve_times.append(time.perf_counter() - t0)
+        self.outcomes[outcome] = self.outcomes.get(outcome, 0) + 1
+        if x is None:  # no solution this step (infeasible, non-finite): hold the last command
+            return self._cmd
         self.last_solution = x
         u0 = float(x[self.qp.iu])
         return min(max(u0, -self.limit), self.limit)

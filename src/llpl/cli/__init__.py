@@ -24,6 +24,22 @@ app = typer.Typer(
 console = Console()
 
 
+@app.callback()
+def _one_blas_thread() -> None:
+    """Every command runs numpy's and scipy's BLAS on one thread: llpl's dense algebra is tiny (the MPC's 6x6
+    matrix exponential each step) and BLAS threads only wait for each other. Measured, the MPC on the DLC at
+    12 m/s with the second core busy: 8.9 s with two threads, 5.7 s with one (the tests run with one).
+    torch keeps its own threads (the lifelong update sets one itself)."""
+    import os
+
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # numpy's and scipy's, also in worker processes
+    import numpy  # noqa: F401
+    import scipy.linalg  # noqa: F401
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(1, user_api="blas")  # those loaded already
+
+
 class VehicleName(StrEnum):
     ford_escort = "ford_escort"
     bmw_320i = "bmw_320i"

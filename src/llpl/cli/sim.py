@@ -16,6 +16,10 @@ def simulate(
     vehicle: VehicleName = typer.Option(VehicleName.bmw_320i, help="CommonRoad parameter set"),
     model: ModelName = typer.Option(ModelName.mb, help="vehicle model: ks, st, std, mb (multi-body)"),
     controller: str = typer.Option("stanley", help="stanley, pure-pursuit, mpc, or a policy folder/store"),
+    fallback: str = typer.Option(
+        None,
+        help="for a policy: stanley, pure-pursuit or mpc takes over where its input is out of distribution",
+    ),
     speed: float = typer.Option(None, help="constant speed [m/s] instead of the track's profile"),
     seed: int = typer.Option(0),
     out: FsPath = typer.Option(FsPath("out/simulate"), help="output folder"),
@@ -31,7 +35,7 @@ def simulate(
     try:
         path = load_track(track, speed)
         veh = load_vehicle(vehicle.value)
-        ctrl = make_controller(controller, veh, path)
+        ctrl = make_controller(controller, veh, path, fallback)
     except (ValueError, FileNotFoundError) as exc:
         _fail(str(exc))
     config = SimConfig(model=model.value)
@@ -50,8 +54,20 @@ def simulate(
         "real_time_factor": result.real_time_factor,
         "metrics": result.metrics,
     }
+    safety = getattr(getattr(ctrl, "safety", None), "counts", None)  # a policy's safety layer
+    if safety is not None:
+        summary["safety"] = dict(safety)
+    qp = getattr(ctrl, "outcomes", None)  # the MPC's QP outcomes
+    if qp is not None:
+        summary["qp_outcomes"] = dict(qp)
     (out / "metrics.json").write_text(json.dumps(summary, indent=2))
     save(rollout_figure(path, {controller: result.log}, f"{controller} on {path.name}"), out / "rollout.png")
     console.print(metrics_table(result.metrics, f"{controller} on {path.name} ({veh.name}, {model.value})"))
+    if safety is not None:
+        n = max(safety["steps"], 1)
+        flags = ", ".join(f"{k} {v} ({100 * v / n:.1f} %)" for k, v in safety.items() if k != "steps")
+        console.print(f"safety layer, of {safety['steps']} steps: {flags}")
+    if qp:
+        console.print("QP outcomes: " + ", ".join(f"{k} {v}" for k, v in qp.items()))
     status = "completed" if result.completed else "[red]LOST the path"
     console.print(f"{status}; real-time factor {result.real_time_factor:.0f}x; wrote {out}/")

@@ -98,7 +98,10 @@ Per control step:
    way under every variant: at a yaw rate to one side and a request to the other, a pair its 2 minutes
    lack. (Scripts not in the tree.)
 3. delta = policy.act_z(z_clipped)  (numpy copy of the weights, microseconds).
-4. Out of distribution with a `fallback` controller (e.g. Stanley): the fallback's command is used instead.
+4. Out of distribution with a `fallback` controller (e.g. Stanley, MPC): the fallback's command is used
+   instead. The fallback runs every step (a hot standby), and one with a `commanded(u)` method is told
+   the command that was sent, so a stateful one (the MPC's servo model and rate bound) takes over from the
+   actuator's real state, not from its own last command.
 5. The safety filter (angle, rate, NaN hold) always has the last word.
 
 `set_policy` swaps the policy for the next control step: one reference assignment, atomic under the GIL, so
@@ -351,10 +354,18 @@ class PolicyController:
         self.last_z, self.last_input = z, zc
         self.last_ood = ood
         self.safety.counts["ood"] += ood
-        if ood and self.fallback is not None:
-            self.safety.counts["fallback"] += 1
-            raw = float(self.fallback(obs))
-        return self.safety(raw).command
+        if (
+            self.fallback is not None
+        ):  # hot standby: it runs every step, so its state is current at a handover
+            backup = float(self.fallback(obs))
+            if ood:
+                self.safety.counts["fallback"] += 1
+                raw = backup
+        command = self.safety(raw).command
+        applied = getattr(self.fallback, "commanded", None)
+        if applied is not None:  # a stateful fallback (the MPC's servo model) learns what was really sent
+            applied(command)
+        return command
 
 
 def load_policy_controller(path: str | FsPath, vehicle: Vehicle, **options) -> PolicyController:
