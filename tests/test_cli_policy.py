@@ -23,8 +23,15 @@ def _policy(seed: int, s: np.ndarray) -> Policy:
     return Policy(PolicyNet(0.5), Normaliser.fit(s), window=0.3, meta={"trained_by": "imitation"})
 
 
+@pytest.fixture(autouse=True)
+def wide_console(monkeypatch):
+    from llpl.cli import console
+
+    monkeypatch.setattr(console, "width", 250)  # whole table rows, whatever terminal the tests run in
+
+
 def _run(*argv):
-    r = CliRunner().invoke(app, list(argv), env={"COLUMNS": "250"})
+    r = CliRunner().invoke(app, list(argv))
     return r.exit_code, r.output
 
 
