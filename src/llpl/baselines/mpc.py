@@ -265,9 +265,8 @@ class MPC:
             self.nx, config.horizon, Q, config.r, _nominal_model(vehicle, config), rows, config.eps
         )
         self.solve_times: list[float] = []  # wall time of each QP solve [s]
-        self.outcomes: dict[
-            str, int
-        ] = {}  # QP outcomes of this run (`_SparseQP.solve`): solved, max_iter, ...
+        # QP outcomes (`_SparseQP.solve`): solved, max_iter, or the status of a solve with no solution
+        self.outcomes: dict[str, int] = {}
         self.reset()
 
     def reset(self) -> None:

@@ -460,8 +460,8 @@ class ObservationRecorder:
 
     def log(self) -> Log:
         t = np.asarray(self.t)
-        imu = {"t": t, "yaw_rate": np.asarray(self.yaw_rate)}
-        imu.update(accel_x=np.asarray(self.accel_x), accel_y=np.asarray(self.accel_y))
+        imu = {"t": t, "yaw_rate": np.asarray(self.yaw_rate), "accel_x": np.asarray(self.accel_x),
+               "accel_y": np.asarray(self.accel_y)}  # fmt: skip
         streams = {
             "imu": imu,
             "speed": {"t": t, "speed": np.asarray(self.speed)},
