@@ -354,9 +354,7 @@ class PolicyController:
         self.last_z, self.last_input = z, zc
         self.last_ood = ood
         self.safety.counts["ood"] += ood
-        if (
-            self.fallback is not None
-        ):  # hot standby: it runs every step, so its state is current at a handover
+        if self.fallback is not None:  # a hot standby: it runs every step, its state current at a handover
             backup = float(self.fallback(obs))
             if ood:
                 self.safety.counts["fallback"] += 1
