@@ -32,12 +32,10 @@ def _one_blas_thread() -> None:
     torch keeps its own threads (the lifelong update sets one itself)."""
     import os
 
-    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # numpy's and scipy's, also in worker processes
-    import numpy  # noqa: F401
-    import scipy.linalg  # noqa: F401
     from threadpoolctl import threadpool_limits
 
-    threadpool_limits(1, user_api="blas")  # those loaded already
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # read when numpy/scipy load it, also in workers
+    threadpool_limits(1, user_api="blas")  # a BLAS loaded already (llpl called from a Python session)
 
 
 class VehicleName(StrEnum):

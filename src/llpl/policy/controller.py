@@ -354,11 +354,12 @@ class PolicyController:
         self.last_z, self.last_input = z, zc
         self.last_ood = ood
         self.safety.counts["ood"] += ood
-        if self.fallback is not None:  # a hot standby: it runs every step, its state current at a handover
-            backup = float(self.fallback(obs))
-            if ood:
-                self.safety.counts["fallback"] += 1
-                raw = backup
+        if self.fallback is None:
+            return self.safety(raw).command
+        backup = float(self.fallback(obs))  # a hot standby: run every step, its state current at a handover
+        if ood:
+            self.safety.counts["fallback"] += 1
+            raw = backup
         command = self.safety(raw).command
         applied = getattr(self.fallback, "commanded", None)
         if applied is not None:  # a stateful fallback (the MPC's servo model) learns what was really sent

@@ -15,6 +15,8 @@ from typing import NamedTuple
 import numba
 import numpy as np
 
+from llpl.types import Observation
+
 DS = 0.1  # arc-length resolution of the sampled path [m]
 
 
@@ -238,8 +240,6 @@ class Path:
         localisation) and sensors (wheel speed, IMU yaw rate and accelerations, steering angle): the pose
         projected onto this path. Pass the last observation's `index` as `hint` (-1 searches the whole
         path: once, at the start). What a vehicle's control loop calls every step instead of the simulator."""
-        from llpl.types import Observation
-
         p = self.project(x, y, yaw, hint)
         i = p.index
         return Observation(float(t), float(x), float(y), float(yaw), float(speed), float(yaw_rate),
