@@ -59,6 +59,21 @@ def test_markdown_table_escapes_cell_separators():
     assert "| x\\|y | 1 |" in md and md.count("\n") == 5
 
 
+def test_headline_gives_ours_in_the_claims_unit_and_changes_signed():
+    spread = lambda m, lo, hi: {"n": 3, "median": m, "min": lo, "max": hi}  # noqa: E731
+    rows = [
+        {"what": "a", "paper": -66.76, "unit": "%", "ours": spread(0.396, 0.191, 1.16)},
+        {"what": "b", "paper": -41.22, "unit": "%", "ours": spread(-0.0149, -0.0336, 0.0)},
+        {"what": "c", "paper": 4, "unit": "s", "ours": spread(0.192, 0.138, 0.218)},
+    ]
+    t = tables.headline([{**r, "status": "short", "sentence": ""} for r in rows])
+    assert [row[2] for row in t["rows"]] == [
+        "+0.4 [+0.2, +1.2] %",
+        "-0.015 [-0.034, 0] %",
+        "0.192 [0.138, 0.218] s",
+    ]
+
+
 def test_every_paper_claim_has_a_row_even_when_not_measured():
     rows = paper.compare({})
     assert len(rows) == len(paper.CLAIMS)

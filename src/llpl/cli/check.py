@@ -1,4 +1,4 @@
-"""`llpl check [--quick]`: the reliability and security figures of issue 7, each printed as a table and
+"""`llpl check [--quick]`: the reliability and security figures, each printed as a table and
 written as JSON under --out (default results/check).
 
 Sections: malformed-log corpus, kill -9 crash consistency (+ full disk and read-only), gate fault injection,
@@ -319,7 +319,7 @@ def check(
     ),
 ):
     """Reliability and security figures: malformed logs, kill -9, gate faults, safety filter, checkpoints,
-    soak, determinism (issue 7)."""
+    soak, determinism; exit status 1 when one misses its bound."""
     import torch
 
     torch.set_num_threads(1)

@@ -1,2 +1,2 @@
-"""Reliability and security checks (issue 7): malformed-log corpus, crash consistency, gate fault injection,
+"""Reliability and security checks: malformed-log corpus, crash consistency, gate fault injection,
 safety-filter properties, safe checkpoints, soak and determinism. `llpl check` prints their figures."""

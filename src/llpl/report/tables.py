@@ -25,14 +25,25 @@ def num(x, digits: int = 3) -> str:
     return f"{x:.{digits}g}" if abs(x) < 1e4 else f"{x:.0f}"
 
 
-def med(stats: dict, digits: int = 3, scale: float = 1.0) -> str:
-    """'median [min, max]' of a spread dict."""
+def med(stats: dict, digits: int = 3, scale: float = 1.0, unit: str = "") -> str:
+    """'median [min, max] unit' of a spread dict; a change in % is signed."""
     if not stats or stats.get("n", 0) == 0:
         return "–"
     m, lo, hi = (stats[k] * scale for k in ("median", "min", "max"))
+    fmt = _signed_percent if unit == "%" else (lambda x: num(x, digits))
+    tail = f" {unit}" if unit else ""
     if stats["n"] == 1:
-        return num(m, digits)
-    return f"{num(m, digits)} [{num(lo, digits)}, {num(hi, digits)}]"
+        return fmt(m) + tail
+    return f"{fmt(m)} [{fmt(lo)}, {fmt(hi)}]{tail}"
+
+
+def _signed_percent(x: float) -> str:
+    """A change in %: signed, one decimal, two significant digits below 0.1 % (so -0.015 is not '-0.0')."""
+    if not math.isfinite(x):
+        return "–"
+    if x == 0:
+        return "0"
+    return f"{x:+.1f}" if abs(x) >= 0.1 else f"{x:+.2g}"
 
 
 def table(title: str, columns: list[str], rows: list[list[str]]) -> dict:
@@ -64,7 +75,7 @@ def headline(comparison: list[dict]) -> dict:
             [
                 c["what"],
                 f"{num(c['paper'], 4)} {c['unit']}",
-                med(c["ours"], 3),
+                med(c["ours"], 3, unit=c["unit"]),
                 str(c["ours"]["n"]),
                 c["status"],
                 c["sentence"],
