@@ -43,3 +43,15 @@ def test_ray_sweep_matches_the_local_one(tmp_path):
     assert on_ray["rows"][0]["final"]["lateral_rmse"] == pytest.approx(
         local["rows"][0]["final"]["lateral_rmse"]
     )
+
+
+@pytest.mark.skipif(importlib.util.find_spec("ray") is not None, reason="ray is installed")
+def test_cli_sweep_without_ray_says_what_to_install_before_it_starts():
+    from typer.testing import CliRunner
+
+    from llpl.cli import app
+
+    r = CliRunner().invoke(app, ["sweep", "--seeds", "1"])
+    assert r.exit_code == 2
+    text = " ".join(r.output.split())
+    assert "pip install 'llpl[sweep]'" in text and "--local" in text and "cells" not in text

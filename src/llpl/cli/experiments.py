@@ -192,6 +192,11 @@ def sweep(
         iterations=iterations,
         speed=speed,
     )
+    if not local:
+        try:
+            sw.ray_module()
+        except RuntimeError as exc:
+            _fail(f"{exc}; or run it in this process with --local")
     t0 = time.perf_counter()
     started = time.strftime("%Y-%m-%dT%H:%M:%S")
     with progress_bar() as bar:
