@@ -45,7 +45,6 @@ from __future__ import annotations
 
 import copy
 import json
-import math
 import os
 import tempfile
 from dataclasses import asdict, dataclass
@@ -381,24 +380,3 @@ def _section_return(log: Log) -> float:
     control steps (100 Hz)."""
     c = log["control"]
     return float(reward(c["e_lat"], c["e_psi"], c["command"]).sum())
-
-
-def run_sections(
-    agent: ActorCriticAgent, path: Path, vehicle: Vehicle, sections, seed: int = 0, sim_config=None
-) -> list[dict]:
-    """Drive `sections` (labels of `path`) one after the other with exploration, updating after each
-    (the paper's online fine-tuning). Returns, per section, its metrics, completion and update curve."""
-    from llpl.sim.rollout import SimConfig, rollout
-
-    rng = np.random.default_rng(seed)
-    results = []
-    for k, label in enumerate(sections):
-        s0, s1 = path.section_range(label)
-        ctrl = agent.controller(vehicle, explore=True, rng=rng)
-        res = rollout(path, vehicle, ctrl, sim_config or SimConfig(), seed=seed + k, s_start=s0, s_end=s1)
-        curve = agent.update(res.log, path, vehicle)
-        m = res.metrics.get(label, res.metrics["all"])
-        results.append({"section": label, "completed": res.completed, "metrics": m, "update": curve})
-        if not math.isfinite(curve["critic_loss"]):
-            raise FloatingPointError(f"critic loss diverged after section {label}")
-    return results

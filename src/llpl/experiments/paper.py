@@ -32,10 +32,6 @@ def _seeds(key):
     return lambda r: [s[key] for s in r["per_seed"]]
 
 
-def _dlc(i):
-    return lambda r: [s["drives"][i]["metrics"]["lateral_mean_abs"] for s in r["per_seed"]]
-
-
 def _curved(key):
     return lambda r: [s["reductions"].get(key, float("nan")) for s in r["per_seed"]]
 

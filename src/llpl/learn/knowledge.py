@@ -402,8 +402,3 @@ class KnowledgeConfig:
     @property
     def evaluator(self) -> Evaluate:
         return EVALUATORS[self.evaluate]
-
-    @staticmethod
-    def from_data(s_std: np.ndarray, evaluate: str = "control_effort", **kwargs) -> KnowledgeConfig:
-        eta_D, eta_M = default_thresholds(s_std, **kwargs)
-        return KnowledgeConfig(eta_D, eta_M, evaluate)

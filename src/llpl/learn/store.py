@@ -536,17 +536,6 @@ class KnowledgeStore:
             self._write_history(c, "rollback", int(version_id), current, "rollback", rec, size)
         return int(version_id)
 
-    def set_metrics(self, version_id: int, metrics: dict) -> None:
-        """Attach (replace) a version's metrics, e.g. measured after it drove."""
-        with self._lock, self._txn() as c:
-            if (
-                c.execute(
-                    "UPDATE versions SET metrics = ? WHERE id = ?", (_json(metrics), int(version_id))
-                ).rowcount
-                != 1
-            ):
-                raise StoreError(f"{self.path}: no policy version {version_id}")
-
     # ------------------------------------------------------------------ reading
     def load_version(self, version_id: int) -> tuple[bytes, dict]:
         """(policy bytes, meta) of a version; the bytes are checked against their sha256."""

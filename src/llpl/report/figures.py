@@ -58,28 +58,6 @@ def _section_lines(path: Path, axes) -> None:
             a.axvline(s0, color="grey", ls=":", lw=0.8)
 
 
-def knowledge_increment_figure(schemes: dict[str, list[dict]], title: str = ""):
-    """The paper's Fig. 7: per update (pass), samples kept by the screening (eq. 13) and the change of the
-    episodic memory size (eq. 16-20). `schemes`: name -> one dict per pass with "kept" and
-    "memory_increment" (e.g. the lifelong loop's update records or `update_memory` stats)."""
-    fig, ax = plt.subplots(1, 2, figsize=(11, 4))
-    width = 0.8 / max(len(schemes), 1)
-    for i, (name, passes) in enumerate(schemes.items()):
-        x = np.arange(1, len(passes) + 1) + (i - (len(schemes) - 1) / 2) * width
-        ax[0].bar(x, [p["kept"] for p in passes], width, label=name)
-        ax[1].bar(x, [p["memory_increment"] for p in passes], width, label=name)
-    ax[0].set(xlabel="update", ylabel="samples kept by screening", title="incremental data kept (eq. 13)")
-    ax[1].set(xlabel="update", ylabel="memory size increment", title="episodic memory increment (eq. 20)")
-    for a in ax:
-        a.axhline(0, color="k", lw=0.6)
-        a.grid(alpha=0.3, axis="y")
-        a.legend(fontsize=8)
-    if title:
-        fig.suptitle(title)
-    fig.tight_layout()
-    return fig
-
-
 def coverage_figure(cov, title: str = ""):
     """A log's coverage (llpl.data.dataset.Coverage): time per speed x curvature bin, and the steering
     histogram. Curvature bins are uneven (finer near straight), so the heat map is drawn on bin indices."""
@@ -359,25 +337,6 @@ def sweep_figure(rows: list[dict], metric: str = "lateral_mean_abs"):
         ax.set_xticks(range(len(cells)), list(cells), fontsize=7)
     ax.set(ylabel=metric, title="sweep: last drive, median over seeds")
     ax.grid(alpha=0.3, axis="y")
-    fig.tight_layout()
-    return fig
-
-
-def seed_spread_figure(runs: dict[str, list[dict]], metric: str = "lateral_mean_abs", title: str = ""):
-    """Initial-policy robustness: one dot per seed for each setting (e.g. window dt); a cross marks a run
-    that left the lane. runs: label -> [{"seed", metric, "left_lane"}, ...]."""
-    fig, ax = plt.subplots(figsize=(max(5, 1.4 * len(runs)), 4))
-    for i, rows in enumerate(runs.values()):
-        v = np.array([r[metric] for r in rows], dtype=float)
-        left = np.array([bool(r["left_lane"]) for r in rows])
-        x = i + np.linspace(-0.2, 0.2, len(v)) if len(v) > 1 else np.full(len(v), float(i))
-        ax.scatter(x[~left], v[~left], c="tab:blue", s=25, label="stayed in lane" if i == 0 else None)
-        ax.scatter(x[left], v[left], c="tab:red", marker="x", s=35, label="left the lane" if i == 0 else None)
-        ax.hlines(np.median(v), i - 0.3, i + 0.3, colors="k", lw=1)
-    ax.set_xticks(range(len(runs)), list(runs))
-    ax.set(ylabel=f"{metric} [m]", yscale="log", title=title or "initial policy on the DLC, per seed")
-    ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=8)
     fig.tight_layout()
     return fig
 

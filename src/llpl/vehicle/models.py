@@ -390,10 +390,6 @@ class Model:
     reference: object  # the package's Python right-hand side f(x, u, p) -> list
     max_dt: float  # largest RK4 step that stays accurate [s] (measured: tests/test_integrate.py)
 
-    @property
-    def n_states(self) -> int:
-        return len(self.names)
-
     def initial_state(
         self, p, x=0.0, y=0.0, yaw=0.0, speed=0.0, steer=0.0, yaw_rate=0.0, slip=0.0
     ) -> np.ndarray:
