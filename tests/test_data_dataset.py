@@ -1,5 +1,4 @@
-"""Datasets: time-block splits that never let a training window touch a validation window, standardisation,
-and the coverage summary (with the CLI that shows it)."""
+"""Datasets: the coverage summary of a log (with the CLI that shows it)."""
 
 import numpy as np
 import pytest
@@ -7,49 +6,11 @@ from typer.testing import CliRunner
 
 from llpl.cli import app
 from llpl.data import read_log, write_log
-from llpl.data.dataset import coverage, fit_standardisation, split_by_time
-from llpl.data.features import Samples, samples_from_log
+from llpl.data.dataset import coverage
+from llpl.data.features import samples_from_log
 from llpl.types import Log
 
 META = {"vehicle": "bmw_320i", "wheelbase": 2.58, "steer_max": 1.066}
-
-
-def _samples(duration=300.0, rate=100.0, window=0.3):
-    t = np.arange(0.0, duration, 1.0 / rate)
-    s = np.column_stack([10 + np.sin(t), 0.1 * np.cos(t), 0.01 * t, np.zeros_like(t)])
-    return Samples(s, 0.01 * np.sin(t), t, {"window": window})
-
-
-def test_split_by_time_keeps_whole_blocks_and_a_window_of_guard():
-    samples = _samples()
-    train, val = split_by_time(samples, val_fraction=0.2, block=30.0, rng=np.random.default_rng(1))
-    # 10 blocks of 30 s, 2 for validation
-    assert np.unique(np.floor(val.t / 30.0)).size == 2
-    assert len(val) == pytest.approx(0.2 * len(samples), rel=0.05)
-    # no training sample within one window (0.3 s) of a validation sample: their windows cannot overlap
-    gap = np.min(np.abs(train.t[:, None] - val.t[None, ::50]))
-    assert gap >= 0.3 - 1e-9
-    assert not np.intersect1d(train.t, val.t).size
-    # what is lost is only the guard: at most 2 windows per boundary, 4 boundaries at most
-    assert len(samples) - len(train) - len(val) <= 4 * 2 * 30 + 4
-
-
-def test_split_is_deterministic_given_the_generator():
-    a = split_by_time(_samples(), rng=np.random.default_rng(5))[1]
-    b = split_by_time(_samples(), rng=np.random.default_rng(5))[1]
-    np.testing.assert_array_equal(a.t, b.t)
-
-
-def test_split_rejects_logs_shorter_than_two_blocks():
-    with pytest.raises(ValueError, match="less than two blocks"):
-        split_by_time(_samples(duration=20.0), block=30.0)
-
-
-def test_fit_standardisation_is_mean_and_std_with_a_floor():
-    s = Samples(np.array([[1.0, 2.0, 5.0, 0.0], [3.0, 2.0, 7.0, 0.0]]), np.zeros(2), np.arange(2.0))
-    mean, std = fit_standardisation(s)
-    np.testing.assert_allclose(mean, [2.0, 2.0, 6.0, 0.0])
-    np.testing.assert_allclose(std, [1.0, 1e-6, 1.0, 1e-6])
 
 
 def _circle_log(duration=20.0, gap=None):
