@@ -21,14 +21,16 @@ def _write(tmp_path, name, text):
 
 def test_toml_loads_into_frozen_nested_dataclasses(tmp_path):
     fn = _write(tmp_path, "c.toml", '[lifelong]\nmethod = "lll"\nt_update = 50\n[lifelong.agem]\nepochs = 5\n'
-                '[gate]\nspeed_edges = [0.0, 10.0, 20.0]\n')  # fmt: skip
+                '[lifelong.gate]\nspeed_edges = [0.0, 10.0, 20.0]\n')  # fmt: skip
     cfg = load_config(fn, learn_schema())
-    assert cfg["lifelong"] == LifelongConfig(method="lll", t_update=50.0, agem=AgemConfig(epochs=5))
+    default_gate = LifelongConfig().gate
+    assert cfg["lifelong"] == LifelongConfig(
+        method="lll", t_update=50.0, agem=AgemConfig(epochs=5),
+        gate=replace(default_gate, speed_edges=(0.0, 10.0, 20.0)),
+    )  # fmt: skip
     assert isinstance(cfg["lifelong"].t_update, float)  # an integer in the file is a float setting
-    assert (
-        cfg["gate"].speed_edges == (0.0, 10.0, 20.0)
-        and cfg["gate"].slice_rel_tol == GateConfig().slice_rel_tol
-    )
+    # the keys the file leaves out keep the lineage's gate defaults, not GateConfig's own
+    assert cfg["lifelong"].gate.slice_abs_tol == default_gate.slice_abs_tol != GateConfig().slice_abs_tol
     with pytest.raises(AttributeError):  # frozen
         cfg["lifelong"].method = "il"
 
@@ -53,9 +55,16 @@ def test_json_and_toml_give_the_same_config(tmp_path):
         ("[lifelong]\nholdout_fraction = 1.0\n", "'lifelong.holdout_fraction' = 1.0 is outside [0, 1)"),
         ("[lifelong.agem]\nlr = 0.0\n", "'lifelong.agem.lr' = 0.0 is outside (0, 1]"),
         ("[il]\nmax_epochs = 2.5\n", "'il.max_epochs': expected an integer"),
-        ("[gate]\noverall_rel_tol = true\n", "'gate.overall_rel_tol': expected a number"),
-        ("[gate]\nspeed_edges = [0.0, 'x']\n", "'gate.speed_edges[1]': expected a number"),
-        ("[gate]\nspeed_edges = [10.0, 0.0]\n", "key 'gate': speed_edges must be increasing"),
+        ("[lifelong.gate]\noverall_rel_tol = true\n", "'lifelong.gate.overall_rel_tol': expected a number"),
+        ("[lifelong.gate]\nspeed_edges = [0.0, 'x']\n", "'lifelong.gate.speed_edges[1]': expected a number"),
+        (
+            "[lifelong.gate]\nspeed_edges = [10.0, 0.0]\n",
+            "key 'lifelong.gate': speed_edges must be increasing",
+        ),
+        (
+            "[gate]\noverall_rel_tol = 0.1\n",
+            "unknown section 'gate' (known: evolve, il, lifelong); did you mean [lifelong.gate]?",
+        ),
         ("[lifelong]\nmethod = 'magic'\n", "key 'lifelong': method must be one of"),
         ("[evolve.target]\npredict = 5.0\n", "'evolve.target.predict' = 5.0 is outside [0, 2]"),
         ("[nope]\n", "unknown section 'nope'"),
@@ -79,7 +88,8 @@ def test_safety_limits_out_of_range_are_refused():
 
 def test_nan_and_non_data_formats_are_refused(tmp_path):
     with pytest.raises(ConfigError, match="NaN is not a setting"):
-        load_config(_write(tmp_path, "n.json", '{"gate": {"slice_rel_tol": NaN}}'), learn_schema())
+        nan = '{"lifelong": {"gate": {"slice_rel_tol": NaN}}}'
+        load_config(_write(tmp_path, "n.json", nan), learn_schema())
     with pytest.raises(ConfigError, match=".toml or .json"):
         load_config(
             _write(tmp_path, "c.yaml", "lifelong: !!python/object/apply:os.system [id]"), learn_schema()
@@ -151,3 +161,61 @@ def test_a_nested_table_overrides_its_fields_default_not_the_nested_class_defaul
     # the lineage's A-GEM settings: one key changed, the others are the lineage's
     agem = config_from_dict(LifelongConfig, {"agem": {"epochs": 5}}).agem
     assert agem == replace(LifelongConfig().agem, epochs=5)
+
+
+def _settings_equal_after_a_round_trip(tmp_path, settings):
+    from llpl.config import render_toml
+
+    fn = _write(tmp_path, "round.toml", render_toml(settings, "a header\nof two lines"))
+    assert fn.read_text().startswith("# a header\n# of two lines\n")
+    return load_config(fn, learn_schema()) == settings
+
+
+def test_rendered_defaults_read_back_as_the_defaults(tmp_path):
+    defaults = {n: c() for n, c in learn_schema().items()}
+    assert _settings_equal_after_a_round_trip(tmp_path, defaults)
+
+
+def test_rendered_settings_read_back_as_themselves(tmp_path):
+    from llpl.learn.imitation import ILConfig
+    from llpl.learn.lifelong import EvolveConfig
+    from llpl.policy.controller import TargetConfig
+
+    gate = replace(LifelongConfig().gate, memory_rel_tol=0.1, speed_edges=(0.0, 10.0, float("inf")))
+    settings = {
+        "il": ILConfig(lr=1e-4, hidden=(32, 16), monotone=0.0),
+        "lifelong": LifelongConfig(method="lll", t_update=60.0, eta_D=0.3, update="best", gate=gate,
+                                   agem=AgemConfig(optimiser="adam")),
+        "evolve": EvolveConfig(iterations=5, update_every="section", target=TargetConfig(predict=0.35)),
+    }  # fmt: skip
+    assert _settings_equal_after_a_round_trip(tmp_path, settings)
+
+
+def test_rendered_keys_carry_their_meaning_and_range():
+    from llpl.config import render_toml
+
+    text = render_toml({n: c() for n, c in learn_schema().items()})
+    lines = text.splitlines()
+    assert "[lifelong.gate]" in lines and "[evolve.target]" in lines and "[gate]" not in lines
+    assert "holdout_fraction = 0.2  # share of D_i held out for the gate (time blocks); in [0, 1)" in lines
+    assert "batch = 256  # minibatch size [samples]; in [1, 1048576]" in lines
+    assert any(line.startswith("# eta_D = ...  # unset; eq. (13) screening threshold") for line in lines)
+    assert "speed_edges = [0.0, 7.5, 12.5, 17.5, inf]  # [m/s]" in lines
+
+
+def test_cli_config_prints_the_defaults_or_a_checked_file(tmp_path):
+    import tomllib
+
+    from typer.testing import CliRunner
+
+    from llpl.cli import app
+
+    r = CliRunner().invoke(app, ["config"])
+    assert r.exit_code == 0, r.output
+    assert sorted(tomllib.loads(r.output)) == ["evolve", "il", "lifelong"]
+    fn = _write(tmp_path, "mine.toml", "[lifelong.gate]\nmemory_rel_tol = 0.5\n")
+    r = CliRunner().invoke(app, ["config", str(fn)])
+    assert r.exit_code == 0 and tomllib.loads(r.output)["lifelong"]["gate"]["memory_rel_tol"] == 0.5
+    assert tomllib.loads(r.output)["lifelong"]["gate"]["slice_abs_tol"] == LifelongConfig().gate.slice_abs_tol
+    r = CliRunner().invoke(app, ["config", str(_write(tmp_path, "bad.toml", "[gate]\nx = 1\n"))])
+    assert r.exit_code == 2 and "did you mean [lifelong.gate]?" in " ".join(r.output.split())

@@ -71,6 +71,34 @@ def test_an_update_on_contradicting_labels_is_rejected_and_the_incumbent_stays(r
     store.close()
 
 
+def test_the_gate_judges_with_the_settings_of_a_config_file(rough_policy, tmp_path, monkeypatch):
+    """`[lifelong.gate]` of `llpl evolve --config` reaches the gate; the keys it leaves out keep the lineage's
+    defaults."""
+    from llpl import config
+    from llpl.learn import lifelong
+
+    fn = tmp_path / "c.toml"
+    fn.write_text("[lifelong]\nmethod = 'llpl'\n[lifelong.agem]\nepochs = 15\nlr = 1e-3\n"
+                  "[lifelong.gate]\nmemory_rel_tol = 0.5\n")  # fmt: skip
+    cfg = config.load_config(fn, config.learn_schema())["lifelong"]
+    seen = []
+    real = lifelong.evaluate_gate
+
+    def spy(*args, **kwargs):
+        seen.append(kwargs["config"])
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(lifelong, "evaluate_gate", spy)
+    pol, demo = rough_policy
+    up, store = _updater(pol, demo, tmp_path / "ks")
+    up.config = cfg
+    up.update(_arcs(1600, np.random.default_rng(1), t0=100.0))
+    store.close()
+    default = LifelongConfig().gate
+    assert len(seen) == 1 and seen[0].memory_rel_tol == 0.5
+    assert seen[0].slice_abs_tol == default.slice_abs_tol and seen[0].memory_abs_tol == default.memory_abs_tol
+
+
 def test_rehearsal_trains_on_the_memory_and_the_kept_data_and_goes_through_the_gate(rough_policy, tmp_path):
     from dataclasses import replace
 

@@ -99,7 +99,8 @@ def _in_range(value: float, spec: tuple[float, float, bool, bool]) -> bool:
 
 def _range_text(spec) -> str:
     lo, hi, lo_open, hi_open = spec
-    return f"{'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}"
+    bound = lambda x: str(int(x)) if math.isfinite(x) and float(x).is_integer() else f"{x:g}"  # noqa: E731
+    return f"{'(' if lo_open else '['}{bound(lo)}, {bound(hi)}{')' if hi_open else ']'}"
 
 
 def _convert(value, tp, file, path: str):
@@ -223,8 +224,16 @@ def load_config(file: str | os.PathLike, schema: dict[str, type]) -> dict:
     data = read_config_file(file)
     unknown = [k for k in data if k not in schema]
     if unknown:
-        raise ConfigError(f"{file}: unknown section '{unknown[0]}' (known: {', '.join(sorted(schema))})")
+        nested = [f"[{n}.{unknown[0]}]" for n, c in schema.items() if unknown[0] in _field_names(c)]
+        hint = f"; did you mean {nested[0]}?" if nested else ""
+        raise ConfigError(
+            f"{file}: unknown section '{unknown[0]}' (known: {', '.join(sorted(schema))}){hint}"
+        )
     return {name: _build(cls, data.get(name, {}), file, name) for name, cls in schema.items()}
+
+
+def _field_names(cls) -> set[str]:
+    return {f.name for f in dataclasses.fields(cls)}
 
 
 def config_from_dict(cls, data: dict, source: str = "<config>"):
@@ -233,12 +242,12 @@ def config_from_dict(cls, data: dict, source: str = "<config>"):
 
 
 def learn_schema() -> dict[str, type]:
-    """The sections `llpl train --config` and `llpl evolve --config` read."""
-    from llpl.learn.gate import GateConfig
+    """The sections `llpl train --config` and `llpl evolve --config` read (the gate's settings are the
+    lineage's: `[lifelong.gate]`)."""
     from llpl.learn.imitation import ILConfig
     from llpl.learn.lifelong import EvolveConfig, LifelongConfig
 
-    return {"il": ILConfig, "lifelong": LifelongConfig, "evolve": EvolveConfig, "gate": GateConfig}
+    return {"il": ILConfig, "lifelong": LifelongConfig, "evolve": EvolveConfig}
 
 
 # ------------------------------------------------------------------------------------------------- paths
@@ -259,3 +268,87 @@ def safe_path(base: str | os.PathLike, value: str | os.PathLike, what: str = "pa
     if target != root and root not in target.parents:
         raise ConfigError(f"{what} {raw!r} resolves to {target}, outside {root} (a symlink?)")
     return target
+
+
+# ------------------------------------------------------------------------------------------------ writing
+def _field_notes(cls) -> dict[str, str]:
+    """Each field's note from the class's source: its trailing comment, else the first sentence of the
+    comment block above it."""
+    import inspect
+    import re
+
+    try:
+        lines = inspect.getsource(cls).splitlines()
+    except (OSError, TypeError):
+        return {}
+    notes, block = {}, []
+    for line in lines[1:]:
+        text = line.strip()
+        if text.startswith("#"):
+            block.append(text.lstrip("# ").strip())
+            continue
+        m = re.match(r"([A-Za-z_]\w*)\s*:[^#]*?(#\s*(.*))?$", text)
+        if m and not text.startswith(("def ", "@")):
+            if m.group(3):
+                notes[m.group(1)] = m.group(3).strip()
+            elif block:
+                first = " ".join(block)
+                notes[m.group(1)] = re.split(r"\. (?=[A-Z])", first, maxsplit=1)[0].rstrip(".")
+        block = []
+    return notes
+
+
+def _toml_value(v) -> str | None:
+    """v as a TOML value, or None where TOML has none (None, or a type config files do not hold)."""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        if math.isinf(v):
+            return "inf" if v > 0 else "-inf"
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)  # a TOML basic string
+    if isinstance(v, tuple | list):
+        items = [_toml_value(x) for x in v]
+        return None if any(i is None for i in items) else "[" + ", ".join(items) + "]"
+    return None
+
+
+def render_toml(sections: dict[str, object], header: str = "") -> str:
+    """Settings as a TOML file that `load_config` reads back to the same values: `sections` maps a
+        top-level key to a dataclass instance; a nested dataclass is a subtable ([lifelong.agem]); every key has
+        its field's note and allowed range as a comment. A setting that is None is written commented out (TOML has
+    no null), so it reads back as its field's default."""
+    out: list[str] = [f"# {line}".rstrip() for line in header.splitlines()] + ([""] if header else [])
+
+    def table(name: str, obj) -> None:
+        cls = type(obj)
+        notes = _field_notes(cls)
+        hints = typing.get_type_hints(cls)
+        out.append(f"[{name}]")
+        nested = []
+        for f in dataclasses.fields(cls):
+            if not f.init:
+                continue
+            v = getattr(obj, f.name)
+            if dataclasses.is_dataclass(v) and not isinstance(v, type):
+                nested.append((f"{name}.{f.name}", v))
+                continue
+            readable = not (hints[f.name] is object or typing.get_origin(hints[f.name]) is typing.Callable)
+            text = _toml_value(v) if readable else None
+            spec = RANGES.get(f"{cls.__name__}.{f.name}")
+            note = "; ".join(x for x in (notes.get(f.name, ""), spec and f"in {_range_text(spec)}") if x)
+            if text is None:
+                if v is None:
+                    out.append(f"# {f.name} = ...  # unset" + (f"; {note}" if note else ""))
+                continue
+            out.append(f"{f.name} = {text}" + (f"  # {note}" if note else ""))
+        out.append("")
+        for sub, v in nested:
+            table(sub, v)
+
+    for name, obj in sections.items():
+        table(name, obj)
+    return "\n".join(out)

@@ -1,5 +1,5 @@
-"""`llpl train` (imitation, eq. 8), `llpl evolve` (the lifelong loop, Algorithm 1) and `llpl policy ...`
-(inspect, roll back and export the versions of a knowledge store)."""
+"""`llpl train` (imitation, eq. 8), `llpl evolve` (the lifelong loop, Algorithm 1), `llpl config` (their
+settings) and `llpl policy ...` (inspect, roll back and export the versions of a knowledge store)."""
 
 from __future__ import annotations
 
@@ -35,6 +35,31 @@ def _settings(file: FsPath) -> dict:
     from llpl.config import learn_schema, load_config
 
     return load_config(file, learn_schema())
+
+
+@app.command("config")
+def config_cmd(
+    file: FsPath = typer.Argument(None, help="a settings file (.toml or .json) to check and show in full"),
+):
+    """Print the settings `llpl train --config` and `llpl evolve --config` read, as TOML with each key's
+    default, meaning and range (with FILE: its values, checked, and the defaults it leaves out):
+    `llpl config > my.toml` gives a file to edit."""
+    import sys
+
+    from llpl.config import learn_schema, render_toml
+
+    schema = learn_schema()
+    try:
+        settings = {n: c() for n, c in schema.items()} if file is None else _settings(file)
+    except ValueError as exc:
+        _fail(str(exc))
+    source = "every default" if file is None else f"{file}, checked, with the defaults it leaves out"
+    header = (
+        f"llpl settings ({source}).\n"
+        "`llpl train --config FILE` reads [il]; `llpl evolve --config FILE` reads [lifelong] and [evolve],\n"
+        "which replace evolve's flags. Every key is optional: one left out keeps its default."
+    )
+    sys.stdout.write(render_toml(settings, header))
 
 
 @app.command()

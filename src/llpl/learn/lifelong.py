@@ -42,6 +42,7 @@ import torch
 
 from llpl.data.features import DEFAULT_RATE, Samples, samples_from_log
 from llpl.learn.agem import AgemConfig, agem_fit
+from llpl.learn.gate import GateConfig, GateDecision, evaluate_gate
 from llpl.learn.imitation import ILConfig, block_split, train_il
 from llpl.policy.controller import PolicyController, TargetConfig
 from llpl.policy.mlp import Normaliser, Policy
@@ -49,11 +50,6 @@ from llpl.types import Log, Observation
 
 METHODS = ("llpl", "lll", "il")
 UPDATES = ("agem", "rehearsal", "best")
-GATE_DEFAULTS = {
-    "memory_rel_tol": 0.25,
-    "memory_abs_tol": 1e-6,
-    "slice_abs_tol": 1e-5,
-}  # see LifelongConfig.gate
 
 
 @dataclass(frozen=True)
@@ -77,7 +73,8 @@ class LifelongConfig:
     select_epoch: bool = True
     # exact A-GEM (SGD on the projected gradient) with a large memory batch for g_ref (see AgemConfig)
     agem: AgemConfig = field(default_factory=AgemConfig)
-    # the gate (None: GATE_DEFAULTS below). Measured on DLC updates: exact A-GEM kept the memory's overall MSE
+    # the gate's settings (a config file's [lifelong.gate]); its defaults differ from GateConfig's own in the
+    # memory's and the slices' bounds. Measured on DLC updates: exact A-GEM kept the memory's overall MSE
     # unchanged (2.520e-6 vs 2.525e-6 rad^2) while the held-out MSE fell 24x, yet the gate's default slice
     # check rejected it for slices going from 1.3 to 2.2 mrad RMS. A slice is "markedly worse" here only
     # beyond +25 % AND (3.2 mrad)^2; the closed-loop check judges the behaviour. The memory as a whole is
@@ -86,7 +83,9 @@ class LifelongConfig:
     # 9.5e-6 rad^2 and raised the memory's from 0.14e-6 to 0.76e-6 (0.37 to 0.87 mrad RMS: millimetres
     # over the feature window), which the relative bound alone rejected; accepted, the next drive's mean
     # |e_lat| fell from 0.191 to 0.081 m.
-    gate: object = None  # llpl.learn.gate.GateConfig
+    gate: GateConfig = field(
+        default_factory=lambda: GateConfig(memory_rel_tol=0.25, memory_abs_tol=1e-6, slice_abs_tol=1e-5)
+    )
     il: ILConfig = field(default_factory=ILConfig)
     # how "llpl" and "lll" train the candidate on the kept data: "agem" (the paper's eq. 9-11: the memory
     # only constrains the step) or "rehearsal" (eq. 8 on the memory plus the kept data, from the incumbent's
@@ -149,7 +148,6 @@ class Updater:
         store=None,
         demo: Samples | None = None,
         closed_loop=None,
-        gate_config=None,
     ):
         self.policy = policy
         self.memory = memory
@@ -162,7 +160,6 @@ class Updater:
         self.driven: list[Samples] = []  # everything driven so far ("il")
         # optional closed-loop check for the gate: closed_loop(candidate, incumbent) -> (ok, details)
         self.closed_loop = closed_loop
-        self.gate_config = gate_config or config.gate
         self.history: list[dict] = []
         self._lock = threading.Lock()  # one update at a time
         self._thresholds: tuple[float, float] | None = None  # fixed for the lineage once computed
@@ -325,7 +322,7 @@ class Updater:
             if len(f) and len(v):
                 fit_part, val = kept.subset(f), kept.subset(v)
                 validation = (norm(val.s), val.delta)
-                tolerance = self._gate_settings().tolerance("memory")
+                tolerance = self.config.gate.tolerance("memory")
         return agem_fit(candidate.net, norm(fit_part.s), fit_part.delta, norm(memory.s), memory.delta, c.agem,
                         self.generator, validation, tolerance)  # fmt: skip
 
@@ -349,14 +346,7 @@ class Updater:
             t, ILConfig(val_fraction=c.holdout_fraction, block=c.holdout_block), self.generator
         )
 
-    def _gate_settings(self):
-        from llpl.learn.gate import GateConfig
-
-        return self.gate_config or GateConfig(**GATE_DEFAULTS)
-
     def _gate(self, candidate: Policy, incumbent: Policy, heldout: Samples, memory):
-        from llpl.learn.gate import GateDecision, evaluate_gate
-
         if not self.config.use_gate:
             return GateDecision(True, ())
 
@@ -368,7 +358,7 @@ class Updater:
 
         return evaluate_gate(
             candidate.predict, incumbent.predict, heldout, memory, incumbent.steer_max,
-            closed_loop=closed, config=self._gate_settings(),
+            closed_loop=closed, config=self.config.gate,
         )  # fmt: skip
 
 

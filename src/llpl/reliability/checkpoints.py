@@ -221,7 +221,7 @@ def run_config_checks(folder: FsPath) -> list[dict]:
     cases = [  # (case, file name, content, text that must appear in the error; None: must load)
         ("good TOML", "good.toml",
          '[lifelong]\nmethod = "lll"\nt_update = 50.0\n[lifelong.agem]\nepochs = 5\n'
-         '[gate]\nslice_rel_tol = 0.3\n',
+         '[lifelong.gate]\nslice_rel_tol = 0.3\n',
          None),
         ("good JSON", "good.json", '{"evolve": {"iterations": 3}, "il": {"max_epochs": 20}}', None),
         ("unknown key", "unknown.toml", "[lifelong.agem]\nlrr = 0.1\n", "lifelong.agem.lrr"),
@@ -230,8 +230,10 @@ def run_config_checks(folder: FsPath) -> list[dict]:
         ("negative rate", "lr.toml", "[lifelong.agem]\nlr = -0.001\n", "lifelong.agem.lr"),
         ("wrong type", "type.toml", '[il]\nmax_epochs = "many"\n', "il.max_epochs"),
         ("float for int", "float.json", '{"il": {"max_epochs": 2.5}}', "il.max_epochs"),
-        ("bool for number", "bool.json", '{"gate": {"overall_rel_tol": true}}', "gate.overall_rel_tol"),
-        ("NaN", "nan.json", '{"gate": {"overall_rel_tol": NaN}}', "gate.overall_rel_tol"),
+        ("bool for number", "bool.json", '{"lifelong": {"gate": {"overall_rel_tol": true}}}',
+         "lifelong.gate.overall_rel_tol"),
+        ("NaN", "nan.json", '{"lifelong": {"gate": {"overall_rel_tol": NaN}}}',
+         "lifelong.gate.overall_rel_tol"),
         ("rejected by the dataclass", "method.toml", "[lifelong]\nmethod = 'magic'\n", "lifelong"),
         ("not TOML", "broken.toml", "[lifelong\nmethod = \n", "not valid TOML"),
         ("YAML is not a config", "c.yaml", "lifelong: {method: !!python/object/apply:os.system [id]}",
