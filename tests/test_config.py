@@ -219,3 +219,29 @@ def test_cli_config_prints_the_defaults_or_a_checked_file(tmp_path):
     assert tomllib.loads(r.output)["lifelong"]["gate"]["slice_abs_tol"] == LifelongConfig().gate.slice_abs_tol
     r = CliRunner().invoke(app, ["config", str(_write(tmp_path, "bad.toml", "[gate]\nx = 1\n"))])
     assert r.exit_code == 2 and "did you mean [lifelong.gate]?" in " ".join(r.output.split())
+
+
+def test_a_flag_given_on_the_command_line_wins_over_the_config_file(tmp_path):
+    from typer.testing import CliRunner
+
+    from llpl.cli import app
+    from llpl.data import write_log
+    from llpl.reliability.corpus import good_log
+
+    write_log(good_log(), tmp_path / "demo.parquet")
+    two = _write(tmp_path, "two.toml", "[il]\nmax_epochs = 2\nmonotone = 0.0\nblock = 2.0\n")
+    train = ["train", "--logs", str(tmp_path / "demo.parquet"), "--out", str(tmp_path / "p.safetensors"),
+             "--config", str(two)]  # fmt: skip
+    r = CliRunner().invoke(app, train)
+    assert r.exit_code == 0 and "after 2 epochs" in " ".join(r.output.split()), r.output
+    r = CliRunner().invoke(app, [*train, "--max-epochs", "1"])
+    assert r.exit_code == 0 and "after 1 epochs" in " ".join(r.output.split()), r.output
+    # evolve: the file's update = 'best' with the flag's --no-gate is refused; with --update agem as well it
+    # gets past the settings and fails on the missing policy file
+    lll = _write(tmp_path, "lll.toml", "[lifelong]\nmethod = 'lll'\nupdate = 'best'\n")
+    demo, nope = str(tmp_path / "demo.parquet"), str(tmp_path / "nope.safetensors")
+    evolve = ["evolve", "--policy", nope, "--logs", demo, "--config", str(lll), "--out", str(tmp_path / "o")]
+    r = CliRunner().invoke(app, [*evolve, "--no-gate"])
+    assert r.exit_code == 2 and "needs the gate" in r.output  # the file's 'best' with the flag's no gate
+    r = CliRunner().invoke(app, [*evolve, "--update", "agem", "--no-gate"])
+    assert r.exit_code == 2 and "needs the gate" not in r.output and "nope.safetensors" in r.output

@@ -14,7 +14,10 @@ from llpl.cli import app
 
 TUTORIAL = Path(__file__).resolve().parents[1] / "docs" / "tutorial.md"
 # the test's smaller sizes: (tutorial text, what the test runs instead)
-SMALLER = (("--max-epochs 80", "--max-epochs 3"), ("--quick", "--quick --demo-minutes 0.5"))
+SMALLER = (
+    ("--store my_store --vehicle bmw_320i", "--store my_store --vehicle bmw_320i --max-epochs 3"),
+    ("--quick", "--quick --demo-minutes 0.5"),
+)
 
 
 def blocks(text: str) -> list[tuple[str, str]]:

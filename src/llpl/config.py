@@ -318,9 +318,9 @@ def _toml_value(v) -> str | None:
 
 def render_toml(sections: dict[str, object], header: str = "") -> str:
     """Settings as a TOML file that `load_config` reads back to the same values: `sections` maps a
-        top-level key to a dataclass instance; a nested dataclass is a subtable ([lifelong.agem]); every key has
-        its field's note and allowed range as a comment. A setting that is None is written commented out (TOML has
-    no null), so it reads back as its field's default."""
+    top-level key to a dataclass instance; a nested dataclass is a subtable ([lifelong.agem]); every key
+    has its field's note and allowed range as a comment. A setting that is None is written commented out
+    (TOML has no null), so it reads back as its field's default."""
     out: list[str] = [f"# {line}".rstrip() for line in header.splitlines()] + ([""] if header else [])
 
     def table(name: str, obj) -> None:

@@ -30,11 +30,24 @@ def _demo_samples(logs: list[FsPath], window: float):
     return Samples.concat(parts)
 
 
-def _settings(file: FsPath) -> dict:
-    """A config file through llpl.config (schema-checked; ConfigError names the key path)."""
+def _settings(file: FsPath | None) -> dict:
+    """A config file through llpl.config (schema-checked; ConfigError names the key path); None: the
+    defaults."""
     from llpl.config import learn_schema, load_config
 
+    if file is None:
+        return {name: cls() for name, cls in learn_schema().items()}
     return load_config(file, learn_schema())
+
+
+def _given(ctx: typer.Context, settings, flags: dict[str, tuple[str, object]]):
+    """`settings` with the flags typed on the command line put in (flag name -> (field, value)): a flag
+    given beats the config file, a flag left at its default does not."""
+    from dataclasses import replace
+
+    typed = {field: value for name, (field, value) in flags.items()
+             if getattr(ctx.get_parameter_source(name), "name", "") == "COMMANDLINE"}  # fmt: skip
+    return replace(settings, **typed) if typed else settings
 
 
 @app.command("config")
@@ -64,6 +77,7 @@ def config_cmd(
 
 @app.command()
 def train(
+    ctx: typer.Context,
     logs: list[FsPath] = typer.Option(..., "--logs", help="demonstration log(s) (Parquet); repeat for more"),
     out: FsPath = typer.Option(..., help="policy file to write (safetensors)"),
     window: float = typer.Option(None, help="feature window dt [s] (default: llpl.data.features)"),
@@ -71,9 +85,9 @@ def train(
     vehicle: VehicleName = typer.Option(VehicleName.bmw_320i, help="sets the output limit (steer_max)"),
     store: FsPath = typer.Option(None, help="also start a knowledge store (lineage) in this folder"),
     memory_fraction: float = typer.Option(0.1, help="share of the demonstration in the initial memory"),
-    max_epochs: int = typer.Option(80),
+    max_epochs: int = typer.Option(200, help="at most this many epochs (early stopping ends most sooner)"),
     config_file: FsPath = typer.Option(
-        None, "--config", help="TOML/JSON settings; its [il] replaces --max-epochs"
+        None, "--config", help="TOML/JSON settings (`llpl config`): its [il]; a flag given wins over it"
     ),
 ):
     """Imitation learning from demonstration logs, eq. (8): a policy file (and optionally a store)."""
@@ -81,14 +95,14 @@ def train(
     import torch
 
     from llpl.data.features import DEFAULT_WINDOW
-    from llpl.learn.imitation import ILConfig, train_il
+    from llpl.learn.imitation import train_il
     from llpl.vehicle import load_vehicle
 
     window = DEFAULT_WINDOW if window is None else window
     try:
         veh = load_vehicle(vehicle.value)
         samples = _demo_samples(logs, window)
-        config = ILConfig(max_epochs=max_epochs) if config_file is None else _settings(config_file)["il"]
+        config = _given(ctx, _settings(config_file)["il"], {"max_epochs": ("max_epochs", max_epochs)})
         with console.status(f"imitation on {len(samples)} samples ({np.ptp(samples.t) / 60:.1f} min span)"):
             policy, stats = train_il(
                 samples, config, torch.Generator().manual_seed(seed), steer_max=veh.steer_max
@@ -115,6 +129,7 @@ def train(
 
 @app.command()
 def evolve(
+    ctx: typer.Context,
     policy: FsPath = typer.Option(..., help="a policy file (then --logs is needed) or a knowledge store"),
     track: str = typer.Option("dlc", help="dlc, curved-road, or a CSV file (x, y[, speed, section])"),
     method: str = typer.Option("llpl", help="llpl (knowledge evaluation + A-GEM), lll (A-GEM), il"),
@@ -137,7 +152,9 @@ def evolve(
         help="output folder (results.json, drive logs, drives.png, progress.png; the store of a policy file)",
     ),
     config_file: FsPath = typer.Option(
-        None, "--config", help="TOML/JSON settings; its [lifelong] and [evolve] replace the flags above"
+        None,
+        "--config",
+        help="TOML/JSON settings (`llpl config`): its [lifelong] and [evolve]; a flag given wins over them",
     ),
 ):
     """Drive a track again and again, learning from each drive; per-drive metrics and update statistics."""
@@ -145,7 +162,7 @@ def evolve(
     import torch
 
     from llpl.data.logs import write_log
-    from llpl.learn.lifelong import EvolveConfig, LifelongConfig, evolve, new_lineage, open_lineage
+    from llpl.learn.lifelong import evolve, new_lineage, open_lineage
     from llpl.policy.mlp import Policy
     from llpl.sim.rollout import SimConfig
     from llpl.track import load_track
@@ -154,11 +171,22 @@ def evolve(
     try:
         path = load_track(track, speed)
         veh = load_vehicle(vehicle.value)
-        lifelong = LifelongConfig(method=method, use_gate=gate, update=update)
-        config = EvolveConfig(iterations=iterations, update_every=update_every, closed_loop=closed_loop)
-        if config_file is not None:  # the file's [lifelong] and [evolve] replace the flags' settings
-            settings = _settings(config_file)
-            lifelong, config, method = settings["lifelong"], settings["evolve"], settings["lifelong"].method
+        settings = _settings(config_file)
+        lifelong = _given(
+            ctx,
+            settings["lifelong"],
+            {"method": ("method", method), "update": ("update", update), "gate": ("use_gate", gate)},
+        )
+        config = _given(
+            ctx,
+            settings["evolve"],
+            {
+                "iterations": ("iterations", iterations),
+                "update_every": ("update_every", update_every),
+                "closed_loop": ("closed_loop", closed_loop),
+            },
+        )
+        method = lifelong.method
         out.mkdir(parents=True, exist_ok=True)
         if policy.is_dir():
             store, pol = open_lineage(policy)
