@@ -47,7 +47,9 @@ def test_same_seed_same_weights_different_seed_different_weights():
     data = _kinematic_arcs(3000, np.random.default_rng(2))
     cfg = ILConfig(max_epochs=3)
     a, _ = train_il(data, cfg, torch.Generator().manual_seed(5))
-    b, _ = train_il(data, cfg, torch.Generator().manual_seed(5))
+    seen = []  # a progress callback sees every epoch and changes nothing
+    b, stats = train_il(data, cfg, torch.Generator().manual_seed(5), progress=lambda *e: seen.append(e))
+    assert [e[:2] for e in seen] == [(1, 3), (2, 3), (3, 3)] and seen[-1][2] == stats["val_mse"]
     c, _ = train_il(data, cfg, torch.Generator().manual_seed(6))
     s = data.s[:50]
     np.testing.assert_array_equal(a.predict(s), b.predict(s))

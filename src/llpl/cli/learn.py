@@ -103,10 +103,17 @@ def train(
         veh = load_vehicle(vehicle.value)
         samples = _demo_samples(logs, window)
         config = _given(ctx, _settings(config_file)["il"], {"max_epochs": ("max_epochs", max_epochs)})
-        with console.status(f"imitation on {len(samples)} samples ({np.ptp(samples.t) / 60:.1f} min span)"):
-            policy, stats = train_il(
-                samples, config, torch.Generator().manual_seed(seed), steer_max=veh.steer_max
-            )
+        console.print(f"imitation on {len(samples)} samples ({np.ptp(samples.t) / 60:.1f} min of driving)")
+        with progress_bar() as bar:
+            task = bar.add_task("epoch 0", total=config.max_epochs)
+
+            def progress(epoch, epochs, val_mse):  # early stopping may end before the bar is full
+                rmse = np.degrees(np.sqrt(val_mse))
+                bar.update(task, completed=epoch, description=f"epoch {epoch}, val {rmse:.3f} deg")
+
+            policy, stats = train_il(samples, config, torch.Generator().manual_seed(seed),
+                                     steer_max=veh.steer_max, progress=progress)  # fmt: skip
+            bar.update(task, completed=config.max_epochs)
     except (ValueError, FileNotFoundError) as exc:
         _fail(str(exc))
     policy.meta.update({"seed": seed, "logs": [str(f) for f in logs], "vehicle": veh.name})

@@ -24,6 +24,7 @@ servo and with a 50 ms dead time; drives failed of 40): see docs/architecture.md
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -128,6 +129,7 @@ def train_il(
     window: float | None = None,
     net: PolicyNet | None = None,
     normaliser: Normaliser | None = None,
+    progress: Callable[[int, int, float], None] | None = None,
 ) -> tuple[Policy, dict]:
     """Eq. (8) on `samples`; returns the policy and training statistics.
 
@@ -135,6 +137,7 @@ def train_il(
     window: the features' dt [s] (default: samples.meta["window"]). `net` continues from existing weights
     (the `il` comparison scheme retrains from the initial policy) with `normaliser`, the standardisation
     those weights were trained with; otherwise weights start from `generator` and the normaliser is fitted.
+    `progress(epoch, max_epochs, best validation MSE)` is called after each epoch (epochs counted from 1).
     """
     torch.set_num_threads(1)  # 2 shared cores: one thread is faster than two fighting (architecture.md)
     g = generator if generator is not None else torch.Generator().manual_seed(0)
@@ -188,6 +191,8 @@ def train_il(
             best_state = {k: v.clone() for k, v in net.state_dict().items()}
         elif epoch - best_epoch >= config.patience:
             break
+        if progress is not None:
+            progress(epoch + 1, config.max_epochs, best_mse)
     net.load_state_dict(best_state)
     net.eval()
     stats = {
