@@ -11,6 +11,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.ticker import MaxNLocator  # noqa: E402
 
 from llpl.track.path import Path  # noqa: E402
 from llpl.types import Log  # noqa: E402
@@ -127,6 +128,8 @@ def _band(ax, x, stats: list[dict], label: str, style: str = "o-"):
     """Median line with a min-max band over seeds (stats: llpl.experiments.common.spread dicts)."""
     med = [s["median"] for s in stats]
     line = ax.plot(x, med, style, label=label, ms=4)[0]
+    if np.issubdtype(np.asarray(x).dtype, np.integer):  # iterations, updates: no tick at 1.25
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.fill_between(
         x, [s["min"] for s in stats], [s["max"] for s in stats], color=line.get_color(), alpha=0.15
     )
