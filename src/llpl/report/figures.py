@@ -175,7 +175,8 @@ def robustness_figure(result: dict):
             colours[k].setdefault(d["case"], line.get_color())
     n = len(result["seeds"])
     for a, title, cs in zip(ax, ("beside a straight road", result["track"]), colours, strict=True):
-        a.set(xlabel="s [m]", ylabel="lateral deviation [m]", title=f"{title} ({n} seeds; dashed: failed)")
+        seeds = f"{n} seed" + "s" * (n != 1)
+        a.set(xlabel="s [m]", ylabel="lateral deviation [m]", title=f"{title} ({seeds}; dashed: failed)")
         a.grid(alpha=0.3)
         a.legend(handles=[Line2D([], [], color=c, label=case) for case, c in cs.items()], fontsize=8)
     fig.tight_layout()
