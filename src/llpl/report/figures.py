@@ -236,7 +236,7 @@ def curved_road_traces_figure(result: dict):
 
 def curved_road_sections_figure(result: dict):
     """Fig. 11: mean lateral and heading deviation and steering-rate RMS per section (median over seeds,
-    whiskers min-max)."""
+    whiskers min-max), on log axes: the methods differ by orders of magnitude (millimetres against metres)."""
     sections = result["summary"]["sections"]
     methods = result["methods"]
     fig, ax = plt.subplots(1, 3, figsize=(15, 4))
@@ -255,13 +255,13 @@ def curved_road_sections_figure(result: dict):
             a.bar(x, med, width, yerr=err, capsize=2, label=m)
     for a, (_, lab, _) in zip(ax, keys, strict=True):
         a.set_xticks(np.arange(len(sections)), sections)
-        a.set(ylabel=lab)
-        a.grid(alpha=0.3, axis="y")
-        a.legend(fontsize=7)
+        a.set(ylabel=lab, yscale="log")
+        a.grid(alpha=0.3, axis="y", which="both")
     ax[0].set_title("lateral (Fig. 11a)")
     ax[1].set_title("heading (Fig. 11b)")
     ax[2].set_title("smoothness")
-    fig.tight_layout()
+    fig.legend(*ax[0].get_legend_handles_labels(), loc="upper center", ncol=len(methods), fontsize=9)
+    fig.tight_layout(rect=(0, 0, 1, 0.92))
     return fig
 
 
