@@ -88,6 +88,11 @@ def test_tutorial_commands_run(tmp_path, monkeypatch):
     assert (tmp_path / "my_store" / "store.db").exists()
     for name in ("results.json", "drives.png", "progress.png", "drive_0.parquet"):
         assert (tmp_path / "my_evolve" / name).stat().st_size > 0, name
+    from llpl.config import learn_schema, load_config
+    from llpl.learn.lifelong import EvolveConfig, LifelongConfig
+
+    used = load_config(tmp_path / "my_evolve" / "settings.toml", learn_schema())  # the run's, re-readable
+    assert used["lifelong"] == LifelongConfig() and used["evolve"] == EvolveConfig(iterations=2)
     for c in ("mpc", "stanley", "policy"):
         assert (tmp_path / "compare" / c / "metrics.json").exists()
     lifelong = python["lifelong"]  # section 7: the shadow-mode drive collected and updated in the background

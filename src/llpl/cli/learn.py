@@ -4,6 +4,7 @@ settings) and `llpl policy ...` (inspect, roll back and export the versions of a
 from __future__ import annotations
 
 import json
+import sys
 import time
 from pathlib import Path as FsPath
 
@@ -57,8 +58,6 @@ def config_cmd(
     """Print the settings `llpl train --config` and `llpl evolve --config` read, as TOML with each key's
     default, meaning and range (with FILE: its values, checked, and the defaults it leaves out):
     `llpl config > my.toml` gives a file to edit."""
-    import sys
-
     from llpl.config import learn_schema, render_toml
 
     schema = learn_schema()
@@ -156,7 +155,8 @@ def evolve(
     seed: int = typer.Option(0),
     out: FsPath = typer.Option(
         FsPath("out/evolve"),
-        help="output folder (results.json, drive logs, drives.png, progress.png; the store of a policy file)",
+        help="output folder (results.json, settings.toml, drive logs, drives.png, progress.png; the store "
+        "of a policy file)",
     ),
     config_file: FsPath = typer.Option(
         None,
@@ -236,6 +236,10 @@ def evolve(
             )
     summary["store"] = str(store.folder)
     summary["written"] = time.strftime("%Y-%m-%dT%H:%M:%S")
+    from llpl.config import render_toml
+
+    header = f"The settings of `llpl {' '.join(sys.argv[1:])}`\n(run it again with --config this file)."
+    (out / "settings.toml").write_text(render_toml({"lifelong": lifelong, "evolve": config}, header))
     tmp = out / ".results.json.tmp"
     tmp.write_text(json.dumps(summary, indent=2, default=str))
     tmp.replace(out / "results.json")
