@@ -145,3 +145,32 @@ def test_evolve_figure_draws_every_drive_and_update_with_the_gate_decision():
     assert list(lines["accepted"].get_xdata()) == [1] and list(lines["rejected"].get_xdata()) == [2]
     assert [p.get_height() for p in updates.patches] == [900, 800, 400, 100]
     assert "1 of 2 accepted" in updates.get_title() and "closed_loop 1" in updates.get_title()
+
+
+def test_fig7_table_counts_per_update_over_seeds():
+    def rows(kept, stored, accepted):  # three iterations, the last without an update
+        rec = zip(kept, stored, accepted, strict=True)
+        out = [{"kept": k, "stored_increment": s, "accepted": a} for k, s, a in rec]
+        return [*out, {"iteration": 3}]
+
+    result = {
+        "methods": ["il", "llpl"],
+        "per_seed": [
+            {"methods": {"il": rows([10, 10], [10, 10], [True, True]),
+                         "llpl": rows([9, 2], [4, 0], [True, False])}},
+            {"methods": {"il": rows([10, 10], [10, 10], [True, True]),
+                         "llpl": rows([8, 8], [0, 3], [False, True])}},
+        ],
+    }  # fmt: skip
+    assert tables.per_update(result, "llpl", "kept") == [
+        {"median": 8.5, "min": 8.0, "max": 9.0, "n": 2},
+        {"median": 5.0, "min": 2.0, "max": 8.0, "n": 2},
+    ]
+    t = tables.six_epochs_storage(result)
+    assert t["columns"] == ["", "update 1", "update 2"]
+    assert t["rows"] == [
+        ["il: samples stored", "10 [10, 10]", "10 [10, 10]"],
+        ["llpl: samples stored", "2 [0, 4]", "1.5 [0, 3]"],
+        ["llpl: kept by screening", "8.5 [8, 9]", "5 [2, 8]"],
+        ["llpl: accepted (seeds)", "1 of 2", "1 of 2"],
+    ]

@@ -13,6 +13,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.ticker import MaxNLocator  # noqa: E402
 
+from llpl.report.tables import per_update  # noqa: E402
 from llpl.track.path import Path  # noqa: E402
 from llpl.types import Log  # noqa: E402
 
@@ -191,10 +192,13 @@ def six_epochs_figure(result: dict):
         s = result["summary"][m]
         _band(ax[0], np.arange(1, len(s["lateral_rmse"]) + 1), s["lateral_rmse"], m)
         k = np.arange(1, len(s["stored_increment"]) + 1)
-        _band(ax[1], k, s["stored_increment"], m, "s-")
+        line = _band(ax[1], k, s["stored_increment"], m, "s-")
+        if m == "llpl":  # what the knowledge evaluation kept of each drive (eq. 13), before the gate
+            ax[1].plot(k, [x["median"] for x in per_update(result, m, "kept")], "s--", ms=4,
+                       color=line.get_color(), label="llpl: kept by screening")  # fmt: skip
         _band(ax[2], k, s["update_seconds"], m, "^-")
     ax[0].set(xlabel="iteration", ylabel="lateral RMSE [m]", title="tracking per iteration (Fig. 6)")
-    ax[1].set(xlabel="update", ylabel="samples stored", title="data / memory increment (Fig. 7)")
+    ax[1].set(xlabel="update", ylabel="samples", title="stored per update (Fig. 7)")
     ax[2].set(xlabel="update", ylabel="update time [s]", title="update time (Fig. 8)", yscale="log")
     return _finish(fig, ax)
 

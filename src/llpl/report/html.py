@@ -63,7 +63,7 @@ def _tables(name: str, result: dict) -> list[dict]:
     if kind == "robustness":
         return [T.robustness(result)]
     if kind == "six_epochs":
-        return [T.six_epochs(result)]
+        return [T.six_epochs(result), T.six_epochs_storage(result)]
     if kind == "curved_road":
         return [
             T.curved_road_overall(result),

@@ -192,6 +192,37 @@ def six_epochs(result: dict) -> dict:
     )
 
 
+def per_update(result: dict, method: str, key: str) -> list[dict]:
+    """A six-iteration result's `key` of each update over the seeds: one {"median", "min", "max", "n"} per
+    update (the rows of iterations that ended with an update)."""
+    rows = [[r[key] for r in s["methods"][method] if key in r] for s in result["per_seed"]]
+    return [
+        {"median": float(np.median(v)), "min": float(np.min(v)), "max": float(np.max(v)), "n": len(v)}
+        for v in zip(*rows, strict=True)
+    ]
+
+
+def six_epochs_storage(result: dict) -> dict:
+    """Fig. 7 in numbers: per update, what each scheme adds to its storage, and for LLPL what its knowledge
+    evaluation kept of the drive (eq. 13) and how many seeds' gates accepted the update."""
+    methods = result["methods"]
+    n = len(per_update(result, methods[0], "stored_increment"))
+    rows = [[f"{m}: samples stored", *(med(x, 4) for x in per_update(result, m, "stored_increment"))]
+            for m in methods]  # fmt: skip
+    if "llpl" in methods:
+        rows.append(["llpl: kept by screening", *(med(x, 4) for x in per_update(result, "llpl", "kept"))])
+        acc = [[bool(r["accepted"]) for r in s["methods"]["llpl"] if "accepted" in r]
+               for s in result["per_seed"]]  # fmt: skip
+        rows.append(["llpl: accepted (seeds)", *(f"{sum(v)} of {len(v)}" for v in zip(*acc, strict=True))])
+    return table(
+        "Samples per update (Fig. 7): added to storage (IL keeps every sample driven, LLL a random 10 %, "
+        "LLPL what its memory gains, eq. 16-20) and kept by LLPL's screening (eq. 13); median [min, max] "
+        "over seeds",
+        ["", *(f"update {i + 1}" for i in range(n))],
+        rows,
+    )
+
+
 def curved_road_overall(result: dict) -> dict:
     rows = []
     for m in result["methods"]:
