@@ -323,10 +323,12 @@ def render_toml(sections: dict[str, object], header: str = "") -> str:
     (TOML has no null), so it reads back as its field's default."""
     out: list[str] = [f"# {line}".rstrip() for line in header.splitlines()] + ([""] if header else [])
 
-    def table(name: str, obj) -> None:
+    def table(name: str, obj, note: str = "") -> None:
         cls = type(obj)
         notes = _field_notes(cls)
         hints = typing.get_type_hints(cls)
+        if note:
+            out.append(f"# {note}")
         out.append(f"[{name}]")
         nested = []
         for f in dataclasses.fields(cls):
@@ -334,7 +336,7 @@ def render_toml(sections: dict[str, object], header: str = "") -> str:
                 continue
             v = getattr(obj, f.name)
             if dataclasses.is_dataclass(v) and not isinstance(v, type):
-                nested.append((f"{name}.{f.name}", v))
+                nested.append((f"{name}.{f.name}", v, notes.get(f.name, "")))
                 continue
             readable = not (hints[f.name] is object or typing.get_origin(hints[f.name]) is typing.Callable)
             text = _toml_value(v) if readable else None
@@ -346,8 +348,8 @@ def render_toml(sections: dict[str, object], header: str = "") -> str:
                 continue
             out.append(f"{f.name} = {text}" + (f"  # {note}" if note else ""))
         out.append("")
-        for sub, v in nested:
-            table(sub, v)
+        for sub, v, note in nested:
+            table(sub, v, note)
 
     for name, obj in sections.items():
         table(name, obj)

@@ -86,7 +86,7 @@ class LifelongConfig:
     gate: GateConfig = field(
         default_factory=lambda: GateConfig(memory_rel_tol=0.25, memory_abs_tol=1e-6, slice_abs_tol=1e-5)
     )
-    il: ILConfig = field(default_factory=ILConfig)
+    il: ILConfig = field(default_factory=ILConfig)  # the "il" scheme's retraining on all data (eq. 8)
     # how "llpl" and "lll" train the candidate on the kept data: "agem" (the paper's eq. 9-11: the memory
     # only constrains the step) or "rehearsal" (eq. 8 on the memory plus the kept data, from the incumbent's
     # weights, with Adam and the `rehearsal` schedule: the memory is trained on, not only protected).
@@ -100,6 +100,7 @@ class LifelongConfig:
     # runs: -23.8 % [-33, -21] (9 of 10 accepted, 8 of them rehearsal's), field logs -5.4 % [-38, +12]
     # (12 of 36), at the cost of both trainings. README, "Rehearsal in every experiment"
     update: str = "agem"
+    # the schedule of update = "rehearsal": eq. (8) on the memory plus the kept data, from the incumbent
     rehearsal: ILConfig = field(
         default_factory=lambda: ILConfig(max_epochs=30, patience=30, block=2.0, monotone=0.0)
     )
