@@ -58,18 +58,17 @@ def config_cmd(
     """Print the settings `llpl train --config` and `llpl evolve --config` read, as TOML with each key's
     default, meaning and range (with FILE: its values, checked, and the defaults it leaves out):
     `llpl config > my.toml` gives a file to edit."""
-    from llpl.config import learn_schema, render_toml
+    from llpl.config import render_toml
 
-    schema = learn_schema()
     try:
-        settings = {n: c() for n, c in schema.items()} if file is None else _settings(file)
+        settings = _settings(file)
     except ValueError as exc:
         _fail(str(exc))
     source = "every default" if file is None else f"{file}, checked, with the defaults it leaves out"
     header = (
         f"llpl settings ({source}).\n"
-        "`llpl train --config FILE` reads [il]; `llpl evolve --config FILE` reads [lifelong] and [evolve],\n"
-        "which replace evolve's flags. Every key is optional: one left out keeps its default."
+        "`llpl train --config FILE` reads [il]; `llpl evolve --config FILE` reads [lifelong] and [evolve].\n"
+        "Every key is optional: one left out keeps its default; a flag typed on the command line wins."
     )
     sys.stdout.write(render_toml(settings, header))
 
