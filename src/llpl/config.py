@@ -326,7 +326,6 @@ def render_toml(sections: dict[str, object], header: str = "") -> str:
     def table(name: str, obj, note: str = "") -> None:
         cls = type(obj)
         notes = _field_notes(cls)
-        hints = typing.get_type_hints(cls)
         if note:
             out.append(f"# {note}")
         out.append(f"[{name}]")
@@ -338,15 +337,14 @@ def render_toml(sections: dict[str, object], header: str = "") -> str:
             if dataclasses.is_dataclass(v) and not isinstance(v, type):
                 nested.append((f"{name}.{f.name}", v, notes.get(f.name, "")))
                 continue
-            readable = not (hints[f.name] is object or typing.get_origin(hints[f.name]) is typing.Callable)
-            text = _toml_value(v) if readable else None
+            text = _toml_value(v)
             spec = RANGES.get(f"{cls.__name__}.{f.name}")
-            note = "; ".join(x for x in (notes.get(f.name, ""), spec and f"in {_range_text(spec)}") if x)
-            if text is None:
+            comment = "; ".join(x for x in (notes.get(f.name, ""), spec and f"in {_range_text(spec)}") if x)
+            if text is None:  # None, or a value no config file holds (a callable): not a key to write
                 if v is None:
-                    out.append(f"# {f.name} = ...  # unset" + (f"; {note}" if note else ""))
+                    out.append(f"# {f.name} = ...  # unset" + (f"; {comment}" if comment else ""))
                 continue
-            out.append(f"{f.name} = {text}" + (f"  # {note}" if note else ""))
+            out.append(f"{f.name} = {text}" + (f"  # {comment}" if comment else ""))
         out.append("")
         for sub, v, note in nested:
             table(sub, v, note)
