@@ -160,6 +160,9 @@ def test_verdict_matches_or_names_the_cause_from_the_numbers():
     short = paper.verdict(c, common.spread([-5.0]), {"updates": 4, "accepted": 1, "drives": 3, "completed": 3,
                                                      "initial_error": 0.5})  # fmt: skip
     assert short[0] == "short" and "3 of 4 updates were rejected" in short[1]
+    diag = {"updates": 4, "accepted": 1, "drives": 3, "completed": 3, "initial_error": 0.5}
+    tiny = paper.verdict(c, common.spread([-0.0149]), diag)
+    assert "ours: -0.015 % (paper" in tiny[1]  # not "-0.0 %"
     lost = paper.verdict(c, common.spread([10.0]), {"updates": 2, "accepted": 2, "drives": 3, "completed": 1,
                                                     "initial_error": 0.5})  # fmt: skip
     assert "2 of 3 drives lost the path" in lost[1]
