@@ -272,6 +272,11 @@ def _short(reasons: list[str], width: int = 60) -> str:
     return first + (f" (+{len(reasons) - 1} more)" if len(reasons) > 1 else "")
 
 
+def _when(created: float) -> str:
+    """A store's timestamp (seconds since the epoch) as local date and time."""
+    return time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(created))
+
+
 def _cell(value) -> str:
     return "–" if value is None else str(value)
 
@@ -284,7 +289,7 @@ def policy_list(store: FsPath = typer.Argument(..., help="knowledge store folder
     for col in ("id", "parent", "status", "created", "trained by", "sha256"):
         table.add_column(col)
     for v in st.versions():
-        created = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(v["created"]))
+        created = _when(v["created"])
         how = v["meta"].get("update")  # agem | rehearsal (versions before it was recorded: none)
         trained = str(v["meta"].get("trained_by", "")) + (f" ({how})" if how else "")
         table.add_row(str(v["id"]), _cell(v["parent"]), v["status"], created, trained, v["sha256"][:12])
@@ -320,7 +325,7 @@ def policy_show(
         if not rows:
             _fail(f"{store}: no update {update} (llpl policy list shows the ids)")
         row = rows[0]
-        row["created"] = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(row["created"]))
+        row["created"] = _when(row["created"])
         console.print_json(json.dumps(row, default=str))
         return
     try:
@@ -338,7 +343,7 @@ def policy_show(
         "version": version,
         "status": row["status"],
         "parent": row["parent"],
-        "created": time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(row["created"])),
+        "created": _when(row["created"]),
         "settings": pol.settings(),
         "normaliser": {k: getattr(n, k).round(6).tolist() for k in ("mean", "std", "lo", "hi")},
         "memory_samples": len(mem),

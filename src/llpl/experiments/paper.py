@@ -286,9 +286,12 @@ def verdict(claim: Claim, ours: dict, diag: dict) -> tuple[str, str]:
     """(status, sentence): status is "matches", "short" or "n/a"; the sentence is generated."""
     med = ours["median"]
     p = claim.paper
-    fmt = f"{med:.3g} {claim.unit}"
-    if claim.unit == "%":  # signed; two significant digits below 0.1 % (-0.015 %, not -0.0 %)
-        fmt = f"{med:+.1f} %" if abs(med) >= 0.1 or med == 0 or not math.isfinite(med) else f"{med:+.2g} %"
+    if claim.unit != "%":
+        fmt = f"{med:.3g} {claim.unit}"
+    elif abs(med) >= 0.1 or med == 0:  # a change: signed, one decimal ...
+        fmt = f"{med:+.1f} %"
+    else:  # ... or two significant digits below 0.1 % (-0.015 %, not -0.0 %)
+        fmt = f"{med:+.2g} %"
     if ours["n"] == 0 or not math.isfinite(med):
         if claim.kind == "count":
             return "short", (
