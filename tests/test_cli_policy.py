@@ -71,6 +71,7 @@ def test_show_a_version_and_an_update_in_full(lineage):
     assert code == 0, out
     info = json.loads(out)
     assert info["version"] == 2 and info["memory_samples"] == 300 and info["meta"]["update"] == "agem"
+    assert info["coverage_cells"] > 0  # what the out-of-distribution flag counts as learned
     code, out = _run("policy", "show", str(folder), "--update", "3")
     assert code == 0, out
     row = json.loads(out)

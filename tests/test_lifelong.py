@@ -10,6 +10,7 @@ from llpl.learn.gate import REJECTED_BY
 from llpl.learn.imitation import ILConfig, train_il
 from llpl.learn.lifelong import LifelongConfig, LifelongController, ObservationRecorder, Updater, new_lineage
 from llpl.policy.controller import PolicyController
+from llpl.policy.mlp import Policy
 from llpl.types import Observation
 
 L, T = 2.58, 0.3
@@ -53,6 +54,10 @@ def test_an_update_on_consistent_data_is_accepted_and_committed_as_the_new_incum
     assert vid == res.version == 2 and up.policy is res.policy
     assert len(store.memory()) == rec["memory_size"] >= m0
     assert [u["decision"] for u in store.updates()] == ["init", "accepted"]
+    # what the policy learned from grew by the kept data: the coverage cells of the out-of-distribution flag
+    old, new = pol.normaliser.cells, res.policy.normaliser.cells
+    assert len(new) > len(old) and {tuple(c) for c in old} <= {tuple(c) for c in new}
+    np.testing.assert_array_equal(Policy.from_bytes(store.incumbent()[1]).normaliser.cells, new)
     store.close()
 
 

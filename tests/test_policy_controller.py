@@ -251,6 +251,31 @@ def test_out_of_distribution_hands_over_to_the_fallback(bmw):
     assert ctrl.safety.counts["fallback"] == 1
 
 
+def test_a_request_inside_the_range_but_far_from_every_sample_is_flagged(bmw):
+    """Demonstrated: slow while turning left, fast while turning right. Straight on at the mid speed lies
+    inside every feature's range, but 1.4 std from both: with the coverage cells it is out of distribution
+    and the fallback drives; from a file without cells (the range only) it is not."""
+    from llpl.policy.safety import SafetyConfig
+
+    rng = np.random.default_rng(0)
+    noise = rng.normal(size=(1000, 4)) * [0.2, 0.01, 0.01, 0.005]
+    s = np.where(np.arange(1000)[:, None] % 2 == 0, [5.0, 0.5, 0.0, 0.0], [20.0, -0.5, 0.0, 0.0]) + noise
+    pol = Policy(PolicyNet(0.5), Normaliser.fit(s))
+    n = pol.normaliser
+    safety = SafetyConfig.for_vehicle(bmw, ood_margin=0.5)
+    path = _straight()
+    obs = _obs(path, speed=12.5, steer=0.01)
+    ctrl = PolicyController(pol, bmw, safety, fallback=lambda obs: 0.01, target=PLAIN)
+    assert ctrl(obs) == pytest.approx(0.01) and ctrl.last_ood and ctrl.safety.counts["fallback"] == 1
+    assert np.all(ctrl.last_z >= n.z_lo - 0.5) and np.all(ctrl.last_z <= n.z_hi + 0.5)  # inside the box
+    ctrl.set_policy(Policy(pol.net, Normaliser(n.mean, n.std, n.lo, n.hi)))  # the range only
+    ctrl(obs)
+    assert not ctrl.last_ood and ctrl.safety.counts["fallback"] == 1
+    ctrl.set_policy(pol)
+    ctrl(_obs(path, speed=5.0, yaw_rate=0.5))  # a demonstrated state: the policy drives
+    assert not ctrl.last_ood and ctrl.safety.counts["fallback"] == 1
+
+
 def test_the_fallback_is_a_hot_standby_told_what_was_sent(bmw):
     """It runs every step (its state stays current), and a stateful one hears the command the actuator got,
     whoever decided it: the MPC's servo model then starts a handover from the real wheel angle."""

@@ -7,7 +7,16 @@ import numpy as np
 import pytest
 import torch
 
-from llpl.policy.mlp import MAX_HEADER_BYTES, Normaliser, Policy, PolicyFileError, PolicyNet, tensors_sha256
+from llpl.policy.mlp import (
+    CELL,
+    MAX_HEADER_BYTES,
+    Normaliser,
+    Policy,
+    PolicyFileError,
+    PolicyNet,
+    coverage_cells,
+    tensors_sha256,
+)
 
 
 def _policy(seed=0, steer_max=0.5):
@@ -42,6 +51,26 @@ def test_normaliser_standardises_to_zero_mean_unit_std_and_keeps_range():
     np.testing.assert_allclose(n.z_hi, z.max(axis=0))
 
 
+def test_normaliser_keeps_the_cells_its_samples_fall_in_and_widen_grows_range_and_cells():
+    s = np.array([[10.0, 0.0, 0.0, 0.0], [12.0, 0.2, 0.1, 0.05], [14.0, -0.2, -0.1, -0.05]])
+    n = Normaliser.fit(s)
+    z = n(s)  # speed: mean 12, std 1.633 -> z = 0, 1.22, -1.22
+    expected = np.unique(np.floor(z / CELL).astype(np.int16), axis=0)
+    np.testing.assert_array_equal(n.cells, expected)
+    assert n.cells.dtype == np.int16 and len(n.cells) == 3
+    far = np.array([[30.0, 0.0, 0.0, 0.0]])  # z_v = 11.0: cell 44
+    w = n.widen(far)
+    np.testing.assert_array_equal(w.mean, n.mean)
+    np.testing.assert_array_equal(w.std, n.std)
+    assert w.hi[0] == 30.0 and w.lo[0] == 10.0 and len(w.cells) == 4
+    assert [44, 0, 0, 0] in w.cells.tolist()
+    assert n.widen(np.zeros((0, 4))) is n and len(n.widen(s).cells) == 3  # nothing new: the same cells
+    old = Normaliser(n.mean, n.std, n.lo, n.hi)  # from a file without cells: the range grows, cells unknown
+    assert old.widen(far).cells is None and old.widen(far).hi[0] == 30.0
+    # non-finite samples have no cell (the normaliser refuses them when fitting; widen gets checked data)
+    assert len(coverage_cells(np.array([[np.nan, 0, 0, 0], [0.1, 0, 0, 0]]))) == 1
+
+
 def test_normaliser_refuses_non_finite_rows_naming_the_row():
     s = np.zeros((10, 4))
     s[7, 2] = np.nan
@@ -56,6 +85,29 @@ def test_bytes_round_trip_gives_identical_outputs_and_settings():
     np.testing.assert_array_equal(back.predict(s), pol.predict(s))
     assert back.window == 0.3 and back.steer_max == 0.5 and back.meta == {"note": "test"}
     np.testing.assert_array_equal(back.normaliser.hi, pol.normaliser.hi)
+    np.testing.assert_array_equal(back.normaliser.cells, pol.normaliser.cells)
+
+
+def test_a_file_without_cells_loads_with_the_range_only():
+    pol = _policy()
+    n = pol.normaliser
+    pol.normaliser = Normaliser(n.mean, n.std, n.lo, n.hi)  # what files from before the cells hold
+    back = Policy.from_bytes(pol.to_bytes())
+    assert back.normaliser.cells is None
+    np.testing.assert_array_equal(back.normaliser.lo, n.lo)
+
+
+def test_a_cells_tensor_of_the_wrong_type_is_refused():
+    from safetensors.numpy import save
+
+    pol = _policy()
+    tensors = pol.tensors()
+    tensors["norm.cells"] = tensors["norm.cells"].astype(np.float32)
+    (n,) = struct.unpack("<Q", pol.to_bytes()[:8])
+    meta = json.loads(pol.to_bytes()[8 : 8 + n])["__metadata__"]
+    data = save(tensors, {**meta, "sha256": tensors_sha256(tensors)})
+    with pytest.raises(PolicyFileError, match="'norm.cells' is float32"):
+        Policy.from_bytes(data, "p.safetensors")
 
 
 def test_save_writes_atomically_and_load_reads_it_back(tmp_path):

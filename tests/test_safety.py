@@ -1,12 +1,22 @@
 """The safety filter: angle and rate limits, NaN/Inf hold, out-of-distribution flag (property tests)."""
 
+import functools
 import math
 
 import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from llpl.policy.safety import SafetyConfig, SafetyFilter, limit_command, out_of_distribution
+from llpl.policy.mlp import CELL
+from llpl.policy.safety import (
+    NONE,
+    Coverage,
+    SafetyConfig,
+    SafetyFilter,
+    covered,
+    limit_command,
+    out_of_distribution,
+)
 
 N = 10_000
 finite = st.floats(-10.0, 10.0, allow_nan=False)
@@ -66,13 +76,71 @@ def test_reset_clamps_the_initial_value_into_the_angle_range():
     assert f.prev == 0.0
 
 
+def ood(z, lo, hi, margin, cover=NONE):
+    z = np.asarray(z, float)
+    return out_of_distribution(z, lo, hi, margin, cover.mask, cover.first, cover.shape, CELL)
+
+
 def test_out_of_distribution_hand_computed():
     lo, hi = np.array([-1.0, -2.0]), np.array([1.0, 2.0])
-    assert not out_of_distribution(np.array([1.9, -2.9]), lo, hi, margin=1.0)  # inside range + margin
-    assert out_of_distribution(np.array([2.1, 0.0]), lo, hi, margin=1.0)  # 1.1 beyond hi
-    assert out_of_distribution(np.array([0.0, -3.01]), lo, hi, margin=1.0)
-    assert not out_of_distribution(np.array([1.0, 2.0]), lo, hi, margin=0.0)  # boundary is inside
-    assert out_of_distribution(np.array([0.0, np.nan]), lo, hi, margin=1.0)
+    assert not ood([1.9, -2.9], lo, hi, margin=1.0)  # inside range + margin
+    assert ood([2.1, 0.0], lo, hi, margin=1.0)  # 1.1 beyond hi
+    assert ood([0.0, -3.01], lo, hi, margin=1.0)
+    assert not ood([1.0, 2.0], lo, hi, margin=0.0)  # boundary is inside
+    assert ood([0.0, np.nan], lo, hi, margin=1.0)
+
+
+def test_coverage_hand_computed():
+    """One learned cell, (0, 0, 0, 0) = [0, 0.25)^4; margin 1 std = 4 cells: a cell is covered when its index
+    lies within 4 of it (Euclidean, in cells)."""
+    lo, hi = np.full(4, -10.0), np.full(4, 10.0)  # a box that never flags here
+    cover = Coverage.of(np.zeros((1, 4), np.int16), margin=1.0)
+    assert cover.mask.size == 9**4 and cover.mask.sum() > 1
+    assert not ood([0.1, 0.1, 0.1, 0.1], lo, hi, 1.0, cover)  # the learned cell itself
+    assert not ood([1.1, 0.1, 0.1, 0.1], lo, hi, 1.0, cover)  # cell 4: 4 cells = 1.0 std away
+    assert ood([1.3, 0.1, 0.1, 0.1], lo, hi, 1.0, cover)  # cell 5: 1.25 std
+    assert ood([-1.1, 0.1, 0.1, 0.1], lo, hi, 1.0, cover)  # cell -5
+    assert not ood([0.6, 0.6, 0.6, 0.6], lo, hi, 1.0, cover)  # cell (2, 2, 2, 2): |.| = 4 cells
+    assert ood([0.8, 0.6, 0.6, 0.6], lo, hi, 1.0, cover)  # (3, 2, 2, 2): 4.58 cells = 1.15 std
+    assert ood([30.0, 0.1, 0.1, 0.1], lo, hi, 1.0, cover)  # outside the table altogether
+    # the range still applies with the cells: 0.1 inside the learned cell, but beyond hi + margin
+    assert ood([0.1, 0.1, 0.1, 0.1], lo, np.full(4, -1.0), 1.0, cover)
+    # margin 0: the learned cell only
+    tight = Coverage.of(np.zeros((1, 4), np.int16), margin=0.0)
+    assert not ood([0.2, 0.0, 0.1, 0.24], lo, hi, 0.0, tight)
+    assert ood([0.26, 0.0, 0.0, 0.0], lo, hi, 0.0, tight)
+    # an outlier far beyond the table's reach (8 std) does not grow it: the table stays bounded
+    far = Coverage.of(np.array([[0, 0, 0, 0], [4000, 0, 0, 0]], np.int16), margin=1.0)
+    assert far.mask.size == (4 + int(8 / CELL)) * 9**3  # cells -4 to 31 of the speed, -4 to 4 of the others
+    assert not ood([0.1, 0.1, 0.1, 0.1], lo, hi, 1.0, far)
+    assert ood([1000.1, 0.1, 0.1, 0.1], lo, hi * 1e4, 1.0, far)
+    only_far = Coverage.of(np.array([[4000, 0, 0, 0]], np.int16), margin=1.0)
+    assert ood([0.1, 0.1, 0.1, 0.1], lo, hi, 1.0, only_far)
+    assert Coverage.of(None, 1.0) is NONE and covered(np.zeros(4), NONE.mask, NONE.first, NONE.shape, CELL)
+
+
+@functools.cache
+def _cloud(seed: int, margin: float):
+    """A random cloud of standardised samples and its coverage table."""
+    from llpl.policy.mlp import coverage_cells
+
+    rng = np.random.default_rng(seed)
+    samples = rng.normal(size=(int(rng.integers(1, 40)), 4)) * rng.uniform(0.2, 2.0)
+    return samples, Coverage.of(coverage_cells(samples), margin)
+
+
+@settings(max_examples=N, deadline=None)
+@given(q=st.tuples(*[st.floats(-4.0, 4.0)] * 4), seed=st.integers(0, 7),
+       margin=st.sampled_from((0.0, 0.25, 0.6, 1.0, 1.5)), at_sample=st.booleans())  # fmt: skip
+def test_coverage_agrees_with_the_distance_to_the_samples(q, seed, margin, at_sample):
+    """Covered means some sample within the margin, up to one cell diagonal (2 CELL for 4 features); a
+    sample itself is always covered."""
+    samples, cover = _cloud(seed, margin)
+    z = samples[int(abs(q[0]) * 1e6) % len(samples)] if at_sample else np.array(q)
+    dist = np.sqrt(((samples - z) ** 2).sum(axis=1)).min()
+    inside = covered(z, cover.mask, cover.first, cover.shape, CELL)
+    assert dist < margin + 2 * CELL + 1e-9 if inside else dist > margin - 2 * CELL - 1e-9
+    assert inside or not at_sample
 
 
 def test_config_rejects_nonpositive_limits():

@@ -346,6 +346,7 @@ def policy_show(
         "created": _when(row["created"]),
         "settings": pol.settings(),
         "normaliser": {k: getattr(n, k).round(6).tolist() for k in ("mean", "std", "lo", "hi")},
+        "coverage_cells": None if n.cells is None else len(n.cells),  # learned cells (llpl.policy.safety)
         "memory_samples": len(mem),
         "meta": {**pol.meta, **meta},  # the file's own and what the store recorded with it
         "metrics": row["metrics"],

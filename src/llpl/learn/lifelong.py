@@ -45,7 +45,7 @@ from llpl.learn.agem import AgemConfig, agem_fit
 from llpl.learn.gate import GateConfig, GateDecision, evaluate_gate
 from llpl.learn.imitation import ILConfig, block_split, train_il
 from llpl.policy.controller import PolicyController, TargetConfig
-from llpl.policy.mlp import Normaliser, Policy
+from llpl.policy.mlp import Policy
 from llpl.types import Log, Observation
 
 METHODS = ("llpl", "lll", "il")
@@ -128,13 +128,6 @@ def _memory_cls():
     from llpl.learn.knowledge import Memory
 
     return Memory
-
-
-def widen(norm: Normaliser, s: np.ndarray) -> Normaliser:
-    """The same standardisation (the weights depend on it) with the training range grown to cover s."""
-    if len(s) == 0:
-        return norm
-    return replace(norm, lo=np.minimum(norm.lo, s.min(axis=0)), hi=np.maximum(norm.hi, s.max(axis=0)))
 
 
 class Updater:
@@ -285,11 +278,11 @@ class Updater:
             start = self.initial.copy()
             candidate, fit = train_il(everything, c.il, self.generator, steer_max=incumbent.steer_max,
                                       window=incumbent.window, net=start.net,
-                                      normaliser=widen(start.normaliser, everything.s))  # fmt: skip
+                                      normaliser=start.normaliser.widen(everything.s))  # fmt: skip
         else:
             candidate = incumbent.copy()
             fit = self._fit(candidate, kept, memory, how)
-            candidate.normaliser = widen(incumbent.normaliser, kept.s)
+            candidate.normaliser = incumbent.normaliser.widen(kept.s)
         candidate.meta = {**incumbent.meta, "trained_by": c.method, "parent": incumbent.meta.get("version")}
         if how != "il":
             candidate.meta["update"] = how
@@ -336,7 +329,7 @@ class Updater:
         rows = Samples(memory.s, memory.delta, t_mem, {"window": candidate.window})
         _, stats = train_il(Samples.concat([rows, kept]), c.rehearsal, self.generator,
                             steer_max=candidate.steer_max, window=candidate.window, net=candidate.net,
-                            normaliser=widen(candidate.normaliser, kept.s))  # fmt: skip
+                            normaliser=candidate.normaliser.widen(kept.s))  # fmt: skip
         # epochs counted from 1, as agem_fit's (0 would read as "nothing learned"); the gate judges
         return {**stats, "best_epoch": stats["best_epoch"] + 1, "val_mse": stats["history"]}
 

@@ -104,8 +104,9 @@ Per control step:
    actuator's real state, not from its own last command.
 5. The safety filter (angle, rate, NaN hold) always has the last word.
 
-`set_policy` swaps the policy for the next control step: one reference assignment, atomic under the GIL, so
-a background updater can publish a new policy while the loop drives and a step never sees half of one.
+`set_policy` swaps the policy (and its coverage table, built before the swap) for the next control step: one
+reference assignment, atomic under the GIL, so a background updater can publish a new policy while the loop
+drives and a step never sees half of one.
 """
 
 from __future__ import annotations
@@ -125,8 +126,8 @@ from llpl.data.features import (
     predicted_pose,
     window_displacement,
 )
-from llpl.policy.mlp import Policy, mlp_forward
-from llpl.policy.safety import SafetyConfig, SafetyFilter, out_of_distribution
+from llpl.policy.mlp import CELL, Policy, mlp_forward
+from llpl.policy.safety import Coverage, SafetyConfig, SafetyFilter, out_of_distribution
 from llpl.track.path import pose_at_arrays
 from llpl.types import Controller, Observation
 from llpl.vehicle.params import Vehicle
@@ -219,8 +220,8 @@ def _extrapolated(g, frac, window, mean, inv_std, z_lo, z_hi, ws, bs, steer_max,
 
 @numba.njit(cache=True)
 def policy_step(xs, ys, psis, x, y, yaw, s, speed, yaw_rate, rear, course_frame, last, slip, window,
-                lookahead, min_lookahead, predict, extrapolate, mean, inv_std, z_lo, z_hi, clip, margin, ws,
-                bs, steer_max):  # fmt: skip
+                lookahead, min_lookahead, predict, extrapolate, mean, inv_std, z_lo, z_hi, clip, margin, mask,
+                first, shape, ws, bs, steer_max):  # fmt: skip
     """Steps 1-3 in one compiled call: (raw command [rad], out of distribution, standardised input z,
     the input the network saw after steps 2a, c and d (near the path, step 2b also asks it about two arcs
     within its range and blends in their extrapolation), the rear axle's slip angle [rad]).
@@ -246,7 +247,7 @@ def policy_step(xs, ys, psis, x, y, yaw, s, speed, yaw_rate, rear, course_frame,
     else:
         f = path_target(xs, ys, psis, rx, ry, course, sr, speed, yaw_rate, 0.0, window)
     z = (f - mean) * inv_std
-    ood = out_of_distribution(z, z_lo, z_hi, margin)
+    ood = out_of_distribution(z, z_lo, z_hi, margin, mask, first, shape, CELL)
     zc = z
     beyond, weight = 0.0, 0.0
     if clip:
@@ -307,19 +308,20 @@ class PolicyController:
         self.target = target
         self.slip = 0.0  # the rear axle's slip angle at the last step [rad]
         self._last_pose = np.full(3, np.nan)  # rear axle x, y and yaw at the last step (NaN: none yet)
-        self._policy = policy
         self._first = True
+        self.set_policy(policy)
         self.last_z = np.zeros(4)  # standardised input of the last step (unclipped), for inspection
         self.last_input = np.zeros(4)  # what the network saw (clipped)
         self.last_ood = False
 
     @property
     def policy(self) -> Policy:
-        return self._policy
+        return self._active[0]
 
     def set_policy(self, policy: Policy) -> None:
-        """Publish a new policy; takes effect at the next control step (a single reference swap)."""
-        self._policy = policy
+        """Publish a new policy; takes effect at the next control step. Its coverage table is built here, in
+        the caller's thread, and the pair goes in with one reference swap."""
+        self._active = (policy, Coverage.of(policy.normaliser.cells, self.safety.config.ood_margin))
 
     def reset(self) -> None:
         self._first = True
@@ -339,17 +341,17 @@ class PolicyController:
     def __call__(self, obs: Observation) -> float:
         if obs.path is None:
             raise ValueError("PolicyController needs a reference path (obs.path is None)")
-        policy = self._policy  # read the reference once: the whole step uses one policy
+        p, cover = self._active  # read the reference once: the whole step uses one policy
         if self._first:  # start the rate limiter from the measured wheel angle, not from zero
             self.safety.reset(obs.steer)
             self._first = False
-        p, path, target = policy, obs.path, self.target
+        path, target = obs.path, self.target
         raw, ood, z, zc, self.slip = policy_step(
             path.x, path.y, path.psi, obs.x, obs.y, obs.yaw, obs.s, obs.speed, obs.yaw_rate, self.rear_offset,
             target.course_frame, self._last_pose, self.slip, p.window, target.lookahead, target.min_lookahead,
             target.predict, target.extrapolate,
-            p._mean, p._inv_std, p._z_lo, p._z_hi, self.clip, self.safety.config.ood_margin, p._wt, p._bt,
-            p.steer_max,
+            p._mean, p._inv_std, p._z_lo, p._z_hi, self.clip, self.safety.config.ood_margin, cover.mask,
+            cover.first, cover.shape, p._wt, p._bt, p.steer_max,
         )  # fmt: skip
         self.last_z, self.last_input = z, zc
         self.last_ood = ood

@@ -4,8 +4,9 @@ Three pieces:
 - `PolicyNet` (torch): trained and updated (imitation, A-GEM). It sees *standardised* inputs
   z = (s - mean) / std and outputs steer_max * tanh(.), so its output can never leave the steering range.
 - `Normaliser`: mean and std of the training features (stored with the weights, so a policy file is
-  self-contained), plus the training range [lo, hi] of each feature, used to limit targets far off the path
-  and to flag out-of-distribution inputs.
+  self-contained), plus what the policy learned from: the training range [lo, hi] of each feature, used to
+  limit targets far off the path, and the cells of a grid over the standardised inputs that hold training
+  samples (`cells`), with the range what the out-of-distribution flag looks at (`llpl.policy.safety`).
 - `Policy`: net + normaliser + settings. `predict` (batches, torch) and `act` (one sample, numpy copy of the
   weights: a control step must cost microseconds; a torch call costs ~90 us, see docs/architecture.md).
 
@@ -20,7 +21,7 @@ import json
 import os
 import struct
 import tempfile
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path as FsPath
 
 import numba
@@ -35,6 +36,7 @@ FORMAT = "llpl-policy"
 FORMAT_VERSION = "1"
 MAX_HEADER_BYTES = 1 << 20  # a 2x64 policy's header is ~2 kB; anything near this is not a policy file
 HIDDEN = (64, 64)  # the paper's network: two hidden layers of 64 units
+CELL = 0.25  # edge of the coverage grid's cells over the standardised inputs [std]
 
 
 class PolicyFileError(ValueError):
@@ -61,12 +63,16 @@ class PolicyNet(torch.nn.Module):
 
 @dataclass(frozen=True)
 class Normaliser:
-    """Feature standardisation z = (s - mean) / std and the training range [lo, hi] (raw units)."""
+    """Feature standardisation z = (s - mean) / std and what the policy learned from: the training range
+    [lo, hi] (raw units) and the coverage `cells`."""
 
     mean: np.ndarray  # (4,) in FEATURES order [m/s, rad/s, m, rad]
     std: np.ndarray  # (4,), > 0
     lo: np.ndarray  # (4,) smallest training value of each feature
     hi: np.ndarray  # (4,) largest
+    # (K, 4) int16, sorted unique rows: the cells floor(z / CELL) that hold a training sample; None: not
+    # known (a policy file from before they were kept), and the out-of-distribution flag has the range only
+    cells: np.ndarray | None = None
 
     @staticmethod
     def fit(s: np.ndarray, min_std: float = 1e-6) -> Normaliser:
@@ -78,10 +84,23 @@ class Normaliser:
             raise ValueError(f"non-finite feature value in row {row}")
         # a constant feature (e.g. one speed only) gets a unit-ish scale instead of a division by zero
         std = np.maximum(s.std(axis=0), min_std)
-        return Normaliser(s.mean(axis=0), std, s.min(axis=0), s.max(axis=0))
+        mean = s.mean(axis=0)
+        return Normaliser(mean, std, s.min(axis=0), s.max(axis=0), coverage_cells((s - mean) / std))
 
     def __call__(self, s: np.ndarray) -> np.ndarray:
         return (np.asarray(s, dtype=float) - self.mean) / self.std
+
+    def widen(self, s: np.ndarray) -> Normaliser:
+        """The same standardisation (the weights depend on it) with the range and the cells grown to cover
+        the samples s (N, 4): what a policy learned from after it was also trained on s."""
+        s = np.asarray(s, dtype=float)
+        if len(s) == 0:
+            return self
+        cells = self.cells
+        if cells is not None:
+            cells = np.unique(np.concatenate([cells, coverage_cells(self(s))]), axis=0)
+        return replace(self, lo=np.minimum(self.lo, s.min(axis=0)), hi=np.maximum(self.hi, s.max(axis=0)),
+                       cells=cells)  # fmt: skip
 
     @property
     def z_lo(self) -> np.ndarray:  # training range in standardised units
@@ -90,6 +109,15 @@ class Normaliser:
     @property
     def z_hi(self) -> np.ndarray:
         return (self.hi - self.mean) / self.std
+
+
+def coverage_cells(z: np.ndarray) -> np.ndarray:
+    """The sorted unique cells floor(z / CELL) (K, 4) int16 that the standardised samples z (N, 4) fall in
+    (finite samples only; a cell index is clamped to the int16 range)."""
+    z = np.asarray(z, dtype=float)
+    z = z[np.isfinite(z).all(axis=1)]
+    k = np.clip(np.floor(z / CELL), -32768, 32767).astype(np.int16)
+    return np.unique(k.reshape(-1, len(FEATURES)), axis=0)
 
 
 class Policy:
@@ -156,6 +184,8 @@ class Policy:
         out = {f"net.{k}": v.detach().cpu().numpy().copy() for k, v in self.net.state_dict().items()}
         n = self.normaliser
         out.update({"norm.mean": n.mean, "norm.std": n.std, "norm.lo": n.lo, "norm.hi": n.hi})
+        if n.cells is not None:
+            out["norm.cells"] = n.cells
         return {k: np.ascontiguousarray(v) for k, v in out.items()}
 
     def to_bytes(self) -> bytes:
@@ -194,6 +224,12 @@ class Policy:
         except RuntimeError as exc:
             raise PolicyFileError(f"{source}: weights do not fit the network in 'settings' ({exc})") from exc
         norm = Normaliser(*(tensors[f"norm.{k}"].astype(float) for k in ("mean", "std", "lo", "hi")))
+        cells = tensors.get("norm.cells")
+        if cells is not None:
+            if cells.dtype != np.int16 or cells.ndim != 2 or cells.shape[1] != len(FEATURES):
+                raise PolicyFileError(f"{source}: tensor 'norm.cells' is {cells.dtype} {cells.shape}, "
+                                      f"expected int16 (K, {len(FEATURES)})")  # fmt: skip
+            norm = replace(norm, cells=cells)
         return Policy(net, norm, float(settings["window"]), meta)
 
     def save(self, filename: str | FsPath) -> FsPath:

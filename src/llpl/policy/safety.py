@@ -4,11 +4,20 @@ Per control step, in this order:
 1. a NaN or Inf command is replaced by the previous output and flagged (`nan`);
 2. the angle limit |delta| <= steer_max [rad];
 3. the rate limit |delta - delta_prev| <= rate_max * dt [rad per step];
-plus an out-of-distribution flag for the *input*: a standardised feature z_i outside the training range
-[z_lo_i - margin, z_hi_i + margin]. The controller decides what a flag means (hand over to a fallback).
+plus an out-of-distribution flag for the *input*, the standardised features z, raised when z is
+- beyond the training range of any feature by more than `margin`: z_i outside [z_lo_i - margin, z_hi_i +
+  margin]; or
+- farther than `margin` from everything the policy learned from, jointly: no cell of the policy's coverage
+  grid (`Normaliser.cells`, edges of `CELL` std) that holds a training sample lies within `margin` of z's
+  cell (`Coverage`). Inside the range's box a request can still lie far from every sample: a speed, yaw
+  rate and arc that the demonstration never held together. Cell to cell, the distance is that between the
+  samples to within one cell diagonal (2 CELL = 0.5 std, 4 features);
+- not finite.
+The controller decides what a flag means (hand over to a fallback).
 
 The math is pure functions (`limit_command`, `out_of_distribution`); `SafetyFilter` only keeps the previous
-output. Cost: a few comparisons, no allocation on the hot path.
+output. Cost: a few comparisons and one table lookup, no allocation on the hot path; the coverage's table
+is built once per policy (`Coverage.of`, milliseconds), not per step.
 """
 
 from __future__ import annotations
@@ -20,13 +29,15 @@ from typing import NamedTuple
 import numba
 import numpy as np
 
+from llpl.policy.mlp import CELL
+
 
 @dataclass(frozen=True)
 class SafetyConfig:
     steer_max: float  # angle limit [rad]
     rate_max: float  # rate limit [rad/s]
     dt: float = 0.01  # control period [s]
-    ood_margin: float = 1.0  # allowed excursion beyond the training range [standardised units]
+    ood_margin: float = 1.0  # how far from what the policy learned a request may lie [std] (see above)
 
     def __post_init__(self):
         if not (self.steer_max > 0 and self.rate_max > 0 and self.dt > 0 and self.ood_margin >= 0):
@@ -61,13 +72,85 @@ def limit_command(raw: float, prev: float, steer_max: float, step_max: float) ->
     return SafetyResult(cmd, False, angle, rate)
 
 
+TABLE_REACH = 8.0  # the coverage table's extent on either side of the mean [std]
+
+
+@dataclass(frozen=True)
+class Coverage:
+    """The coverage grid dilated by a margin, as a dense table over the cells' bounding box: `mask[c]` is 1
+    where cell c (C order within `shape`, starting at cell `first`) lies within the margin of a learned
+    cell. Empty (`NONE`): no cells known, the flag has the range only."""
+
+    mask: np.ndarray  # (prod(shape),) uint8
+    first: np.ndarray  # (4,) int64: the box's first cell index of each feature
+    shape: np.ndarray  # (4,) int64
+
+    @staticmethod
+    def of(cells: np.ndarray | None, margin: float, cell: float = CELL) -> Coverage:
+        """From a normaliser's `cells` (None: `NONE`) and the margin [std]. The table spans at most
+        `TABLE_REACH` std on either side of the mean (a request beyond is out of distribution): at most
+        (2 TABLE_REACH / cell)^4 bytes, 16.8 MB; a 10-minute demonstration's takes 0.9 MB."""
+        if cells is None or len(cells) == 0:
+            return NONE
+        reach = int(math.floor(margin / cell + 1e-9))  # whole cells within the margin
+        r = np.arange(-reach, reach + 1)
+        offsets = np.stack(np.meshgrid(*[r] * cells.shape[1], indexing="ij"), -1).reshape(-1, cells.shape[1])
+        offsets = offsets[(offsets**2).sum(axis=1) * cell**2 <= margin**2 + 1e-9]
+        c = cells.astype(np.int64)
+        limit = int(round(TABLE_REACH / cell))
+        first = np.maximum(c.min(axis=0) - reach, -limit)
+        shape = np.minimum(c.max(axis=0) + reach, limit - 1) - first + 1
+        if np.any(shape <= 0):  # every learned cell beyond the table's reach: nothing covered
+            return Coverage(np.zeros(1, np.uint8), first, np.ones_like(shape))
+        mask = np.zeros(int(np.prod(shape)), dtype=np.uint8)
+        _mark(c - first, offsets.astype(np.int64), shape, mask)
+        return Coverage(mask, first, shape)
+
+
+NONE = Coverage(np.zeros(0, np.uint8), np.zeros(4, np.int64), np.zeros(4, np.int64))
+
+
 @numba.njit(cache=True)
-def out_of_distribution(z: np.ndarray, z_lo: np.ndarray, z_hi: np.ndarray, margin: float) -> bool:
-    """True when any standardised feature lies beyond the training range by more than `margin`, or is not
-    finite."""
+def _mark(cells, offsets, shape, mask):
+    """mask[cell + offset] = 1 for every cell and offset that falls inside the box (indices relative to
+    it)."""
+    n = shape.size
+    for i in range(cells.shape[0]):
+        for j in range(offsets.shape[0]):
+            idx = 0
+            for d in range(n):
+                k = cells[i, d] + offsets[j, d]
+                if k < 0 or k >= shape[d]:
+                    idx = -1
+                    break
+                idx = idx * shape[d] + k
+            if idx >= 0:
+                mask[idx] = 1
+
+
+@numba.njit(cache=True)
+def covered(z, mask, first, shape, cell):
+    """Whether the cell of z lies within the margin of a learned cell (`Coverage`); True without cells."""
+    if mask.size == 0:
+        return True
+    idx = 0
+    for d in range(shape.size):
+        k = int(math.floor(z[d] / cell)) - first[d]
+        if k < 0 or k >= shape[d]:
+            return False
+        idx = idx * shape[d] + k
+    return mask[idx] != 0
+
+
+@numba.njit(cache=True)
+def out_of_distribution(z, z_lo, z_hi, margin, mask, first, shape, cell):
+    """True when a standardised feature lies beyond the training range by more than `margin`, when z lies
+    farther than `margin` from every learned cell (`Coverage`: mask, first, shape), or is not finite."""
     if not np.isfinite(z).all():
         return True
-    return np.any(z < z_lo - margin) or np.any(z > z_hi + margin)
+    if np.any(z < z_lo - margin) or np.any(z > z_hi + margin):
+        return True
+    return not covered(z, mask, first, shape, cell)
 
 
 class SafetyFilter:
