@@ -78,8 +78,11 @@ def bench_control_step(config: BenchConfig) -> dict:
     # normaliser fitted on real features costs exactly what a trained one does
     s = samples_from_log(driven.log).s
     policy = Policy(PolicyNet(vehicle.steer_max), Normaliser.fit(s))
+    n = policy.normaliser  # the same policy with its range only: what the coverage lookup costs
+    range_only = Policy(policy.net, Normaliser(n.mean, n.std, n.lo, n.hi))
     controllers = {
         "llpl_policy": PolicyController(policy, vehicle),
+        "llpl_policy_range_only": PolicyController(range_only, vehicle),
         "mpc": MPC(vehicle),
         "stanley": Stanley(vehicle),
     }
@@ -98,6 +101,7 @@ def bench_control_step(config: BenchConfig) -> dict:
         "us_per_step": {k: v * 1e6 for k, v in per_step.items()},
         "ratio_mpc_over_policy": per_step["mpc"] / per_step["llpl_policy"],
         "ratio_policy_over_stanley": per_step["llpl_policy"] / per_step["stanley"],
+        "ratio_coverage_over_range_only": per_step["llpl_policy"] / per_step["llpl_policy_range_only"],
         "targets": {"policy_us_max": 20.0, "ratio_mpc_over_policy_min": 20.0},
     }
 

@@ -50,6 +50,8 @@ def bench_table(r: dict) -> Table:
         c = r["control_step"]
         us = c["us_per_step"]
         row("policy step (features+MLP+safety)", f"{us['llpl_policy']:.1f} µs", "< 20 µs")
+        if "llpl_policy_range_only" in us:
+            row("  with the coverage lookup / the range only", f"{c['ratio_coverage_over_range_only']:.2f}x")
         row("MPC step (OSQP)", f"{us['mpc']:.1f} µs")
         row("Stanley step", f"{us['stanley']:.1f} µs")
         row("MPC / policy", f"{c['ratio_mpc_over_policy']:.1f}x", ">= 20x")

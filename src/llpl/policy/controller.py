@@ -98,10 +98,11 @@ Per control step:
    way under every variant: at a yaw rate to one side and a request to the other, a pair its 2 minutes
    lack. (Scripts not in the tree.)
 3. delta = policy.act_z(z_clipped)  (numpy copy of the weights, microseconds).
-4. Out of distribution with a `fallback` controller (e.g. Stanley, MPC): the fallback's command is used
-   instead. The fallback runs every step (a hot standby), and one with a `commanded(u)` method is told
-   the command that was sent, so a stateful one (the MPC's servo model and rate bound) takes over from the
-   actuator's real state, not from its own last command.
+4. Out of distribution (`llpl.policy.safety`: z beyond a feature's range by more than the margin, or
+   farther than it from every sample the policy learned from) with a `fallback` controller (e.g. Stanley,
+   MPC): the fallback's command is used instead. The fallback runs every step (a hot standby), and one
+   with a `commanded(u)` method is told the command that was sent, so a stateful one (the MPC's servo
+   model and rate bound) takes over from the actuator's real state, not from its own last command.
 5. The safety filter (angle, rate, NaN hold) always has the last word.
 
 `set_policy` swaps the policy (and its coverage table, built before the swap) for the next control step: one

@@ -37,7 +37,7 @@ class SafetyConfig:
     steer_max: float  # angle limit [rad]
     rate_max: float  # rate limit [rad/s]
     dt: float = 0.01  # control period [s]
-    ood_margin: float = 1.0  # how far from what the policy learned a request may lie [std] (see above)
+    ood_margin: float = 1.0  # distance allowed beyond each feature's range and from all learned samples [std]
 
     def __post_init__(self):
         if not (self.steer_max > 0 and self.rate_max > 0 and self.dt > 0 and self.ood_margin >= 0):
