@@ -73,6 +73,7 @@ def test_tutorial_commands_run(tmp_path, monkeypatch):
             (tmp_path / "my_track.csv").write_text(body)
     runner = CliRunner()
     python: dict = {}  # the python blocks share one namespace, as in one session
+    printed: dict = {}  # each command's output, by subcommand
     for lang, body in blocks(text):
         if lang == "python":
             exec(compile(body, str(TUTORIAL), "exec"), python)
@@ -85,7 +86,9 @@ def test_tutorial_commands_run(tmp_path, monkeypatch):
             result = runner.invoke(app, args[1:])
             if result.exit_code != 0:
                 pytest.fail(f"`{cmd}` exited {result.exit_code}:\n{result.output}\n{result.exception!r}")
+            printed[args[1]] = result.output
     assert (tmp_path / "my_store" / "store.db").exists()
+    assert printed["evolve"].count("safety layer, of") == 3  # per drive: out of distribution, limits
     for name in ("results.json", "drives.png", "progress.png", "drive_0.parquet"):
         assert (tmp_path / "my_evolve" / name).stat().st_size > 0, name
     from llpl.config import learn_schema, load_config

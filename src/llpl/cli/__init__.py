@@ -85,6 +85,14 @@ def metrics_table(metrics: dict[str, dict], title: str = "") -> Table:
     return table
 
 
+def safety_line(counts: dict) -> str:
+    """A policy's safety-layer counts (`SafetyFilter.counts`) as one line: each flag and its share of the
+    steps."""
+    n = max(counts["steps"], 1)
+    flags = ", ".join(f"{k} {v} ({100 * v / n:.1f} %)" for k, v in counts.items() if k != "steps")
+    return f"safety layer, of {counts['steps']} steps: {flags}"
+
+
 def _fail(message: str) -> None:
     console.print(f"[red]error:[/red] {escape(message)}")  # a message may hold [units] or [sections]
     raise typer.Exit(2)

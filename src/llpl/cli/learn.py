@@ -11,7 +11,7 @@ from pathlib import Path as FsPath
 import typer
 from rich.table import Table
 
-from llpl.cli import ModelName, VehicleName, _fail, app, console, metrics_table, progress_bar
+from llpl.cli import ModelName, VehicleName, _fail, app, console, metrics_table, progress_bar, safety_line
 
 policy_app = typer.Typer(no_args_is_help=True, help="Inspect, roll back and export a knowledge store.")
 app.add_typer(policy_app, name="policy")
@@ -225,6 +225,7 @@ def evolve(
     for it, log in zip(summary["iterations"], run_logs, strict=True):
         write_log(log, out / f"drive_{it['iteration']}.parquet")
         console.print(metrics_table(it["metrics"], f"{it['label']} (policy version {it['policy_version']})"))
+        console.print(safety_line(it["safety"]))
         for u in it["updates"]:
             gate = "[green]accepted" if u["accepted"] else f"[red]rejected: {'; '.join(u['gate_reasons'])}"
             if u["accepted"] and "candidates" in u:  # --update best: which one the gate kept

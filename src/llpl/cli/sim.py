@@ -7,7 +7,7 @@ from pathlib import Path as FsPath
 
 import typer
 
-from llpl.cli import ModelName, VehicleName, _fail, app, console, metrics_table, progress_bar
+from llpl.cli import ModelName, VehicleName, _fail, app, console, metrics_table, progress_bar, safety_line
 
 
 @app.command()
@@ -64,9 +64,7 @@ def simulate(
     save(rollout_figure(path, {controller: result.log}, f"{controller} on {path.name}"), out / "rollout.png")
     console.print(metrics_table(result.metrics, f"{controller} on {path.name} ({veh.name}, {model.value})"))
     if safety is not None:
-        n = max(safety["steps"], 1)
-        flags = ", ".join(f"{k} {v} ({100 * v / n:.1f} %)" for k, v in safety.items() if k != "steps")
-        console.print(f"safety layer, of {safety['steps']} steps: {flags}")
+        console.print(safety_line(safety))
     if qp:
         console.print("QP outcomes: " + ", ".join(f"{k} {v}" for k, v in qp.items()))
     status = "completed" if result.completed else "[red]LOST the path"
