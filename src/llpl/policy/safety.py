@@ -110,10 +110,11 @@ class Coverage:
 NONE = Coverage(np.zeros(0, np.uint8), np.zeros(4, np.int64), np.zeros(4, np.int64))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _mark(cells, offsets, shape, mask):
     """mask[cell + offset] = 1 for every cell and offset that falls inside the box (indices relative to
-    it)."""
+    it). Without the GIL: a background updater building a new policy's table does not hold up the control
+    thread for the milliseconds it takes."""
     n = shape.size
     for i in range(cells.shape[0]):
         for j in range(offsets.shape[0]):
