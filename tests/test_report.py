@@ -145,6 +145,10 @@ def test_evolve_figure_draws_every_drive_and_update_with_the_gate_decision():
     assert list(lines["accepted"].get_xdata()) == [1] and list(lines["rejected"].get_xdata()) == [2]
     assert [p.get_height() for p in updates.patches] == [900, 800, 400, 100]
     assert "1 of 2 accepted" in updates.get_title() and "closed_loop 1" in updates.get_title()
+    for it, ood in zip(summary["iterations"], (30, 10, 10), strict=True):  # as results.json holds them
+        it["safety"] = {"steps": 1000, "ood": ood, "fallback": 0}
+    drives, updates, share = evolve_figure(summary).axes
+    assert list(share.get_lines()[0].get_ydata()) == [3.0, 1.0, 1.0]  # % of the steps, per drive
 
 
 def test_fig7_table_counts_per_update_over_seeds():

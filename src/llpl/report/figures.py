@@ -350,8 +350,10 @@ def sweep_figure(rows: list[dict], metric: str = "lateral_mean_abs"):
 
 
 def evolve_figure(summary: dict, metric: str = "lateral_mean_abs"):
-    """One `llpl evolve` run (its results.json): the metric of every drive, overall and per section, and
-    every update's screening (samples screened and kept, memory size) with the gate's decision."""
+    """One `llpl evolve` run (its results.json): the metric of every drive, overall and per section, with
+    the share of its steps out of distribution (right axis: it falls as accepted updates add what the
+    policy learned from), and every update's screening (samples screened and kept, memory size) with the
+    gate's decision."""
     its = summary["iterations"]
     fig, ax = plt.subplots(1, 2, figsize=(12, 4.2))
     x = np.arange(len(its))
@@ -362,6 +364,13 @@ def evolve_figure(summary: dict, metric: str = "lateral_mean_abs"):
         ax[0].plot(x, y, ".-", lw=1, label=f"section {k}")
     ax[0].set_xticks(x, [f"{it['label']}\nversion {it['policy_version']}" for it in its], fontsize=8)
     ax[0].set(ylabel=f"{metric} [m]", title="each drive")
+    if all("safety" in it for it in its):
+        share = [100 * it["safety"]["ood"] / max(it["safety"]["steps"], 1) for it in its]
+        ood = ax[0].twinx()
+        ood.plot(x, share, "d--", color="0.5", lw=1)
+        ood.set_ylim(0, 1.15 * max(share + [1e-3]))
+        ood.set_ylabel("out of distribution [% of steps]")
+        ax[0].plot([], [], "d--", color="0.5", lw=1, label="out of distribution (right)")  # one legend
     updates = [u for it in its for u in it["updates"]]
     n = np.arange(1, len(updates) + 1)
     memory = [u["memory_size"] for u in updates]  # what the lineage holds after it (a rejection keeps M)
