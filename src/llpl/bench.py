@@ -79,7 +79,7 @@ def bench_control_step(config: BenchConfig) -> dict:
     s = samples_from_log(driven.log).s
     policy = Policy(PolicyNet(vehicle.steer_max), Normaliser.fit(s))
     n = policy.normaliser  # the same policy with its range only: what the coverage lookup costs
-    range_only = Policy(policy.net, Normaliser(n.mean, n.std, n.lo, n.hi))
+    range_only = Policy(policy.net, replace(n, cells=None))
     controllers = {
         "llpl_policy": PolicyController(policy, vehicle),
         "llpl_policy_range_only": PolicyController(range_only, vehicle),

@@ -86,18 +86,18 @@ class Coverage:
     shape: np.ndarray  # (4,) int64
 
     @staticmethod
-    def of(cells: np.ndarray | None, margin: float, cell: float = CELL) -> Coverage:
-        """From a normaliser's `cells` (None: `NONE`) and the margin [std]. The table spans at most
-        `TABLE_REACH` std on either side of the mean (a request beyond is out of distribution): at most
-        (2 TABLE_REACH / cell)^4 bytes, 16.8 MB; a 10-minute demonstration's takes 0.9 MB."""
+    def of(cells: np.ndarray | None, margin: float) -> Coverage:
+        """From a normaliser's `cells` (None: `NONE`; on the grid of `CELL`) and the margin [std]. The table
+        spans at most `TABLE_REACH` std on either side of the mean (a request beyond is out of distribution):
+        at most (2 TABLE_REACH / CELL)^4 bytes, 16.8 MB; a 10-minute demonstration's takes 0.9 MB."""
         if cells is None or len(cells) == 0:
             return NONE
-        reach = int(math.floor(margin / cell + 1e-9))  # whole cells within the margin
+        reach = int(math.floor(margin / CELL + 1e-9))  # whole cells within the margin
         r = np.arange(-reach, reach + 1)
         offsets = np.stack(np.meshgrid(*[r] * cells.shape[1], indexing="ij"), -1).reshape(-1, cells.shape[1])
-        offsets = offsets[(offsets**2).sum(axis=1) * cell**2 <= margin**2 + 1e-9]
+        offsets = offsets[(offsets**2).sum(axis=1) * CELL**2 <= margin**2 + 1e-9]
         c = cells.astype(np.int64)
-        limit = int(round(TABLE_REACH / cell))
+        limit = int(round(TABLE_REACH / CELL))
         first = np.maximum(c.min(axis=0) - reach, -limit)
         shape = np.minimum(c.max(axis=0) + reach, limit - 1) - first + 1
         if np.any(shape <= 0):  # every learned cell beyond the table's reach: nothing covered
