@@ -4,6 +4,7 @@ small functions the experiments are made of."""
 
 import json
 import math
+import subprocess
 from dataclasses import replace
 
 import numpy as np
@@ -56,6 +57,19 @@ def test_running_mean_and_first_match():
     assert fixed_scenario.running_mean([4.0, 2.0, 0.0]) == [4.0, 3.0, 2.0]
     assert fixed_scenario.first_match([0.5, 0.3, 0.21, 0.2], target=0.2, tol=0.1) == 3
     assert fixed_scenario.first_match([0.5, 0.4], target=0.2, tol=0.1) is None
+
+
+def test_versions_name_the_machine_and_the_commit_a_result_came_from(tmp_path, monkeypatch):
+    v = common.versions()
+    assert v["cpu"] and int(v["cores"]) >= 1 and v["torch"].startswith("2.13.0")
+    commit = v["commit"]
+    assert commit == "unknown" or len(commit.removesuffix("+changes")) == 40
+    # installed inside some other repository (a virtual environment in a project): not that one's commit
+    installed = tmp_path / "project" / ".venv" / "site-packages" / "llpl" / "experiments"
+    installed.mkdir(parents=True)
+    subprocess.run(["git", "init", "-q", str(tmp_path / "project")], check=True)
+    monkeypatch.setattr(common, "__file__", str(installed / "common.py"))
+    assert common._commit() == "unknown"
 
 
 def test_overall_weights_section_means_by_samples():

@@ -317,16 +317,52 @@ def save_result(name: str, config, result: dict, out: FsPath) -> FsPath:
 
 
 def versions() -> dict[str, str]:
-    """Software versions for the report."""
+    """Software versions and the machine, for the report: the same code can round differently on another
+    CPU or numpy/numba/scipy build (only torch is pinned), and a gate decision on a knife's edge then flips,
+    so a result is only comparable with the machine and the commit that made it."""
     from importlib.metadata import PackageNotFoundError, version
 
-    out = {"python": platform.python_version(), "platform": platform.platform()}
+    out = {"python": platform.python_version(), "platform": platform.platform(), "cpu": _cpu(),
+           "cores": str(os.cpu_count()), "commit": _commit()}  # fmt: skip
     for name in ("llpl", "numpy", "scipy", "torch", "numba", "osqp", "commonroad-vehicle-models", "rosbags"):
         try:
             out[name] = version(name)
         except PackageNotFoundError:
             out[name] = "not installed"
     return out
+
+
+def _cpu() -> str:
+    """The CPU's model name (Linux's /proc/cpuinfo; elsewhere what `platform` knows)."""
+    try:
+        for line in FsPath("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def _commit() -> str:
+    """The git commit llpl runs from, '+changes' if its tracked files differ from it; 'unknown' unless llpl
+    runs from its own checkout (an editable install)."""
+    import subprocess
+
+    here = FsPath(__file__).resolve().parent.parent  # .../src/llpl
+
+    def git(*args: str) -> str:
+        done = subprocess.run(["git", "-C", str(here), *args], capture_output=True, text=True, timeout=10)
+        if done.returncode:
+            raise OSError(done.stderr)
+        return done.stdout.strip()
+
+    try:
+        if FsPath(git("rev-parse", "--show-toplevel")).resolve() / "src" / "llpl" != here:
+            return "unknown"
+        changed = git("status", "--porcelain", "--untracked-files=no")
+        return git("rev-parse", "HEAD") + ("+changes" if changed else "")
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
 
 
 class Timer:

@@ -152,7 +152,7 @@ def build_report(out: str | FsPath, doc: dict | None = None) -> tuple[FsPath, Fs
         k: meta[k] for k in ("command", "quick", "seeds", "started", "finished", "wall_seconds") if k in meta
     }
     run.update({f"time {k} [s]": f"{v:.1f}" for k, v in meta.get("experiment_seconds", {}).items()})
-    for t in (T.key_values("Run", run), T.key_values("Software versions", meta.get("versions", {}))):
+    for t in (T.key_values("Run", run), T.key_values("Software and machine", meta.get("versions", {}))):
         md.append(T.markdown(t))
         ht.append(T.html(t))
     style = (
