@@ -59,6 +59,16 @@ def test_running_mean_and_first_match():
     assert fixed_scenario.first_match([0.5, 0.4], target=0.2, tol=0.1) is None
 
 
+def test_share_of_the_ceiling_is_the_updates_reduction_over_the_ceilings():
+    assert dlc_revisits.share_of_ceiling(-7.0, -21.7) == pytest.approx(100 * 7.0 / 21.7)  # 32 %
+    assert dlc_revisits.share_of_ceiling(-26.3, -21.1) == pytest.approx(124.6, abs=0.1)  # beyond the ceiling
+    assert dlc_revisits.share_of_ceiling(0.4, -4.3) == pytest.approx(-9.30, abs=0.01)  # worse: negative
+    assert math.copysign(1, dlc_revisits.share_of_ceiling(0.0, -22.5)) == 1  # nothing gained: 0 %, not -0 %
+    # a ceiling within MIN_ROOM of the initial policy (or better than it by nothing) bounds no share
+    for gained, room in ((-0.5, -0.9), (-1.0, 2.0), (math.nan, -20.0), (-5.0, math.nan)):
+        assert math.isnan(dlc_revisits.share_of_ceiling(gained, room))
+
+
 def test_versions_name_the_machine_and_the_commit_a_result_came_from(tmp_path, monkeypatch):
     v = common.versions()
     assert v["cpu"] and int(v["cores"]) >= 1 and v["torch"].startswith("2.13.0")
@@ -186,6 +196,10 @@ def test_verdict_matches_or_names_the_cause_from_the_numbers():
         c, common.spread([-1.0]), {**base, "ceiling_vs_initial": -4.0, "ceiling_error": 0.038}
     )
     assert capped[0] == "short" and "ceiling" in capped[1] and "0.038 m, -4.0 %" in capped[1]
+    assert "took" not in capped[1]  # no share measured: none claimed
+    shared = {**base, "ceiling_vs_initial": -4.0, "ceiling_error": 0.038, "share_of_ceiling": 25.0}
+    took = paper.verdict(c, common.spread([-1.0]), shared)
+    assert "-4.0 % against the initial policy; the updates took 25 % of that gain." in took[1]
     reachable = paper.verdict(
         c, common.spread([-1.0]), {**base, "ceiling_vs_initial": -80.0, "ceiling_error": 0.01}
     )
@@ -242,6 +256,10 @@ def test_dlc_revisits_miniature(cache, tmp_path):
     assert top["samples"] == top["scenario_samples"] + len(common.prepare(TINY, 0, cache).demo)
     assert top["metrics"]["lateral_mean_abs"] > 0
     assert r["summary"]["ceiling_lateral_mean_abs"]["n"] == 1
+    seed0 = r["per_seed"][0]
+    share = dlc_revisits.share_of_ceiling(seed0["reduction_last_vs_initial"], seed0["ceiling_vs_initial"])
+    assert seed0["share_of_ceiling"] == pytest.approx(share, nan_ok=True)
+    assert r["summary"]["share_of_ceiling"]["n"] == int(math.isfinite(share))
     residual = r["per_seed"][0]["drives"][0]["update"]["inverse_residual"]
     assert 0 < residual < 0.5  # rad RMS, within the steering range (the tiny 3-epoch policy is poor)
     assert r["labels"] == ["initial", "revisit 1"]

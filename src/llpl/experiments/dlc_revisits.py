@@ -11,8 +11,10 @@ driven through the tracking target) achieves with complete data of the test scen
 trains a policy by the same imitation scheme on the demonstration plus that many drives of the test
 scenario itself (Stanley at several gains and start offsets: the scenario's states and transitions, labelled
 by eq. 7 like any log) and drives it once. Its mean deviation against the initial policy's is the room the
-lifelong updates have; `inverse_residual` is the incumbent's RMS steering error on its own execution data
-(the gate's held-out set), the signal an update learns from.
+lifelong updates have, and `share_of_ceiling` how much of it the 2nd revisit took (100 %: all of it; a
+scale that stays meaningful where the ceiling itself is far from the paper's -66.76 %). `inverse_residual`
+is the incumbent's RMS steering error on its own execution data (the gate's held-out set), the signal an
+update learns from.
 """
 
 from __future__ import annotations
@@ -43,6 +45,8 @@ NAME = "dlc_revisits"
 # imitated from complete data of the scenario (the ceiling), and there is nothing left to learn; the gap
 # variant gives the updates something to learn and shows how much of it they learn.
 GAP_SPEEDS = (15.0, 20.0)
+# below this gain of the ceiling [%] there is no room to take a share of (the share would be noise / noise)
+MIN_ROOM = 1.0
 
 
 # (Stanley cross-track gain [1/s], start offset [m]) of the ceiling's drives: varied, so the data cover the
@@ -76,6 +80,14 @@ def convergence(policy, vehicle, sim_config, config: RevisitConfig, seed: int) -
     """Fig. 5: start `perturbation` m off a straight road; the decay of the lateral error."""
     return from_offset(policy, vehicle, sim_config, config.speed or 12.0, config.perturbation,
                        config.perturbation_length, config.settle_band, seed)  # fmt: skip
+
+
+def share_of_ceiling(gained: float, room: float) -> float:
+    """How much of the ceiling's reduction [%] the updates took, in % of it (NaN where the ceiling is less
+    than `MIN_ROOM` % better than the initial policy: then nothing bounds the share)."""
+    if not (math.isfinite(gained) and math.isfinite(room)) or room > -MIN_ROOM:
+        return math.nan
+    return 100.0 * gained / room + 0.0  # + 0.0: no "-0 %" where nothing was gained
 
 
 def ceiling(prepared, setup, path, vehicle, sim_config, config: RevisitConfig, seed: int) -> dict:
@@ -147,14 +159,14 @@ def run(config: RevisitConfig = RevisitConfig(), seeds=(0,), cache=None, progres
             done += 1
             if progress:
                 progress(done / total)
+        room = reduction(top["metrics"]["lateral_mean_abs"], lat[0]) if top else math.nan
         per_seed.append(
             {
                 "seed": seed,
                 "drives": drives,
                 "ceiling": top,
-                "ceiling_vs_initial": reduction(top["metrics"]["lateral_mean_abs"], lat[0])
-                if top
-                else math.nan,
+                "ceiling_vs_initial": room,
+                "share_of_ceiling": share_of_ceiling(reduction(lat[-1], lat[0]), room),
                 "reduction_last_vs_initial": reduction(lat[-1], lat[0]),
                 "reduction_last_vs_previous": reduction(lat[-1], lat[-2]) if len(lat) > 1 else float("nan"),
                 "heading_reduction_last_vs_initial": reduction(head[-1], head[0]),
@@ -179,6 +191,7 @@ def run(config: RevisitConfig = RevisitConfig(), seeds=(0,), cache=None, progres
             s["ceiling"]["metrics"]["lateral_mean_abs"] for s in per_seed if s["ceiling"] is not None
         ),
         "ceiling_vs_initial": spread(s["ceiling_vs_initial"] for s in per_seed),
+        "share_of_ceiling": spread(s["share_of_ceiling"] for s in per_seed),
         "inverse_residual": {
             lab: spread(
                 s["drives"][i]["update"]["inverse_residual"] for s in per_seed if s["drives"][i]["update"]

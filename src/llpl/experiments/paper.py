@@ -261,6 +261,7 @@ def diagnostics(result: dict) -> dict:
         )["median"]
         d["ceiling_vs_initial"] = result["summary"].get("ceiling_vs_initial", {}).get("median", math.nan)
         d["ceiling_error"] = result["summary"].get("ceiling_lateral_mean_abs", {}).get("median", math.nan)
+        d["share_of_ceiling"] = result["summary"].get("share_of_ceiling", {}).get("median", math.nan)
     if name == "curved_road" and result.get("per_seed"):
         d["initial_error"] = spread(
             s["methods"]["il-only"]["overall"]["lateral_mean_abs"]
@@ -328,10 +329,12 @@ def _cause(d: dict, claim: Claim) -> str:
         )
     if claim.kind == "reduction" and math.isfinite(d.get("ceiling_vs_initial", math.nan)):
         if d["ceiling_vs_initial"] > claim.paper:
+            share = d.get("share_of_ceiling", math.nan)
+            took = f"; the updates took {share:.0f} % of that gain" if math.isfinite(share) else ""
             return (
                 f"no policy of this structure gets that far here: imitating the demonstration plus complete "
                 f"data of the scenario itself (the ceiling) reaches {d['ceiling_error']:.3f} m, "
-                f"{d['ceiling_vs_initial']:+.1f} % against the initial policy."
+                f"{d['ceiling_vs_initial']:+.1f} % against the initial policy{took}."
             )
     if d["updates"] and d["accepted"] < d["updates"] / 2:
         kinds = sorted(d.get("rejected_by", {}).items(), key=lambda kv: -kv[1])

@@ -121,6 +121,10 @@ def dlc_revisits(result: dict) -> dict:
         label = f"ceiling: demonstration + {drives} drives of the scenario"
         rows.append([label, med(s["ceiling_lateral_mean_abs"]), "", "", ""])
         rows.append(["ceiling vs initial [%]", med(s["ceiling_vs_initial"]), "", "", ""])
+        if s.get("share_of_ceiling", {}).get("n"):  # results from before the field lack it
+            rows.append(
+                ["2nd revisit's share of the ceiling's gain [%]", med(s["share_of_ceiling"]), "", "", ""]
+            )
     for lab, spread in s.get("inverse_residual", {}).items():
         rows.append(
             [f"{lab}: incumbent's RMS error on its own drive [mrad]", med(spread, 3, 1e3), "", "", ""]
