@@ -245,4 +245,5 @@ def test_a_flag_given_on_the_command_line_wins_over_the_config_file(tmp_path):
     assert r.exit_code == 2 and "needs the gate" in r.output  # the file's 'best' with the flag's no gate
     r = CliRunner().invoke(app, [*evolve, "--update", "agem", "--no-gate"])
     flat = "".join(r.output.split())  # the console wraps a long path anywhere
-    assert r.exit_code == 2 and "needs the gate" not in r.output and "nope.safetensors" in flat
+    assert r.exit_code == 2 and "needs the gate" not in r.output and "nope.safetensors:nosuchpolicy" in flat
+    assert not (tmp_path / "o").exists()  # refused before anything was written

@@ -193,6 +193,8 @@ def evolve(
             },
         )
         method = lifelong.method
+        if not policy.exists():
+            raise ValueError(f"{policy}: no such policy file or lineage folder")
         out.mkdir(parents=True, exist_ok=True)
         if policy.is_dir():
             store, pol = open_lineage(policy)
