@@ -495,3 +495,8 @@ def test_controllers_by_name_take_a_fallback_for_a_policy_only(bmw, tmp_path):
         make_controller(str(tmp_path / "p.safetensors"), bmw, path, fallback="nosuch")
     with pytest.raises(ValueError, match="hands over from a learned policy"):
         make_controller("mpc", bmw, path, fallback="stanley")
+    # a misspelt name gets the choices, a path that is not there is named as missing
+    with pytest.raises(ValueError, match="unknown controller 'stanly'; choose one of stanley"):
+        make_controller("stanly", bmw, path)
+    with pytest.raises(ValueError, match="gone.safetensors: no such policy file or knowledge store"):
+        make_controller(str(tmp_path / "gone.safetensors"), bmw, path)

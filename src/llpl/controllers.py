@@ -50,4 +50,6 @@ def make_controller(name: str, vehicle: Vehicle, path: Path, fallback: str | Non
 
         backup = REGISTRY[fallback](vehicle, path) if fallback is not None else None
         return load_policy_controller(name, vehicle, fallback=backup)
+    if FsPath(name).suffix or "/" in name or "\\" in name:  # meant as a path: say what is missing
+        raise ValueError(f"{name}: no such policy file or knowledge store")
     raise ValueError(f"unknown controller {name!r}; choose one of {', '.join(REGISTRY)} or a policy path")
