@@ -318,8 +318,9 @@ def save_result(name: str, config, result: dict, out: FsPath) -> FsPath:
 
 def versions() -> dict[str, str]:
     """Software versions and the machine, for the report: the same code can round differently on another
-    CPU or numpy/numba/scipy build (only torch is pinned), and a gate decision on a knife's edge then flips,
-    so a result is only comparable with the machine and the commit that made it."""
+    CPU or numpy/numba/scipy build (`make setup` holds those at `constraints.txt`, a plain install does not),
+    and a gate decision on a knife's edge then flips, so a result is only comparable with the machine and
+    the commit that made it."""
     from importlib.metadata import PackageNotFoundError, version
 
     out = {"python": platform.python_version(), "platform": platform.platform(), "cpu": _cpu(),
