@@ -160,14 +160,15 @@ def run(config: RevisitConfig = RevisitConfig(), seeds=(0,), cache=None, progres
             if progress:
                 progress(done / total)
         room = reduction(top["metrics"]["lateral_mean_abs"], lat[0]) if top else math.nan
+        gained = reduction(lat[-1], lat[0])
         per_seed.append(
             {
                 "seed": seed,
                 "drives": drives,
                 "ceiling": top,
                 "ceiling_vs_initial": room,
-                "share_of_ceiling": share_of_ceiling(reduction(lat[-1], lat[0]), room),
-                "reduction_last_vs_initial": reduction(lat[-1], lat[0]),
+                "share_of_ceiling": share_of_ceiling(gained, room),
+                "reduction_last_vs_initial": gained,
                 "reduction_last_vs_previous": reduction(lat[-1], lat[-2]) if len(lat) > 1 else float("nan"),
                 "heading_reduction_last_vs_initial": reduction(head[-1], head[0]),
             }
