@@ -127,6 +127,34 @@ def test_a_request_far_beyond_the_range_is_flattened_to_the_sharpest_demonstrate
     np.testing.assert_allclose(_arc(n, near), near)
 
 
+def test_the_flag_margin_says_when_to_hand_over_and_never_changes_how_the_policy_drives(bmw):
+    """`SafetyConfig.ood_margin` (the flag) and `TargetConfig.flatten_margin` (step 2c) are two settings:
+    without a fallback, a flag margin of 0 flags more requests and leaves what the network is asked as it
+    was; a flatten margin of 0 flattens more of them and flags the same."""
+    from llpl.policy.safety import SafetyConfig
+
+    path, pol = _straight(), _spy(spread=(5.0, 0.5, 0.05, 0.02))  # arcs of d_lat, d_yaw up to 5 cm, 0.02 rad
+    offsets = np.linspace(-1.0, 1.0, 41)  # beside the straight: from requests within the range to far beyond
+
+    def drive(flag=1.0, flatten=1.0):
+        asked, flags = [], []
+        for y in offsets:
+            ctrl = PolicyController(pol, bmw, SafetyConfig.for_vehicle(bmw, ood_margin=flag),
+                                    target=TargetConfig(predict=0.0, flatten_margin=flatten))  # fmt: skip
+            ctrl(_obs(path, y=y))
+            asked.append(ctrl.last_input.copy())
+            flags.append(ctrl.last_ood)
+        return np.array(asked), np.array(flags)
+
+    (base, base_ood), (flag0, flag0_ood), (flat0, flat0_ood) = drive(), drive(flag=0.0), drive(flatten=0.0)
+    np.testing.assert_array_equal(flag0, base)
+    assert flag0_ood.sum() > base_ood.sum()
+    np.testing.assert_array_equal(flat0_ood, base_ood)
+    assert np.any(np.abs(flat0 - base).max(axis=1) > 1e-3)
+    with pytest.raises(ValueError, match="flatten_margin"):
+        TargetConfig(flatten_margin=-1.0)
+
+
 def _linear_policy():
     """A policy whose command is, to 1e-3 relative, linear in its standardised input (tanh layers used
     near zero): delta = c . z, so extrapolating along an arc from two points of it is exact."""
@@ -251,6 +279,28 @@ def test_out_of_distribution_hands_over_to_the_fallback(bmw):
     assert ctrl.safety.counts["fallback"] == 1
 
 
+def test_the_fallback_keeps_the_command_for_the_hold_then_hands_back(bmw):
+    """One step out of distribution: the fallback steers it and the next fallback_hold / dt steps in
+    distribution too (one handover, not a flip per step), then the policy again; `reset` ends a hold."""
+    from llpl.policy.safety import SafetyConfig
+
+    path = _straight()
+    safety = SafetyConfig.for_vehicle(bmw, fallback_hold=0.05)  # 5 steps of 10 ms
+    ctrl = PolicyController(_spy(), bmw, safety, fallback=lambda obs: 0.0, target=PLAIN)
+    ctrl(_obs(path, speed=30.0))  # beyond the demonstrated 5-15 m/s
+    assert ctrl.last_ood and ctrl.safety.counts["fallback"] == 1
+    for _ in range(5):
+        ctrl(_obs(path, y=0.0))
+        assert not ctrl.last_ood
+    assert ctrl.safety.counts["fallback"] == 6 and ctrl.safety.counts["handovers"] == 1
+    ctrl(_obs(path, y=0.0))  # the hold is over
+    assert ctrl.safety.counts["fallback"] == 6
+    ctrl(_obs(path, speed=30.0))
+    ctrl.reset()  # a new drive: no hold carried over
+    ctrl(_obs(path, y=0.0))
+    assert ctrl.safety.counts["fallback"] == 0
+
+
 def test_a_request_inside_the_range_but_far_from_every_sample_is_flagged(bmw):
     """Demonstrated: slow while turning left, fast while turning right. Straight on at the mid speed lies
     inside every feature's range, but 1.4 std from both: with the coverage cells it is out of distribution
@@ -262,7 +312,7 @@ def test_a_request_inside_the_range_but_far_from_every_sample_is_flagged(bmw):
     s = np.where(np.arange(1000)[:, None] % 2 == 0, [5.0, 0.5, 0.0, 0.0], [20.0, -0.5, 0.0, 0.0]) + noise
     pol = Policy(PolicyNet(0.5), Normaliser.fit(s))
     n = pol.normaliser
-    safety = SafetyConfig.for_vehicle(bmw, ood_margin=0.5)
+    safety = SafetyConfig.for_vehicle(bmw, ood_margin=0.5, fallback_hold=0.0)  # the flag alone, no hold
     path = _straight()
     obs = _obs(path, speed=12.5, steer=0.01)
     ctrl = PolicyController(pol, bmw, safety, fallback=lambda obs: 0.01, target=PLAIN)
@@ -490,7 +540,12 @@ def test_controllers_by_name_take_a_fallback_for_a_policy_only(bmw, tmp_path):
     _spy().save(tmp_path / "p.safetensors")
     ctrl = make_controller(str(tmp_path / "p.safetensors"), bmw, path, fallback="stanley")
     assert isinstance(ctrl, PolicyController) and isinstance(ctrl.fallback, Stanley)
+    assert ctrl.handover.hold_steps == 20  # SafetyConfig's default hold, 0.2 s of 10 ms steps
+    held = make_controller(str(tmp_path / "p.safetensors"), bmw, path, fallback="stanley", fallback_hold=0.5)
+    assert held.handover.hold_steps == 50
     assert make_controller(str(tmp_path / "p.safetensors"), bmw, path).fallback is None
+    with pytest.raises(ValueError, match="a fallback hold needs a fallback controller"):
+        make_controller(str(tmp_path / "p.safetensors"), bmw, path, fallback_hold=0.5)
     with pytest.raises(ValueError, match="unknown fallback controller 'nosuch'"):
         make_controller(str(tmp_path / "p.safetensors"), bmw, path, fallback="nosuch")
     with pytest.raises(ValueError, match="hands over from a learned policy"):

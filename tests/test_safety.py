@@ -4,6 +4,7 @@ import functools
 import math
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -66,7 +67,8 @@ def test_hand_computed_breakpoints():
     assert math.isclose(r.command, 0.496) and r.angle_limited and r.rate_limited
     r = f(float("nan"))
     assert math.isclose(r.command, 0.496) and r.nan
-    assert f.counts == {"steps": 3, "nan": 1, "angle_limited": 2, "rate_limited": 1, "ood": 0, "fallback": 0}
+    assert f.counts == {"steps": 3, "nan": 1, "angle_limited": 2, "rate_limited": 1, "ood": 0, "fallback": 0,
+                        "handovers": 0}  # fmt: skip
 
 
 def test_reset_clamps_the_initial_value_into_the_angle_range():
@@ -150,3 +152,25 @@ def test_config_rejects_nonpositive_limits():
         SafetyConfig(0.0, 0.4)
     with pytest.raises(ValueError):
         SafetyConfig(0.5, -1.0)
+
+
+def test_handover_keeps_the_fallback_for_the_hold_after_the_last_out_of_distribution_step():
+    from llpl.policy.safety import Handover
+
+    h = Handover(hold_steps=2)
+    flags = [False, True, False, True, False, False, False, False, True]
+    got = [h(f) for f in flags]
+    # the fallback steers from the first flag, through one flag-free gap shorter than the hold, for two
+    # steps after the second flag, then the policy again; a new flag is a new handover
+    assert [s for s, _ in got] == [False, True, True, True, True, True, False, False, True]
+    assert [t for _, t in got] == [False, True, False, False, False, False, False, False, True]
+    h.reset()
+    assert h(False) == (False, False)
+    zero = Handover(hold_steps=0)  # no hold: the policy takes over at the first step in distribution
+    assert [zero(f)[0] for f in (True, False, True, True, False)] == [True, False, True, True, False]
+
+
+@pytest.mark.parametrize("hold", [-0.1, float("inf"), float("nan")])
+def test_a_fallback_hold_must_be_a_finite_time(hold):
+    with pytest.raises(ValueError, match="fallback_hold"):
+        SafetyConfig(0.5, 0.4, 0.01, fallback_hold=hold)

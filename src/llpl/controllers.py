@@ -35,10 +35,15 @@ REGISTRY: dict[str, Callable[[Vehicle, Path], Controller]] = {
 }
 
 
-def make_controller(name: str, vehicle: Vehicle, path: Path, fallback: str | None = None) -> Controller:
+def make_controller(
+    name: str, vehicle: Vehicle, path: Path, fallback: str | None = None, fallback_hold: float | None = None
+) -> Controller:
     """A controller by registry name (stanley, pure-pursuit, mpc), or a learned policy given as the path of
     a policy file or knowledge store; `fallback` (a registry name) takes over from a policy wherever its
-    input is out of distribution (`llpl.policy.controller`, step 4)."""
+    input is out of distribution (`llpl.policy.controller`, step 4), and keeps the command until the input
+    has been back in distribution for `fallback_hold` seconds (None: `SafetyConfig`'s default)."""
+    if fallback_hold is not None and fallback is None:
+        raise ValueError("a fallback hold needs a fallback controller (--fallback)")
     if fallback is not None and fallback not in REGISTRY:
         raise ValueError(f"unknown fallback controller {fallback!r}; choose one of {', '.join(REGISTRY)}")
     if name in REGISTRY:
@@ -47,9 +52,12 @@ def make_controller(name: str, vehicle: Vehicle, path: Path, fallback: str | Non
         return REGISTRY[name](vehicle, path)
     if FsPath(name).exists():
         from llpl.policy.controller import load_policy_controller
+        from llpl.policy.safety import SafetyConfig
 
         backup = REGISTRY[fallback](vehicle, path) if fallback is not None else None
-        return load_policy_controller(name, vehicle, fallback=backup)
+        hold = {} if fallback_hold is None else {"fallback_hold": fallback_hold}
+        safety = SafetyConfig.for_vehicle(vehicle, **hold)
+        return load_policy_controller(name, vehicle, safety=safety, fallback=backup)
     if FsPath(name).suffix or "/" in name or "\\" in name:  # meant as a path: say what is missing
         raise ValueError(f"{name}: no such policy file or knowledge store")
     raise ValueError(f"unknown controller {name!r}; choose one of {', '.join(REGISTRY)} or a policy path")

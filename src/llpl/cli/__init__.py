@@ -87,10 +87,13 @@ def metrics_table(metrics: dict[str, dict], title: str = "") -> Table:
 
 def safety_line(counts: dict) -> str:
     """A policy's safety-layer counts (`SafetyFilter.counts`) as one line: each flag and its share of the
-    steps."""
+    steps, and how often a fallback took over."""
     n = max(counts["steps"], 1)
-    flags = ", ".join(f"{k} {v} ({100 * v / n:.1f} %)" for k, v in counts.items() if k != "steps")
-    return f"safety layer, of {counts['steps']} steps: {flags}"
+    flags = ", ".join(
+        f"{k} {v} ({100 * v / n:.1f} %)" for k, v in counts.items() if k not in ("steps", "handovers")
+    )
+    handovers = f"; the fallback took over {counts['handovers']} times" if counts.get("handovers") else ""
+    return f"safety layer, of {counts['steps']} steps: {flags}{handovers}"
 
 
 def _fail(message: str) -> None:

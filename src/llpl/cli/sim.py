@@ -20,6 +20,11 @@ def simulate(
         None,
         help="for a policy: stanley, pure-pursuit or mpc takes over where its input is out of distribution",
     ),
+    fallback_hold: float = typer.Option(
+        None,
+        help="[s] the fallback keeps the command until the input has been in distribution this long "
+        "(default 0.2; 0: hand back at once)",
+    ),
     speed: float = typer.Option(None, help="constant speed [m/s] instead of the track's profile"),
     seed: int = typer.Option(0),
     out: FsPath = typer.Option(FsPath("out/simulate"), help="output folder"),
@@ -35,7 +40,7 @@ def simulate(
     try:
         path = load_track(track, speed)
         veh = load_vehicle(vehicle.value)
-        ctrl = make_controller(controller, veh, path, fallback)
+        ctrl = make_controller(controller, veh, path, fallback, fallback_hold)
     except (ValueError, FileNotFoundError) as exc:
         _fail(str(exc))
     config = SimConfig(model=model.value)

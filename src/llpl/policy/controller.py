@@ -69,8 +69,8 @@ Per control step:
       beyond the range comes from the path's own curvature, which a short demonstration may not reach (its
       demonstrator never turned as hard); off it, from the error, and there a steering beyond the
       demonstrated one overshoots;
-   c. an arc whose d_lat or d_yaw lies beyond the range by more than `SafetyConfig.ood_margin` (1 std) is
-      flattened, in the same direction, to the sharpest arc within the range: a (d_lat, d_yaw) pair one arc
+   c. an arc whose d_lat or d_yaw lies beyond the range by more than `TargetConfig.flatten_margin` (1 std)
+      is flattened, in the same direction, to the sharpest arc within the range: a (d_lat, d_yaw) pair one arc
       makes, as in the demonstration;
    d. every feature clipped to the range. Within the margin this lets d_lat or d_yaw stand at its edge
       while the other goes on, which is how a demanding manoeuvre asks for more than the edge.
@@ -100,7 +100,9 @@ Per control step:
 3. delta = policy.act_z(z_clipped)  (numpy copy of the weights, microseconds).
 4. Out of distribution (`llpl.policy.safety`: z beyond a feature's range by more than the margin, or
    farther than it from every sample the policy learned from) with a `fallback` controller (e.g. Stanley,
-   MPC): the fallback's command is used instead. The fallback runs every step (a hot standby), and one
+   MPC): the fallback's command is used instead, and stays in use until the input has been back in
+   distribution for `SafetyConfig.fallback_hold` (`Handover`), so a request on the edge does not flip the
+   command source from step to step. The fallback runs every step (a hot standby), and one
    with a `commanded(u)` method is told the command that was sent, so a stateful one (the MPC's servo
    model and rate bound) takes over from the actuator's real state, not from its own last command.
 5. The safety filter (angle, rate, NaN hold) always has the last word.
@@ -128,7 +130,7 @@ from llpl.data.features import (
     window_displacement,
 )
 from llpl.policy.mlp import CELL, Policy, mlp_forward
-from llpl.policy.safety import Coverage, SafetyConfig, SafetyFilter, out_of_distribution
+from llpl.policy.safety import Coverage, Handover, SafetyConfig, SafetyFilter, out_of_distribution
 from llpl.track.path import pose_at_arrays
 from llpl.types import Controller, Observation
 from llpl.vehicle.params import Vehicle
@@ -221,13 +223,14 @@ def _extrapolated(g, frac, window, mean, inv_std, z_lo, z_hi, ws, bs, steer_max,
 
 @numba.njit(cache=True)
 def policy_step(xs, ys, psis, x, y, yaw, s, speed, yaw_rate, rear, course_frame, last, slip, window,
-                lookahead, min_lookahead, predict, extrapolate, mean, inv_std, z_lo, z_hi, clip, margin, mask,
-                first, shape, ws, bs, steer_max):  # fmt: skip
+                lookahead, min_lookahead, predict, extrapolate, flatten, mean, inv_std, z_lo, z_hi, clip,
+                margin, mask, first, shape, ws, bs, steer_max):  # fmt: skip
     """Steps 1-3 in one compiled call: (raw command [rad], out of distribution, standardised input z,
     the input the network saw after steps 2a, c and d (near the path, step 2b also asks it about two arcs
     within its range and blends in their extrapolation), the rear axle's slip angle [rad]).
     `last`: the rear axle's (x, y, yaw) at the last step (NaN: none), overwritten with this step's; `slip`:
-    the last step's slip angle (heading minus course), kept while the vehicle does not move."""
+    the last step's slip angle (heading minus course), kept while the vehicle does not move. `flatten`: step
+    2c's margin [std]; `margin`: the out-of-distribution flag's (`SafetyConfig.ood_margin`)."""
     rx, ry = x - rear * math.cos(yaw), y - rear * math.sin(yaw)
     if course_frame:
         if not math.isnan(last[0]):
@@ -255,7 +258,7 @@ def policy_step(xs, ys, psis, x, y, yaw, s, speed, yaw_rate, rear, course_frame,
         if lookahead > 0.0:  # step 2a-d: a request the demonstration contains
             g = at_demonstrated_speed(f, window, mean, inv_std, z_lo, z_hi)
             explore = extrapolate > 0.0 and near > 0.0
-            far = _beyond(g, mean, inv_std, z_lo, z_hi, margin)
+            far = _beyond(g, mean, inv_std, z_lo, z_hi, flatten)
             frac = edge_fraction(g, window, mean, inv_std, z_lo, z_hi) if explore or far else 1.0  # once
             if explore and 0.0 < frac < 1.0:  # step 2b (`along_arc`)
                 beyond = _extrapolated(g, frac, window, mean, inv_std, z_lo, z_hi, ws, bs, steer_max,
@@ -279,6 +282,9 @@ class TargetConfig:
     predict: float = 0.2  # delay compensation horizon [s]; 0: none (step 1c)
     extrapolate: float = 1.0  # near the path, up to (1 + this) x the sharpest known arc; 0: never (step 2b)
     course_frame: bool = True  # see the path from the rear axle's course (step 1); False: from the heading
+    # a request beyond the range by more than this [std] is flattened to the sharpest arc within it (step 2c);
+    # how the policy drives, apart from `SafetyConfig.ood_margin`, which says when a fallback takes over
+    flatten_margin: float = 1.0
 
     def __post_init__(self):
         if not self.lookahead >= 0 or not self.predict >= 0:
@@ -287,6 +293,8 @@ class TargetConfig:
             raise ValueError(f"extrapolate must be >= 0, got {self.extrapolate}")
         if not self.min_lookahead >= 0:
             raise ValueError(f"min_lookahead must be >= 0 m, got {self.min_lookahead}")
+        if not self.flatten_margin >= 0:
+            raise ValueError(f"flatten_margin must be >= 0 std, got {self.flatten_margin}")
 
 
 class PolicyController:
@@ -305,6 +313,8 @@ class PolicyController:
         self.rear_offset = vehicle.p.b  # CoG to rear axle [m]: the point the features describe
         self.safety = SafetyFilter(safety or SafetyConfig.for_vehicle(vehicle))
         self.fallback = fallback
+        config = self.safety.config
+        self.handover = Handover(round(config.fallback_hold / config.dt))
         self.clip = clip_to_training_range
         self.target = target
         self.slip = 0.0  # the rear axle's slip angle at the last step [rad]
@@ -329,6 +339,7 @@ class PolicyController:
         self.slip = 0.0
         self._last_pose[:] = np.nan
         self.safety.reset(0.0)
+        self.handover.reset()
         if self.fallback is not None and hasattr(self.fallback, "reset"):
             self.fallback.reset()
 
@@ -350,7 +361,7 @@ class PolicyController:
         raw, ood, z, zc, self.slip = policy_step(
             path.x, path.y, path.psi, obs.x, obs.y, obs.yaw, obs.s, obs.speed, obs.yaw_rate, self.rear_offset,
             target.course_frame, self._last_pose, self.slip, p.window, target.lookahead, target.min_lookahead,
-            target.predict, target.extrapolate,
+            target.predict, target.extrapolate, target.flatten_margin,
             p._mean, p._inv_std, p._z_lo, p._z_hi, self.clip, self.safety.config.ood_margin, cover.mask,
             cover.first, cover.shape, p._wt, p._bt, p.steer_max,
         )  # fmt: skip
@@ -360,8 +371,10 @@ class PolicyController:
         if self.fallback is None:
             return self.safety(raw).command
         backup = float(self.fallback(obs))  # a hot standby: run every step, its state current at a handover
-        if ood:
+        steers, took_over = self.handover(ood)
+        if steers:
             self.safety.counts["fallback"] += 1
+            self.safety.counts["handovers"] += took_over
             raw = backup
         command = self.safety(raw).command
         applied = getattr(self.fallback, "commanded", None)

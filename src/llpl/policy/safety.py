@@ -38,14 +38,19 @@ class SafetyConfig:
     rate_max: float  # rate limit [rad/s]
     dt: float = 0.01  # control period [s]
     ood_margin: float = 1.0  # distance allowed beyond each feature's range and from all learned samples [std]
+    # after a step out of distribution a fallback keeps the command until the input has been back in it for
+    # this long [s] (0: the policy takes over again at the first step in distribution); see `Handover`
+    fallback_hold: float = 0.2
 
     def __post_init__(self):
         if not (self.steer_max > 0 and self.rate_max > 0 and self.dt > 0 and self.ood_margin >= 0):
             raise ValueError("safety limits steer_max, rate_max, dt must be > 0 and ood_margin >= 0")
+        if not (self.fallback_hold >= 0 and math.isfinite(self.fallback_hold)):
+            raise ValueError(f"fallback_hold must be a finite time >= 0 [s], not {self.fallback_hold}")
 
     @staticmethod
-    def for_vehicle(vehicle, dt: float = 0.01, ood_margin: float = 1.0) -> SafetyConfig:
-        return SafetyConfig(vehicle.steer_max, vehicle.steer_v_max, dt, ood_margin)
+    def for_vehicle(vehicle, dt=0.01, ood_margin=1.0, fallback_hold=0.2) -> SafetyConfig:
+        return SafetyConfig(vehicle.steer_max, vehicle.steer_v_max, dt, ood_margin, fallback_hold)
 
 
 class SafetyResult(NamedTuple):
@@ -165,7 +170,8 @@ class SafetyFilter:
     def reset(self, initial: float = 0.0) -> None:
         m = self.config.steer_max
         self.prev = min(max(float(initial), -m), m) if math.isfinite(initial) else 0.0
-        self.counts = {"steps": 0, "nan": 0, "angle_limited": 0, "rate_limited": 0, "ood": 0, "fallback": 0}
+        self.counts = {"steps": 0, "nan": 0, "angle_limited": 0, "rate_limited": 0, "ood": 0, "fallback": 0,
+                       "handovers": 0}  # fmt: skip
 
     def __call__(self, raw: float) -> SafetyResult:
         r = limit_command(raw, self.prev, self.config.steer_max, self.step_max)
@@ -176,3 +182,27 @@ class SafetyFilter:
         c["angle_limited"] += r.angle_limited
         c["rate_limited"] += r.rate_limited
         return r
+
+
+class Handover:
+    """Who steers, policy or fallback, debounced: an out-of-distribution step hands over to the fallback at
+    once, and the policy takes over again only after `hold_steps` consecutive steps in distribution. Without
+    it a request on the edge of what the policy learned flips the command source step by step (the 15/20 m/s
+    demonstration's policy on the DLC at 12 m/s: 13 switches in 19 s, some a single step apart), and each flip
+    jumps between two controllers' commands, which the rate limit then smooths into a wobble."""
+
+    def __init__(self, hold_steps: int):
+        self.hold_steps = int(hold_steps)
+        self.reset()
+
+    def reset(self) -> None:
+        self.left = 0  # steps the fallback keeps the command for (0: the policy steers)
+
+    def __call__(self, ood: bool) -> tuple[bool, bool]:
+        """(the fallback steers this step, it took over at this step) for this step's flag."""
+        was = self.left > 0
+        if ood:
+            self.left = self.hold_steps + 1
+        elif self.left > 0:
+            self.left -= 1
+        return self.left > 0, self.left > 0 and not was
