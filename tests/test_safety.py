@@ -170,7 +170,7 @@ def test_handover_keeps_the_fallback_for_the_hold_after_the_last_out_of_distribu
     assert [zero(f)[0] for f in (True, False, True, True, False)] == [True, False, True, True, False]
 
 
-@pytest.mark.parametrize("hold", [-0.1, float("inf"), float("nan")])
-def test_a_fallback_hold_must_be_a_finite_time(hold):
-    with pytest.raises(ValueError, match="fallback_hold"):
-        SafetyConfig(0.5, 0.4, 0.01, fallback_hold=hold)
+def test_a_fallback_hold_must_be_a_finite_time():  # (no parametrize: `llpl check` calls these bare)
+    for hold in (-0.1, float("inf"), float("nan")):
+        with pytest.raises(ValueError, match="fallback_hold"):
+            SafetyConfig(0.5, 0.4, 0.01, fallback_hold=hold)
