@@ -555,3 +555,36 @@ def test_controllers_by_name_take_a_fallback_for_a_policy_only(bmw, tmp_path):
         make_controller("stanly", bmw, path)
     with pytest.raises(ValueError, match="gone.safetensors: no such policy file or knowledge store"):
         make_controller(str(tmp_path / "gone.safetensors"), bmw, path)
+
+
+def test_simulate_with_a_fallback_logs_and_counts_where_it_drove(tmp_path):
+    """`llpl simulate --fallback`: the log's control stream marks the steps the fallback drove, and
+    metrics.json counts them and the takeovers (a policy demonstrated at 5-15 m/s, driven at 25 m/s: out
+    of distribution throughout, one takeover)."""
+    import json
+
+    import pyarrow.compute as pc
+    import pyarrow.parquet as pq
+    from typer.testing import CliRunner
+
+    from llpl.cli import app
+
+    x = np.arange(0.0, 100.0, 1.0)
+    np.savetxt(tmp_path / "straight.csv", np.column_stack([x, np.zeros_like(x)]), delimiter=",",
+               header="x,y", comments="")  # fmt: skip
+    _spy().save(tmp_path / "p.safetensors")
+    out = tmp_path / "run"
+    r = CliRunner().invoke(app, ["simulate", "--track", str(tmp_path / "straight.csv"), "--controller",
+                                 str(tmp_path / "p.safetensors"), "--fallback", "stanley", "--speed", "25",
+                                 "--out", str(out)])  # fmt: skip
+    assert r.exit_code == 0, r.output
+    safety = json.loads((out / "metrics.json").read_text())["safety"]
+    assert safety["handovers"] == 1 and safety["fallback"] == safety["steps"] > 0
+    t = pq.read_table(out / "log.parquet")
+    control = t.filter(pc.equal(t["stream"], "control"))
+    marked = control["control.fallback"].to_numpy(zero_copy_only=False)
+    assert len(marked) == safety["steps"] and (marked == 1).all()
+    assert "the fallback took over 1 times" in " ".join(r.output.split())
+    r = CliRunner().invoke(app, ["simulate", "--track", str(tmp_path / "straight.csv"), "--fallback-hold",
+                                 "0.5", "--out", str(tmp_path / "x")])  # fmt: skip
+    assert r.exit_code == 2 and "needs a fallback controller" in r.output

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path as FsPath
 
+import numpy as np
 import typer
 
 from llpl.cli import ModelName, VehicleName, _fail, app, console, metrics_table, progress_bar, safety_line
@@ -44,10 +45,15 @@ def simulate(
     except (ValueError, FileNotFoundError) as exc:
         _fail(str(exc))
     config = SimConfig(model=model.value)
+    handed = [] if getattr(ctrl, "fallback", None) is not None else None  # per step: the fallback steered
+    on_step = (lambda obs, command: handed.append(ctrl.last_fallback)) if handed is not None else None
     with progress_bar() as bar:
         task = bar.add_task(f"{controller} on {path.name}", total=1.0)
-        result = rollout(path, veh, ctrl, config, seed=seed, progress=lambda f: bar.update(task, completed=f))
+        result = rollout(path, veh, ctrl, config, seed=seed, progress=lambda f: bar.update(task, completed=f),
+                         on_step=on_step)  # fmt: skip
         bar.update(task, completed=1.0)
+    if handed is not None:  # the log's control stream says where the fallback drove (and the plot shades it)
+        result.log["control"]["fallback"] = np.array(handed, dtype=np.int8)[: len(result.log["control"]["t"])]
     out.mkdir(parents=True, exist_ok=True)
     write_log(result.log, out / "log.parquet")
     summary = {

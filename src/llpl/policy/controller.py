@@ -324,6 +324,7 @@ class PolicyController:
         self.last_z = np.zeros(4)  # standardised input of the last step (unclipped), for inspection
         self.last_input = np.zeros(4)  # what the network saw (clipped)
         self.last_ood = False
+        self.last_fallback = False  # the fallback's command was used at the last step
 
     @property
     def policy(self) -> Policy:
@@ -340,6 +341,7 @@ class PolicyController:
         self._last_pose[:] = np.nan
         self.safety.reset(0.0)
         self.handover.reset()
+        self.last_fallback = False
         if self.fallback is not None and hasattr(self.fallback, "reset"):
             self.fallback.reset()
 
@@ -372,6 +374,7 @@ class PolicyController:
             return self.safety(raw).command
         backup = float(self.fallback(obs))  # a hot standby: run every step, its state current at a handover
         steers, took_over = self.handover(ood)
+        self.last_fallback = steers
         if steers:
             self.safety.counts["fallback"] += 1
             self.safety.counts["handovers"] += took_over

@@ -35,7 +35,9 @@ def rollout_figure(path: Path, logs: dict[str, Log], title: str = ""):
         ax[0, 0].plot(tr["x"], tr["y"], lw=1, label=label)
         ax[0, 1].plot(c["s"], c["e_lat"], lw=1, label=label)
         ax[1, 0].plot(c["s"], np.degrees(c["e_psi"]), lw=1, label=label)
-        ax[1, 1].plot(c["s"], np.degrees(tr["delta"]), lw=1, label=label)
+        line = ax[1, 1].plot(c["s"], np.degrees(tr["delta"]), lw=1, label=label)[0]
+        if "fallback" in c:  # a policy's fallback drove these stretches (`llpl simulate --fallback`)
+            _shade(c["s"], np.asarray(c["fallback"]) > 0, [ax[0, 1], ax[1, 1]], line.get_color())
     ax[0, 0].set(xlabel="x [m]", ylabel="y [m]", title="path")
     ax[0, 0].axis("equal")
     ax[0, 1].set(xlabel="s [m]", ylabel="lateral error [m]")
@@ -49,6 +51,16 @@ def rollout_figure(path: Path, logs: dict[str, Log], title: str = ""):
         fig.suptitle(title)
     fig.tight_layout()
     return fig
+
+
+def _shade(s: np.ndarray, on: np.ndarray, axes, color) -> None:
+    """Shade the spans of s where `on` holds (one label, "fallback", for the legend)."""
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], on.astype(np.int8), [0]])))
+    for k, (i, j) in enumerate(zip(edges[::2], edges[1::2], strict=True)):
+        for a in axes:
+            a.axvspan(s[i], s[j - 1], color=color, alpha=0.15, lw=0, label="fallback" if k == 0 else None)
+    if len(edges):
+        axes[0].legend(fontsize=8)
 
 
 def _section_lines(path: Path, axes) -> None:
