@@ -45,7 +45,7 @@ def project_gradient(g: torch.Tensor, g_ref: torch.Tensor, eps: float = 1e-12) -
 
 @dataclass(frozen=True)
 class AgemConfig:
-    epochs: int = 30  # passes over the new data D_t
+    epochs: int = 50  # passes over the new data D_t (the epoch selection keeps the best; why 50: below)
     batch_size: int = 256  # new-data minibatch [samples]
     memory_batch_size: int = 1024  # memory batch for g_ref, drawn afresh every step [samples]
     lr: float = 0.02  # optimiser step size
@@ -57,6 +57,20 @@ class AgemConfig:
     # rad^2) even with the projection applied to Adam's own step.
     optimiser: str = "sgd"
     weight_decay: float = 0.0
+    # Why 50 epochs (the epoch selection of `agem_fit` keeps the best of them): a candidate re-drives the
+    # stretch worse at first and better only after enough steps. On the 15/20 m/s demonstration's DLC at
+    # 12 m/s the update widens the input range to 12 m/s, so the network is asked there directly instead of
+    # at the nearest demonstrated speed; after one epoch the candidates drove the stretch 18-34 % worse than
+    # the incumbent, after 30 still 2-4 % worse (every epoch re-driven, seeds 1, 3, 4, hand-run), and the
+    # gate refused them. 2nd revisit against the initial policy, 5 seeds, median [min, max], updates
+    # accepted of 10 (`dlc_revisits.run` of `configs()["dlc_gap"]` without the ceiling): 30 epochs 0 %
+    # [-7.3, 0], 3; 45: -7.0 % [-10.3, 0], 5; 50: -7.0 % [-11.4, 0], 5; 60: -7.7 % [-12.7, 0], 5; 100:
+    # -9.3 % [-24.1, 0], 6; 200: -7.7 % [-20.1, -6.0], 7. The paper's demonstration: 30 +0.2 % [0, +1.2],
+    # 60 +0.1 % [0, +0.8], 100 0 % [-0.2, +0.7]. A faster step does not do it: lr 0.04 or 0.06, or SGD
+    # momentum 0.5 or 0.8 (30 epochs), left every seed's updates refused but one (nothing learned within the
+    # memory bound, or worse in the closed loop); nor a memory batch of 256 (0 % at 30, 60 and 100 epochs).
+    # Each epoch costs what it costs (the 1024-sample memory gradient is most of a step), so 50 keeps the
+    # benchmark's update at 0.76 s against 0.47 s with 30 and 0.91 s with 60 (the same run), under 1 s.
 
     def __post_init__(self):
         if self.optimiser not in OPTIMISERS:
@@ -105,7 +119,7 @@ def agem_fit(
     mse_0 (1 + rel) + abs [rad^2] (None: no limit; the update gate's memory bound is the natural choice).
 
     Returns stats: steps, projections (steps where g . g_ref < 0), loss_new / loss_mem (mean batch loss per
-    epoch), best_epoch and val_mse (per epoch, from 0) when validating, seconds.
+    epoch), best_epoch, val_mse (per epoch, from 0) and epochs when validating, seconds.
     """
     g_rng = generator if generator is not None else torch.Generator().manual_seed(0)
     params = [p for p in net.parameters() if p.requires_grad]
@@ -191,7 +205,7 @@ def agem_fit(
     }
     if select:
         net.load_state_dict(best_state)
-        stats.update({"best_epoch": best_epoch, "val_mse": val_curve})
+        stats.update({"best_epoch": best_epoch, "val_mse": val_curve, "epochs": len(val_curve) - 1})
     stats["seconds"] = time.perf_counter() - t0
     return stats
 
