@@ -45,7 +45,7 @@ def project_gradient(g: torch.Tensor, g_ref: torch.Tensor, eps: float = 1e-12) -
 
 @dataclass(frozen=True)
 class AgemConfig:
-    epochs: int = 50  # passes over the new data D_t (the epoch selection keeps the best; why 50: below)
+    epochs: int = 50  # passes over the new data D_t (the epoch selection keeps the best of them)
     batch_size: int = 256  # new-data minibatch [samples]
     memory_batch_size: int = 1024  # memory batch for g_ref, drawn afresh every step [samples]
     lr: float = 0.02  # optimiser step size
