@@ -1,5 +1,7 @@
 """A-GEM, eq. (9)-(11): the projection's closed-form properties and that it forgets less than fine-tuning."""
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -206,3 +208,34 @@ def test_epoch_selection_keeps_the_best_validated_epoch_within_the_memory_bound(
     mem0 = _mse(base, xa[mem], ya[mem])
     net, stats = run(yb[200:], tolerance=(0.0, 0.0))
     assert _mse(net, xa[mem], ya[mem]) <= mem0 + 1e-7
+
+
+def test_the_epoch_kept_is_the_lowest_validation_mse_within_the_memory_bound_checked_lazily():
+    """`_select_epoch` against hand-made epochs: the memory is checked in the order of the validation MSE
+    and only until one epoch meets the bound; ties go to the earliest epoch; nothing better than epoch 0
+    (or nothing within the bound) keeps epoch 0."""
+    from llpl.learn.agem import _select_epoch
+
+    net = torch.nn.Linear(1, 1, bias=False)
+    x_mem, y_mem = torch.ones(4, 1), torch.zeros(4)  # memory MSE of an epoch = its weight squared
+
+    def states(*weights):
+        return [{"weight": torch.tensor([[w]])} for w in weights]
+
+    weights = states(0.0, 3.0, 1.0, 2.0, 1.0)  # memory MSE 0, 9, 1, 4, 1
+    val = [1.0, 0.1, 0.5, 0.3, 0.5]
+    assert _select_epoch(net, weights, val, x_mem, y_mem, math.inf) == 1  # no bound: the validation minimum
+    assert _select_epoch(net, weights, val, x_mem, y_mem, 4.0) == 3  # epoch 1 breaks the bound
+    assert _select_epoch(net, weights, val, x_mem, y_mem, 1.0) == 2  # 2 and 4 tie: the earlier
+    assert _select_epoch(net, weights, val, x_mem, y_mem, 0.5) == 0  # none within the bound
+    assert _select_epoch(net, weights, [0.1, 0.2, float("nan"), 0.3, 0.1], x_mem, y_mem, math.inf) == 0
+
+    class Counting(torch.nn.Linear):  # counts the passes over the memory
+        passes = 0
+
+        def forward(self, x):
+            Counting.passes += 1
+            return super().forward(x)
+
+    assert _select_epoch(Counting(1, 1, bias=False), weights, val, x_mem, y_mem, 4.0) == 3
+    assert Counting.passes == 2  # epoch 1, then epoch 3; not the other three

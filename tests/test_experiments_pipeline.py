@@ -265,6 +265,8 @@ def test_dlc_revisits_miniature(cache, tmp_path):
     assert r["labels"] == ["initial", "revisit 1"]
     d0 = r["per_seed"][0]["drives"][0]
     assert r["method"] == "llpl" and d0["update"]["method"] == "llpl"
+    # which A-GEM epoch the update kept (0: none improved) of how many it ran
+    assert 0 <= d0["update"]["best_epoch"] <= d0["update"]["epochs_run"] == SHORT_DRIVES.agem.epochs
     assert d0["update"]["screened"] > 0 and set(d0["convergence"]) >= {
         "settling_distance",
         "overshoot",

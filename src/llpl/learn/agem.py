@@ -150,14 +150,15 @@ def agem_fit(
             with torch.no_grad():
                 limit = float(_mse(net, X_mem, y_mem)) * (1.0 + memory_tolerance[0]) + memory_tolerance[1]
 
-        def score() -> tuple[float, bool]:
+        def val_mse() -> float:
             with torch.no_grad():
-                ok = not math.isfinite(limit) or float(_mse(net, X_mem, y_mem)) <= limit
-                return float(_mse(net, X_val, y_val)), ok
+                return float(_mse(net, X_val, y_val))
 
-        best_val, _ = score()
-        best_state, best_epoch, val_curve = _state(net), 0, [best_val]
-    for epoch in range(config.epochs if n else 0):
+        # every epoch's parameters (a few thousand numbers each); the memory bound is checked afterwards,
+        # in the order of the validation MSE, only until one epoch meets it: the same epoch as checking
+        # every epoch as it ends, for one or two passes over the memory instead of one per epoch
+        val_curve, states = [val_mse()], [_state(net)]
+    for _ in range(config.epochs if n else 0):
         perm = torch.randperm(n, generator=g_rng)
         sum_new = sum_mem = 0.0
         batches = 0
@@ -192,10 +193,8 @@ def agem_fit(
         if m:
             loss_mem_curve.append(sum_mem / batches)
         if select:
-            v, ok = score()
-            val_curve.append(v)
-            if ok and v < best_val:
-                best_val, best_state, best_epoch = v, _state(net), epoch + 1
+            val_curve.append(val_mse())
+            states.append(_state(net))
     net.train(was_training)
     stats = {
         "steps": steps,
@@ -204,10 +203,25 @@ def agem_fit(
         "loss_mem": loss_mem_curve,
     }
     if select:
-        net.load_state_dict(best_state)
+        best_epoch = _select_epoch(net, states, val_curve, X_mem, y_mem, limit)
+        net.load_state_dict(states[best_epoch])
         stats.update({"best_epoch": best_epoch, "val_mse": val_curve, "epochs": len(val_curve) - 1})
     stats["seconds"] = time.perf_counter() - t0
     return stats
+
+
+def _select_epoch(net, states: list, val_curve: list, X_mem, y_mem, limit: float) -> int:
+    """The epoch with the lowest validation MSE (the earliest of equals) among those below epoch 0's and with
+    the memory's MSE within `limit`; 0 when there is none. Leaves `net` with arbitrary parameters."""
+    better = sorted((v, e) for e, v in enumerate(val_curve) if e > 0 and v < val_curve[0])
+    for _, e in better:
+        if not math.isfinite(limit):
+            return e
+        net.load_state_dict(states[e])
+        with torch.no_grad():
+            if float(_mse(net, X_mem, y_mem)) <= limit:
+                return e
+    return 0
 
 
 def _state(net: torch.nn.Module) -> dict:
