@@ -500,9 +500,10 @@ class LifelongController:
     def flush(self) -> UpdateResult | None:
         """Run an update on what was collected since the last one (Alg. 1 lines 9-13).
 
-        Only the buffer hand-over happens here, on the control thread; turning it into samples and the
-        update itself run in `_run` (in the background thread when `background`), so the control step that
-        starts an update stays short."""
+        Only the buffer hand-over happens here, on the control thread (the recorder is swapped for an empty
+        one); turning it into a log and samples, and the update itself, run in `_run` (in the background
+        thread when `background`), so the control step that starts an update stays short: building the log
+        of 100 s of driving on the control thread took 2-4 ms of that step."""
         window = self.controller.policy.window
         t = self.recorder.t  # one recorded observation per control step, at whatever rate the loop runs
         span = t[-1] - t[0] if len(t) > 1 else 0.0
@@ -511,15 +512,15 @@ class LifelongController:
             return None
         if (span - window) * DEFAULT_RATE < self.config.min_samples:  # too little yet: keep collecting
             return None
-        log = self.recorder.log()
+        recorded, self.recorder = self.recorder, ObservationRecorder(self.recorder.steering_period)
         if self.background:
-            self._thread = threading.Thread(target=self._run, args=(log, window), daemon=True)
+            self._thread = threading.Thread(target=self._run, args=(recorded, window), daemon=True)
             self._thread.start()
             return None
-        return self._run(log, window)
+        return self._run(recorded, window)
 
-    def _run(self, log: Log, window: float) -> UpdateResult | None:
-        data = samples_from_log(log, window=window)
+    def _run(self, recorded: ObservationRecorder, window: float) -> UpdateResult | None:
+        data = samples_from_log(recorded.log(), window=window)
         if len(data) < self.config.min_samples:  # gaps removed more than expected
             return None
         result = self.updater.update(data)
