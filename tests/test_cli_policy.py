@@ -107,3 +107,18 @@ def test_rollback_and_export_round_trip(lineage, tmp_path):
     store, incumbent = open_lineage(folder)
     assert incumbent.meta["version"] == 1
     store.close()
+
+
+def test_evolve_prints_each_update_with_the_epoch_its_candidate_came_from():
+    from llpl.cli.learn import update_line
+
+    base = {"screened": 1441, "kept": 495, "memory_size": 6656, "seconds": 0.71, "gate_reasons": []}
+    agem = {**base, "update": "agem", "accepted": True, "fit": {"best_epoch": 47, "epochs": 50}}
+    want = "  update: screened 1441, kept 495, memory 6656, agem epoch 47 of 50, 0.71 s; [green]accepted"
+    assert update_line(agem) == want
+    none = {**agem, "accepted": False, "gate_reasons": ["no epoch improved"]}
+    none["fit"] = {"best_epoch": 0, "epochs": 50}
+    line = update_line(none)
+    assert "agem epoch 0 of 50" in line and "[red]rejected: no epoch improved" in line
+    il = {**base, "update": "il", "accepted": True, "fit": {"best_epoch": 12, "epochs": 40}}
+    assert "epoch" not in update_line(il)  # retraining from the initial weights: its epochs are another count

@@ -73,6 +73,20 @@ def config_cmd(
     sys.stdout.write(render_toml(settings, header))
 
 
+def update_line(u: dict) -> str:
+    """One update record (`Updater.update`) as `llpl evolve` prints it: what was screened and kept, the
+    epoch the candidate was taken from, the time and the gate's decision."""
+    gate = "[green]accepted" if u["accepted"] else f"[red]rejected: {'; '.join(u['gate_reasons'])}"
+    if u["accepted"] and "candidates" in u:  # --update best: which one the gate kept
+        gate += f" (the {u['update']} candidate)"
+    fit = u.get("fit") or {}
+    epoch = ""
+    if u.get("update") in ("agem", "rehearsal") and "best_epoch" in fit and fit.get("epochs"):
+        epoch = f"{u['update']} epoch {fit['best_epoch']} of {fit['epochs']}, "
+    return (f"  update: screened {u['screened']}, kept {u['kept']}, memory {u['memory_size']}, {epoch}"
+            f"{u['seconds']:.2f} s; {gate}")  # fmt: skip
+
+
 @app.command()
 def train(
     ctx: typer.Context,
@@ -229,13 +243,7 @@ def evolve(
         console.print(metrics_table(it["metrics"], f"{it['label']} (policy version {it['policy_version']})"))
         console.print(safety_line(it["safety"]))
         for u in it["updates"]:
-            gate = "[green]accepted" if u["accepted"] else f"[red]rejected: {'; '.join(u['gate_reasons'])}"
-            if u["accepted"] and "candidates" in u:  # --update best: which one the gate kept
-                gate += f" (the {u['update']} candidate)"
-            console.print(
-                f"  update: screened {u['screened']}, kept {u['kept']}, memory {u['memory_size']}, "
-                f"{u['seconds']:.2f} s; {gate}"
-            )
+            console.print(update_line(u))
     summary["store"] = str(store.folder)
     summary["written"] = time.strftime("%Y-%m-%dT%H:%M:%S")
     from llpl.config import render_toml
