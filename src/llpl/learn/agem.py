@@ -67,10 +67,11 @@ class AgemConfig:
     # [-7.3, 0], 3; 45: -7.0 % [-10.3, 0], 5; 50: -7.0 % [-11.4, 0], 5; 60: -7.7 % [-12.7, 0], 5; 100:
     # -9.3 % [-24.1, 0], 6; 200: -7.7 % [-20.1, -6.0], 7. The paper's demonstration: 30 +0.2 % [0, +1.2],
     # 60 +0.1 % [0, +0.8], 100 0 % [-0.2, +0.7]. A faster step does not do it: lr 0.04 or 0.06, or SGD
-    # momentum 0.5 or 0.8 (30 epochs), left every seed's updates refused but one (nothing learned within the
-    # memory bound, or worse in the closed loop); nor a memory batch of 256 (0 % at 30 and at 60 epochs).
+    # momentum 0.5 or 0.8 (a patched optimiser, hand-run; 30 epochs), left every seed's updates refused but
+    # one (nothing learned within the memory bound, or worse in the closed loop); nor a memory batch of 256
+    # (0 % at 30 and at 60 epochs).
     # Each epoch costs what it costs (the 1024-sample memory gradient is most of a step), so 50 kept the
-    # benchmark's update at 0.76 s against 0.47 s with 30 and 0.91 s with 60 (the same run), under 1 s;
+    # benchmark's update at 0.76 s against 0.47 s with 30 and 0.91 s with 60 (side by side, hand-run), < 1 s;
     # 0.65 s since the epoch selection checks the memory only for the epoch it keeps (`_select_epoch`).
 
     def __post_init__(self):

@@ -49,7 +49,9 @@ class SafetyConfig:
             raise ValueError(f"fallback_hold must be a finite time >= 0 [s], not {self.fallback_hold}")
 
     @staticmethod
-    def for_vehicle(vehicle, dt=0.01, ood_margin=1.0, fallback_hold=0.2) -> SafetyConfig:
+    def for_vehicle(
+        vehicle, dt: float = 0.01, ood_margin: float = 1.0, fallback_hold: float = 0.2
+    ) -> SafetyConfig:
         return SafetyConfig(vehicle.steer_max, vehicle.steer_v_max, dt, ood_margin, fallback_hold)
 
 
