@@ -28,7 +28,7 @@ from llpl.experiments.common import Setup, save_json, save_result, to_jsonable, 
 from llpl.learn.imitation import ILConfig
 
 # the gap variants: the same experiment from a demonstration at dlc_revisits.GAP_SPEEDS only (the test
-# speed outside its range), so that the updates have something to learn (the README says why)
+# speed outside its range), so that the updates have something to learn (docs/results.md says why)
 GAP_VARIANTS = {"dlc_gap": "dlc_revisits", "six_gap": "six_epochs"}
 EXPERIMENTS = {
     "dlc_revisits": (dlc_revisits.RevisitConfig, dlc_revisits.run),
