@@ -78,3 +78,11 @@ def test_inspect_of_a_bad_log_fails_with_the_validation_message(tmp_path):
     r = CliRunner().invoke(app, ["inspect", str(bad)])
     assert r.exit_code == 2
     assert "speed.speed, row 3" in r.output
+
+
+def test_data_command_errors_print_units_literally():
+    # a message with [m/s] passes rich's markup escaping once: no backslash may reach the user
+    r = CliRunner().invoke(app, ["demo-data", "--speeds", "5,x", "--out", "unused.parquet"])
+    assert r.exit_code == 2
+    text = " ".join(r.output.split())
+    assert "[m/s]" in text and "\\[" not in text, r.output

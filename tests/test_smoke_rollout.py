@@ -22,3 +22,19 @@ def test_a_plant_that_leaves_its_domain_ends_the_run_as_lost_and_keeps_the_log(b
     assert not result.completed
     assert 0.9 < result.log["truth"]["t"][-1] < 1.2
     assert np.isfinite(result.log["truth"]["x"]).all()
+
+
+def test_progress_rises_and_ends_full_also_when_the_drive_is_lost(bmw):
+    import numpy as np
+
+    path = double_lane_change(speed=12.0, vehicle_width=bmw.width)
+    seen: list[float] = []
+    rollout(path, bmw, Stanley(bmw), progress=seen.append)
+    assert len(seen) > 3 and seen == sorted(seen) and seen[-1] == 1.0
+
+    def blow_up(t, x, rng):
+        return x * np.nan if t > 1.0 else x
+
+    lost: list[float] = []
+    rollout(path, bmw, Stanley(bmw), disturbance=blow_up, progress=lost.append)
+    assert lost[-1] == 1.0  # the bar of a drive that ended is full, not stuck where the car was lost

@@ -38,6 +38,9 @@ def _one_blas_thread() -> None:
     threadpool_limits(1, user_api="blas")  # a BLAS loaded already (llpl called from a Python session)
 
 
+TRACK_HELP = "dlc, curved-road, or a CSV file (columns x, y[, speed, section, half_width])"
+
+
 class VehicleName(StrEnum):
     ford_escort = "ford_escort"
     bmw_320i = "bmw_320i"

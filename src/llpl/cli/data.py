@@ -12,18 +12,13 @@ from rich.markup import escape
 from llpl.cli import ModelName, VehicleName, _fail, app, console, progress_bar
 
 
-def _err(message: str) -> None:
-    """_fail with the message taken literally (units like [m] are not rich markup)."""
-    _fail(escape(message))
-
-
 def _parse_speeds(text: str) -> tuple[float, ...]:
     try:
         speeds = tuple(float(s) for s in text.split(",") if s.strip())
     except ValueError:
-        _err(f"--speeds must be comma-separated numbers [m/s], got {text!r}")
+        _fail(f"--speeds must be comma-separated numbers [m/s], got {text!r}")
     if not speeds or min(speeds) <= 0:
-        _err(f"--speeds must be positive [m/s], got {text!r}")
+        _fail(f"--speeds must be positive [m/s], got {text!r}")
     return speeds
 
 
@@ -44,7 +39,7 @@ def demo_data(
     from llpl.vehicle import load_vehicle
 
     if not minutes > 0:
-        _err(f"--minutes must be positive, got {minutes}")
+        _fail(f"--minutes must be positive, got {minutes}")
     cruise = _parse_speeds(speeds)
     veh = load_vehicle(vehicle.value)
     sensors = SensorConfig.field_grade() if noise else SensorConfig()
@@ -76,7 +71,7 @@ def _vehicle_meta(vehicle: str | None, name: str | None, wheelbase: float | None
     if vehicle:
         return {"preset": vehicle}
     if wheelbase is None or steer_max is None:
-        _err(
+        _fail(
             "give --vehicle PRESET (ford_escort, bmw_320i, vw_vanagon) or --wheelbase [m] and "
             "--steer-max [rad]"
         )
@@ -117,7 +112,7 @@ def import_csv_cmd(
     try:
         log = import_csv(file, mapping, meta, repair=repair)
     except ValueError as exc:
-        _err(str(exc))
+        _fail(str(exc))
     _save_import(log, out)
 
 
@@ -156,7 +151,7 @@ def import_rosbag_cmd(
             repair,
         )
     except ValueError as exc:
-        _err(str(exc))
+        _fail(str(exc))
     _save_import(log, out)
 
 
@@ -176,7 +171,7 @@ def inspect(
     try:
         log = read_log(log_file, repair=repair)
     except ValueError as exc:
-        _err(str(exc))
+        _fail(str(exc))
     v = log.meta["validation"]
     streams = Table(title=f"{log_file} ({log.meta.get('source', '?')}, vehicle {log.meta.get('vehicle')})")
     for col in ("stream", "rows", "rate [Hz]", "from [s]", "to [s]", "channels"):
@@ -244,10 +239,10 @@ def drive(
         veh, None, 60.0 * minutes, model.value, sensors, ManualConfig(initial_speed=speed), seed=seed
     )
     if log.duration < 1.0:
-        _err("drove less than a second; nothing saved")
+        _fail("drove less than a second; nothing saved")
     try:
         log = check_log(log, str(out))
     except ValueError as exc:
-        _err(str(exc))
+        _fail(str(exc))
     write_log(log, out)
     console.print(f"wrote {out}: {log.duration:.1f} s driven with {log.meta['input']}")

@@ -11,7 +11,17 @@ from pathlib import Path as FsPath
 import typer
 from rich.table import Table
 
-from llpl.cli import ModelName, VehicleName, _fail, app, console, metrics_table, progress_bar, safety_line
+from llpl.cli import (
+    TRACK_HELP,
+    ModelName,
+    VehicleName,
+    _fail,
+    app,
+    console,
+    metrics_table,
+    progress_bar,
+    safety_line,
+)
 
 policy_app = typer.Typer(no_args_is_help=True, help="Inspect, roll back and export a knowledge store.")
 app.add_typer(policy_app, name="policy")
@@ -150,7 +160,7 @@ def train(
 def evolve(
     ctx: typer.Context,
     policy: FsPath = typer.Option(..., help="a policy file (then --logs is needed) or a knowledge store"),
-    track: str = typer.Option("dlc", help="dlc, curved-road, or a CSV file (x, y[, speed, section])"),
+    track: str = typer.Option("dlc", help=TRACK_HELP),
     method: str = typer.Option("llpl", help="llpl (knowledge evaluation + A-GEM), lll (A-GEM), il"),
     update: str = typer.Option(
         "agem",
@@ -263,7 +273,8 @@ def evolve(
     first, last = summary["iterations"][0]["metrics"]["all"], summary["iterations"][-1]["metrics"]["all"]
     a, b = first["lateral_mean_abs"], last["lateral_mean_abs"]
     change = f" ({100 * (b / a - 1):+.1f} %)" if a > 0 else ""
-    console.print(f"mean |e_lat| {a:.4g} m -> {b:.4g} m{change}; wrote {out}/: results.json, drives, figures")
+    written = "results.json, settings.toml, drives, figures"
+    console.print(f"mean |e_lat| {a:.4g} m -> {b:.4g} m{change}; wrote {out}/: {written}")
 
 
 def _open(store: FsPath):
@@ -306,7 +317,7 @@ def policy_list(store: FsPath = typer.Argument(..., help="knowledge store folder
         table.add_row(str(v["id"]), _cell(v["parent"]), v["status"], created, trained, v["sha256"][:12])
     console.print(table)
     table = Table(title="updates (llpl policy show STORE --update ID: one in full)")
-    for col in ("id", "decision", "version", "screened", "kept", "memory", "time [s]", "reasons"):
+    for col in ("id", "decision", "version", "screened", "kept", "memory", "training [s]", "reasons"):
         table.add_column(col)
     for u in st.updates():
         t = u["update_time"]

@@ -203,7 +203,8 @@ def update_summary(record: dict | None) -> dict | None:
     # the incumbent's RMS steering error [rad] on the held-out part of its own execution data
     out["inverse_residual"] = record.get("incumbent_residual")
     fit = record.get("fit") or {}
-    if "best_epoch" in fit:  # the epoch kept (0: none improved) and how many ran (rehearsal stops early)
+    # the epoch kept (0: none improved) and how many ran (rehearsal's schedule may stop early)
+    if "best_epoch" in fit:
         out["best_epoch"], out["epochs_run"] = fit["best_epoch"], fit.get("epochs")
     return out
 

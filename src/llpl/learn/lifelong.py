@@ -88,18 +88,18 @@ class LifelongConfig:
     )
     il: ILConfig = field(default_factory=ILConfig)  # the "il" scheme's retraining on all data (eq. 8)
     # how "llpl" and "lll" train the candidate on the kept data: "agem" (the paper's eq. 9-11: the memory only
-    # constrains the step) or "rehearsal" (eq. 8 on the memory plus the kept data, from the incumbent's
-    # weights, with Adam and the `rehearsal` schedule: the memory is trained on, not only protected). Measured
-    # (experiments.dlc_revisits, 15/20 m/s demonstration, DLC at 12 m/s on MB, 5 seeds, 2nd revisit against
-    # the initial policy, median [min, max], with the gate): A-GEM (50 epochs) -7.0 % [-11.4, 0], 5 of 10
-    # updates accepted (30 epochs: 0 % [-12, 0], 3 of 10); rehearsal -26 % [-30, -21], 7 of 10, 0.5-0.7 s per
-    # update; IL retraining -23 % [-32, -19] at 30-71 s. With the paper's demonstration (nothing to learn)
-    # rehearsal -0.4 % [-0.7, 0]. On the noisy synthetic field logs (6 seeds, LLPL vs IL-only) +10.3 % against
-    # A-GEM's -0.9 %, and with the gate's closed-loop check there -0.5 % against -6.0 %: it fits the noise
-    # too, so A-GEM stays the default. "best": both candidates, the gate keeping the accepted one that
-    # re-drives the stretch best; the same runs: -30.5 % [-35, -20] with 50 A-GEM epochs (9 of 10 accepted,
-    # all rehearsal's; 30 epochs: -23.8 %), field logs -5.4 % [-38, +12] (12 of 36, 30 epochs), at the cost of
-    # both trainings. docs/results.md, "Rehearsal in every experiment"
+    # constrains the step), "rehearsal" (eq. 8 on the memory plus the kept data, from the incumbent's weights,
+    # with Adam and the `rehearsal` schedule: the memory is trained on, not only protected) or "best" (both;
+    # the gate keeps the accepted one that re-drives the stretch best). Measured (experiments.dlc_revisits,
+    # 15/20 m/s demonstration, DLC at 12 m/s on MB, 5 seeds, 2nd revisit against the initial policy, median
+    # [min, max], with the gate): A-GEM (50 epochs) -7.0 % [-11.4, 0], 5 of 10 updates accepted (30 epochs: 0
+    # % [-12, 0], 3 of 10); rehearsal -26 % [-30, -21], 7 of 10, 0.5-0.7 s per update; IL retraining -23 %
+    # [-32, -19] at 30-71 s. With the paper's demonstration (nothing to learn) rehearsal -0.4 % [-0.7, 0]. On
+    # the noisy synthetic field logs (6 seeds, LLPL vs IL-only) +10.3 % against A-GEM's -0.9 %, and with the
+    # gate's closed-loop check there -0.5 % against -6.0 %: it fits the noise too, so A-GEM stays the default.
+    # "best", the same runs: -30.5 % [-35, -20] with 50 A-GEM epochs (9 of 10 accepted, all rehearsal's; 30
+    # epochs: -23.8 %), field logs -5.4 % [-38, +12] (12 of 36, 30 epochs), at the cost of both trainings.
+    # docs/results.md, "Rehearsal in every experiment"
     update: str = "agem"
     # the schedule of update = "rehearsal": eq. (8) on the memory plus the kept data, from the incumbent
     rehearsal: ILConfig = field(
@@ -324,7 +324,8 @@ class Updater:
     def _rehearse(self, candidate: Policy, kept: Samples, memory) -> dict:
         """Eq. (8) on M + the kept data, continuing from the incumbent's weights (`candidate.net`, trained in
         place); the memory's rows, which carry no time, stand in as consecutive 10 ms samples so its
-        validation blocks are whole groups of them. Early stopping on held-out blocks of both."""
+        validation blocks are whole groups of them. The epoch kept is the best on held-out blocks of both
+        (with the default patience of 30 for 30 epochs, nothing stops early)."""
         c = self.config
         t_mem = np.arange(len(memory.delta)) * 0.01
         rows = Samples(memory.s, memory.delta, t_mem, {"window": candidate.window})

@@ -282,6 +282,8 @@ def rollout(
         if progress is not None and steps % every == 0:
             done = obs.s - s_start if path is not None else obs.t
             progress(min(done / span, 1.0))
+    if progress is not None:  # the drive is over (the end reached, lost or out of time): a full bar
+        progress(1.0)
     wall = time.perf_counter() - t0
     log = sim.log()
     log.meta["plant_failure"] = sim.diverged  # the plant left its domain (a spinning car)
