@@ -11,17 +11,8 @@ from pathlib import Path as FsPath
 import typer
 from rich.table import Table
 
-from llpl.cli import (
-    TRACK_HELP,
-    ModelName,
-    VehicleName,
-    _fail,
-    app,
-    console,
-    metrics_table,
-    progress_bar,
-    safety_line,
-)
+from llpl import cli
+from llpl.cli import ModelName, VehicleName, _fail, app, console, metrics_table, progress_bar, safety_line
 
 policy_app = typer.Typer(no_args_is_help=True, help="Inspect, roll back and export a knowledge store.")
 app.add_typer(policy_app, name="policy")
@@ -160,7 +151,7 @@ def train(
 def evolve(
     ctx: typer.Context,
     policy: FsPath = typer.Option(..., help="a policy file (then --logs is needed) or a knowledge store"),
-    track: str = typer.Option("dlc", help=TRACK_HELP),
+    track: str = typer.Option("dlc", help=cli.TRACK_HELP),
     method: str = typer.Option("llpl", help="llpl (knowledge evaluation + A-GEM), lll (A-GEM), il"),
     update: str = typer.Option(
         "agem",

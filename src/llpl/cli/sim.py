@@ -8,22 +8,13 @@ from pathlib import Path as FsPath
 import numpy as np
 import typer
 
-from llpl.cli import (
-    TRACK_HELP,
-    ModelName,
-    VehicleName,
-    _fail,
-    app,
-    console,
-    metrics_table,
-    progress_bar,
-    safety_line,
-)
+from llpl import cli
+from llpl.cli import ModelName, VehicleName, _fail, app, console, metrics_table, progress_bar, safety_line
 
 
 @app.command()
 def simulate(
-    track: str = typer.Option("curved-road", help=TRACK_HELP),
+    track: str = typer.Option("curved-road", help=cli.TRACK_HELP),
     vehicle: VehicleName = typer.Option(VehicleName.bmw_320i, help="CommonRoad parameter set"),
     model: ModelName = typer.Option(ModelName.mb, help="vehicle model: ks, st, std, mb (multi-body)"),
     controller: str = typer.Option("stanley", help="stanley, pure-pursuit, mpc, or a policy folder/store"),
