@@ -196,6 +196,7 @@ def test_verdict_matches_or_names_the_cause_from_the_numbers():
         c, common.spread([-1.0]), {**base, "ceiling_vs_initial": -4.0, "ceiling_error": 0.038}
     )
     assert capped[0] == "short" and "ceiling" in capped[1] and "0.038 m, -4.0 %" in capped[1]
+    assert "holds far less to learn" in capped[1]  # what the ceiling measures, not a bound on every policy
     assert "took" not in capped[1]  # no share measured: none claimed
     shared = {**base, "ceiling_vs_initial": -4.0, "ceiling_error": 0.038, "share_of_ceiling": 25.0}
     took = paper.verdict(c, common.spread([-1.0]), shared)

@@ -332,9 +332,10 @@ def _cause(d: dict, claim: Claim) -> str:
             share = d.get("share_of_ceiling", math.nan)
             took = f"; the updates took {share:.0f} % of that gain" if math.isfinite(share) else ""
             return (
-                f"no policy of this structure gets that far here: imitating the demonstration plus complete "
-                f"data of the scenario itself (the ceiling) reaches {d['ceiling_error']:.3f} m, "
-                f"{d['ceiling_vs_initial']:+.1f} % against the initial policy{took}."
+                f"the scenario holds far less to learn here than the paper's reduction: imitating the "
+                f"demonstration plus complete data of the scenario itself (the ceiling) reaches "
+                f"{d['ceiling_error']:.3f} m, {d['ceiling_vs_initial']:+.1f} % against the initial "
+                f"policy{took}."
             )
     if d["updates"] and d["accepted"] < d["updates"] / 2:
         kinds = sorted(d.get("rejected_by", {}).items(), key=lambda kv: -kv[1])
