@@ -92,8 +92,8 @@ class LifelongConfig:
     # with Adam and the `rehearsal` schedule: the memory is trained on, not only protected) or "best" (both;
     # the gate keeps the accepted one that re-drives the stretch best). Measured (experiments.dlc_revisits,
     # 15/20 m/s demonstration, DLC at 12 m/s on MB, 5 seeds, 2nd revisit against the initial policy, median
-    # [min, max], with the gate): A-GEM (50 epochs) -7.0 % [-11.4, 0], 5 of 10 updates accepted (30 epochs: 0
-    # % [-12, 0], 3 of 10); rehearsal -26 % [-30, -21], 7 of 10, 0.5-0.7 s per update; IL retraining -23 %
+    # [min, max], with the gate): A-GEM (50 epochs) -7.0 % [-11.4, 0], 5 of 10 updates accepted (30 epochs:
+    # 0 % [-12, 0], 3 of 10); rehearsal -26 % [-30, -21], 7 of 10, 0.5-0.7 s per update; IL retraining -23 %
     # [-32, -19] at 30-71 s. With the paper's demonstration (nothing to learn) rehearsal -0.4 % [-0.7, 0]. On
     # the noisy synthetic field logs (6 seeds, LLPL vs IL-only) +10.3 % against A-GEM's -0.9 %, and with the
     # gate's closed-loop check there -0.5 % against -6.0 %: it fits the noise too, so A-GEM stays the default.
