@@ -55,7 +55,6 @@ def demo_data(
             sensors=sensors,
             progress=lambda f: bar.update(task, completed=f),
         )
-        bar.update(task, completed=1.0)
     check_log(log, str(out))
     write_log(log, out)
     wall = time.perf_counter() - t0

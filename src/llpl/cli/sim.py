@@ -52,7 +52,6 @@ def simulate(
         task = bar.add_task(f"{controller} on {path.name}", total=1.0)
         result = rollout(path, veh, ctrl, config, seed=seed, progress=lambda f: bar.update(task, completed=f),
                          on_step=on_step)  # fmt: skip
-        bar.update(task, completed=1.0)
     if handed is not None:  # the log's control stream says where the fallback drove (and the plot shades it)
         result.log["control"]["fallback"] = np.array(handed, dtype=np.int8)[: len(result.log["control"]["t"])]
     out.mkdir(parents=True, exist_ok=True)

@@ -97,8 +97,9 @@ class LifelongConfig:
     # [-32, -19] at 30-71 s. With the paper's demonstration (nothing to learn) rehearsal -0.4 % [-0.7, 0]. On
     # the noisy synthetic field logs (6 seeds, LLPL vs IL-only) +10.3 % against A-GEM's -0.9 %, and with the
     # gate's closed-loop check there -0.5 % against -6.0 %: it fits the noise too, so A-GEM stays the default.
-    # "best", the same runs: -30.5 % [-35, -20] with 50 A-GEM epochs (9 of 10 accepted, all rehearsal's; 30
-    # epochs: -23.8 %), field logs -5.4 % [-38, +12] (12 of 36, 30 epochs), at the cost of both trainings.
+    # "best" (the same seeds, 50 A-GEM epochs, `llpl reproduce --only dlc_gap --seeds 5 --update best`):
+    # -30.5 % [-35, -20], 9 of 10 accepted, all rehearsal's (30 epochs: -23.8 %); field logs -5.4 % [-38, +12]
+    # (12 of 36, 30 epochs), at the cost of both trainings.
     # docs/results.md, "Rehearsal in every experiment"
     update: str = "agem"
     # the schedule of update = "rehearsal": eq. (8) on the memory plus the kept data, from the incumbent
