@@ -526,7 +526,7 @@ def test_warm_up_leaves_the_controller_as_if_it_had_never_stepped(bmw):
     obs = _obs(path, y=0.4, yaw_rate=0.02, steer=0.01)
     fresh, warmed = PolicyController(pol, bmw), PolicyController(pol, bmw)
     warmed.warm_up(_obs(path, y=-0.3, steer=-0.02))  # another state: nothing of it may remain
-    assert warmed.safety.counts["steps"] == 0 and np.isnan(warmed._last_pose).all()
+    assert warmed.safety.counts["steps"] == 0 and np.isnan(warmed._state[:3]).all()
     for k in range(3):  # the same commands, step by step (rate limiter and last pose included)
         o = obs._replace(t=0.01 * k, x=50.0 + 0.1 * k)
         assert warmed(o) == fresh(o)

@@ -221,21 +221,34 @@ def _extrapolated(g, frac, window, mean, inv_std, z_lo, z_hi, ws, bs, steer_max,
     return min(max(d, -steer_max), steer_max)
 
 
+# `policy_step`'s settings, one float array (`step_settings`): one argument instead of nine, since every
+# argument of a compiled call costs its unboxing on each control step
+SETTINGS = ("rear", "lookahead", "min_lookahead", "predict", "extrapolate", "flatten_margin", "ood_margin",
+            "course_frame", "clip")  # fmt: skip
+
+
 @numba.njit(cache=True)
-def policy_step(xs, ys, psis, x, y, yaw, s, speed, yaw_rate, rear, course_frame, last, slip, window,
-                lookahead, min_lookahead, predict, extrapolate, flatten, mean, inv_std, z_lo, z_hi, clip,
-                margin, mask, first, shape, ws, bs, steer_max):  # fmt: skip
-    """Steps 1-3 in one compiled call: (raw command [rad], out of distribution, standardised input z,
-    the input the network saw after steps 2a, c and d (near the path, step 2b also asks it about two arcs
-    within its range and blends in their extrapolation), the rear axle's slip angle [rad]).
-    `last`: the rear axle's (x, y, yaw) at the last step (NaN: none), overwritten with this step's; `slip`:
-    the last step's slip angle (heading minus course), kept while the vehicle does not move. `flatten`: step
-    2c's margin [std]; `margin`: the out-of-distribution flag's (`SafetyConfig.ood_margin`)."""
+def policy_step(xs, ys, psis, x, y, yaw, s, speed, yaw_rate, state, settings, window, norm, mask, first,
+                shape, ws, bs, steer_max, out):  # fmt: skip
+    """Steps 1-3 in one compiled call: (raw command [rad], out of distribution).
+    `state`: the rear axle's (x, y, yaw) at the last step (NaN: none) and its slip angle (heading minus
+    course) [rad], kept while the vehicle does not move; overwritten with this step's. `settings`: the
+    values named by `SETTINGS` (`step_settings`; `flatten_margin` is step 2c's margin [std], `ood_margin`
+    the out-of-distribution flag's, `SafetyConfig.ood_margin`). `norm`: the policy's mean, 1 / std, z_lo,
+    z_hi as rows (`Policy._norm`). Written into `out`: the standardised input z (row 0) and the input the
+    network saw after steps 2a, c and d (row 1; near the path, step 2b also asks it about two arcs within
+    its range and blends in their extrapolation)."""
+    rear, lookahead, min_lookahead, predict = settings[0], settings[1], settings[2], settings[3]
+    extrapolate, flatten, margin = settings[4], settings[5], settings[6]
+    course_frame, clip = settings[7] != 0.0, settings[8] != 0.0
+    mean, inv_std, z_lo, z_hi = norm[0], norm[1], norm[2], norm[3]
+    slip = state[3]
     rx, ry = x - rear * math.cos(yaw), y - rear * math.sin(yaw)
     if course_frame:
-        if not math.isnan(last[0]):
-            slip = course_slip(last[0], last[1], last[2], rx, ry, yaw, slip)
-        last[0], last[1], last[2] = rx, ry, yaw
+        if not math.isnan(state[0]):
+            slip = course_slip(state[0], state[1], state[2], rx, ry, yaw, slip)
+            state[3] = slip
+        state[0], state[1], state[2] = rx, ry, yaw
     course, sr = yaw - slip, s - rear
     if predict > 0.0:
         rx, ry, course, sr = predicted_pose(rx, ry, course, sr, speed, yaw_rate, predict)
@@ -269,7 +282,8 @@ def policy_step(xs, ys, psis, x, y, yaw, s, speed, yaw_rate, rear, course_frame,
             zc = (g - mean) * inv_std
         zc = np.minimum(np.maximum(zc, z_lo), z_hi)
     raw = mlp_forward(zc, ws, bs, steer_max)
-    return weight * beyond + (1.0 - weight) * raw, ood, z, zc, slip
+    out[0], out[1] = z, zc
+    return weight * beyond + (1.0 - weight) * raw, ood
 
 
 @dataclass(frozen=True)
@@ -297,6 +311,12 @@ class TargetConfig:
             raise ValueError(f"flatten_margin must be >= 0 std, got {self.flatten_margin}")
 
 
+def step_settings(rear: float, target: TargetConfig, ood_margin: float, clip: bool) -> np.ndarray:
+    """`policy_step`'s settings array, in the order of `SETTINGS`."""
+    values = {"rear": rear, "ood_margin": ood_margin, "clip": clip, **vars(target)}
+    return np.array([float(values[k]) for k in SETTINGS])
+
+
 class PolicyController:
     """A learned policy driving along `obs.path`. Statistics of the safety layer in `self.safety.counts`."""
 
@@ -317,18 +337,26 @@ class PolicyController:
         self.handover = Handover(round(config.fallback_hold / config.dt))
         self.clip = clip_to_training_range
         self.target = target
-        self.slip = 0.0  # the rear axle's slip angle at the last step [rad]
-        self._last_pose = np.full(3, np.nan)  # rear axle x, y and yaw at the last step (NaN: none yet)
+        # the rear axle's x, y and yaw at the last step (NaN: none yet) and its slip angle [rad]
+        self._state = np.array([np.nan, np.nan, np.nan, 0.0])
+        self._settings = step_settings(self.rear_offset, target, config.ood_margin, clip_to_training_range)
         self._first = True
         self.set_policy(policy)
-        self.last_z = np.zeros(4)  # standardised input of the last step (unclipped), for inspection
-        self.last_input = np.zeros(4)  # what the network saw (clipped)
+        # for inspection, overwritten by each step (copy to keep): the standardised input (unclipped) and what
+        # the network saw
+        self._seen = np.zeros((2, 4))
+        self.last_z, self.last_input = self._seen[0], self._seen[1]
         self.last_ood = False
         self.last_fallback = False  # the fallback's command was used at the last step
 
     @property
     def policy(self) -> Policy:
         return self._active[0]
+
+    @property
+    def slip(self) -> float:
+        """The rear axle's slip angle at the last step [rad] (heading minus course)."""
+        return float(self._state[3])
 
     def set_policy(self, policy: Policy) -> None:
         """Publish a new policy; takes effect at the next control step. Its coverage table is built here, in
@@ -337,8 +365,7 @@ class PolicyController:
 
     def reset(self) -> None:
         self._first = True
-        self.slip = 0.0
-        self._last_pose[:] = np.nan
+        self._state[:] = np.nan, np.nan, np.nan, 0.0
         self.safety.reset(0.0)
         self.handover.reset()
         self.last_fallback = False
@@ -359,15 +386,12 @@ class PolicyController:
         if self._first:  # start the rate limiter from the measured wheel angle, not from zero
             self.safety.reset(obs.steer)
             self._first = False
-        path, target = obs.path, self.target
-        raw, ood, z, zc, self.slip = policy_step(
-            path.x, path.y, path.psi, obs.x, obs.y, obs.yaw, obs.s, obs.speed, obs.yaw_rate, self.rear_offset,
-            target.course_frame, self._last_pose, self.slip, p.window, target.lookahead, target.min_lookahead,
-            target.predict, target.extrapolate, target.flatten_margin,
-            p._mean, p._inv_std, p._z_lo, p._z_hi, self.clip, self.safety.config.ood_margin, cover.mask,
-            cover.first, cover.shape, p._wt, p._bt, p.steer_max,
+        path = obs.path
+        raw, ood = policy_step(
+            path.x, path.y, path.psi, obs.x, obs.y, obs.yaw, obs.s, obs.speed, obs.yaw_rate, self._state,
+            self._settings, p.window, p._norm, cover.mask, cover.first, cover.shape, p._wt, p._bt,
+            p.steer_max, self._seen,
         )  # fmt: skip
-        self.last_z, self.last_input = z, zc
         self.last_ood = ood
         self.safety.counts["ood"] += ood
         if self.fallback is None:

@@ -145,8 +145,10 @@ class Policy:
             self._b = [m.bias.detach().double().numpy().copy() for m in lin]
         self._wt, self._bt = tuple(self._w), tuple(self._b)  # the compiled step takes tuples
         n = self.normaliser
-        self._mean, self._inv_std = n.mean.astype(float), 1.0 / n.std.astype(float)
-        self._z_lo, self._z_hi = n.z_lo.astype(float), n.z_hi.astype(float)
+        # mean, 1 / std and the training range in standardised units, as the rows of one array: the control
+        # step takes them as one argument (`llpl.policy.controller.policy_step`)
+        self._norm = np.stack([n.mean, 1.0 / n.std, n.z_lo, n.z_hi]).astype(float)
+        self._mean, self._inv_std, self._z_lo, self._z_hi = self._norm
 
     # ------------------------------------------------------------------ inference
     def predict(self, s: np.ndarray) -> np.ndarray:
