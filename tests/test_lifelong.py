@@ -8,7 +8,14 @@ from llpl.data.features import Samples
 from llpl.learn.agem import AgemConfig
 from llpl.learn.gate import REJECTED_BY
 from llpl.learn.imitation import ILConfig, train_il
-from llpl.learn.lifelong import LifelongConfig, LifelongController, ObservationRecorder, Updater, new_lineage
+from llpl.learn.lifelong import (
+    LifelongConfig,
+    LifelongController,
+    ObservationRecorder,
+    Updater,
+    UpdateResult,
+    new_lineage,
+)
 from llpl.policy.controller import PolicyController
 from llpl.policy.mlp import Policy
 from llpl.types import Observation
@@ -230,21 +237,6 @@ def test_recorder_keeps_each_10hz_steering_sample_once():
     assert len(rec) == 0
 
 
-class _CountingUpdater:
-    config = LifelongConfig(t_update=2.0, min_samples=10, update_at_sections=True)
-
-    def __init__(self):
-        self.calls = []
-
-    def update(self, data):
-        self.calls.append(len(data))
-
-        class R:
-            accepted = False
-
-        return R()
-
-
 class _Ctrl:
     class policy:  # noqa: N801 (stands in for a Policy: only its window is read)
         window = 0.3
@@ -254,6 +246,18 @@ class _Ctrl:
 
     def reset(self):
         pass
+
+
+class _CountingUpdater:
+    config = LifelongConfig(t_update=2.0, min_samples=10, update_at_sections=True)
+    policy = _Ctrl.policy
+
+    def __init__(self):
+        self.calls = []
+
+    def update(self, data):
+        self.calls.append(len(data))
+        return UpdateResult(False, None, self.policy, {})
 
 
 def test_updates_fire_when_t_update_has_elapsed_and_at_section_boundaries():
@@ -303,6 +307,81 @@ def test_background_update_publishes_a_complete_policy_and_leaves_the_incumbent_
     assert lc.results and lc.results[0].accepted
     assert lc.controller.policy is lc.results[0].policy is not incumbent
     np.testing.assert_array_equal(incumbent.predict(probe), out)
+
+
+def _drive_with_a_nan(lc, n=600, nan_at=300):
+    """n steps at 100 Hz into the lifelong controller, the IMU's yaw rate NaN at one of them (a dropout)."""
+    from llpl.track import double_lane_change
+
+    path = double_lane_change(10.0, 1.8)  # straight for the first 6 s at 10 m/s
+    commands = []
+    for k in range(n):
+        t = k * 0.01
+        obs = _obs(t, 0.02 * np.sin(t))._replace(x=10.0 * t, s=10.0 * t, path=path)
+        commands.append(lc(obs._replace(yaw_rate=np.nan) if k == nan_at else obs))
+    return np.array(commands)
+
+
+def test_a_nan_from_a_sensor_costs_its_samples_not_the_update(rough_policy, bmw):
+    """The safety filter holds the command at the NaN step; the recorder leaves that step out and counts
+    it, and the update of the stretch runs on the rest (it had raised out of the control step)."""
+    pol, demo = rough_policy
+    from llpl.learn.knowledge import initial_memory
+
+    cfg = LifelongConfig(
+        method="llpl", use_gate=False, agem=AgemConfig(epochs=2), min_samples=10, t_update=5.0
+    )
+    up = Updater(pol.copy(), initial_memory(demo, fraction=0.1), cfg, torch.Generator().manual_seed(0))
+    lc = LifelongController(PolicyController(up.policy, bmw), up)
+    commands = _drive_with_a_nan(lc)
+    assert np.isfinite(commands).all() and lc.controller.safety.counts["nan"] == 1
+    assert len(lc.results) == 1
+    rec = lc.results[0].record
+    assert rec["nonfinite"] == 1 and rec["samples"] > 450 and "update failed" not in str(rec)
+
+
+def test_an_update_that_fails_is_recorded_and_warned_about_and_the_loop_steers_on(rough_policy, bmw):
+    pol, demo = rough_policy
+    from llpl.learn.knowledge import initial_memory
+
+    cfg = LifelongConfig(method="llpl", use_gate=False, min_samples=10, t_update=2.0)
+    up = Updater(pol.copy(), initial_memory(demo, fraction=0.1), cfg, torch.Generator().manual_seed(0))
+
+    def broken(data):
+        raise OSError("disk full")
+
+    up.update = broken
+    lc = LifelongController(PolicyController(up.policy, bmw), up)
+    with pytest.warns(RuntimeWarning, match="lifelong update failed.*disk full"):
+        commands = _drive_with_a_nan(lc, nan_at=-1)
+    assert np.isfinite(commands).all() and len(lc.results) == 2
+    r = lc.results[0]
+    assert not r.accepted and r.version is None and r.policy is up.policy is lc.controller.policy
+    assert r.record["rejected_by"] == "error" and "disk full" in r.record["gate_reasons"][0]
+
+
+def test_a_rollback_while_the_controller_drives_wins_over_its_next_update(rough_policy, tmp_path):
+    """The operator rolls back while an updater holds the lineage: its next candidate, trained from the
+    version rolled away from, is not committed; the updater continues from the store's incumbent."""
+    pol, demo = rough_policy
+    up, store = _updater(pol, demo, tmp_path / "ks")
+    first = up.update(_arcs(1600, np.random.default_rng(1), t0=100.0))
+    assert first.accepted and first.version == 2
+    store.rollback(1, "ops")
+    res = up.update(_arcs(1600, np.random.default_rng(2), t0=200.0))
+    assert not res.accepted and res.version is None and res.record["rejected_by"] == "store"
+    assert "trained from version 2" in res.record["gate_reasons"][0]
+    vid, data, _ = store.incumbent()
+    assert vid == 1 and res.policy is up.policy and up.policy.meta["version"] == 1
+    stored = Policy.from_bytes(data).tensors()
+    assert all(np.array_equal(v, stored[k]) for k, v in up.policy.tensors().items())
+    assert len(up.memory) == len(store.memory(1))
+    assert [u["decision"] for u in store.updates()] == ["init", "accepted", "rollback", "rejected"]
+    assert [v["status"] for v in store.versions()] == ["incumbent", "rolled-back"]
+    again = up.update(_arcs(1600, np.random.default_rng(3), t0=300.0))  # from version 1 now: committed
+    assert again.accepted and again.version == 3
+    assert store.versions()[-1]["parent"] == 1 == again.policy.meta["parent"]
+    store.close()
 
 
 def test_closed_loop_check_rule_and_one_drive_per_policy(monkeypatch, rough_policy, bmw):

@@ -35,6 +35,7 @@ import math
 import sys
 import threading
 import time
+import warnings
 from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
@@ -178,6 +179,7 @@ class Updater:
 
     def _update(self, data: Samples) -> UpdateResult:
         from llpl.learn import knowledge
+        from llpl.learn.store import IncumbentChanged
 
         torch.set_num_threads(1)  # shared cores: small matrix products are 10x slower with two threads
         c = self.config
@@ -252,12 +254,19 @@ class Updater:
         if len(tried) > 1:
             record["candidates"] = [_jsonable(_summary(t)) for t in tried]
         version = None
-        if accepted:
-            if self.store is not None:
+        if accepted and self.store is not None:
+            try:
                 version = self.store.commit_update(
-                    candidate.to_bytes(), candidate.meta, new_memory, kept, record
-                )
+                    candidate.to_bytes(), candidate.meta, new_memory, kept, record,
+                    parent=incumbent.meta.get("version"),
+                )  # fmt: skip
                 candidate.meta["version"] = version
+            except IncumbentChanged as e:  # the operator's choice wins: continue from the store's incumbent
+                accepted = False
+                record.update({"accepted": False, "rejected_by": "store", "gate_reasons": [str(e)]})
+                self.policy, self.memory = self._store_incumbent()
+                record["memory_size"] = len(self.memory.delta)
+        if accepted:
             self.policy, self.memory = candidate, new_memory
         elif self.store is not None:
             self.store.record_rejection(record)
@@ -265,6 +274,13 @@ class Updater:
         record["version"] = version
         self.history.append(record)
         return UpdateResult(accepted, version, self.policy, record)
+
+    def _store_incumbent(self):
+        """(policy, memory) of the store's incumbent, as `open_lineage` loads them."""
+        version, data, _ = self.store.incumbent()
+        policy = Policy.from_bytes(data, f"{self.store.path} (version {version})")
+        policy.meta["version"] = version
+        return policy, self.store.memory(version)
 
     def _updates(self) -> tuple[str, ...]:
         """The ways the candidates are trained: "il" retrains; the others by `update` ("best": both)."""
@@ -425,11 +441,19 @@ class ObservationRecorder:
         self.accel_y: list[float] = []
         self.steer_t: list[float] = []
         self.steer: list[float] = []
+        self.nonfinite = 0  # steps (or steering samples) left out for a non-finite value
 
     def __len__(self) -> int:
         return len(self.t)
 
     def add(self, obs: Observation) -> None:
+        """Record one control step. A step with a non-finite time, speed, yaw rate or acceleration (a sensor
+        dropout) is left out and counted (`nonfinite`): the stretch then has a 10 ms gap, which the features
+        interpolate over, where a NaN would spoil every sample whose window or filter it reaches (2 s of
+        them). A non-finite steering angle leaves out only that steering sample."""
+        if not all(map(math.isfinite, (obs.t, obs.speed, obs.yaw_rate, obs.accel_x, obs.accel_y))):
+            self.nonfinite += 1
+            return
         self.t.append(obs.t)
         self.speed.append(obs.speed)
         self.yaw_rate.append(obs.yaw_rate)
@@ -437,7 +461,9 @@ class ObservationRecorder:
         self.accel_y.append(obs.accel_y)
         # the observation holds the 10 Hz steering sample between updates: record each sample once, at the
         # step it appeared, so interpolation does not see a staircase
-        if (
+        if not math.isfinite(obs.steer):
+            self.nonfinite += 1
+        elif (
             not self.steer_t
             or obs.steer != self.steer[-1]
             or obs.t - self.steer_t[-1] >= self.steering_period - 1e-9
@@ -523,12 +549,30 @@ class LifelongController:
         return self._run(recorded, window)
 
     def _run(self, recorded: ObservationRecorder, window: float) -> UpdateResult | None:
-        data = samples_from_log(recorded.log(), window=window)
-        if len(data) < self.config.min_samples:  # gaps removed more than expected
-            return None
-        result = self.updater.update(data)
+        """The update on one recorded stretch. It never raises into the control loop (the thread or the
+        control step that flushed): a sensor glitch, a full disk or a bug in an update costs that update,
+        which is recorded in `results` with its error and warned about, not the steering. Steps with a
+        non-finite sensor value (which the safety filter held) and samples with a non-finite feature are
+        left out of the update and counted (`record["nonfinite"]`: the recorder's steps, then samples)."""
+        try:
+            nonfinite = recorded.nonfinite
+            data = samples_from_log(recorded.log(), window=window)
+            finite = np.isfinite(data.s).all(axis=1) & np.isfinite(data.delta)
+            if not finite.all():
+                nonfinite += int(len(data) - finite.sum())
+                data = data.subset(np.flatnonzero(finite))
+            if len(data) < self.config.min_samples:  # gaps removed more than expected
+                return None
+            result = self.updater.update(data)
+            result.record["nonfinite"] = nonfinite
+        except Exception as e:
+            policy = self.updater.policy
+            record = {"accepted": False, "rejected_by": "error", "gate_reasons": [f"update failed: {e!r}"],
+                      "t_start": recorded.t[0] if recorded.t else None}  # fmt: skip
+            warnings.warn(f"lifelong update failed, the policy in force stays: {e!r}", RuntimeWarning, 2)
+            result = UpdateResult(False, None, policy, record)
         self.results.append(result)
-        if result.accepted:
+        if result.policy is not self.controller.policy:  # accepted, or the store's incumbent (a rollback)
             self.controller.set_policy(result.policy)  # Alg. 1 line 11: takes effect at the next step
         return result
 

@@ -102,6 +102,11 @@ class StoreError(RuntimeError):
     """A knowledge store that cannot be opened or written, or whose content fails its checks."""
 
 
+class IncumbentChanged(StoreError):
+    """An update trained from one version while the store's incumbent became another (an operator's
+    `rollback`, or a second writer): nothing of it was written."""
+
+
 def _json(obj) -> str:
     def default(o):
         if isinstance(o, np.ndarray):
@@ -480,12 +485,21 @@ class KnowledgeStore:
         data_samples: Samples | None,
         record: dict,
         metrics: dict | None = None,
+        parent: int | None = None,
     ) -> int:
         """One accepted update, ONE transaction: the candidate becomes incumbent (the old one 'accepted'),
         the memory becomes `new_memory`, the data it learned from and the history row are written. On success
-        new_memory.ids / .version of the new rows are filled in."""
+        new_memory.ids / .version of the new rows are filled in. `parent`: the version the candidate was
+        trained from; when the incumbent is another by now, `IncumbentChanged` and nothing is written (the
+        candidate and its memory belong to a lineage the operator has left)."""
         with self._lock, self._txn() as c:
-            parent = self._incumbent_id(c)
+            incumbent = self._incumbent_id(c)
+            if parent is not None and int(parent) != incumbent:
+                raise IncumbentChanged(
+                    f"{self.path}: the update was trained from version {parent}, but the incumbent is now "
+                    f"version {incumbent} (rolled back meanwhile?); nothing of it was written"
+                )
+            parent = incumbent
             c.execute("UPDATE versions SET status = 'accepted' WHERE id = ?", (parent,))
             vid = self._insert_version(
                 c, parent, "incumbent", candidate_bytes, meta, metrics or record.get("metrics")
