@@ -170,6 +170,10 @@ LOG_CASES = [
     ("accel-in-g", _scale("imu", "accel_y", 1.0 / 9.81), ["imu.accel_y", "in g instead of m/s^2"]),
     ("steering-degrees", _scale("steering", "angle", 180.0 / np.pi), ["steering.angle", "degrees"]),
     ("steering-over-limit", _set("steering", "angle", 33, 1.15), ["steering.angle", "row 33", "steer_max"]),
+    # a steering-wheel angle (16:1) stays below the steer_max and degree bounds here (0.83 rad at most)
+    ("steering-wheel-angle", _scale("steering", "angle", 16.0), ["steering.angle", "16 x", "steering-wheel"]),
+    ("steering-ratio-twice", _scale("steering", "angle", 1 / 16), ["steering.angle", "applied twice"]),
+    ("steering-sign-flipped", _scale("steering", "angle", -1.0), ["steering.angle", "sign is flipped"]),
     ("no-wheelbase", _meta("wheelbase", _DELETE), ["metadata 'wheelbase'", "missing"]),
     ("no-vehicle", _meta("vehicle", _DELETE), ["metadata 'vehicle'", "missing"]),
     ("wheelbase-negative", _meta("wheelbase", -2.5), ["metadata 'wheelbase'", "outside"]),

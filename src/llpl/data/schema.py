@@ -47,6 +47,10 @@ STEER_MARGIN = 1.05  # tolerated excess over the vehicle's steer_max (sensor noi
 WHEELBASE_RANGE = (0.3, 15.0)  # [m]: from a 1:10 model car to a long bus
 STEER_MAX_RANGE = (0.05, 1.5)  # [rad]
 LATERAL_ACCEL_MAX = 20.0  # |v r| above this [m/s^2] means yaw rate in deg/s (or speed in km/h)
+# the logged front-wheel angle against the kinematic one, L r / v, in turns: understeer makes a car steer
+# up to about twice the kinematic angle (more only on ice); outside these bounds the angle is not the
+# front wheel's in rad (a steering-wheel angle, degrees, a scale applied twice) or its sign is flipped
+STEER_KINEMATIC_RANGE = (0.25, 6.0)
 MAX_PERIOD = 1.0  # a required stream sampled slower than this [s] is not a driving log (or not seconds)
 G = 9.81  # [m/s^2]
 MAX_LISTED = 12  # problems spelled out in an error message
@@ -274,9 +278,49 @@ def _check_values(name: str, stream: dict, rows, meta: dict) -> list[Issue]:
     return issues
 
 
-def _check_cross_streams(streams: dict) -> list[Issue]:
+def _check_steering_scale(imu: dict, v: np.ndarray, steering: dict, wheelbase) -> list[Issue]:
+    """The steering angle against the kinematic front-wheel angle L r / v in turns (speed > 3 m/s, a
+    kinematic angle above 0.5 deg, at least 1 s of such samples at 100 Hz): the slope of the one on the
+    other must lie within STEER_KINEMATIC_RANGE. A constant factor (16 for a steering-wheel angle, 57 for
+    degrees, 1/16 for a ratio applied twice) or a flipped sign is unmistakable there, small or large the
+    angles."""
+    if not isinstance(wheelbase, int | float) or not WHEELBASE_RANGE[0] <= wheelbase <= WHEELBASE_RANGE[1]:
+        return []
+    if len(steering["t"]) < 2:
+        return []
+    moving = v > 3.0
+    kinematic = np.zeros_like(v)
+    kinematic[moving] = wheelbase * imu["yaw_rate"][moving] / v[moving]
+    turning = moving & (np.abs(kinematic) > math.radians(0.5))
+    if turning.sum() < 100:
+        return []
+    delta = np.interp(imu["t"][turning], steering["t"], steering["angle"])
+    k = kinematic[turning]
+    slope = float(np.dot(delta, k) / np.dot(k, k))
+    lo, hi = STEER_KINEMATIC_RANGE
+    if lo <= slope <= hi:
+        return []
+    if slope < 0:
+        what = "its sign is flipped (left turns positive)?"
+    elif slope > hi:
+        what = "a steering-wheel angle (divide by the steering ratio: `scale` 1/ratio) or degrees, not rad?"
+    else:
+        what = "a scale applied twice, or the steering ratio applied to a front-wheel angle?"
+    return [
+        Issue(
+            "steering",
+            "angle",
+            None,
+            f"the steering angle is about {slope:.3g} x the kinematic front-wheel angle wheelbase x yaw "
+            f"rate / speed in turns, expected 1 to 2: {what}",
+        )
+    ]
+
+
+def _check_cross_streams(streams: dict, meta: dict) -> list[Issue]:
     """Unit checks that need two streams: lateral acceleration against speed x yaw rate (a_y = v r in
-    steady cornering, so a slope near 1/g means the IMU reports g; a huge |v r| means deg/s or km/h)."""
+    steady cornering, so a slope near 1/g means the IMU reports g; a huge |v r| means deg/s or km/h), and
+    the steering angle against the kinematic one (`_check_steering_scale`)."""
     issues = []
     imu, spd = streams["imu"], streams["speed"]
     if len(imu["t"]) < 2 or len(spd["t"]) < 2:
@@ -318,6 +362,8 @@ def _check_cross_streams(streams: dict) -> list[Issue]:
                     )
                 )
                 break  # the first (most specific) explanation only
+    if not issues:
+        issues += _check_steering_scale(imu, v, streams["steering"], meta.get("wheelbase"))
     return issues
 
 
@@ -414,7 +460,7 @@ def validate_log(
                 )
             )
         else:
-            issues += _check_cross_streams(streams)
+            issues += _check_cross_streams(streams, log.meta)
     declared = log.meta.get("rates") or {}
     if not issues and isinstance(declared, dict):
         for name, hz in declared.items():
