@@ -68,6 +68,8 @@ app.add_typer(import_app, name="import")
 
 def _vehicle_meta(vehicle: str | None, name: str | None, wheelbase: float | None, steer_max: float | None):
     if vehicle:
+        if wheelbase is not None or steer_max is not None or name is not None:
+            _fail("give --vehicle PRESET or your own --wheelbase, --steer-max (and --vehicle-name), not both")
         return {"preset": vehicle}
     if wheelbase is None or steer_max is None:
         _fail(

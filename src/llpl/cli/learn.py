@@ -19,17 +19,39 @@ app.add_typer(policy_app, name="policy")
 
 
 def _demo_samples(logs: list[FsPath], window: float):
+    """(the logs' samples, {log: (vehicle, steer_max [rad])} from each log's metadata)."""
     from llpl.data.features import Samples, samples_from_log
     from llpl.data.logs import read_log
 
-    parts = []
+    parts, vehicles = [], {}
     for fn in logs:
         log = read_log(fn)  # validated: errors name file, field and row
         s = samples_from_log(log, window=window)
         if len(s) == 0:
             raise ValueError(f"{fn}: no usable samples (the IMU, speed and steering streams do not overlap)")
         parts.append(s)
-    return Samples.concat(parts)
+        vehicles[fn] = (str(log.meta["vehicle"]), float(log.meta["steer_max"]))
+    return Samples.concat(parts), vehicles
+
+
+def _steering_limit(preset: str | None, vehicles: dict) -> tuple[str, float]:
+    """(vehicle name, the policy's output limit [rad]): --vehicle's preset when typed (a log made on
+    another vehicle is named), else the one vehicle the logs were recorded on."""
+    from llpl.vehicle import load_vehicle
+
+    if preset is not None:
+        veh = load_vehicle(preset)
+        for fn, (name, steer_max) in vehicles.items():
+            if abs(steer_max - veh.steer_max) > 1e-6:
+                console.print(f"[yellow]note:[/] {fn} was recorded on {name} (steer_max "
+                              f"{steer_max:.3f} rad); the policy gets --vehicle {preset}'s "
+                              f"{veh.steer_max:.3f} rad")  # fmt: skip
+        return veh.name, veh.steer_max
+    found = set(vehicles.values())
+    if len(found) > 1:
+        listed = "; ".join(f"{fn}: {n}, steer_max {m:.3f} rad" for fn, (n, m) in vehicles.items())
+        raise ValueError(f"the logs come from different vehicles ({listed}): give --vehicle")
+    return found.pop()
 
 
 def _settings(file: FsPath | None) -> dict:
@@ -95,7 +117,9 @@ def train(
     out: FsPath = typer.Option(..., help="policy file to write (safetensors)"),
     window: float = typer.Option(None, help="feature window dt [s] (default: llpl.data.features)"),
     seed: int = typer.Option(0),
-    vehicle: VehicleName = typer.Option(VehicleName.bmw_320i, help="sets the output limit (steer_max)"),
+    vehicle: VehicleName = typer.Option(
+        None, help="sets the output limit (steer_max); default: the vehicle the logs were recorded on"
+    ),
     store: FsPath = typer.Option(None, help="also start a knowledge store (lineage) in this folder"),
     memory_fraction: float = typer.Option(0.1, help="share of the demonstration in the initial memory"),
     max_epochs: int = typer.Option(200, help="at most this many epochs (early stopping ends most sooner)"),
@@ -109,12 +133,13 @@ def train(
 
     from llpl.data.features import DEFAULT_WINDOW
     from llpl.learn.imitation import train_il
-    from llpl.vehicle import load_vehicle
 
     window = DEFAULT_WINDOW if window is None else window
+    if store is not None and (store / "store.db").exists():  # before minutes of training, not after
+        _fail(f"{store / 'store.db'} already holds a lineage: choose another --store, or evolve it")
     try:
-        veh = load_vehicle(vehicle.value)
-        samples = _demo_samples(logs, window)
+        samples, vehicles = _demo_samples(logs, window)
+        vehicle_name, steer_max = _steering_limit(None if vehicle is None else vehicle.value, vehicles)
         config = _given(ctx, _settings(config_file)["il"], {"max_epochs": ("max_epochs", max_epochs)})
         console.print(f"imitation on {len(samples)} samples ({np.ptp(samples.t) / 60:.1f} min of driving)")
         with progress_bar() as bar:
@@ -125,11 +150,11 @@ def train(
                 bar.update(task, completed=epoch, description=f"epoch {epoch}, val {rmse:.3f} deg")
 
             policy, stats = train_il(samples, config, torch.Generator().manual_seed(seed),
-                                     steer_max=veh.steer_max, progress=progress)  # fmt: skip
+                                     steer_max=steer_max, progress=progress)  # fmt: skip
             bar.update(task, completed=config.max_epochs)
     except (ValueError, FileNotFoundError) as exc:
         _fail(str(exc))
-    policy.meta.update({"seed": seed, "logs": [str(f) for f in logs], "vehicle": veh.name})
+    policy.meta.update({"seed": seed, "logs": [str(f) for f in logs], "vehicle": vehicle_name})
     policy.save(out)
     console.print(
         f"trained on {stats['train_samples']} samples, validated on {stats['val_samples']}: "
@@ -218,7 +243,7 @@ def evolve(
             if not logs:
                 raise ValueError("a policy file needs --logs (the demonstration) to initialise the memory")
             pol = Policy.load(policy)
-            demo = _demo_samples(logs, pol.window)
+            demo, _ = _demo_samples(logs, pol.window)
             store_dir = out / "store"
             if (store_dir / "store.db").exists():
                 raise ValueError(

@@ -1,0 +1,66 @@
+"""`llpl train` with a user's own vehicle: the policy's output limit comes from the vehicle the logs were
+recorded on (or --vehicle, which names a log made on another), a lineage is never overwritten after minutes
+of training, and `llpl import` refuses a preset and explicit vehicle values together."""
+
+from typer.testing import CliRunner
+
+from llpl.cli import app
+from llpl.data.logs import write_log
+from llpl.policy.mlp import Policy
+from llpl.sim.drivers import record_demonstration
+from llpl.vehicle import load_vehicle
+
+
+def _log(tmp_path, name, vehicle, steer_max):
+    """30 s of the synthetic demonstration, its metadata saying it was recorded on `vehicle`."""
+    log = record_demonstration(0.5, load_vehicle("bmw_320i"), seed=0)
+    log.meta.update({"vehicle": vehicle, "steer_max": steer_max})
+    fn = tmp_path / name
+    write_log(log, fn)
+    return fn
+
+
+def _train(tmp_path, *args):
+    out = tmp_path / "p.safetensors"
+    r = CliRunner().invoke(app, ["train", *args, "--out", str(out), "--max-epochs", "2"], terminal_width=200)
+    return r, out
+
+
+def test_train_takes_the_steering_limit_of_the_vehicle_the_logs_were_recorded_on(tmp_path):
+    mine = _log(tmp_path, "mine.parquet", "my_car", 0.6)
+    r, out = _train(tmp_path, "--logs", str(mine))
+    assert r.exit_code == 0, r.output
+    policy = Policy.load(out)
+    assert policy.steer_max == 0.6 and policy.meta["vehicle"] == "my_car"
+    # --vehicle wins, and the log recorded on another vehicle is named
+    r, out = _train(tmp_path, "--logs", str(mine), "--vehicle", "bmw_320i")
+    assert r.exit_code == 0 and "mine.parquet was recorded on my_car" in " ".join(r.output.split())
+    assert Policy.load(out).steer_max == 1.066
+
+
+def test_train_refuses_logs_of_two_vehicles_without_vehicle(tmp_path):
+    a, b = _log(tmp_path, "a.parquet", "my_car", 0.6), _log(tmp_path, "b.parquet", "bmw_320i", 1.066)
+    r, out = _train(tmp_path, "--logs", str(a), "--logs", str(b))
+    assert r.exit_code == 2 and "different vehicles" in r.output and "give --vehicle" in r.output
+    assert not out.exists()
+
+
+def test_train_onto_an_existing_store_fails_before_training(tmp_path):
+    mine = _log(tmp_path, "mine.parquet", "my_car", 0.6)
+    r, _ = _train(tmp_path, "--logs", str(mine), "--store", str(tmp_path / "st"))
+    assert r.exit_code == 0, r.output
+    (tmp_path / "p.safetensors").unlink()
+    r, out = _train(tmp_path, "--logs", str(mine), "--store", str(tmp_path / "st"))
+    assert r.exit_code == 2 and "already holds a lineage" in r.output
+    assert "imitation on" not in r.output and not out.exists()  # nothing trained, nothing written
+
+
+def test_import_refuses_a_preset_with_explicit_vehicle_values(tmp_path):
+    csv, mapping = tmp_path / "d.csv", tmp_path / "m.json"
+    csv.write_text("t,yaw_rate\n0,0\n")
+    mapping.write_text("{}")
+    r = CliRunner().invoke(
+        app, ["import", "csv", str(csv), "--mapping", str(mapping), "--out", str(tmp_path / "o.parquet"),
+              "--vehicle", "bmw_320i", "--steer-max", "0.5"], terminal_width=200,
+    )  # fmt: skip
+    assert r.exit_code == 2 and "not both" in r.output and not (tmp_path / "o.parquet").exists()
