@@ -247,3 +247,16 @@ def test_a_flag_given_on_the_command_line_wins_over_the_config_file(tmp_path):
     flat = "".join(r.output.split())  # the console wraps a long path anywhere
     assert r.exit_code == 2 and "needs the gate" not in r.output and "nope.safetensors:nosuchpolicy" in flat
     assert not (tmp_path / "o").exists()  # refused before anything was written
+
+
+def test_a_layer_width_that_is_not_a_positive_int_is_refused_before_any_training(tmp_path):
+    from typer.testing import CliRunner
+
+    from llpl.cli import app
+
+    for i, widths in enumerate(("[64, -3]", "[64, 0]", "[]")):
+        bad = _write(tmp_path, f"h{i}.toml", f"[il]\nhidden = {widths}\n")
+        r = CliRunner().invoke(app, ["config", str(bad)], terminal_width=200)
+        assert r.exit_code == 2 and "hidden must list one or more layer widths" in r.output, r.output
+    good = _write(tmp_path, "h.toml", "[il]\nhidden = [32, 32]\n")
+    assert CliRunner().invoke(app, ["config", str(good)]).exit_code == 0

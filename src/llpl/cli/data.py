@@ -188,7 +188,9 @@ def inspect(
         console.print(f"[yellow]note:[/yellow] {escape(w)}")
     cov = coverage(log)
     table = Table(
-        title=escape("coverage: time [s] per speed [m/s] (rows) x curvature r/v (columns: bin from, 1/km)"),
+        title=escape(
+            "coverage: time [s] per speed [m/s] (rows) x curvature r/v (columns: bin from, 1/km), ·: < 1 s"
+        ),
         padding=(0, 1),
     )
     table.add_column("v from")
@@ -199,7 +201,7 @@ def inspect(
         row = cov.speed_curvature[i]
         if row.sum() == 0:
             continue
-        cells = [f"{x:.0f}" if x >= 0.5 else ("·" if x > 0 else "") for x in row]
+        cells = [f"{x:.0f}" if x >= 1 else ("·" if x > 0 else "") for x in row]
         table.add_row(f"{cov.speed_edges[i]:g}", *cells)
     console.print(table)
     d = np.abs(np.repeat(0.5 * (cov.steering_edges[1:] + cov.steering_edges[:-1]), 1))

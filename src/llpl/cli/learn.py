@@ -235,13 +235,13 @@ def evolve(
         method = lifelong.method
         if not policy.exists():
             raise ValueError(f"{policy}: no such policy file or lineage folder")
+        if not policy.is_dir() and not logs:
+            raise ValueError("a policy file needs --logs (the demonstration) to initialise the memory")
         out.mkdir(parents=True, exist_ok=True)
         if policy.is_dir():
             store, pol = open_lineage(policy)
             demo = store.data(("demo",)) if method == "il" else None
         else:
-            if not logs:
-                raise ValueError("a policy file needs --logs (the demonstration) to initialise the memory")
             pol = Policy.load(policy)
             demo, _ = _demo_samples(logs, pol.window)
             store_dir = out / "store"
@@ -274,7 +274,8 @@ def evolve(
     summary["written"] = time.strftime("%Y-%m-%dT%H:%M:%S")
     from llpl.config import render_toml
 
-    header = f"The settings of `llpl {' '.join(sys.argv[1:])}`\n(run it again with --config this file)."
+    header = (f"The settings of `llpl {' '.join(sys.argv[1:])}`: the learning's, not the track, vehicle or\n"
+              "seed; to run it again, give that command line with --config this file.")  # fmt: skip
     (out / "settings.toml").write_text(render_toml({"lifelong": lifelong, "evolve": config}, header))
     tmp = out / ".results.json.tmp"
     tmp.write_text(json.dumps(summary, indent=2, default=str))

@@ -200,7 +200,11 @@ def _check_clock(name: str, t: np.ndarray, rows, repair: bool, stream: dict, rep
         else:
             i = int(dup[0] if repair else dup[0])
             what = "exact duplicate of the previous row" if same[0] else "same timestamp, different values"
-            fix = " (read with repair=True to drop exact duplicates)" if same[0] and not repair else ""
+            fix = (
+                " (read with repair=True, `llpl import --repair`, to drop exact duplicates)"
+                if same[0] and not repair
+                else ""
+            )
             issues.append(
                 Issue(name, "t", i, f"duplicated timestamp {t[i]:.6f} s: {what}{fix}", _row(rows, i))
             )

@@ -58,6 +58,8 @@ class ILConfig:
             raise ValueError("batch, max_epochs, patience and stride must be >= 1")
         if not (self.monotone >= 0 and self.monotone_extent >= 0):
             raise ValueError("monotone and monotone_extent must be >= 0")
+        if not self.hidden or any(not isinstance(h, int) or h < 1 for h in self.hidden):
+            raise ValueError(f"hidden must list one or more layer widths >= 1, got {list(self.hidden)}")
 
 
 def time_blocks(t: np.ndarray, block: float) -> np.ndarray:
