@@ -269,9 +269,17 @@ def _mapping_with(key, spec):
     return m
 
 
+def _renamed(key, typo):
+    m = json.loads(json.dumps(MAPPING))
+    m["channels"][typo] = m["channels"].pop(key)
+    return m
+
+
 @pytest.mark.parametrize(
     "mapping, message",
     [
+        # a typo of a required channel is named as the mapping's, not blamed on the CSV
+        (_renamed("steering.angle", "steering.angel"), "'steering.angel' .* did you mean 'steering.angle'"),
         (_mapping_with("imu.yaw_rate", {"column": "gyro_z"}), "imu.yaw_rate: 'unit' missing"),
         (_mapping_with("imu.yaw_rate", {"column": "gyro_z", "unit": "rpm"}), "unit 'rpm' is not one of"),
         (
@@ -286,6 +294,14 @@ def test_bad_csv_mapping_is_rejected_clearly(tmp_path, mapping, message):
     _write_csv(tmp_path / "drive.csv")
     with pytest.raises(ValueError, match=message):
         import_csv(tmp_path / "drive.csv", mapping, VEH)
+
+
+def test_an_extra_channel_beside_the_required_one_it_resembles_is_kept(tmp_path):
+    _write_csv(tmp_path / "drive.csv")
+    m = _mapping_with("imu.accel_z", {"column": MAPPING["channels"]["imu.accel_y"]["column"]})
+    log = import_csv(tmp_path / "drive.csv", m, VEH)
+    # an optional channel is taken as the number it is (here g), a required one converted to SI
+    np.testing.assert_allclose(log["imu"]["accel_z"] * 9.80665, log["imu"]["accel_y"])
 
 
 def _replace_cell(line_no, col, value):
@@ -305,6 +321,7 @@ def _replace_cell(line_no, col, value):
         (_replace_cell(52, 2, ""), "CSV line 52: column(s) acc_x empty"),
         (_replace_cell(12, 1, "nan"), "imu.yaw_rate, row 10 (file row 12): value is nan"),
         (_replace_cell(30, 0, "2.0"), "imu.t, row 28 (file row 30): timestamp goes backwards"),
+        (lambda lines: [*lines[:60], lines[60][:5]], "line 61 has another number of cells than the header"),
     ],
 )
 def test_bad_csv_cells_are_named_by_line(tmp_path, edit, message):

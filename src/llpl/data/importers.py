@@ -8,6 +8,7 @@ See docs/log-format.md for the mapping format and examples.
 
 from __future__ import annotations
 
+import difflib
 import json
 import math
 from pathlib import Path as FsPath
@@ -37,6 +38,23 @@ def _vehicle_meta(vehicle_meta: dict | None) -> dict:
         v = load_vehicle(meta.pop("preset"))
         meta = {"vehicle": v.name, "wheelbase": v.wheelbase, "steer_max": v.steer_max, **meta}
     return meta
+
+
+def _ragged_line(fn: FsPath, delimiter: str) -> int | None:
+    """The first line (1: the header) with another number of cells than the header; None: none (or the
+    file cannot be read as text). Only on the error path: pyarrow's parse error names no line."""
+    try:
+        with open(fn, encoding="utf-8", errors="replace") as f:
+            width = None
+            for number, line in enumerate(f, 1):
+                cells = line.rstrip("\r\n").count(delimiter) + 1
+                if width is None:
+                    width = cells
+                elif cells != width and line.strip():
+                    return number
+    except OSError:
+        pass
+    return None
 
 
 def _finish(streams, meta, source, rows=None, repair=False) -> Log:
@@ -95,12 +113,15 @@ def import_csv(
     if "time" not in m or "channels" not in m:
         raise ValueError(f"mapping for {src}: needs 'time' and 'channels'")
     t_col, t_factor, t_offset = _conversion("time", m["time"], "s")
-    channels = {}
+    channels, keys = {}, set(m["channels"])
     for key, spec in m["channels"].items():
         if key.count(".") != 1:
             raise ValueError(f"mapping channel {key!r}: name it stream.channel (e.g. imu.yaw_rate)")
         if key in CHANNEL_UNITS:
             channels[key] = _conversion(key, spec, CHANNEL_UNITS[key])
+        elif near := [k for k in difflib.get_close_matches(key, CHANNEL_UNITS, cutoff=0.8) if k not in keys]:
+            # close to a required channel the mapping lacks: a typo (imu.accel_z beside imu.accel_y is not)
+            raise ValueError(f"mapping channel {key!r} is not one llpl knows: did you mean {near[0]!r}?")
         else:  # optional streams: declared numbers, taken as they are (scale/offset still apply)
             channels[key] = (spec["column"], float(spec.get("scale", 1.0)), float(spec.get("offset", 0.0)))
     if not fn.exists():
@@ -113,7 +134,9 @@ def import_csv(
             convert_options=pacsv.ConvertOptions(strings_can_be_null=True, null_values=[""]),
         )
     except (pa.ArrowInvalid, OSError) as exc:
-        raise LogValidationError(src, [Issue(None, None, None, f"not a readable CSV: {exc}")]) from exc
+        line = _ragged_line(fn, m.get("delimiter", ","))
+        where = f"line {line} has another number of cells than the header (truncated?): " if line else ""
+        raise LogValidationError(src, [Issue(None, None, None, f"not a readable CSV: {where}{exc}")]) from exc
     needed = [t_col] + [c for c, _, _ in channels.values()]
     missing = [c for c in dict.fromkeys(needed) if c not in table.column_names]
     if missing:
