@@ -483,7 +483,8 @@ def validate_log(
         raise LogValidationError(source, issues)
     for g in report.gaps:
         report.warnings.append(
-            f"{g.stream}: gap of {g.duration:.3f} s after t = {g.t_start:.3f} s (row {g.row})"
+            f"{g.stream}: gap of {g.duration:.3f} s after t = {g.t_start:.3f} s (between rows {g.row - 1} "
+            f"and {g.row})"
         )
     return Log(streams, dict(log.meta)), report
 

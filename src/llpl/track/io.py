@@ -59,7 +59,10 @@ def read_track_csv(filename: str | FsPath, smooth: float = 0.0) -> Path:
         raise TrackFileError(f"{fn}: row {bad} repeats the previous waypoint")
     if np.any(step > 50.0):
         bad = int(np.argmax(step > 50.0)) + 3
-        raise TrackFileError(f"{fn}: row {bad} is {step.max():.1f} m from the previous waypoint (max 50 m)")
+        raise TrackFileError(
+            f"{fn}: row {bad} is {step[bad - 3]:.1f} m from the previous waypoint (max 50 m: the spline "
+            "between waypoints further apart does not follow a road; add points in between)"
+        )
     return Path.from_points(
         x,
         y,
