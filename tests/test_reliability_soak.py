@@ -17,6 +17,8 @@ def test_short_soak_drives_every_step_while_background_updates_run(tmp_path):
     assert r["step_while_updating"]["n"] > 0  # the control loop went on while an update ran
     assert r["updates_accepted"] + r["updates_rejected"] == r["updates_finished"]
     assert r["memory_size_max"] <= r["memory_size_initial"] + sum(r["memory_size_per_update"])
+    # a NaN yaw rate every 37 s: held by the safety filter, left out of the data, no update failed on it
+    assert r["sensor_dropouts"] == r["sensor_dropouts_held"] == 1 and r["updates_failed"] == 0
 
 
 @pytest.mark.slow

@@ -241,7 +241,10 @@ def check_soak(quick: bool, work: FsPath) -> tuple[dict, list[Table], bool]:
     # must hold: the session completes, updates ran in the background and finished, the memory stays within
     # a few times its initial size; the timing figures are reported against the 10 ms period
     mem_ok = r["memory_size_max"] <= 10 * max(r["memory_size_initial"], 1)
-    ok = r["control_steps"] == int(round(config.sim_seconds / 0.01)) and r["updates_finished"] >= 1 and mem_ok
+    # and every sensor dropout was held by the safety filter, none failed an update
+    dropouts_ok = r["updates_failed"] == 0 and r["sensor_dropouts_held"] == r["sensor_dropouts"]
+    ok = (r["control_steps"] == int(round(config.sim_seconds / 0.01)) and r["updates_finished"] >= 1
+          and mem_ok and dropouts_ok)  # fmt: skip
     rows = [
         ["simulated driving [s] / control steps", f"{r['simulated_seconds']:.0f} / {r['control_steps']}"],
         ["laps started / lost (|e_lat| > 8 m)", f"{r['laps']} / {r['laps_lost']}"],
@@ -251,6 +254,11 @@ def check_soak(quick: bool, work: FsPath) -> tuple[dict, list[Table], bool]:
             f"{r['updates_rejected']}",
         ],
         ["longest update [s wall]", f"{r['update_seconds_max']:.1f}"],
+        [
+            "sensor dropouts (NaN yaw rate) / held by the safety filter / left out by updates / failed",
+            f"{r['sensor_dropouts']} / {r['sensor_dropouts_held']} / {r['dropout_steps_left_out']} / "
+            f"{r['updates_failed']}",
+        ],
     ]
     for label, key in (
         ("step while an update runs", "step_while_updating"),

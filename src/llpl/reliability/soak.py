@@ -9,12 +9,14 @@ goes backwards.
 Figures: control steps; the compute time of every control step (the controller call: features, policy,
 safety filter, recorder, and, on the step an update is due, building its data) split into steps while an
 update runs and steps while none does, worst and 99.9th percentile against the 10 ms period; updates
-started, accepted and rejected; the memory size after every update (bounded?); resident memory (VmRSS from
+started, accepted, rejected and failed; sensor dropouts injected (a NaN yaw rate) and the steps the updates
+left out for them; the memory size after every update (bounded?); resident memory (VmRSS from
 /proc/self/status) over time.
 """
 
 from __future__ import annotations
 
+import math
 import tempfile
 import time
 from dataclasses import asdict, dataclass
@@ -35,6 +37,9 @@ class SoakConfig:
     demo_minutes: float = 10.0  # the initial policy's demonstration (cached), the paper's 10 min
     il_epochs: int = 200  # the default imitation schedule (40 epochs drove off the road: 1237 of 1238 laps)
     agem_epochs: int = 30
+    # a sensor dropout every this many seconds of driving: the IMU's yaw rate is NaN for one step (0: none).
+    # The safety filter must hold the command, the recorder leave the step out, and no update fail on it
+    dropout_every: float = 37.0
     # at most this many simulated seconds per wall-clock second (0: as fast as it goes). The simulation runs
     # ~20x faster than real time; unpaced, one update (seconds of wall time) would span minutes of driving
     # and starve the next ones. Paced, the control thread sleeps between steps as a vehicle's would.
@@ -111,6 +116,7 @@ def run_soak(config: SoakConfig = SoakConfig(), cache: FsPath | None = None, pro
         samples = []  # (t [s], memory size, RSS [KiB], updates finished)
         steps, laps, lost, broken, t_off = 0, 0, 0, 0, 0.0
         every = int(round(config.sample_every / PERIOD))
+        dropout, dropouts, held, last = int(round(config.dropout_every / PERIOD)), 0, 0, math.nan
         ctrl.reset()
         # compiled before the vehicle moves, as at a vehicle's start-up: else the first timed step is the
         # one that compiles (3.3 s measured with a cold numba cache)
@@ -125,11 +131,18 @@ def run_soak(config: SoakConfig = SoakConfig(), cache: FsPath | None = None, pro
             try:
                 while not sim.done and steps < n_max:
                     o = obs._replace(t=obs.t + t_off)
+                    dropped = dropout and steps % dropout == dropout - 1
+                    if dropped:
+                        o = o._replace(yaw_rate=float("nan"))
                     busy = ctrl._busy()
                     n_before = ctrl._thread
                     t0 = time.perf_counter_ns()
                     command = ctrl(o)
                     busy_ns[steps] = time.perf_counter_ns() - t0
+                    if dropped:  # the safety filter holds the last command exactly
+                        dropouts += 1
+                        held += command == last
+                    last = command
                     busy_flag[steps] = busy
                     if ctrl._thread is not n_before:
                         trigger.append(steps)
@@ -172,6 +185,10 @@ def run_soak(config: SoakConfig = SoakConfig(), cache: FsPath | None = None, pro
         "updates_finished": len(results),
         "updates_accepted": sum(1 for r in results if r.get("accepted")),
         "updates_rejected": sum(1 for r in results if not r.get("accepted")),
+        "updates_failed": sum(1 for r in results if r.get("rejected_by") == "error"),
+        "sensor_dropouts": dropouts,
+        "sensor_dropouts_held": held,
+        "dropout_steps_left_out": sum(int(r.get("nonfinite", 0)) for r in results),
         "update_seconds_max": max((r.get("seconds", 0.0) for r in results), default=0.0),
         "memory_size_initial": len(prep.memory(setup)),
         "memory_size_max": max(mem_sizes, default=0),
