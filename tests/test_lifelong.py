@@ -358,6 +358,7 @@ def test_an_update_that_fails_is_recorded_and_warned_about_and_the_loop_steers_o
     r = lc.results[0]
     assert not r.accepted and r.version is None and r.policy is up.policy is lc.controller.policy
     assert r.record["rejected_by"] == "error" and "disk full" in r.record["gate_reasons"][0]
+    assert r.record["t_start"] == 0.0
 
 
 def test_a_rollback_while_the_controller_drives_wins_over_its_next_update(rough_policy, tmp_path):

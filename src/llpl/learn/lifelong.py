@@ -554,6 +554,7 @@ class LifelongController:
         which is recorded in `results` with its error and warned about, not the steering. Steps with a
         non-finite sensor value (which the safety filter held) and samples with a non-finite feature are
         left out of the update and counted (`record["nonfinite"]`: the recorder's steps, then samples)."""
+        t_start = recorded.t[0] if recorded.t else None
         try:
             nonfinite = recorded.nonfinite
             data = samples_from_log(recorded.log(), window=window)
@@ -568,7 +569,7 @@ class LifelongController:
         except Exception as e:
             policy = self.updater.policy
             record = {"accepted": False, "rejected_by": "error", "gate_reasons": [f"update failed: {e!r}"],
-                      "t_start": recorded.t[0] if recorded.t else None}  # fmt: skip
+                      "t_start": t_start}  # fmt: skip
             warnings.warn(f"lifelong update failed, the policy in force stays: {e!r}", RuntimeWarning, 2)
             result = UpdateResult(False, None, policy, record)
         self.results.append(result)
