@@ -580,6 +580,9 @@ def test_simulate_with_a_fallback_logs_and_counts_where_it_drove(tmp_path):
     assert r.exit_code == 0, r.output
     safety = json.loads((out / "metrics.json").read_text())["safety"]
     assert safety["handovers"] == 1 and safety["fallback"] == safety["steps"] > 0
+    summary = json.loads((out / "metrics.json").read_text())
+    assert summary["speed"] == 25.0 and summary["seed"] == 0 and summary["units"]["heading_rmse"] == "rad"
+    assert set(summary["metrics"]["all"]) <= set(summary["units"])  # every metric has its unit
     t = pq.read_table(out / "log.parquet")
     control = t.filter(pc.equal(t["stream"], "control"))
     marked = control["control.fallback"].to_numpy(zero_copy_only=False)
@@ -588,3 +591,9 @@ def test_simulate_with_a_fallback_logs_and_counts_where_it_drove(tmp_path):
     r = CliRunner().invoke(app, ["simulate", "--track", str(tmp_path / "straight.csv"), "--fallback-hold",
                                  "0.5", "--out", str(tmp_path / "x")])  # fmt: skip
     assert r.exit_code == 2 and "needs a fallback controller" in r.output
+    for speed in ("0", "-5"):  # 0 drove nowhere forever; a negative speed ended in a ZeroDivisionError
+        args = ["simulate", "--track", "dlc", "--speed", speed, "--out", str(tmp_path / "x")]
+        r = CliRunner().invoke(app, args)
+        assert r.exit_code == 2 and "speed must be a finite number > 0" in r.output, r.output
+    r = CliRunner().invoke(app, ["simulate", "--controller", str(tmp_path), "--out", str(tmp_path / "x")])
+    assert r.exit_code == 2 and "no knowledge store" in r.output, r.output  # a folder without store.db

@@ -34,7 +34,9 @@ def simulate(
     """Drive one controller along a track in closed loop; write log.parquet, metrics.json and a plot."""
     from llpl.controllers import make_controller
     from llpl.data.logs import write_log
+    from llpl.learn.store import StoreError
     from llpl.report.figures import rollout_figure, save
+    from llpl.sim.metrics import UNITS as METRIC_UNITS
     from llpl.sim.rollout import SimConfig, rollout
     from llpl.track import load_track
     from llpl.vehicle import load_vehicle
@@ -43,7 +45,7 @@ def simulate(
         path = load_track(track, speed)
         veh = load_vehicle(vehicle.value)
         ctrl = make_controller(controller, veh, path, fallback, fallback_hold)
-    except (ValueError, FileNotFoundError) as exc:
+    except (ValueError, FileNotFoundError, StoreError) as exc:
         _fail(str(exc))
     config = SimConfig(model=model.value)
     handed = [] if getattr(ctrl, "fallback", None) is not None else None  # per step: the fallback steered
@@ -61,9 +63,12 @@ def simulate(
         "vehicle": veh.name,
         "model": model.value,
         "controller": controller,
+        "speed": speed,  # [m/s]; None: the track's own profile
+        "seed": seed,
         "completed": result.completed,
         "real_time_factor": result.real_time_factor,
         "metrics": result.metrics,
+        "units": METRIC_UNITS,
     }
     safety = getattr(getattr(ctrl, "safety", None), "counts", None)  # a policy's safety layer
     if safety is not None:

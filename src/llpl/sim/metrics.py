@@ -13,6 +13,14 @@ from llpl.track.path import Path
 from llpl.types import Log
 from llpl.vehicle.params import Vehicle
 
+# the unit of every metric `tracking_metrics` gives (SI: headings in rad)
+UNITS = {
+    "lateral_rmse": "m", "heading_rmse": "rad", "lateral_mean_abs": "m", "heading_mean_abs": "rad",
+    "lateral_max_abs": "m", "heading_max_abs": "rad", "steer_rate_rms": "rad/s", "lateral_accel_rms": "m/s^2",
+    "lateral_accel_max": "m/s^2", "lateral_jerk_rms": "m/s^3", "left_lane": "", "body_left_lane": "",
+    "min_lane_margin": "m", "distance": "m", "duration": "s", "samples": "",
+}  # fmt: skip
+
 
 def _rms(a: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.square(a)))) if len(a) else float("nan")

@@ -10,7 +10,7 @@ __all__ = ["Path", "Projection", "curved_road", "double_lane_change", "read_trac
 def load_track(name: str, speed: float | None = None) -> Path:
     """A track by name (`dlc`, `curved-road`) or from a CSV file; `speed` overrides the speed profile."""
     if name == "dlc":
-        path = double_lane_change(speed=speed or 12.0)
+        path = double_lane_change(speed=12.0 if speed is None else speed)
     elif name == "curved-road":
         path = curved_road()
     else:

@@ -8,6 +8,7 @@ searches a small window around the last match instead of the whole path.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, replace
 from functools import cached_property
 from typing import NamedTuple
@@ -196,6 +197,9 @@ class Path:
         )
 
     def with_speed(self, speed: float) -> Path:
+        """The same path driven at one constant speed [m/s] (> 0: the simulation advances along it)."""
+        if not (math.isfinite(speed) and speed > 0):
+            raise ValueError(f"speed must be a finite number > 0 m/s, got {speed}")
         return replace(self, speed=np.full_like(self.speed, float(speed)))
 
     # ---------------------------------------------------------------- queries
