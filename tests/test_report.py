@@ -178,3 +178,24 @@ def test_fig7_table_counts_per_update_over_seeds():
         ["llpl: kept by screening", "8.5 [8, 9]", "5 [2, 8]"],
         ["llpl: accepted (seeds)", "1 of 2", "1 of 2"],
     ]
+
+
+def test_llpl_report_marks_an_experiment_it_cannot_draw_and_names_a_claim_it_cannot_judge(tmp_path):
+    """A hand-edited results.json: an experiment without its rows gets a marked gap (and a note), not a
+    traceback; one whose per-seed data the paper's claims need ends in one error line naming the file."""
+    from typer.testing import CliRunner
+
+    from llpl.cli import app
+
+    doc = _sweep_doc()
+    del doc["results"]["sweep"]["rows"]
+    (tmp_path / "results.json").write_text(json.dumps(doc))
+    r = CliRunner().invoke(app, ["report", str(tmp_path)], terminal_width=200)
+    assert r.exit_code == 0, r.output
+    assert "note: Not drawn: results.json's 'sweep' lacks" in " ".join(r.output.split())
+    assert "**Not drawn: results.json's 'sweep' lacks" in (tmp_path / "report.md").read_text()
+    doc = _sweep_doc()
+    doc["results"]["dlc_revisits"] = {"per_seed": [{}]}  # no "summary", no "drives"
+    (tmp_path / "results.json").write_text(json.dumps(doc))
+    r = CliRunner().invoke(app, ["report", str(tmp_path)], terminal_width=200)
+    assert r.exit_code == 2 and "cannot judge the paper's claims from it" in " ".join(r.output.split())

@@ -148,10 +148,22 @@ def report(folder: FsPath = typer.Argument(..., help="a results folder written b
             )
         doc = load_json(folder / "results.json")
         if isinstance(doc, dict) and "comparison" in doc and isinstance(doc.get("results"), dict):
-            doc["comparison"] = paper.compare(doc["results"])
-        html_fn, md_fn = build_report(folder, doc)
+            try:
+                doc["comparison"] = paper.compare(doc["results"])
+            except (KeyError, IndexError, TypeError, AttributeError) as exc:
+                raise ValueError(
+                    f"{folder / 'results.json'}: cannot judge the paper's claims from it "
+                    f"({type(exc).__name__}: {exc}); was it edited, or written by another version? "
+                    "`llpl reproduce` writes it whole"
+                ) from exc
+        problems: list[str] = []
+        html_fn, md_fn = build_report(folder, doc, problems)
     except (ValueError, FileNotFoundError) as exc:
         _fail(str(exc))
+    from rich.markup import escape
+
+    for p in problems:
+        console.print(f"[yellow]note:[/] {escape(p)}")
     console.print(f"wrote {html_fn} and {md_fn}")
 
 

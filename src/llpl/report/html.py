@@ -87,9 +87,13 @@ def _write_atomic(fn: FsPath, text: str) -> None:
     os.replace(tmp, fn)
 
 
-def build_report(out: str | FsPath, doc: dict | None = None) -> tuple[FsPath, FsPath]:
+def build_report(
+    out: str | FsPath, doc: dict | None = None, problems: list[str] | None = None
+) -> tuple[FsPath, FsPath]:
     """Write out/report.md, out/report.html and out/figures/*.png from `doc` (default: out/results.json).
-    doc: {"meta": {...}, "configs": {name: config}, "results": {name: result}, "comparison": [...]}."""
+    doc: {"meta": {...}, "configs": {name: config}, "results": {name: result}, "comparison": [...]}.
+    An experiment whose result lacks a field its tables or figures need (a file edited by hand, or written
+    by another version) gets a marked gap in its section instead of its tables, and a line in `problems`."""
     from llpl.report.figures import save
 
     out = FsPath(out)
@@ -132,10 +136,21 @@ def build_report(out: str | FsPath, doc: dict | None = None) -> tuple[FsPath, Fs
         if secs is not None:
             md += [f"Wall time: {secs:.0f} s.", ""]
             ht.append(f"<p>Wall time: {secs:.0f} s.</p>")
-        for t in _tables(name, result):
+        try:
+            tables, figures = _tables(name, result), list(_figures(name, result))
+        except (KeyError, IndexError, TypeError, AttributeError, ValueError) as exc:
+            gap = (f"Not drawn: results.json's {name!r} lacks what its tables and figures need "
+                   f"({type(exc).__name__}: {exc}); was the file edited, or written by another "
+                   "version?")  # fmt: skip
+            md += [f"**{gap}**", ""]
+            ht.append(f"<p><strong>{_html.escape(gap)}</strong></p>")
+            if problems is not None:
+                problems.append(gap)
+            continue
+        for t in tables:
             md.append(T.markdown(t))
             ht.append(T.html(t))
-        for fig_name, fig in _figures(name, result):
+        for fig_name, fig in figures:
             fn = save(fig, figdir / f"{fig_name}.png")
             md += [f"![{fig_name}](figures/{fn.name})", ""]
             b64 = base64.b64encode(fn.read_bytes()).decode()
