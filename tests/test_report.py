@@ -199,3 +199,14 @@ def test_llpl_report_marks_an_experiment_it_cannot_draw_and_names_a_claim_it_can
     (tmp_path / "results.json").write_text(json.dumps(doc))
     r = CliRunner().invoke(app, ["report", str(tmp_path)], terminal_width=200)
     assert r.exit_code == 2 and "cannot judge the paper's claims from it" in " ".join(r.output.split())
+
+
+def test_a_matches_llpl_claim_is_explained_by_the_other_method_s_error_not_llpl_s_updates():
+    iterations = [{"accepted": False, "rejected_by": "closed_loop", "completed": True}] * 3
+    seed = {"methods": {"llpl": {"rmse": [0.005, 0.0034], "iterations": iterations},
+                        "actor-critic": {"rmse": [2.0, 0.9], "matches_llpl_at": None}}}  # fmt: skip
+    result = {"name": "fixed_scenario", "per_seed": [seed]}
+    rows = {r["key"]: r for r in paper.compare({"fixed_scenario": result})}
+    sentence = rows["fixed_ac_matches"]["sentence"]
+    assert rows["fixed_ac_matches"]["status"] == "short" and "updates were rejected" not in sentence
+    assert "the actor-critic ends at 0.9 m RMSE against LLPL's 0.0034 m" in sentence

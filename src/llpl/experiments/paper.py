@@ -248,6 +248,12 @@ def diagnostics(result: dict) -> dict:
                 d["drives"] += 1
                 d["completed"] += bool(m["completed"])
     if name == "fixed_scenario" and result.get("per_seed"):
+        # each method's RMSE after its last iteration (median over seeds): what "X matches LLPL" is about
+        seeds = result["per_seed"]
+        d["last_rmse"] = {
+            m: spread(s["methods"][m]["rmse"][-1] for s in seeds if s["methods"].get(m))["median"]
+            for m in {m for s in seeds for m in s["methods"]}
+        }
         ratio = spread(
             s["methods"]["llpl"]["rmse"][-1] / s["methods"]["llpl"]["rmse"][0]
             for s in result["per_seed"]
@@ -318,8 +324,19 @@ def verdict(claim: Claim, ours: dict, diag: dict) -> tuple[str, str]:
     return "short", f"ours: {fmt} (paper {p:g} {claim.unit}); falls short because " + _cause(diag, claim)
 
 
+# the method a "... matches LLPL" claim is about
+MATCHING = {"fixed_lll_matches": ("lll", "LLL"), "fixed_ac_matches": ("actor-critic", "the actor-critic")}
+
+
 def _cause(d: dict, claim: Claim) -> str:
     """The likely cause, picked by the run's own numbers (first that applies)."""
+    if claim.key in MATCHING and "last_rmse" in d:  # about the other method, not LLPL's updates
+        method, words = MATCHING[claim.key]
+        theirs, ours = d["last_rmse"].get(method, math.nan), d["last_rmse"].get("llpl", math.nan)
+        return (
+            f"{words} ends at {theirs:.3g} m RMSE against LLPL's {ours:.3g} m after the last iteration "
+            "(medians over seeds), not within the tolerance of LLPL's level."
+        )
     if claim.key == "il_over_llpl_time":
         return (
             "our IL retraining uses a cut-down schedule to fit the time budget (six_epochs config "
