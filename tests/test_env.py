@@ -19,3 +19,18 @@ def test_env_reward_is_the_papers_and_zero_action_on_a_straight_keeps_zero_error
         total += r
     assert abs(obs[0]) < 1e-3 and abs(obs[1]) < 1e-3
     assert -1e-4 < total <= 0.0
+
+
+def test_a_non_finite_action_raises_and_does_not_advance_the_simulation():
+    import pytest
+
+    env = gym.make("llpl/PathTracking-v0", track="dlc", max_steps=200).unwrapped
+    env.reset(seed=0)
+    env.step(np.zeros(1, dtype=np.float32))
+    s = env._sim.out.copy()
+    for bad in (np.nan, np.inf):
+        with pytest.raises(ValueError, match="action must be finite"):
+            env.step(np.array([bad], dtype=np.float32))
+    np.testing.assert_array_equal(env._sim.out, s)
+    obs, r, term, trunc, info = env.step(np.zeros(1, dtype=np.float32))  # the episode goes on
+    assert np.isfinite(r) and not term and not info["lost"]

@@ -3,8 +3,12 @@
 Observation (float32, 8): [e_lat [m], e_psi [rad], speed [m/s], yaw_rate [rad/s], accel_y [m/s^2],
 steer [rad], kappa now [1/m], kappa at the pose 1 s ahead [1/m]]. Action: normalised steering command in
 [-1, 1] (times the vehicle's steering limit). Reward, as the paper's actor-critic (eq. 21):
-r = -e_lat^2 - e_psi^2 - delta^2. Terminates when the path ends or the vehicle is lost; truncates after
-`max_steps`.
+r = -e_lat^2 - e_psi^2 - delta^2. Terminates when the path ends, the vehicle is lost (more than 8 m off
+the path) or the plant leaves its domain; truncates after `max_steps`. Control period 10 ms. Actions beyond
+[-1, 1] are clipped to it; a non-finite action raises ValueError and does not advance the simulation (an
+agent's NaN is a bug to see, not a crash to learn from: no safety filter stands between an agent and the
+plant here). The sensors are noise-free and the start is on the path unless `options={"lateral_offset":
+...}`: `reset(seed=...)` seeds the simulation, but episodes differ only with noise in `SimConfig`.
 """
 
 from __future__ import annotations
@@ -64,7 +68,10 @@ class PathTrackingEnv(gym.Env):
     def step(self, action):
         if self._sim is None:
             raise RuntimeError("call reset() before step()")
-        a = float(np.clip(np.asarray(action, dtype=np.float64).reshape(-1)[0], -1.0, 1.0))
+        a = float(np.asarray(action, dtype=np.float64).reshape(-1)[0])
+        if not np.isfinite(a):
+            raise ValueError(f"action must be finite, got {a} (the simulation did not advance)")
+        a = min(max(a, -1.0), 1.0)
         obs = self._sim.step(a * self.limit)
         self._steps += 1
         delta = float(self._sim.out[8])
