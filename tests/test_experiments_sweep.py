@@ -54,4 +54,4 @@ def test_cli_sweep_without_ray_says_what_to_install_before_it_starts():
     r = CliRunner().invoke(app, ["sweep", "--seeds", "1"])
     assert r.exit_code == 2
     text = " ".join(r.output.split())
-    assert "pip install 'llpl[sweep]'" in text and "--local" in text and "cells" not in text
+    assert "pip install -e '.[sweep]'" in text and "--local" in text and "cells" not in text

@@ -1,7 +1,7 @@
 """Sweeps on Ray: a grid of methods x seeds x vehicles x tracks, each cell the lifelong loop driving a
 track `iterations + 1` times from that seed's initial IL policy. Local by default (`ray.init()` starts a
 one-machine cluster), on a cluster with `address` ("ray://host:10001" or "auto"). Ray is the optional extra
-`sweep` (`pip install 'llpl[sweep]'`); it is imported only here, when a sweep runs.
+`sweep` (`pip install -e '.[sweep]'` in the checkout); it is imported only here, when a sweep runs.
 
 Each cell is a plain function of plain arguments returning a JSON-serialisable row, so the same function
 runs in-process (`executor="local"`, no Ray) and on Ray workers.
@@ -40,7 +40,7 @@ def ray_module():
         import ray
     except ImportError as exc:
         raise RuntimeError(
-            "llpl sweep needs Ray: pip install 'llpl[sweep]' (or pip install 'ray[default]')"
+            "llpl sweep needs Ray: pip install -e '.[sweep]' in the checkout (or pip install 'ray[default]')"
         ) from exc
     return ray
 
