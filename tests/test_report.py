@@ -210,3 +210,12 @@ def test_a_matches_llpl_claim_is_explained_by_the_other_method_s_error_not_llpl_
     sentence = rows["fixed_ac_matches"]["sentence"]
     assert rows["fixed_ac_matches"]["status"] == "short" and "updates were rejected" not in sentence
     assert "the actor-critic ends at 0.9 m RMSE against LLPL's 0.0034 m" in sentence
+
+
+def test_reports_and_results_are_readable_as_a_plain_write_would_leave_them(tmp_path):
+    """atomic_write's temporary file is 0600; the file it leaves has open()'s mode (0666 less the umask)."""
+    import llpl.files
+
+    fn = llpl.files.atomic_write(tmp_path / "sub" / "a.json", "{}")
+    assert fn.read_text() == "{}" and (fn.stat().st_mode & 0o777) == 0o666 & ~llpl.files._UMASK
+    assert not list(fn.parent.glob(".*.tmp"))

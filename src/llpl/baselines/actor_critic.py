@@ -45,8 +45,6 @@ from __future__ import annotations
 
 import copy
 import json
-import os
-import tempfile
 from dataclasses import asdict, dataclass
 from pathlib import Path as FsPath
 from typing import NamedTuple
@@ -55,6 +53,7 @@ import numpy as np
 import torch
 
 from llpl.data.features import Samples, target_from_path
+from llpl.files import atomic_write
 from llpl.policy.mlp import Policy, PolicyNet
 from llpl.track.path import Path
 from llpl.types import Log, Observation
@@ -366,11 +365,7 @@ class ActorCriticAgent:
         folder = FsPath(folder)
         folder.mkdir(parents=True, exist_ok=True)
         doc = {"config": asdict(self.config), "updates": self.curves, "steps": self.step_curves}
-        fn = folder / "curves.json"
-        fd, tmp = tempfile.mkstemp(dir=folder, prefix=".curves.", suffix=".tmp")
-        with os.fdopen(fd, "w") as f:
-            json.dump(doc, f, indent=2)
-        os.replace(tmp, fn)
+        fn = atomic_write(folder / "curves.json", json.dumps(doc, indent=2))
         png = save(actor_critic_curves_figure(self.curves, self.step_curves), folder / "curves.png")
         return [fn, png]
 

@@ -9,7 +9,6 @@ hold (0 crashes, 0 hangs, 0 committed samples lost, every fault rejected, ...) d
 from __future__ import annotations
 
 import json
-import os
 import tempfile
 import time
 from pathlib import Path as FsPath
@@ -20,16 +19,13 @@ from rich.markup import escape
 from rich.table import Table
 
 from llpl.cli import _csv_list, _fail, app, console
+from llpl.files import atomic_write
 
 SECTIONS = ("corpus", "crash", "faults", "safety", "checkpoints", "soak", "determinism")
 
 
 def _save(obj, fn: FsPath) -> None:
-    fn.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=fn.parent, prefix=f".{fn.name}.", suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(obj, f, indent=1, default=str)
-    os.replace(tmp, fn)
+    atomic_write(fn, json.dumps(obj, indent=1, default=str))
 
 
 def _table(title: str, columns: list[str], rows: list[list], ok: bool) -> Table:

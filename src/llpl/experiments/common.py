@@ -14,7 +14,6 @@ import json
 import math
 import os
 import platform
-import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, fields, is_dataclass, replace
@@ -24,6 +23,7 @@ import numpy as np
 import torch
 
 from llpl.data.features import DEFAULT_WINDOW, Samples, samples_from_log
+from llpl.files import atomic_write
 from llpl.learn.imitation import ILConfig, train_il
 from llpl.policy.mlp import Policy
 from llpl.sim.rollout import rollout
@@ -289,18 +289,7 @@ def to_jsonable(obj):
 
 def save_json(obj, filename: str | FsPath) -> FsPath:
     """Write JSON atomically (a temp file in the same folder, then rename): never half a file."""
-    fn = FsPath(filename)
-    fn.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=fn.parent, prefix=f".{fn.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(to_jsonable(obj), f, indent=1)
-        os.replace(tmp, fn)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return fn
+    return atomic_write(filename, json.dumps(to_jsonable(obj), indent=1))
 
 
 def load_json(filename: str | FsPath):

@@ -642,7 +642,7 @@ class KnowledgeStore:
         if dest.is_dir():
             raise StoreError(f"export destination {dest} is a folder; give a file name")
         dest.parent.mkdir(parents=True, exist_ok=True)
-        from llpl.policy.mlp import atomic_write
+        from llpl.files import atomic_write
 
         atomic_write(dest, b)
         return dest

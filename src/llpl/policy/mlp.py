@@ -18,9 +18,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import struct
-import tempfile
 from dataclasses import dataclass, replace
 from pathlib import Path as FsPath
 
@@ -31,6 +29,7 @@ from safetensors.numpy import load as st_load
 from safetensors.numpy import save as st_save
 
 from llpl.data.features import DEFAULT_WINDOW, FEATURES
+from llpl.files import atomic_write
 
 FORMAT = "llpl-policy"
 FORMAT_VERSION = "1"
@@ -259,19 +258,6 @@ def mlp_forward(z, ws, bs, steer_max):
         if i < last:
             h = np.tanh(h)
     return steer_max * np.tanh(h[0])
-
-
-def atomic_write(fn: FsPath, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(dir=fn.parent, prefix=f".{fn.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, fn)
-    except BaseException:
-        FsPath(tmp).unlink(missing_ok=True)
-        raise
 
 
 def _sorted_header(data: bytes) -> bytes:

@@ -8,10 +8,9 @@ from __future__ import annotations
 import base64
 import html as _html
 import json
-import os
-import tempfile
 from pathlib import Path as FsPath
 
+from llpl.files import atomic_write
 from llpl.report import tables as T
 
 SECTIONS = (
@@ -78,13 +77,6 @@ def _tables(name: str, result: dict) -> list[dict]:
     if kind == "sweep":
         return [T.sweep(result["rows"])]
     return []
-
-
-def _write_atomic(fn: FsPath, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=fn.parent, prefix=f".{fn.name}.", suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.replace(tmp, fn)
 
 
 def build_report(
@@ -180,6 +172,6 @@ def build_report(
         f"</head><body>{''.join(ht)}</body></html>"
     )
     md_fn, html_fn = out / "report.md", out / "report.html"
-    _write_atomic(md_fn, "\n".join(md))
-    _write_atomic(html_fn, page)
+    atomic_write(md_fn, "\n".join(md))
+    atomic_write(html_fn, page)
     return html_fn, md_fn
