@@ -277,9 +277,9 @@ def evolve(
     header = (f"The settings of `llpl {' '.join(sys.argv[1:])}`: the learning's, not the track, vehicle or\n"
               "seed; to run it again, give that command line with --config this file.")  # fmt: skip
     (out / "settings.toml").write_text(render_toml({"lifelong": lifelong, "evolve": config}, header))
-    tmp = out / ".results.json.tmp"
-    tmp.write_text(json.dumps(summary, indent=2, default=str))
-    tmp.replace(out / "results.json")
+    from llpl.files import atomic_write
+
+    atomic_write(out / "results.json", json.dumps(summary, indent=2, default=str))
     store.close()
     from llpl.report.figures import evolve_figure, rollout_figure, save
 
