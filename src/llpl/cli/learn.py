@@ -273,12 +273,11 @@ def evolve(
     summary["store"] = str(store.folder)
     summary["written"] = time.strftime("%Y-%m-%dT%H:%M:%S")
     from llpl.config import render_toml
+    from llpl.files import atomic_write
 
     header = (f"The settings of `llpl {' '.join(sys.argv[1:])}`: the learning's, not the track, vehicle or\n"
               "seed; to run it again, give that command line with --config this file.")  # fmt: skip
     (out / "settings.toml").write_text(render_toml({"lifelong": lifelong, "evolve": config}, header))
-    from llpl.files import atomic_write
-
     atomic_write(out / "results.json", json.dumps(summary, indent=2, default=str))
     store.close()
     from llpl.report.figures import evolve_figure, rollout_figure, save
