@@ -353,10 +353,10 @@ def _enospc(*args, **kwargs):
 
 def fault_cases(base: FsPath) -> list[dict]:
     """Full disk and read-only: each row says whether the error was clear and the incumbent intact."""
+    from llpl import files
     from llpl.data.logs import read_log, write_log
     from llpl.learn.knowledge import update_memory
     from llpl.learn.store import KnowledgeStore, StoreError
-    from llpl.policy import mlp
     from llpl.reliability.corpus import good_log
 
     base = FsPath(base)
@@ -398,7 +398,7 @@ def fault_cases(base: FsPath) -> list[dict]:
     pol.save(fn)
     old = fn.read_bytes()
     other = pol.copy()
-    with _patched(mlp.os, "fsync", _enospc):
+    with _patched(files.os, "fsync", _enospc):
         err = None
         try:
             other.save(fn)
