@@ -322,7 +322,7 @@ def _drive_with_a_nan(lc, n=600, nan_at=300):
     return np.array(commands)
 
 
-def test_a_nan_from_a_sensor_costs_its_samples_not_the_update(rough_policy, bmw):
+def test_a_nan_from_a_sensor_costs_its_samples_not_the_update(rough_policy, bmw, tmp_path):
     """The safety filter holds the command at the NaN step; the recorder leaves that step out and counts
     it, and the update of the stretch runs on the rest (it had raised out of the control step)."""
     pol, demo = rough_policy
@@ -338,6 +338,13 @@ def test_a_nan_from_a_sensor_costs_its_samples_not_the_update(rough_policy, bmw)
     assert len(lc.results) == 1
     rec = lc.results[0].record
     assert rec["nonfinite"] == 1 and rec["samples"] > 450 and "update failed" not in str(rec)
+    # and the store's history row says so too
+    up, store = _updater(pol, demo, tmp_path / "ks", epochs=2)
+    lc = LifelongController(PolicyController(up.policy, bmw), up)
+    lc.updater.config = cfg
+    _drive_with_a_nan(lc)
+    assert store.updates()[-1]["record"]["nonfinite"] == 1
+    store.close()
 
 
 def test_an_update_that_fails_is_recorded_and_warned_about_and_the_loop_steers_on(rough_policy, bmw):

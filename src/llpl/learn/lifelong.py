@@ -191,6 +191,8 @@ class Updater:
             "samples": len(data),
             "t_start": float(data.t[0]) if len(data) else 0,
         }
+        if "nonfinite" in data.meta:  # steps the lifelong loop left out for a non-finite sensor value
+            record["nonfinite"] = int(data.meta["nonfinite"])
         # held-out blocks for the gate; the candidate trains on the rest
         if c.holdout_fraction > 0 and c.use_gate:
             tr, ho = self._blocks(data.t)
@@ -564,8 +566,8 @@ class LifelongController:
                 data = data.subset(np.flatnonzero(finite))
             if len(data) < self.config.min_samples:  # gaps removed more than expected
                 return None
+            data.meta["nonfinite"] = nonfinite  # into the update's record, and so the store's history
             result = self.updater.update(data)
-            result.record["nonfinite"] = nonfinite
         except Exception as e:
             policy = self.updater.policy
             record = {"accepted": False, "rejected_by": "error", "gate_reasons": [f"update failed: {e!r}"],
