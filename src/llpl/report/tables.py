@@ -46,6 +46,21 @@ def _signed_percent(x: float) -> str:
     return f"{x:+.1f}" if abs(x) >= 0.1 else f"{x:+.2g}"
 
 
+METRIC_NAMES = {
+    "lateral_mean_abs": "mean |lateral deviation|",
+    "heading_mean_abs": "mean |heading deviation|",
+    "lateral_rmse": "lateral RMSE",
+    "heading_rmse": "heading RMSE",
+    "steer_rate_rms": "steering-rate RMS",
+}
+
+
+def over_seeds(result: dict) -> str:
+    """How the cells of an experiment's table aggregate its seeds."""
+    n = len(result.get("seeds") or [])
+    return f"median [min, max] over {n} seeds" if n else "median [min, max] over seeds"
+
+
 def table(title: str, columns: list[str], rows: list[list[str]]) -> dict:
     return {"title": title, "columns": columns, "rows": rows}
 
@@ -135,7 +150,7 @@ def dlc_revisits(result: dict) -> dict:
     return table(
         f"Double lane change revisits ({result['track']}, {scheme}, {s['updates_accepted']} of "
         f"{s['updates']} updates accepted, {s['completed']} of {len(result['seeds'])} seeds completed every "
-        "drive)",
+        f"drive; {over_seeds(result)})",
         [
             "drive",
             "mean |e_lat| [m]",
@@ -164,7 +179,8 @@ def robustness(result: dict) -> dict:
         )
     return table(
         f"Initial policies from an offset and on other plants ({result['track']}, {result['failed']} of "
-        f"{result['drives']} drives failed; {result['seeds_without_failure']} of {n} seeds failed none)",
+        f"{result['drives']} drives failed; {result['seeds_without_failure']} of {n} seeds failed none; "
+        f"{over_seeds(result)})",
         [
             "drive",
             "failed",
@@ -192,7 +208,10 @@ def six_epochs(result: dict) -> dict:
     n = len(result["summary"][result["methods"][0]]["lateral_rmse"])
     cols = ["method", *(f"RMSE {i + 1} [m]" for i in range(n)), "update time [s]", "samples stored (sum)"]
     return table(
-        "Six-iteration comparison on the double lane change (lateral RMSE per iteration)", cols, rows
+        "Six-iteration comparison on the double lane change (lateral RMSE per iteration; "
+        f"{over_seeds(result)})",
+        cols,
+        rows,
     )
 
 
@@ -243,7 +262,7 @@ def curved_road_overall(result: dict) -> dict:
             ]
         )
     return table(
-        "Curved road, overall (sample-weighted over the sections driven)",
+        f"Curved road, overall (sample-weighted over the sections driven; {over_seeds(result)})",
         [
             "method",
             "mean |e_lat| [m]",
@@ -264,7 +283,10 @@ def curved_road_sections(
         [m, *(med(result["summary"]["methods"][m]["sections"][lab][key], 3, scale) for lab in sections)]
         for m in result["methods"]
     ]
-    return table(f"Curved road per section: {key} [{unit}]", ["method", *sections], rows)
+    what = METRIC_NAMES.get(key, key)
+    return table(
+        f"Curved road per section: {what} [{unit}] ({over_seeds(result)})", ["method", *sections], rows
+    )
 
 
 def fixed_scenario(result: dict) -> dict:
@@ -283,7 +305,7 @@ def fixed_scenario(result: dict) -> dict:
             ]
         )
     return table(
-        f"{result['section']} driven repeatedly",
+        f"{result['section']} driven repeatedly ({over_seeds(result)})",
         [
             "method",
             "iterations",
@@ -325,7 +347,7 @@ def field_logs(result: dict) -> dict:
     return table(
         "Synthetic field logs (simulated, not real): evaluation on the path extracted from the logs "
         + ("and on a held-out path from a log no policy learned from " if held else "")
-        + f"({s['updates_accepted']} of {s['updates']} updates accepted)",
+        + f"({s['updates_accepted']} of {s['updates']} updates accepted; {over_seeds(result)})",
         ["policy", "mean |e_lat| [m]", "mean |e_psi| [deg]", "completed"],
         rows,
     )
