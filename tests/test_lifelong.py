@@ -40,12 +40,12 @@ def rough_policy():
     return pol, demo
 
 
-def _updater(pol, demo, folder, method="llpl", epochs=15):
+def _updater(pol, demo, folder, method="llpl", epochs=15, **settings):
     from llpl.learn.lifelong import open_lineage
 
     new_lineage(pol.copy(), demo, folder, 0.1, np.random.default_rng(0)).close()
     store, policy = open_lineage(folder)  # the updater starts from the store's incumbent
-    cfg = LifelongConfig(method=method, agem=AgemConfig(epochs=epochs, lr=1e-3))
+    cfg = LifelongConfig(method=method, agem=AgemConfig(epochs=epochs, lr=1e-3), **settings)
     return Updater(policy, store.memory(), cfg, torch.Generator().manual_seed(0), store, demo), store
 
 
@@ -339,9 +339,8 @@ def test_a_nan_from_a_sensor_costs_its_samples_not_the_update(rough_policy, bmw,
     rec = lc.results[0].record
     assert rec["nonfinite"] == 1 and rec["samples"] > 450 and "update failed" not in str(rec)
     # and the store's history row says so too
-    up, store = _updater(pol, demo, tmp_path / "ks", epochs=2)
+    up, store = _updater(pol, demo, tmp_path / "ks", epochs=2, use_gate=False, min_samples=10, t_update=5.0)
     lc = LifelongController(PolicyController(up.policy, bmw), up)
-    lc.updater.config = cfg
     _drive_with_a_nan(lc)
     assert store.updates()[-1]["record"]["nonfinite"] == 1
     store.close()
