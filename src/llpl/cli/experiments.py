@@ -8,6 +8,7 @@ import time
 from pathlib import Path as FsPath
 
 import typer
+from rich.markup import escape
 
 from llpl.cli import ModelName, VehicleName, _csv_list, _fail, app, console, progress_bar
 
@@ -160,8 +161,6 @@ def report(folder: FsPath = typer.Argument(..., help="a results folder written b
         html_fn, md_fn = build_report(folder, doc, problems)
     except (ValueError, FileNotFoundError) as exc:
         _fail(str(exc))
-    from rich.markup import escape
-
     for p in problems:
         console.print(f"[yellow]note:[/] {escape(p)}")
     console.print(f"wrote {html_fn} and {md_fn}")

@@ -282,16 +282,12 @@ def _check_values(name: str, stream: dict, rows, meta: dict) -> list[Issue]:
     return issues
 
 
-def _check_steering_scale(imu: dict, v: np.ndarray, steering: dict, wheelbase) -> list[Issue]:
+def _check_steering_scale(imu: dict, v: np.ndarray, steering: dict, wheelbase: float) -> list[Issue]:
     """The steering angle against the kinematic front-wheel angle L r / v in turns (speed > 3 m/s, a
     kinematic angle above 0.5 deg, at least 1 s of such samples at 100 Hz): the slope of the one on the
     other must lie within STEER_KINEMATIC_RANGE. A constant factor (16 for a steering-wheel angle, 57 for
     degrees, 1/16 for a ratio applied twice) or a flipped sign is unmistakable there, small or large the
-    angles."""
-    if not isinstance(wheelbase, int | float) or not WHEELBASE_RANGE[0] <= wheelbase <= WHEELBASE_RANGE[1]:
-        return []
-    if len(steering["t"]) < 2:
-        return []
+    angles. Called only once the metadata and the streams passed their own checks."""
     moving = v > 3.0
     kinematic = np.zeros_like(v)
     kinematic[moving] = wheelbase * imu["yaw_rate"][moving] / v[moving]
@@ -367,7 +363,7 @@ def _check_cross_streams(streams: dict, meta: dict) -> list[Issue]:
                 )
                 break  # the first (most specific) explanation only
     if not issues:
-        issues += _check_steering_scale(imu, v, streams["steering"], meta.get("wheelbase"))
+        issues += _check_steering_scale(imu, v, streams["steering"], meta["wheelbase"])
     return issues
 
 

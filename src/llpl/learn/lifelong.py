@@ -553,17 +553,13 @@ class LifelongController:
     def _run(self, recorded: ObservationRecorder, window: float) -> UpdateResult | None:
         """The update on one recorded stretch. It never raises into the control loop (the thread or the
         control step that flushed): a sensor glitch, a full disk or a bug in an update costs that update,
-        which is recorded in `results` with its error and warned about, not the steering. Steps with a
-        non-finite sensor value (which the safety filter held) and samples with a non-finite feature are
-        left out of the update and counted (`record["nonfinite"]`: the recorder's steps, then samples)."""
+        which is recorded in `results` with its error and warned about, not the steering. The steps the
+        recorder left out for a non-finite sensor value (which the safety filter held) are counted in the
+        update's record (`record["nonfinite"]`)."""
         t_start = recorded.t[0] if recorded.t else None
         try:
             nonfinite = recorded.nonfinite
             data = samples_from_log(recorded.log(), window=window)
-            finite = np.isfinite(data.s).all(axis=1) & np.isfinite(data.delta)
-            if not finite.all():
-                nonfinite += int(len(data) - finite.sum())
-                data = data.subset(np.flatnonzero(finite))
             if len(data) < self.config.min_samples:  # gaps removed more than expected
                 return None
             data.meta["nonfinite"] = nonfinite  # into the update's record, and so the store's history

@@ -335,8 +335,7 @@ class PolicyController:
         self.fallback = fallback
         config = self.safety.config
         self.handover = Handover(round(config.fallback_hold / config.dt))
-        self.clip = clip_to_training_range
-        self.target = target
+        self._target = target
         # the rear axle's x, y and yaw at the last step (NaN: none yet) and its slip angle [rad]
         self._state = np.array([np.nan, np.nan, np.nan, 0.0])
         self._settings = step_settings(self.rear_offset, target, config.ood_margin, clip_to_training_range)
@@ -352,6 +351,11 @@ class PolicyController:
     @property
     def policy(self) -> Policy:
         return self._active[0]
+
+    @property
+    def target(self) -> TargetConfig:
+        """How the path becomes the policy's target (fixed per controller: it is in the step's settings)."""
+        return self._target
 
     @property
     def slip(self) -> float:
