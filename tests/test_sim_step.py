@@ -138,3 +138,21 @@ def test_a_division_by_zero_in_the_tyre_slip_ends_the_run_as_a_plant_failure(bmw
     r = rollout(path, bmw, Stanley(bmw), disturbance=spin)
     assert r.log.meta["plant_failure"] and not r.completed
     assert len(r.log["control"]["t"]) == r.steps and np.isfinite(r.log["truth"]["x"]).all()
+
+
+def test_a_rollover_ends_the_run_before_the_model_reports_impossible_accelerations(bmw):
+    """Stanley through the DLC at 30 m/s spins and rolls the MB car over, which the model does not
+    represent: it went on to report 18 g lateral before its state turned non-finite. The run now ends as a
+    plant failure where the horizontal acceleration passes 2 g, whatever the RK4 sub-step."""
+    path = double_lane_change(30.0, bmw.width)
+    ends = []
+    for sub in (None, 2e-4):
+        r = rollout(path, bmw, Stanley(bmw), SimConfig(max_sub_dt=sub))
+        truth = r.log["truth"]
+        assert r.log.meta["plant_failure"] and not r.completed
+        assert np.hypot(truth["a_x"], truth["a_y"]).max() <= 2.0 * 9.81
+        assert (
+            np.hypot(truth["a_x"], truth["a_y"]).max() > 1.5 * 9.81
+        )  # it was on its way out, not stopped early
+        ends.append(r.steps)
+    assert abs(ends[0] - ends[1]) <= 1  # the model's end, not the integrator's

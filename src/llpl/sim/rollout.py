@@ -143,7 +143,8 @@ class Simulation:
         else:  # at the reference speed
             rows = (self.s_end - self.s_start) / max(float(np.mean(path.speed)) * c.dt, 1e-3)
         self._log = np.zeros((int(min(max(rows, 0.0), 2.0**16)) + 16, S.N_COLS))
-        self.done = self.lost = self.diverged = False  # diverged: the plant left its domain (non-finite)
+        # diverged: the plant left its domain (non-finite, or beyond 2 g)
+        self.done = self.lost = self.diverged = False
         v_ext = float(self.speed_profile(0.0)) if self.speed_profile is not None else 0.0
         return self._finish(S.observe(v_ext, fs, ints, self._path, self._log))
 
@@ -184,8 +185,8 @@ class Simulation:
         """The slow part of a step: end of the run, a full log, used-up normals."""
         status = r[0]
         if status & S.DIVERGED:
-            # the vehicle left the model's domain (spun out): the run ends here, as lost; the log keeps
-            # everything up to the last valid step
+            # the vehicle left the model's domain (spun out, rolled over): the run ends here, as lost; the log
+            # keeps everything up to the last valid step
             self.done = self.lost = self.diverged = True
             return self._obs
         if status & S.GROW:
@@ -286,6 +287,6 @@ def rollout(
         progress(1.0)
     wall = time.perf_counter() - t0
     log = sim.log()
-    log.meta["plant_failure"] = sim.diverged  # the plant left its domain (a spinning car)
+    log.meta["plant_failure"] = sim.diverged  # the plant left its domain (a spinning or rolling car)
     metrics = tracking_metrics(log, path, vehicle) if path is not None else {}
     return RolloutResult(log, metrics, not sim.lost, wall, steps)

@@ -26,6 +26,7 @@ import numpy as np
 from llpl.sim.sensors import sample
 from llpl.track.path import _project_pose
 from llpl.vehicle.integrate import advance
+from llpl.vehicle.models import A_DOMAIN
 from llpl.vehicle.params import ParamsNT
 
 # ---- fs: float64 ---------------------------------------------------------------------------------
@@ -169,8 +170,8 @@ def control_step(p: ParamsNT):
         )
         fs_out[:] = out
         fs[T] += fs[DT]
-        if not (np.isfinite(new).all() and np.isfinite(out).all()):
-            return previous(fs, DONE | LOST | DIVERGED)
+        if not (np.isfinite(new).all() and np.isfinite(out).all()) or out[6] ** 2 + out[7] ** 2 > A_DOMAIN**2:
+            return previous(fs, DONE | LOST | DIVERGED)  # the plant left its domain: non-finite or beyond 2 g
         if ints[DISTURB]:
             fs[ints[PEND_AT] : ints[PEND_AT] + ints[N_X]] = new
             return previous(fs, 0)

@@ -326,6 +326,9 @@ std_rhs = _compile(_std.vehicle_dynamics_std, _helpers)
 mb_rhs = _compile(_mb.vehicle_dynamics_mb, _helpers)
 
 KS, ST, STD, MB = 0, 1, 2, 3  # model ids used inside compiled code
+# [m/s^2] a horizontal acceleration no tyre on a road gives (they give at most about 1.2 g): a model that
+# reports more has left its domain (MB's, for instance, when the car rolls over, which it does not represent)
+A_DOMAIN = 2.0 * 9.81
 
 
 @numba.njit(cache=True)
