@@ -115,7 +115,8 @@ def reproduce(
             _fail(str(exc))
     _print_headline(doc)
     console.print(
-        f"wall time {time.perf_counter() - t0:.0f} s; wrote {out}/report.html, {out}/report.md, "
+        f"experiments {doc['meta']['wall_seconds']:.0f} s (the report's wall time), "
+        f"{time.perf_counter() - t0:.0f} s with set-up and report; wrote {out}/report.html, {out}/report.md, "
         f"{out}/results.json"
     )
 

@@ -11,7 +11,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
-from matplotlib.ticker import MaxNLocator  # noqa: E402
+from matplotlib.ticker import FuncFormatter, LogLocator, MaxNLocator, NullFormatter  # noqa: E402
 
 from llpl.report.tables import per_update  # noqa: E402
 from llpl.track.path import Path  # noqa: E402
@@ -137,6 +137,11 @@ def bench_scaling_figure(scaling: dict):
 
 # ---------------------------------------------------------------------------------------------------------
 # the paper's section IV, from the results of llpl.experiments (plain dicts); one function per figure
+def _seeds(result: dict) -> str:
+    n = len(result["seeds"])
+    return f"{n} seed" + "s" * (n != 1)
+
+
 def _band(ax, x, stats: list[dict], label: str, style: str = "o-"):
     """Median line with a min-max band over seeds (stats: llpl.experiments.common.spread dicts)."""
     med = [s["median"] for s in stats]
@@ -186,10 +191,12 @@ def robustness_figure(result: dict):
             line = ax[k].plot(d["trace"]["s"], d["trace"]["e_lat"], "--" if d["failed"] else "-", lw=0.8,
                               color=colours[k].get(d["case"]))[0]  # fmt: skip
             colours[k].setdefault(d["case"], line.get_color())
-    n = len(result["seeds"])
     for a, title, cs in zip(ax, ("beside a straight road", result["track"]), colours, strict=True):
-        seeds = f"{n} seed" + "s" * (n != 1)
-        a.set(xlabel="s [m]", ylabel="lateral deviation [m]", title=f"{title} ({seeds}; dashed: failed)")
+        a.set(
+            xlabel="s [m]",
+            ylabel="lateral deviation [m]",
+            title=f"{title} ({_seeds(result)}; dashed: failed)",
+        )
         a.grid(alpha=0.3)
         a.legend(handles=[Line2D([], [], color=c, label=case) for case, c in cs.items()], fontsize=8)
     fig.tight_layout()
@@ -209,7 +216,11 @@ def six_epochs_figure(result: dict):
             ax[1].plot(k, [x["median"] for x in per_update(result, m, "kept")], "s--", ms=4,
                        color=line.get_color(), label="llpl: kept by screening")  # fmt: skip
         _band(ax[2], k, s["update_seconds"], m, "^-")
-    ax[0].set(xlabel="iteration", ylabel="lateral RMSE [m]", title="tracking per iteration (Fig. 6)")
+    ax[0].set(
+        xlabel="iteration",
+        ylabel="lateral RMSE [m]",
+        title=f"tracking per iteration (Fig. 6; {_seeds(result)})",
+    )
     ax[1].set(xlabel="update", ylabel="samples", title="stored per update (Fig. 7)")
     ax[2].set(xlabel="update", ylabel="update time [s]", title="update time (Fig. 8)", yscale="log")
     return _finish(fig, ax)
@@ -277,7 +288,8 @@ def curved_road_sections_figure(result: dict):
     ax[1].set_title("heading (Fig. 11b)")
     ax[2].set_title("smoothness")
     fig.legend(*ax[0].get_legend_handles_labels(), loc="upper center", ncol=len(methods), fontsize=9)
-    fig.tight_layout(rect=(0, 0, 1, 0.92))
+    fig.suptitle(f"median, whiskers min-max over {_seeds(result)}", y=0.04, fontsize=8)
+    fig.tight_layout(rect=(0, 0.04, 1, 0.92))
     return fig
 
 
@@ -294,9 +306,13 @@ def fixed_scenario_figure(result: dict):
     ax.set(
         xlabel="iteration",
         ylabel="lateral RMSE [m]",
-        title=f"{result['section']} driven repeatedly (Fig. 12)",
+        title=f"{result['section']} driven repeatedly (Fig. 12; median, band min-max over {_seeds(result)})",
     )
     ax.set_xscale("log")
+    ax.xaxis.set_major_locator(LogLocator(subs=(1, 2, 5)))  # iterations 1, 2, 5, 10, not 2x10^0
+    ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+    ax.xaxis.set_minor_formatter(NullFormatter())
+    ax.set_yscale("log")  # the actor-critic's metres would flatten LLPL's millimetres into one line
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
