@@ -391,6 +391,37 @@ def test_a_rollback_while_the_controller_drives_wins_over_its_next_update(rough_
     store.close()
 
 
+def test_the_closed_loop_check_simulates_a_model_of_the_vehicle_not_the_plant(monkeypatch, rough_policy, bmw):
+    """With the plant's own model and seed, the check's drive of the incumbent was, bit for bit, the next
+    evaluation drive. It simulates GATE_MODEL (or the one asked for) with the plant's actuator and sensors."""
+    import importlib
+
+    from llpl.learn.lifelong import GATE_MODEL, EvolveConfig, closed_loop_check
+    from llpl.sim.rollout import SimConfig
+    from llpl.sim.sensors import SensorConfig
+
+    sim_rollout = importlib.import_module("llpl.sim.rollout")
+    seen = []
+
+    class Result:
+        completed, metrics = True, {"all": {"lateral_mean_abs": 0.01, "left_lane": False}}
+
+    def fake_rollout(path, vehicle, ctrl, sim_config, seed=0, s_start=0.0, s_end=None):
+        seen.append(sim_config)
+        return Result()
+
+    monkeypatch.setattr(sim_rollout, "rollout", fake_rollout)
+    plant = SimConfig(model="mb", dt=0.02, sensors=SensorConfig.field_grade())
+    pol, _ = rough_policy
+    assert GATE_MODEL == "st" and EvolveConfig().gate_model == GATE_MODEL
+    closed_loop_check("path", bmw, plant, 0)(pol.copy(), pol)
+    closed_loop_check("path", bmw, plant, 0, model="std")(pol.copy(), pol)
+    assert [c.model for c in seen] == ["st", "st", "std", "std"]
+    assert all(c.dt == 0.02 and c.sensors == plant.sensors and c.actuator == plant.actuator for c in seen)
+    with pytest.raises(ValueError, match="unknown vehicle model 'xx'"):
+        EvolveConfig(gate_model="xx")
+
+
 def test_closed_loop_check_rule_and_one_drive_per_policy(monkeypatch, rough_policy, bmw):
     """The rule: lost or off the lane only where the incumbent is too; mean |e_lat| within (1 + tol) x the
     incumbent's + abs_tol. The stretch's bounds reach the rollout; each policy drives once."""

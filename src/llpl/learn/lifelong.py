@@ -78,8 +78,8 @@ class LifelongConfig:
     # memory's and the slices' bounds. Measured on DLC updates: exact A-GEM kept the memory's overall MSE
     # unchanged (2.520e-6 vs 2.525e-6 rad^2) while the held-out MSE fell 24x, yet the gate's default slice
     # check rejected it for slices going from 1.3 to 2.2 mrad RMS. A slice is "markedly worse" here only
-    # beyond +25 % AND (3.2 mrad)^2; the closed-loop check judges the behaviour. The memory as a whole is
-    # "forgotten" only beyond +25 % AND a rise of (1 mrad)^2: measured on a DLC drive of a policy whose
+    # beyond +25 % plus (3.2 mrad)^2; the closed-loop check judges the behaviour. The memory as a whole is
+    # "forgotten" only beyond +25 % plus a rise of (1 mrad)^2: measured on a DLC drive of a policy whose
     # demonstration lacked the test speed (15-20 m/s only), exact A-GEM cut the held-out MSE from 27e-6 to
     # 9.5e-6 rad^2 and raised the memory's from 0.14e-6 to 0.76e-6 (0.37 to 0.87 mrad RMS: millimetres
     # over the feature window), which the relative bound alone rejected; accepted, the next drive's mean
@@ -616,6 +616,9 @@ def open_lineage(folder) -> tuple[object, Policy]:
 
 # the closed-loop gate check's bound (`closed_loop_check`): no worse than the incumbent's mean |e_lat|
 CLOSED_LOOP_TOL, CLOSED_LOOP_ABS = 0.0, 0.0
+# the vehicle model the closed-loop gate check simulates (`closed_loop_check`): a model of the vehicle, not
+# the plant being driven, as on a real vehicle (CommonRoad's single-track model, linear tyres, no roll)
+GATE_MODEL = "st"
 
 
 @dataclass(frozen=True)
@@ -625,6 +628,7 @@ class EvolveConfig:
     closed_loop: bool = True  # the gate's closed-loop check: the candidate re-drives the last stretch
     closed_loop_tol: float = CLOSED_LOOP_TOL  # it may be this much worse in mean |e_lat| than the incumbent
     closed_loop_abs: float = CLOSED_LOOP_ABS  # ... plus this [m]
+    gate_model: str = GATE_MODEL  # the vehicle model the closed-loop check simulates (ks, st, std, mb)
     # how the policy sees the path, in the drives and in the closed-loop check
     target: TargetConfig = field(default_factory=TargetConfig)
 
@@ -633,16 +637,25 @@ class EvolveConfig:
             raise ValueError(f"update_every must be 'revisit' or 'section', got {self.update_every!r}")
         if self.iterations < 0:
             raise ValueError("iterations must be >= 0")
+        from llpl.vehicle.models import get_model
+
+        get_model(self.gate_model)  # a clear error for an unknown model
 
 
 def closed_loop_check(
     path, vehicle, sim_config, seed: int, tol: float = CLOSED_LOOP_TOL, abs_tol: float = CLOSED_LOOP_ABS,
-    s_start=0.0, s_end=None, target: TargetConfig = TargetConfig(),
+    s_start=0.0, s_end=None, target: TargetConfig = TargetConfig(), model: str = GATE_MODEL,
 ):  # fmt: skip
     """A gate check: candidate and incumbent drive `path` from s_start to s_end (short: the stretch just
     driven); the candidate passes if it does not lose the path or leave the lane where the incumbent did
     not, and its mean |e_lat| is at most (1 + tol) * incumbent's + abs_tol [m]. A policy's drive is
     computed once (the simulation is deterministic).
+
+    The drives simulate `model` (default GATE_MODEL, the single-track model), with `sim_config`'s actuator,
+    sensors and step otherwise: a model of the vehicle, as a real vehicle's gate has, not the plant. With
+    the plant's own model and the same seed, the check's drive of the incumbent would be, bit for bit, the
+    next drive of the stretch (the simulation is deterministic and noise-free by default): the gate would
+    select each update on the very drive that then measures it.
 
     The default bound is no slack at all: both drives are the same deterministic simulation (same seed,
     same sensor noise), so a candidate that drives the stretch worse is worse there, not unlucky. A bound
@@ -650,8 +663,9 @@ def closed_loop_check(
     demonstration), and 2-3 % worse twice in a row on a vehicle with 30 % less cornering stiffness than
     the demonstration's; an earlier +10 % and 1 cm let a candidate through that was up to three times
     worse (the incumbents drive the scenarios at 5-25 mm mean |e_lat|). `EvolveConfig` can loosen it."""
-    from llpl.sim.rollout import rollout
+    from llpl.sim.rollout import SimConfig, rollout
 
+    sim_config = replace(sim_config or SimConfig(), model=model)
     cache: dict[int, tuple[Policy, dict]] = {}  # id -> (the policy itself, so the id is not reused, result)
 
     def drive(policy: Policy) -> dict:
@@ -712,7 +726,8 @@ def evolve(
     check = None
     if config.closed_loop:
         tol, abs_tol = config.closed_loop_tol, config.closed_loop_abs
-        check = closed_loop_check(path, vehicle, sim_config, seed, tol, abs_tol, target=config.target)
+        check = closed_loop_check(path, vehicle, sim_config, seed, tol, abs_tol, target=config.target,
+                                  model=config.gate_model)  # fmt: skip
     updater = Updater(policy, memory, lifelong, generator, store, demo, check)
     ctrl = LifelongController(PolicyController(policy, vehicle, target=config.target), updater)
     results, logs = [], []

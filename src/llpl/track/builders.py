@@ -100,7 +100,7 @@ def _blend_speed(v: np.ndarray, a: float) -> np.ndarray:
 
 
 def curved_road(sections: tuple[str, ...] = tuple(_SECTIONS), lead_in: float = 30.0) -> Path:
-    """The paper's curved road: seven sections S1-S7 of about 1 km (7.3 km in all)."""
+    """The paper's curved road: seven sections S1-S7 of about 1 km (7.4 km in all)."""
     kappa, speed, half, label = [np.zeros(int(lead_in / DS))], [], [], []
     first = _SECTIONS[sections[0]]
     speed.append(np.full(len(kappa[0]), first[0]))
