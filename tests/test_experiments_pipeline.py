@@ -404,7 +404,13 @@ def test_fixed_scenario_miniature(cache):
     r = _json_round_trip(fixed_scenario.run(cfg, seeds=(0,), cache=cache))
     s = r["per_seed"][0]["methods"]
     assert len(s["llpl"]["rmse"]) == 2 and len(s["actor-critic"]["rmse"]) == 3
-    assert s["llpl"]["matches_llpl_at"] is not None  # LLPL reaches its own last level at the latest there
+    target = 1.1 * s["llpl"]["rmse"][-1]  # "matches LLPL": the first iteration within 10 % of LLPL's last
+    for m in s.values():
+        at = m["matches_llpl_at"]
+        before = m["rmse"] if at is None else m["rmse"][: at - 1]
+        assert all(x > target for x in before) and (at is None or m["rmse"][at - 1] <= target)
+    assert fixed_scenario.first_match([0.5, 0.3, 0.105, 0.09], 0.1, 0.1) == 3
+    assert fixed_scenario.first_match([0.5, 0.3], 0.1, 0.1) is None
     assert s["actor-critic"]["running_mean"][0] == pytest.approx(s["actor-critic"]["rmse"][0])
 
 

@@ -16,6 +16,7 @@ import torch
 from llpl.experiments.common import (
     Progress,
     Setup,
+    as_in_the_paper,
     drive_and_update,
     lifelong_updater,
     prepare,
@@ -38,7 +39,9 @@ class FixedScenarioConfig:
     iterations: int = 10  # drives for llpl and lll
     ac_iterations: int = 30  # drives for the actor-critic (paper: about 100)
     methods: tuple[str, ...] = METHODS
-    closed_loop: bool = True
+    # methods whose updates pass the update gate; the paper's direct LLL has none (`common.as_in_the_paper`)
+    gated: tuple[str, ...] = ("llpl",)
+    closed_loop: bool = True  # the gate's closed-loop check (gated methods only)
     lifelong: LifelongConfig = field(default_factory=LifelongConfig)
     ac_steps_per_update: int = 500
     match_tolerance: float = 0.10  # "matches LLPL": RMSE within this share of LLPL's final RMSE [-]
@@ -106,7 +109,9 @@ def run(
                     if progress:
                         progress(done / total)
             else:
-                updater = lifelong_updater(prepared, setup, method, config.lifelong, seed)
+                gated = method in config.gated
+                lifelong = config.lifelong if gated else as_in_the_paper(config.lifelong)
+                updater = lifelong_updater(prepared, setup, method, lifelong, seed)
                 for it in range(counts[method]):
                     d = drive_and_update(
                         updater,
@@ -117,7 +122,7 @@ def run(
                         s0,
                         s1,
                         update=it < counts[method] - 1,
-                        closed_loop=config.closed_loop,
+                        closed_loop=config.closed_loop and gated,
                     )
                     m = d.metrics.get(config.section, d.metrics["all"])
                     u = d.update or {}

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field, replace
 from llpl.experiments.common import (
     Progress,
     Setup,
+    as_in_the_paper,
     drive_and_update,
     lifelong_updater,
     prepare,
@@ -37,7 +38,7 @@ class SixEpochConfig:
     iterations: int = 6  # drives per method (paper: six)
     methods: tuple[str, ...] = ("il", "lll", "llpl")
     gated: tuple[str, ...] = ("llpl",)  # methods whose updates pass the update gate (the paper's baselines
-    # have none: IL retrains, direct LLL takes every update; with update "best" those train A-GEM's alone)
+    # have none: IL retrains, direct LLL takes every update; `common.as_in_the_paper`)
     closed_loop: bool = True  # the gate's closed-loop check (gated methods only)
     lifelong: LifelongConfig = field(default_factory=LifelongConfig)
     il_retrain: ILConfig = field(default_factory=lambda: ILConfig(stride=4, max_epochs=40, patience=10))
@@ -60,10 +61,8 @@ def run(config: SixEpochConfig = SixEpochConfig(), seeds=(0,), cache=None, progr
         methods = {}
         for method in config.methods:
             gated = method in config.gated
-            update = config.lifelong.update
-            if not gated and update == "best":  # no gate to choose a candidate: the paper's A-GEM alone
-                update = "agem"
-            lifelong = replace(config.lifelong, use_gate=gated, il=config.il_retrain, update=update)
+            lifelong = replace(config.lifelong, il=config.il_retrain)
+            lifelong = lifelong if gated else as_in_the_paper(lifelong)
             updater = lifelong_updater(prepared, setup, method, lifelong, seed)
             rows = []
             memory_before = len(updater.memory)
