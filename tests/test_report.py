@@ -201,15 +201,25 @@ def test_llpl_report_marks_an_experiment_it_cannot_draw_and_names_a_claim_it_can
     assert r.exit_code == 2 and "cannot judge the paper's claims from it" in " ".join(r.output.split())
 
 
-def test_a_matches_llpl_claim_is_explained_by_the_other_method_s_error_not_llpl_s_updates():
+def test_a_matches_llpl_claim_counts_the_other_method_s_iterations_more_is_llpl_s_advantage():
     iterations = [{"accepted": False, "rejected_by": "closed_loop", "completed": True}] * 3
     seed = {"methods": {"llpl": {"rmse": [0.005, 0.0034], "iterations": iterations},
                         "actor-critic": {"rmse": [2.0, 0.9], "matches_llpl_at": None}}}  # fmt: skip
     result = {"name": "fixed_scenario", "per_seed": [seed]}
     rows = {r["key"]: r for r in paper.compare({"fixed_scenario": result})}
     sentence = rows["fixed_ac_matches"]["sentence"]
-    assert rows["fixed_ac_matches"]["status"] == "short" and "updates were rejected" not in sentence
-    assert "the actor-critic ends at 0.9 m RMSE against LLPL's 0.0034 m" in sentence
+    # never matching LLPL in the iterations run is LLPL's advantage, the paper's point, not a shortfall
+    assert rows["fixed_ac_matches"]["status"] == "matches" and "updates were rejected" not in sentence
+    assert "never came within the tolerance of LLPL's level in the 2 iterations run" in sentence
+    assert "it ends at 0.9 m RMSE against LLPL's 0.0034 m" in sentence
+    # a baseline that matches LLPL sooner than the paper's ~10 iterations shrinks LLPL's advantage: short
+    seed["methods"]["lll"] = {"rmse": [0.006, 0.0035], "matches_llpl_at": 2}
+    rows = {r["key"]: r for r in paper.compare({"fixed_scenario": result})}
+    assert rows["fixed_lll_matches"]["status"] == "short"
+    assert "LLL reaches LLPL's level sooner than in the paper" in rows["fixed_lll_matches"]["sentence"]
+    seed["methods"]["lll"]["matches_llpl_at"] = 12
+    rows = {r["key"]: r for r in paper.compare({"fixed_scenario": result})}
+    assert rows["fixed_lll_matches"]["status"] == "matches"
 
 
 def test_reports_and_results_are_readable_as_a_plain_write_would_leave_them(tmp_path):

@@ -24,7 +24,9 @@ class Claim:
     what: str  # description, with the paper's figure
     paper: float  # the paper's number
     unit: str
-    kind: str  # "reduction" (negative % is better), "at_most" (ours should be <=), "count" (iterations)
+    # "reduction" (negative % is better), "at_most" (ours should be <=), "count" (the iterations a baseline
+    # needs to match LLPL: more is LLPL's advantage, so ours should be >=; never is the most)
+    kind: str
     values: Callable[[dict], list[float]]  # per-seed values of ours from the experiment's result
 
 
@@ -254,6 +256,10 @@ def diagnostics(result: dict) -> dict:
             m: spread(s["methods"][m]["rmse"][-1] for s in seeds if s["methods"].get(m))["median"]
             for m in {m for s in seeds for m in s["methods"]}
         }
+        d["iterations_run"] = {
+            m: min(len(s["methods"][m]["rmse"]) for s in seeds if s["methods"].get(m))
+            for m in {m for s in seeds for m in s["methods"]}
+        }
         ratio = spread(
             s["methods"]["llpl"]["rmse"][-1] / s["methods"]["llpl"]["rmse"][0]
             for s in result["per_seed"]
@@ -301,18 +307,23 @@ def verdict(claim: Claim, ours: dict, diag: dict) -> tuple[str, str]:
         fmt = f"{med:+.1f} %"
     else:  # ... or two significant digits below 0.1 % (-0.015 %, not -0.0 %)
         fmt = f"{med:+.2g} %"
-    if ours["n"] == 0 or not math.isfinite(med):
-        if claim.kind == "count":
-            return "short", (
-                f"ours: never within the tolerance in the iterations run (paper {p:g}); "
-                + _cause(diag, claim)
+    if claim.kind == "count" and claim.key in MATCHING and (ours["n"] == 0 or not math.isfinite(med)):
+        method, words = MATCHING[claim.key]
+        runs = diag.get("iterations_run", {}).get(method)
+        if runs:  # the baseline never reached LLPL's level: LLPL's advantage held in every iteration run
+            theirs, llpl = (diag.get("last_rmse", {}).get(m, math.nan) for m in (method, "llpl"))
+            return "matches", (
+                f"ours: {words} never came within the tolerance of LLPL's level in the {runs} iterations run "
+                f"(paper: about {p:g}); it ends at {theirs:.3g} m RMSE against LLPL's {llpl:.3g} m (medians "
+                "over seeds)."
             )
+    if ours["n"] == 0 or not math.isfinite(med):
         return "n/a", "not measured in this run (experiment skipped or no finite value)"
     if claim.kind == "reduction":
         ok = med <= p
-    elif claim.kind in ("at_most", "count"):
+    elif claim.kind == "at_most":
         ok = med <= p
-    else:  # at_least
+    else:  # at_least, count
         ok = med >= p
     if ok and claim.experiment == "fixed_scenario" and not diag.get("llpl_improved", True):
         return "short", (
@@ -333,10 +344,11 @@ def _cause(d: dict, claim: Claim) -> str:
     if claim.key in MATCHING and "last_rmse" in d:  # about the other method, not LLPL's updates
         method, words = MATCHING[claim.key]
         theirs, ours = d["last_rmse"].get(method, math.nan), d["last_rmse"].get("llpl", math.nan)
-        return (
-            f"{words} ends at {theirs:.3g} m RMSE against LLPL's {ours:.3g} m after the last iteration "
-            "(medians over seeds), not within the tolerance of LLPL's level."
-        )
+        ends = f"{words} ends at {theirs:.3g} m RMSE against LLPL's {ours:.3g} m (medians over seeds)"
+        if claim.kind == "count":  # a short count: the baseline caught up sooner than in the paper
+            sooner = f"{words} reaches LLPL's level sooner than in the paper (LLPL's advantage is smaller)"
+            return f"{sooner}; {ends}."
+        return ends + ", not within the tolerance of LLPL's level."
     if claim.key == "il_over_llpl_time":
         return (
             "our IL retraining uses a cut-down schedule to fit the time budget (six_epochs config "
