@@ -19,6 +19,7 @@ from llpl.baselines.actor_critic import (
     td_target,
 )
 from llpl.data.features import Samples
+from llpl.policy.controller import PolicyController
 from llpl.policy.mlp import Normaliser, Policy, PolicyNet
 from llpl.sim.rollout import rollout
 from llpl.track import double_lane_change
@@ -140,25 +141,106 @@ def test_pretrain_copies_the_shared_initial_policy_without_touching_it():
     assert agent.policy.act(s[0]) == pytest.approx(float(agent.policy.predict(s[:1])[0]), abs=1e-5)
 
 
-def test_log_transitions_rebuild_what_the_controller_saw_and_reward_its_commands(bmw):
-    demo = _demo()
-    agent = ActorCriticAgent(ACConfig())
-    agent.pretrain(demo, _policy(demo, steer_max=0.2))
+@pytest.fixture(scope="module")
+def initial(bmw):
+    """A small IL initial policy that drives the DLC at 12 m/s (2-minute demonstration, 20 epochs; measured
+    0.0135 m mean |e_y|), and its demonstration."""
+    from llpl.data.features import samples_from_log
+    from llpl.learn.imitation import ILConfig, train_il
+    from llpl.sim.drivers import record_demonstration
+
+    demo = samples_from_log(record_demonstration(2.0, bmw, seed=0))
+    cfg = ILConfig(max_epochs=20, patience=20, stride=2)
+    pol, _ = train_il(demo, cfg, torch.Generator().manual_seed(0), steer_max=bmw.steer_max)
+    return pol, demo
+
+
+class _Spy:
+    """A controller wrapper that keeps every observation and command."""
+
+    def __init__(self, ctrl):
+        self.ctrl, self.obs, self.commands = ctrl, [], []
+
+    def reset(self):
+        self.ctrl.reset()
+        self.obs, self.commands = [], []
+
+    def __call__(self, obs):
+        u = self.ctrl(obs)
+        self.obs.append(obs)
+        self.commands.append(u)
+        return u
+
+
+def _agent(initial, **config) -> ActorCriticAgent:
+    pol, demo = initial
+    agent = ActorCriticAgent(ACConfig(**config), torch.Generator().manual_seed(0))
+    agent.pretrain(demo, pol)
+    return agent
+
+
+def test_without_exploration_the_actor_drives_exactly_as_the_policy_controller(initial, bmw):
     path = double_lane_change(12.0, bmw.width)
+    agent = _agent(initial)
+    ctrl = agent.controller(bmw, explore=False)
+    ours = rollout(path, bmw, ctrl)
+    spy = _Spy(PolicyController(initial[0], bmw))
+    theirs = rollout(path, bmw, spy)
+    assert ours.completed and not ours.metrics["dlc"]["left_lane"]
+    np.testing.assert_array_equal(ours.log["control"]["command"], theirs.log["control"]["command"])
+    np.testing.assert_array_equal(ctrl.commands, spy.commands)
+    assert ours.metrics["dlc"]["lateral_mean_abs"] == theirs.metrics["dlc"]["lateral_mean_abs"]
+    # one recorded input per control step of the log (rollout calls the controller once per logged step)
+    assert len(ctrl.inputs) == len(ours.log["control"]["t"])
+
+
+def test_after_an_update_the_same_controller_drives_with_the_updated_weights(initial, bmw):
+    path = double_lane_change(12.0, bmw.width)
+    agent = _agent(initial, steps_per_update=20, batch=64)
     ctrl = agent.controller(bmw, explore=True, rng=np.random.default_rng(0))
-    res = rollout(path, bmw, ctrl, s_end=40.0)
-    tr = log_transitions(res.log, path, bmw, agent.policy.window, agent.config)
-    live = np.asarray(ctrl.trace)[: len(tr)]
-    np.testing.assert_allclose(tr.s, live, atol=1e-9)
-    c = res.log["control"]
-    np.testing.assert_allclose(tr.delta, c["command"][: len(tr)])
-    np.testing.assert_allclose(tr.r, reward(c["e_lat"], c["e_psi"], c["command"])[: len(tr)])
-    np.testing.assert_allclose(tr.s_next, np.asarray(ctrl.trace)[10 : 10 + len(tr)], atol=1e-9)
-    # exploration noise: about 10 % of the actor's steer_max
-    noise = c["command"] - np.array([agent.policy.act_z(_clip(agent.policy, s)) for s in ctrl.trace])
-    assert np.std(noise) == pytest.approx(0.1 * 0.2, rel=0.15)
+    r = rollout(path, bmw, ctrl, s_end=40.0)
+    agent.update(r.log, path, bmw)
+    ctrl.explore = False
+    after = rollout(path, bmw, ctrl, s_end=60.0).log["control"]["command"]
+    updated = rollout(path, bmw, PolicyController(agent.policy.copy(), bmw), s_end=60.0)
+    initial_policy = rollout(path, bmw, PolicyController(initial[0], bmw), s_end=60.0)
+    np.testing.assert_array_equal(after, updated.log["control"]["command"])
+    assert np.max(np.abs(after - initial_policy.log["control"]["command"])) > 0
 
 
-def _clip(policy, s):
-    n = policy.normaliser
-    return np.minimum(np.maximum(n(s), n.z_lo), n.z_hi)
+def test_transitions_are_the_inputs_the_actor_saw_and_reward_its_commands(initial, bmw):
+    path = double_lane_change(12.0, bmw.width)
+    agent = _agent(initial)
+    spy = _Spy(agent.controller(bmw, explore=True, rng=np.random.default_rng(0)))
+    res = rollout(path, bmw, spy, s_end=40.0)
+    ctrl, c = spy.ctrl, res.log["control"]
+    tr = log_transitions(res.log, ctrl.inputs, agent.policy.normaliser, agent.config)
+    n = len(tr)
+    seen = np.asarray(ctrl.inputs)
+    assert n == len(c["t"]) - 10
+    # standardised by the fixed normaliser, s is what the network saw, and s' 10 steps (0.1 s) later
+    np.testing.assert_allclose(agent.policy.normaliser(tr.s), seen[:n], atol=1e-12)
+    np.testing.assert_allclose(agent.policy.normaliser(tr.s_next), seen[10 : 10 + n], atol=1e-12)
+    np.testing.assert_array_equal(tr.delta, c["command"][:n])
+    np.testing.assert_allclose(tr.r, reward(c["e_lat"], c["e_psi"], c["command"])[:n])
+    # the command is the PolicyController's (replayed on the same observations) plus exploration noise
+    pc = PolicyController(agent.policy, bmw)
+    noise = c["command"] - np.array([pc(o) for o in spy.obs])
+    # 10 % of the demonstration's largest steering angle (the paper's "maximum steering value")
+    sigma = 0.1 * np.max(np.abs(initial[1].delta))
+    assert agent.demo_steer_max < agent.steer_max
+    assert np.std(noise) == pytest.approx(sigma, rel=0.15)
+    assert abs(np.mean(noise)) < 0.3 * sigma
+
+
+def test_an_update_on_a_log_the_last_controller_did_not_drive_is_refused(initial, bmw):
+    path = double_lane_change(12.0, bmw.width)
+    agent = _agent(initial, steps_per_update=5, batch=64)
+    with pytest.raises(RuntimeError, match="driven by agent.controller"):
+        agent.update(rollout(path, bmw, PolicyController(initial[0], bmw), s_end=10.0).log)
+    first = rollout(path, bmw, agent.controller(bmw, explore=True), s_end=20.0)
+    rollout(path, bmw, agent.controller(bmw, explore=True), s_end=30.0)
+    with pytest.raises(ValueError, match="not the drive of this log"):
+        agent.update(first.log, path, bmw)
+    with pytest.raises(ValueError, match="not this log"):
+        log_transitions(first.log, np.zeros((5, 4)), agent.policy.normaliser, agent.config)

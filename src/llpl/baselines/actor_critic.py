@@ -9,10 +9,29 @@ fixed, so actor and critic see the same inputs throughout.
 
 Critic Q_phi(s, delta): four fully connected hidden layers of 128 units (ReLU) on (z, delta / steer_max).
 
-Transitions. A transition is (s_k, delta_k, r_k, s_k') with s_k' the features `transition_period` (0.1 s)
+Driving (`ActorCriticController`): the actor drives exactly as the LLPL and IL policies do, through
+`llpl.policy.controller.PolicyController` on the actor's `Policy` (its target construction: the arc target,
+the course frame, delay compensation, the handling of requests outside the training range, and its safety
+filter; steps 1-5 of that module), plus the exploration noise: command = the PolicyController's command +
+N(0, sigma^2), clipped to the vehicle's steering limit. (With the plain `target_from_path` target every IL
+policy leaves the lane, so a baseline driving with it would measure its wrapper, not RL.) The noise is added
+after the safety filter, which does not see it: its rate limit acts on the policy's commands. After an
+update the controller drives with the new weights: it holds the agent's policy object, whose numpy weights
+`Policy.refresh` replaces after the update, and reads them through that object at every step.
+
+Transitions. A transition is (s_k, delta_k, r_k, s_k') with s_k' the input `transition_period` (0.1 s)
 later; every control step (100 Hz) starts one. Why not the next 10 ms step: the steering needs about a
 second to show in the lateral error, and bootstrapping through a hundred 10 ms steps propagates value far
 too slowly from a few minutes of data; at 0.1 s steps gamma = 0.95 spans about 2 s of driving.
+The states of driven data are what the actor actually saw: the controller records, at every control step,
+the PolicyController's network input (standardised and brought into the training range, `last_input`), and
+`log_transitions` stores it un-standardised (z std + mean), so the fixed normaliser gives back exactly that
+z; the demonstration's are its samples. delta_k is the command sent (the log's control stream). Where the
+PolicyController steers a request beyond the range by extrapolating along the arc (its step 2b), that
+command is not the network's own output for the recorded input (the input is the arc at the range's edge):
+such steps are kept as they are, the applied command in the state the network saw, like every command the
+safety filter or the noise changed; so the critic values the command actually sent, and the BC term pulls
+the network's output at the range's edge towards the extrapolated steering there.
 
 Reward r_k = -e_y,k^2 - e_psi,k^2 - delta_k^2 (eq. 21) [m^2, rad^2 as numbers]; delta_k is the command
 (exploration noise included), e_y and e_psi the path errors in the log's control stream.
@@ -36,9 +55,13 @@ L_PG = -mean Q_phi(s_k, pi_w(s_k)); lambda = 0.05, and lambda = 0 for the first 
 Means instead of the paper's sums keep the same lambda ratio and batch-size-independent step sizes.
 Targets follow by Polyak averaging: theta' <- (1 - tau) theta' + tau theta after every gradient step.
 
-Online: exploration noise N(0, (0.1 steer_max)^2) on every command while driving, steer_max being the
-actor's output range (the demonstrator's largest angle); one update after each section, `steps_per_update`
-minibatch steps on the demonstration plus ALL data collected so far.
+Online: exploration noise N(0, (0.1 delta_max)^2), white, on every command while driving (100 Hz), delta_max
+being the demonstration's largest |steering angle| (the paper: "10 % of the maximum steering value", chosen
+"to avoid the control fluctuation"). The other reading, 10 % of the vehicle's steering limit (1.066 rad for
+CommonRoad's BMW 320i, so 0.107 rad), made the actor leave the DLC's lane at 12 m/s in 5 of 5 seeds even
+before any update (a 2-minute demonstration's policy, which drives it at 0.0135 m without noise); 1-2 % of
+that limit kept it in the lane. One update after each section, `steps_per_update` minibatch steps on the
+demonstration plus ALL data collected so far.
 """
 
 from __future__ import annotations
@@ -52,9 +75,10 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from llpl.data.features import Samples, target_from_path
+from llpl.data.features import Samples
 from llpl.files import atomic_write
-from llpl.policy.mlp import Policy, PolicyNet
+from llpl.policy.controller import PolicyController, TargetConfig
+from llpl.policy.mlp import Normaliser, Policy, PolicyNet
 from llpl.track.path import Path
 from llpl.types import Log, Observation
 from llpl.vehicle.params import Vehicle
@@ -67,7 +91,7 @@ class ACConfig:
     tau: float = 0.005  # Polyak rate of the target networks
     lam: float = 0.05  # lambda of eq. (22)
     warmup_updates: int = 2  # updates with lambda = 0 (BC only)
-    noise: float = 0.1  # exploration std as a fraction of the actor's steer_max
+    noise: float = 0.1  # exploration std as a fraction of the demonstration's largest |steering angle|
     critic_hidden: tuple[int, ...] = (128, 128, 128, 128)
     lr_actor: float = 1e-4  # Adam
     lr_critic: float = 3e-4  # Adam
@@ -136,28 +160,19 @@ def demo_transitions(demo: Samples, config: ACConfig = ACConfig()) -> Transition
     return Transitions(demo.s[k], d, reward(0.0, 0.0, d), demo.s[j])
 
 
-def path_features(log: Log, path: Path, vehicle: Vehicle, window: float) -> tuple[np.ndarray, np.ndarray]:
-    """(t (M,), s (M, 4)): the policy input at every control step of a log, rebuilt as the controller built
-    it (`target_from_path` on the pose, arc length, speed and yaw rate of that step)."""
-    c, tr = log["control"], log["truth"]
-    t = c["t"]
-    speed = np.interp(t, log["speed"]["t"], log["speed"]["speed"])
-    yaw_rate = np.interp(t, log["imu"]["t"], log["imu"]["yaw_rate"])
-    s = np.array(
-        [
-            target_from_path(path, tr["x"][i], tr["y"][i], tr["yaw"][i], c["s"][i], speed[i], yaw_rate[i],
-                             vehicle.p.b, window)
-            for i in range(len(t))
-        ]
-    ).reshape(-1, 4)  # fmt: skip
-    return t, s
-
-
-def log_transitions(log: Log, path: Path, vehicle: Vehicle, window: float, config: ACConfig) -> Transitions:
-    """Transitions of a driven log: features as the controller saw them, the commands, eq. (21)'s reward."""
+def log_transitions(log: Log, inputs: np.ndarray, normaliser: Normaliser, config: ACConfig) -> Transitions:
+    """Transitions of a driven log: the states are `inputs` (M, 4), the standardised network input of each of
+    the log's M control steps as the controller recorded it, stored un-standardised (so `normaliser` gives
+    them back); the actions are the commands, the reward eq. (21)'s on the log's control stream."""
     c = log["control"]
-    t, s = path_features(log, path, vehicle, window)
-    k, j = _pairs(t, config.transition_period, config.gap_tolerance)
+    z = np.asarray(inputs, dtype=float).reshape(-1, 4)
+    if len(z) != len(c["t"]):
+        raise ValueError(
+            f"{len(z)} recorded inputs for a log of {len(c['t'])} control steps: the inputs are not "
+            "this log's"
+        )
+    s = z * normaliser.std + normaliser.mean
+    k, j = _pairs(c["t"], config.transition_period, config.gap_tolerance)
     r = reward(c["e_lat"][k], c["e_psi"][k], c["command"][k])
     return Transitions(s[k], c["command"][k], r, s[j])
 
@@ -213,34 +228,38 @@ def polyak(target: torch.nn.Module, source: torch.nn.Module, tau: float) -> None
 
 # ---------------------------------------------------------------------------------------------------------
 class ActorCriticController:
-    """The actor as a `Controller`: the LLPL policy controller's target construction (target_from_path,
-    clipped to the training range in standardised units), the actor's numpy copy, plus exploration noise."""
+    """The actor as a `Controller`: the LLPL policy's own `PolicyController` on the actor (its target
+    construction and safety filter), plus exploration noise N(0, sigma^2) when `explore`, clipped to the
+    vehicle's steering limit. Records per control step the network's input and the command sent."""
 
-    def __init__(self, agent: ActorCriticAgent, vehicle: Vehicle, explore: bool, rng: np.random.Generator):
+    def __init__(
+        self,
+        agent: ActorCriticAgent,
+        vehicle: Vehicle,
+        explore: bool,
+        rng: np.random.Generator,
+        target: TargetConfig = TargetConfig(),
+    ):
         self.agent, self.vehicle, self.explore, self.rng = agent, vehicle, explore, rng
-        self.rear_offset = vehicle.p.b  # CoG to rear axle [m]
-        self.sigma = agent.config.noise * agent.steer_max  # exploration std [rad]
-        self.trace: list[np.ndarray] = []  # the features of every step (for checks and analysis)
+        self.policy_controller = PolicyController(agent.policy, vehicle, target=target)
+        self.sigma = agent.config.noise * agent.demo_steer_max  # exploration std [rad]
+        self.inputs: list[np.ndarray] = []  # the standardised input the network saw, every step
+        self.commands: list[float] = []  # the command sent, every step
 
     def reset(self) -> None:
-        self.trace = []
+        self.policy_controller.reset()
+        self.inputs, self.commands = [], []
 
     def __call__(self, obs: Observation) -> float:
-        if obs.path is None:
-            raise ValueError("the actor-critic controller needs a reference path (obs.path is None)")
-        policy = self.agent.policy
-        self.agent._last_path = obs.path
-        s = target_from_path(
-            obs.path, obs.x, obs.y, obs.yaw, obs.s, obs.speed, obs.yaw_rate, self.rear_offset, policy.window
-        )
-        self.trace.append(s)
-        n = policy.normaliser
-        z = np.minimum(np.maximum((s - policy._mean) * policy._inv_std, n.z_lo), n.z_hi)
-        delta = policy.act_z(z)
+        pc = self.policy_controller
+        delta = pc(obs)
+        self.inputs.append(pc.last_input.copy())  # overwritten by the next step: keep a copy
         if self.explore and self.sigma > 0:
             delta += float(self.rng.normal(0.0, self.sigma))
         lim = self.vehicle.steer_max
-        return min(max(delta, -lim), lim)
+        delta = min(max(delta, -lim), lim)
+        self.commands.append(delta)
+        return delta
 
 
 class ActorCriticAgent:
@@ -255,8 +274,7 @@ class ActorCriticAgent:
         self.curves: list[dict] = []  # one dict per update
         self.step_curves: dict[str, list[float]] = {"critic_loss": [], "actor_loss": []}
         self.n_updates = 0
-        self._last_path: Path | None = None
-        self._vehicle: Vehicle | None = None
+        self._driver: ActorCriticController | None = None  # the last controller handed out
 
     # ------------------------------------------------------------------ offline
     def pretrain(self, demo: Samples, policy: Policy | None = None, il_config=None) -> dict:
@@ -272,6 +290,7 @@ class ActorCriticAgent:
         self.policy.meta = {**self.policy.meta, "trained_by": "actor-critic"}
         self.actor = self.policy.net
         self.steer_max = self.policy.steer_max
+        self.demo_steer_max = float(np.max(np.abs(demo.delta)))  # what the exploration noise scales with
         self.actor_target = copy.deepcopy(self.actor)
         torch.manual_seed(int(torch.randint(0, 2**31 - 1, (1,), generator=self.g)))  # critic init
         self.critic = Critic(hidden=self.config.critic_hidden)
@@ -283,24 +302,41 @@ class ActorCriticAgent:
             raise ValueError("the demonstration yields no transitions (shorter than transition_period?)")
         return {"il": stats, "demo_transitions": len(self.demo)}
 
-    def controller(self, vehicle: Vehicle, explore: bool = False, rng: np.random.Generator | None = None):
+    def controller(
+        self,
+        vehicle: Vehicle,
+        explore: bool = False,
+        rng: np.random.Generator | None = None,
+        target: TargetConfig = TargetConfig(),
+    ) -> ActorCriticController:
+        """The actor as a controller (`ActorCriticController`); `update` learns from the drive of the last
+        controller handed out."""
         if self.policy is None:
             raise RuntimeError("call pretrain(demo) before driving")
-        self._vehicle = vehicle
-        return ActorCriticController(
-            self, vehicle, explore, rng if rng is not None else np.random.default_rng(0)
-        )
+        rng = rng if rng is not None else np.random.default_rng(0)
+        self._driver = ActorCriticController(self, vehicle, explore, rng, target)
+        return self._driver
 
     # ------------------------------------------------------------------ online
     def update(self, section_log: Log, path: Path | None = None, vehicle: Vehicle | None = None) -> dict:
-        """One update after a section: add its transitions, then `steps_per_update` minibatch steps on the
-        demonstration plus all collected data. Returns this update's curve entry."""
-        c = self.config
-        path = path or self._last_path
-        vehicle = vehicle or self._vehicle
-        if path is None or vehicle is None:
-            raise ValueError("update needs the path and vehicle the section was driven on")
-        new = log_transitions(section_log, path, vehicle, self.policy.window, c)
+        """One update after a section driven by the last controller handed out: add its transitions (the
+        states the controller recorded, `log_transitions`), then `steps_per_update` minibatch steps on the
+        demonstration plus all collected data. Returns this update's curve entry. `path` and `vehicle`
+        (those the section was driven on) are not needed: the states are the controller's record.
+        `rollout` calls the controller once per control step and the simulation logs a control row for
+        each call (before the plant, so also on the step that ends the run): the record and the log's rows
+        are one to one, and a record whose commands are not the log's is refused."""
+        driver = self._driver
+        if driver is None:
+            raise RuntimeError("update needs a section driven by agent.controller(...) since the last update")
+        commands = section_log["control"]["command"]
+        if len(driver.commands) != len(commands) or not np.array_equal(driver.commands, commands):
+            raise ValueError(
+                f"the last controller's record ({len(driver.commands)} control steps) is not the drive of "
+                f"this log ({len(commands)} control steps): update after each drive, with its own log"
+            )
+        new = log_transitions(section_log, np.asarray(driver.inputs), self.policy.normaliser, self.config)
+        self._driver = None  # one update per drive
         entry = self._update_on(new)
         entry["section_return"] = _section_return(section_log)
         return entry
