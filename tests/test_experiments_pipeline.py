@@ -488,3 +488,19 @@ def test_the_update_option_reaches_every_lifelong_lineage_and_refuses_unknown_on
     assert {c.lifelong.update for c in configs().values() if hasattr(c, "lifelong")} == {"agem"}
     r = CliRunner().invoke(app, ["reproduce", "--only", "dlc_revisits", "--update", "replay"])
     assert r.exit_code == 2 and "--update must be one of agem, rehearsal" in r.output
+
+
+def test_reproduce_without_the_gate_runs_every_lineage_as_the_paper_s_algorithm_1():
+    from typer.testing import CliRunner
+
+    from llpl.cli import app
+    from llpl.experiments import configs
+
+    lineages = [c.lifelong for c in configs(gate=False).values() if hasattr(c, "lifelong")]
+    assert len(lineages) == len(configs()) - 1  # all but robustness
+    assert all(not c.use_gate and not c.select_epoch and c.update == "agem" for c in lineages)
+    assert all(c.lifelong.use_gate for c in configs().values() if hasattr(c, "lifelong"))
+    with pytest.raises(ValueError, match="needs the gate"):
+        configs(update="best", gate=False)
+    r = CliRunner().invoke(app, ["reproduce", "--only", "dlc_revisits", "--update", "best", "--no-gate"])
+    assert r.exit_code == 2 and "needs the gate" in r.output

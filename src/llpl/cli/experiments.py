@@ -68,6 +68,9 @@ def reproduce(
         help="how the lifelong updates train a candidate: agem (the paper's, default), rehearsal "
         "(eq. 8 on the memory plus the new data) or best (both; the gate keeps the better)",
     ),
+    gate: bool = typer.Option(
+        True, help="the update gate; --no-gate runs every lineage as the paper's Algorithm 1, without it"
+    ),
 ):
     """The main job: every experiment of the paper's section IV, measured; writes OUT/report.html and .md."""
     from llpl.experiments import EXPERIMENTS
@@ -83,6 +86,8 @@ def reproduce(
 
     if update is not None and update not in UPDATES:
         _fail(f"--update must be one of {', '.join(UPDATES)}, got {update!r}")
+    if update == "best" and not gate:
+        _fail("--update best needs the gate: the gate chooses the candidate")
     names = _csv_list(only, "only") if only else None
     bad = [x for x in names or () if x not in EXPERIMENTS]
     if bad:
@@ -110,6 +115,7 @@ def reproduce(
                 progress,
                 command=" ".join(["llpl", *sys.argv[1:]]),
                 update=update,
+                gate=gate,
             )
         except (ValueError, FileNotFoundError) as exc:
             _fail(str(exc))

@@ -24,7 +24,7 @@ from llpl.experiments import (
     robustness,
     six_epochs,
 )
-from llpl.experiments.common import Setup, save_json, save_result, to_jsonable, versions
+from llpl.experiments.common import Setup, as_in_the_paper, save_json, save_result, to_jsonable, versions
 from llpl.learn.imitation import ILConfig
 
 # the gap variants: the same experiment from a demonstration at dlc_revisits.GAP_SPEEDS only (the test
@@ -49,10 +49,12 @@ def configs(
     track: str | None = None,
     road: str | None = None,
     update: str | None = None,
+    gate: bool = True,
 ) -> dict:
     """The frozen config of every experiment at a scale. `setup` changes the vehicle/plant/demonstration,
     `track` the double-lane-change experiments' track (a CSV), `road` the sectioned road of experiments
-    3-4, `update` how every lifelong lineage trains its candidates (`LifelongConfig.update`)."""
+    3-4, `update` how every lifelong lineage trains its candidates (`LifelongConfig.update`); without
+    `gate` every lineage runs as the paper's Algorithm 1 (`common.as_in_the_paper`: no update gate)."""
     if scale not in SCALES:
         raise ValueError(f"scale must be one of {SCALES}, got {scale!r}")
     base = setup or Setup()
@@ -105,6 +107,12 @@ def configs(
         for name, cfg in out.items():
             if hasattr(cfg, "lifelong"):
                 out[name] = replace(cfg, lifelong=replace(cfg.lifelong, update=update))
+    if not gate:
+        if update == "best":
+            raise ValueError("update 'best' needs the gate: the gate chooses the candidate")
+        for name, cfg in out.items():
+            if hasattr(cfg, "lifelong"):
+                out[name] = replace(cfg, lifelong=as_in_the_paper(cfg.lifelong))
     for gap, source in GAP_VARIANTS.items():
         cfg = out[source]
         out[gap] = replace(cfg, setup=replace(cfg.setup, demo_speeds=dlc_revisits.GAP_SPEEDS))
@@ -128,6 +136,7 @@ def reproduce(
     progress: Callable[[str], Callable[[float], None]] | None = None,
     command: str = "",
     update: str | None = None,
+    gate: bool = True,
 ) -> dict:
     """Run the experiments, write out/<name>/{config,result}.json, out/results.json and the report.
     `progress(name)` returns the callback for that experiment's fraction done."""
@@ -135,7 +144,7 @@ def reproduce(
 
     out = FsPath(out)
     out.mkdir(parents=True, exist_ok=True)
-    cfgs = configs(scale, setup, track, road, update)
+    cfgs = configs(scale, setup, track, road, update, gate)
     names = [n for n in EXPERIMENTS if only is None or n in only]
     unknown = [n for n in (only or ()) if n not in EXPERIMENTS]
     if unknown:
