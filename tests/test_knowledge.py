@@ -5,7 +5,6 @@ import pytest
 
 from llpl.data.features import Samples
 from llpl.learn.knowledge import (
-    KnowledgeConfig,
     Memory,
     control_effort,
     default_thresholds,
@@ -226,14 +225,6 @@ def test_default_thresholds_is_the_median_memory_spacing():
     # a sparser subset has larger spacing: thresholds scale with the memory's density, not the log rate
     eta_sub, _ = default_thresholds(z, fraction=0.1)
     assert eta_sub > 0.01
-
-
-def test_knowledge_config_validates():
-    with pytest.raises(ValueError, match="evaluate"):
-        KnowledgeConfig(0.1, 0.1, "jerk")
-    with pytest.raises(ValueError, match="thresholds"):
-        KnowledgeConfig(-1.0, 0.1)
-    assert KnowledgeConfig(0.1, 0.2, "lateral_acceleration").evaluator is lateral_acceleration
 
 
 def test_screen_names_the_bad_row():

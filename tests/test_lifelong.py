@@ -470,3 +470,30 @@ def test_closed_loop_check_rule_and_one_drive_per_policy(monkeypatch, rough_poli
     cand = pol.copy()
     outcome[id(cand)] = (False, 2.0, True)
     assert check(cand, lost_inc)[0]  # a failure the incumbent shares is no reason to keep it
+
+
+def test_the_lineage_s_eval_decides_what_screening_keeps(rough_policy):
+    """EVAL is a setting (the paper names lateral acceleration beside control effort): the memory is scored
+    with it, and the same drive keeps different samples. Here the drive steers less than the memory at
+    similar features (less effort) but turns harder (more lateral acceleration)."""
+    from llpl.learn.knowledge import Memory, lateral_acceleration
+
+    pol, demo = rough_policy
+    with pytest.raises(ValueError, match="evaluate must be one of control_effort, lateral_acceleration"):
+        LifelongConfig(evaluate="jerk")
+    rng = np.random.default_rng(1)
+    mem_s = np.column_stack(
+        [np.full(400, 12.0), np.full(400, 0.10), rng.normal(0, 0.01, 400), np.full(400, 0.03)]
+    )
+    memory = Memory.from_samples(mem_s, np.full(400, 0.03))
+    drive = Samples(mem_s + [0.0, 0.002, 0.0, 0.0], np.full(400, 0.02), np.arange(400) * 0.01, {"window": T})
+    kept = {}
+    for evaluate in ("control_effort", "lateral_acceleration"):
+        cfg = LifelongConfig(evaluate=evaluate, use_gate=False, select_epoch=False, eta_D=0.5, eta_M=0.5,
+                             agem=AgemConfig(epochs=1))  # fmt: skip
+        up = Updater(pol.copy(), memory, cfg, torch.Generator().manual_seed(0))
+        if evaluate == "lateral_acceleration":
+            np.testing.assert_allclose(up.memory.score, lateral_acceleration(mem_s, memory.delta))
+            np.testing.assert_allclose(memory.score, 0.03**2)  # the caller's memory is not rescored
+        kept[evaluate] = up.update(drive).record["kept"]
+    assert kept == {"control_effort": 400, "lateral_acceleration": 0}

@@ -379,26 +379,3 @@ def default_thresholds(
     d2 = nn_sq_distances(z)
     d2 = d2[d2 > 0] if (d2 > 0).any() else d2  # exact duplicates would pull the quantile to 0
     return float(np.quantile(d2, quantile_D)), float(np.quantile(d2, quantile_M))
-
-
-@dataclass(frozen=True)
-class KnowledgeConfig:
-    """Settings of the knowledge evaluation; JSON-serialisable (the store keeps them with each version)."""
-
-    eta_D: float  # screening threshold on squared standardised distance, eq. (13) [-]
-    eta_M: float  # memory threshold on squared standardised distance, eq. (18) [-]
-    evaluate: str = "control_effort"  # EVAL of eq. (17)/(19): a key of EVALUATORS
-
-    def __post_init__(self):
-        if not (
-            self.eta_D >= 0 and self.eta_M >= 0 and math.isfinite(self.eta_D) and math.isfinite(self.eta_M)
-        ):
-            raise ValueError(
-                f"thresholds must be finite and >= 0, got eta_D={self.eta_D}, eta_M={self.eta_M}"
-            )
-        if self.evaluate not in EVALUATORS:
-            raise ValueError(f"evaluate must be one of {sorted(EVALUATORS)}, got {self.evaluate!r}")
-
-    @property
-    def evaluator(self) -> Evaluate:
-        return EVALUATORS[self.evaluate]

@@ -64,6 +64,9 @@ class LifelongConfig:
     memory_fraction: float = 0.1  # "lll": share of each execution added to the memory at random
     eta_D: float | None = None  # eq. (13) screening threshold (None: knowledge.default_thresholds)
     eta_M: float | None = None  # eq. (18) memory threshold
+    # EVAL of eq. (17)/(19), what "better" means among similar samples: control_effort (delta^2, the paper's)
+    # or lateral_acceleration ((v r)^2, the paper's comfort alternative); a key of knowledge.EVALUATORS
+    evaluate: str = "control_effort"
     use_gate: bool = True
     # keep the A-GEM epoch that is best on validation blocks of the kept data (learn.agem.agem_fit). Measured
     # (DLC at 12 m/s on MB, seeds 0-4, 2nd revisit / initial; experiments.dlc_revisits.run with
@@ -117,6 +120,10 @@ class LifelongConfig:
             raise ValueError("update 'best' needs the gate (use_gate=True): the gate chooses the candidate")
         if not 0.0 <= self.holdout_fraction < 1.0:
             raise ValueError(f"holdout_fraction must be in [0, 1), got {self.holdout_fraction}")
+        from llpl.learn.knowledge import EVALUATORS
+
+        if self.evaluate not in EVALUATORS:
+            raise ValueError(f"evaluate must be one of {', '.join(EVALUATORS)}, got {self.evaluate!r}")
 
 
 @dataclass
@@ -146,9 +153,9 @@ class Updater:
         demo: Samples | None = None,
         closed_loop=None,
     ):
-        self.policy = policy
-        self.memory = memory
         self.config = config
+        self.policy = policy
+        self.memory = self._scored(memory)
         self.generator = generator if generator is not None else torch.Generator().manual_seed(0)
         self.rng = np.random.default_rng(int(torch.randint(0, 2**31 - 1, (1,), generator=self.generator)))
         self.store = store
@@ -160,6 +167,17 @@ class Updater:
         self.history: list[dict] = []
         self._lock = threading.Lock()  # one update at a time
         self._thresholds: tuple[float, float] | None = None  # fixed for the lineage once computed
+
+    def _scored(self, memory):
+        """The memory with EVAL (`config.evaluate`) of every sample: what a store holds is each sample's
+        EVAL when it was added, and the lineage's EVAL decides (both EVALs are functions of s and delta)."""
+        from llpl.learn.knowledge import EVALUATORS
+
+        if memory is None or self.config.evaluate == "control_effort":  # what every memory is made with
+            return memory
+        memory = memory.subset(np.arange(len(memory)))  # a copy: the caller's memory is not changed
+        memory.score = EVALUATORS[self.config.evaluate](memory.s, memory.delta)
+        return memory
 
     def thresholds(self) -> tuple[float, float]:
         from llpl.learn.knowledge import default_thresholds
@@ -202,10 +220,12 @@ class Updater:
         memory = self.memory
         if c.method == "llpl":
             eta_d, eta_m = self.thresholds()
-            mask = knowledge.screen(train.s, train.delta, memory, norm.mean, norm.std, eta_d)  # eq. (12)-(13)
+            evaluate = knowledge.EVALUATORS[c.evaluate]
+            # eq. (12)-(13)
+            mask = knowledge.screen(train.s, train.delta, memory, norm.mean, norm.std, eta_d, evaluate)
             kept = train.subset(np.flatnonzero(mask))
             new_memory, mem_stats = knowledge.update_memory(
-                memory, kept.s, kept.delta, norm.mean, norm.std, eta_m
+                memory, kept.s, kept.delta, norm.mean, norm.std, eta_m, evaluate
             )
             record.update({"eta_D": eta_d, "eta_M": eta_m, "memory_update": _jsonable(mem_stats)})
         elif c.method == "lll":
@@ -282,7 +302,7 @@ class Updater:
         version, data, _ = self.store.incumbent()
         policy = Policy.from_bytes(data, f"{self.store.path} (version {version})")
         policy.meta["version"] = version
-        return policy, self.store.memory(version)
+        return policy, self._scored(self.store.memory(version))
 
     def _updates(self) -> tuple[str, ...]:
         """The ways the candidates are trained: "il" retrains; the others by `update` ("best": both)."""
