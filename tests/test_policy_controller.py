@@ -597,3 +597,47 @@ def test_simulate_with_a_fallback_logs_and_counts_where_it_drove(tmp_path):
         assert r.exit_code == 2 and "speed must be a finite number > 0" in r.output, r.output
     r = CliRunner().invoke(app, ["simulate", "--controller", str(tmp_path), "--out", str(tmp_path / "x")])
     assert r.exit_code == 2 and "no knowledge store" in r.output, r.output  # a folder without store.db
+
+
+@pytest.mark.parametrize("field", ["speed", "yaw_rate", "x"])
+@pytest.mark.parametrize("bad", [math.nan, math.inf])
+def test_a_non_finite_sensor_value_holds_the_last_command_with_a_fallback_too(bmw, field, bad):
+    """Stanley turned a NaN into full lock (its clamps were comparisons) and the handover let it steer; the
+    filter holds the last command whatever the fallback, counts it, and the fallback is not asked."""
+    from llpl.baselines.geometric import Stanley
+
+    path = _straight()
+    asked = []
+
+    def stanley(obs, s=Stanley(bmw)):
+        asked.append(obs.t)
+        return s(obs)
+
+    for fallback in (None, stanley):
+        ctrl = PolicyController(_spy(), bmw, fallback=fallback, target=PLAIN)
+        held = ctrl(_obs(path, y=0.1))
+        n = len(asked)
+        for _ in range(50):
+            o = _obs(path, y=0.1)._replace(**{field: bad})
+            assert ctrl(o) == held
+        assert ctrl.safety.counts["nan"] == 50 and len(asked) == n
+        assert ctrl(_obs(path, y=0.1)) == pytest.approx(held, abs=bmw.steer_v_max * 0.01 + 1e-12)
+    assert math.isnan(Stanley(bmw)(_obs(path)._replace(speed=math.nan)))
+
+
+def test_far_beside_the_path_is_out_of_distribution_whatever_the_request(bmw):
+    """From hundreds of metres off, the arc back is nearly straight and passes as a demonstrated request:
+    the request alone raised no flag there; the offset beyond SafetyConfig.max_offset does."""
+    from llpl.policy.safety import SafetyConfig
+
+    path = _straight()
+    for max_offset, expected in ((8.0, (False, True, True)), (1e7, (False, False, False))):
+        safety = SafetyConfig.for_vehicle(bmw)
+        ctrl = PolicyController(_spy(), bmw, SafetyConfig(**{**safety.__dict__, "max_offset": max_offset}),
+                                fallback=lambda obs: 0.0, target=TargetConfig(predict=0.0))  # fmt: skip
+        for y, flagged in zip((0.1, 300.0, 1e6), expected, strict=True):
+            ctrl.reset()
+            ctrl(_obs(path, y=y))
+            assert ctrl.last_ood is flagged, (max_offset, y)
+    with pytest.raises(ValueError, match="max_offset"):
+        SafetyConfig(0.5, 0.4, max_offset=0.0)

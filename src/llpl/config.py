@@ -84,6 +84,7 @@ RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "SafetyConfig.rate_max": (0.0, 10.0, True, False),  # [rad/s]
     "SafetyConfig.dt": (0.0, 0.1, True, False),  # [s]
     "SafetyConfig.ood_margin": (0.0, 100.0, False, False),
+    "SafetyConfig.max_offset": (0.0, 1000.0, True, False),  # [m]
 }
 
 

@@ -335,6 +335,7 @@ class PolicyController:
         self.fallback = fallback
         config = self.safety.config
         self.handover = Handover(round(config.fallback_hold / config.dt))
+        self._max_offset = config.max_offset
         self._target = target
         # the rear axle's x, y and yaw at the last step (NaN: none yet) and its slip angle [rad]
         self._state = np.array([np.nan, np.nan, np.nan, 0.0])
@@ -387,6 +388,11 @@ class PolicyController:
         if obs.path is None:
             raise ValueError("PolicyController needs a reference path (obs.path is None)")
         p, cover = self._active  # read the reference once: the whole step uses one policy
+        if not math.isfinite(obs.x + obs.y + obs.yaw + obs.speed + obs.yaw_rate):
+            # a sensor value is NaN or Inf: the safety filter holds the last command (and counts it); the
+            # fallback is not asked (its command from such an input is no better), the slip restarts
+            self._state[:3] = np.nan
+            return self.safety(math.nan).command
         if self._first:  # start the rate limiter from the measured wheel angle, not from zero
             self.safety.reset(obs.steer)
             self._first = False
@@ -396,6 +402,7 @@ class PolicyController:
             self._settings, p.window, p._norm, cover.mask, cover.first, cover.shape, p._wt, p._bt,
             p.steer_max, self._seen,
         )  # fmt: skip
+        ood = ood or not abs(obs.e_lat) <= self._max_offset  # far beside the path: out of distribution too
         self.last_ood = ood
         self.safety.counts["ood"] += ood
         if self.fallback is None:

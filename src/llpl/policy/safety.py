@@ -41,10 +41,16 @@ class SafetyConfig:
     # after a step out of distribution a fallback keeps the command until the input has been back in it for
     # this long [s] (0: the policy takes over again at the first step in distribution); see `Handover`
     fallback_hold: float = 0.2
+    # a vehicle this far beside the path [m] is out of distribution whatever its request looks like: from
+    # hundreds of metres off (a localisation jump, a wrong map) the arc back to the path is nearly straight
+    # and would pass as a demonstrated request (the simulator abandons a run as lost at the same 8 m)
+    max_offset: float = 8.0
 
     def __post_init__(self):
         if not (self.steer_max > 0 and self.rate_max > 0 and self.dt > 0 and self.ood_margin >= 0):
             raise ValueError("safety limits steer_max, rate_max, dt must be > 0 and ood_margin >= 0")
+        if not self.max_offset > 0:
+            raise ValueError(f"max_offset must be > 0 [m], not {self.max_offset}")
         if not (self.fallback_hold >= 0 and math.isfinite(self.fallback_hold)):
             raise ValueError(f"fallback_hold must be a finite time >= 0 [s], not {self.fallback_hold}")
 
