@@ -97,6 +97,7 @@ def test_rollback_and_export_round_trip(lineage, tmp_path):
     assert code == 0, out
     np.testing.assert_array_equal(Policy.load(tmp_path / "v2.safetensors").predict(s[:50]),
                                   _policy(1, s).predict(s[:50]))  # fmt: skip
+    assert Policy.load(tmp_path / "v2.safetensors").meta["version"] == 2  # the file says which it is
     # refusals name what is wrong and change nothing
     code, out = _run("policy", "rollback", str(folder), "--version", "3")
     assert code == 2 and "rejected by the gate" in out

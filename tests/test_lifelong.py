@@ -132,6 +132,9 @@ def test_rehearsal_trains_on_the_memory_and_the_kept_data_and_goes_through_the_g
     # the under-trained incumbent's memory error falls: the memory is trained on, not only protected
     assert mse(res.policy) < 0.5 * mse(before)
     assert store.incumbent()[0] == res.version == 2
+    # the stored version does not carry its parent's number (the store gives it one when it commits)
+    assert store.versions()[-1]["meta"]["version"] is None and store.versions()[-1]["meta"]["parent"] == 1
+    assert res.policy.meta["version"] == 2
     store.close()
     with pytest.raises(ValueError, match="update must be one of"):
         LifelongConfig(update="replay")
@@ -365,6 +368,13 @@ def test_an_update_that_fails_is_recorded_and_warned_about_and_the_loop_steers_o
     assert not r.accepted and r.version is None and r.policy is up.policy is lc.controller.policy
     assert r.record["rejected_by"] == "error" and "disk full" in r.record["gate_reasons"][0]
     assert r.record["t_start"] == 0.0
+    # with the fields every record has, so what prints and stores records prints and stores it too
+    from llpl.cli.learn import update_line
+
+    assert r.record["kept"] == 0 and r.record["memory_size"] == len(up.memory)
+    assert "kept 0" in update_line(r.record) and "update failed: OSError('disk full')" in update_line(
+        r.record
+    )
 
 
 def test_a_rollback_while_the_controller_drives_wins_over_its_next_update(rough_policy, tmp_path):
@@ -497,3 +507,45 @@ def test_the_lineage_s_eval_decides_what_screening_keeps(rough_policy):
             np.testing.assert_allclose(memory.score, 0.03**2)  # the caller's memory is not rescored
         kept[evaluate] = up.update(drive).record["kept"]
     assert kept == {"control_effort": 400, "lateral_acceleration": 0}
+
+
+def test_a_stretch_the_memory_already_holds_is_a_clean_rejection_not_an_error(rough_policy, tmp_path):
+    """Screening that keeps nothing (a familiar stretch) crashed the update in time_blocks; it is now a
+    recorded rejection, "nothing_kept", the incumbent and the memory unchanged, in the store's history too."""
+    from llpl.learn.knowledge import Memory
+
+    pol, demo = rough_policy
+    rng = np.random.default_rng(1)
+    s = np.column_stack(
+        [np.full(400, 12.0), np.full(400, 0.10), rng.normal(0, 0.01, 400), np.full(400, 0.03)]
+    )
+    drive = Samples(s, np.full(400, 0.02), np.arange(400) * 0.01, {"window": T})
+    up, store = _updater(pol, demo, tmp_path / "st", eta_D=0.5, eta_M=0.5)
+    up.memory = Memory.concat(
+        [up.memory, Memory.from_samples(s, np.full(400, 0.01))]
+    )  # the same, steered less
+    before = up.policy
+    res = up.update(drive)
+    assert not res.accepted and res.policy is before and res.record["rejected_by"] == "nothing_kept"
+    assert res.record["kept"] == 0 and res.record["screened"] == len(drive) - res.record["heldout"]
+    assert "kept none of the" in res.record["gate_reasons"][0]
+    assert store.updates()[-1]["decision"] == "rejected" and store.updates()[-1]["kept"] == 0
+    store.close()
+
+
+def test_a_nan_time_stamp_does_not_stop_the_time_triggered_updates():
+    """Taken as the start of an interval, a NaN stamp made every later one NaN long: no update came due."""
+    up = _CountingUpdater()
+    lc = LifelongController(_Ctrl(), up)
+    for k in range(500):  # 5 s, one section: t_update 2 s
+        t = float("nan") if k == 0 else k * 0.01
+        lc(_obs(t, 0.0))
+    assert len(up.calls) == 2
+
+
+def test_close_waits_for_the_update_in_flight_and_learns_the_rest_of_the_drive():
+    up = _CountingUpdater()
+    with LifelongController(_Ctrl(), up, background=True) as lc:
+        for k in range(300):  # 3 s: one update due at 2 s, 1 s left in the buffer
+            lc(_obs(k * 0.01, 0.0))
+    assert len(up.calls) == 2 and not lc._busy() and len(lc.recorder) == 0

@@ -106,8 +106,8 @@ def update_line(u: dict) -> str:
     epoch = ""
     if u.get("update") in ("agem", "rehearsal") and "best_epoch" in fit and fit.get("epochs"):
         epoch = f"{u['update']} epoch {fit['best_epoch']} of {fit['epochs']}, "
-    return (f"  update: screened {u['screened']}, kept {u['kept']}, memory {u['memory_size']}, {epoch}"
-            f"{u['seconds']:.2f} s; {gate}")  # fmt: skip
+    return (f"  update: screened {u.get('screened', 0)}, kept {u.get('kept', 0)}, memory "
+            f"{u.get('memory_size', '?')}, {epoch}{u.get('seconds', 0.0):.2f} s; {gate}")  # fmt: skip
 
 
 @app.command()
@@ -264,33 +264,40 @@ def evolve(
         sim = SimConfig(model=model.value)
         summary, run_logs = evolve(pol, path, veh, lifelong, config, sim, store=store, demo=demo, seed=seed,
                                    generator=gen, progress=progress)  # fmt: skip
-    for it, log in zip(summary["iterations"], run_logs, strict=True):
-        write_log(log, out / f"drive_{it['iteration']}.parquet")
+    for it in summary["iterations"]:
         console.print(metrics_table(it["metrics"], f"{it['label']} (policy version {it['policy_version']})"))
         console.print(safety_line(it["safety"]))
         for u in it["updates"]:
             console.print(update_line(u))
     summary["store"] = str(store.folder)
     summary["written"] = time.strftime("%Y-%m-%dT%H:%M:%S")
+    store.close()
     from llpl.config import render_toml
     from llpl.files import atomic_write
+    from llpl.report.figures import evolve_figure, rollout_figure, save
 
     header = (f"The settings of `llpl {' '.join(sys.argv[1:])}`: the learning's, not the track, vehicle or\n"
               "seed; to run it again, give that command line with --config this file.")  # fmt: skip
-    (out / "settings.toml").write_text(render_toml({"lifelong": lifelong, "evolve": config}, header))
-    atomic_write(out / "results.json", json.dumps(summary, indent=2, default=str))
-    store.close()
-    from llpl.report.figures import evolve_figure, rollout_figure, save
-
-    drives = {f"{it['label']} (version {it['policy_version']})": log
-              for it, log in zip(summary["iterations"], run_logs, strict=True)}  # fmt: skip
-    save(rollout_figure(path, drives, f"{method} on {path.name}"), out / "drives.png")
-    save(evolve_figure(summary), out / "progress.png")
+    written = []
+    try:  # the small files first: a full disk then costs the drives' logs and figures, not the results
+        atomic_write(out / "results.json", json.dumps(summary, indent=2, default=str))
+        atomic_write(out / "settings.toml", render_toml({"lifelong": lifelong, "evolve": config}, header))
+        written.append("results.json, settings.toml")
+        for it, log in zip(summary["iterations"], run_logs, strict=True):
+            write_log(log, out / f"drive_{it['iteration']}.parquet")
+        written.append("drives")
+        drives = {f"{it['label']} (version {it['policy_version']})": log
+                  for it, log in zip(summary["iterations"], run_logs, strict=True)}  # fmt: skip
+        save(rollout_figure(path, drives, f"{method} on {path.name}"), out / "drives.png")
+        save(evolve_figure(summary), out / "progress.png")
+        written.append("figures")
+    except OSError as exc:
+        done = f"; wrote {', '.join(written)}" if written else "; wrote nothing"
+        _fail(f"cannot write the outputs in {out}: {exc}{done} (the store holds every committed update)")
     first, last = summary["iterations"][0]["metrics"]["all"], summary["iterations"][-1]["metrics"]["all"]
     a, b = first["lateral_mean_abs"], last["lateral_mean_abs"]
     change = f" ({100 * (b / a - 1):+.1f} %)" if a > 0 else ""
-    written = "results.json, settings.toml, drives, figures"
-    console.print(f"mean |e_lat| {a:.4g} m -> {b:.4g} m{change}; wrote {out}/: {written}")
+    console.print(f"mean |e_lat| {a:.4g} m -> {b:.4g} m{change}; wrote {out}/: {', '.join(written)}")
 
 
 def _open(store: FsPath):
@@ -416,11 +423,19 @@ def policy_export(
     version: int = typer.Option(None, help="version id (default: the incumbent)"),
 ):
     """Write one version as a standalone policy file (safetensors)."""
+    from llpl.files import atomic_write
+    from llpl.policy.mlp import Policy
+
     st = _open(store)
     try:
         if version is None:
             version, _, _ = st.incumbent()
-        st.export(version, out)
+        if FsPath(out).is_dir():
+            raise ValueError(f"export destination {out} is a folder; give a file name")
+        data, _ = st.load_version(version)  # its sha256 checked
+        pol = Policy.from_bytes(data, f"{st.path} (version {version})")
+        pol.meta["version"] = version  # the file says which version of the lineage it is
+        atomic_write(out, pol.to_bytes())
     except Exception as exc:
         _fail(str(exc))
     console.print(f"wrote version {version} to {out}")

@@ -34,6 +34,7 @@ def simulate(
     """Drive one controller along a track in closed loop; write log.parquet, metrics.json and a plot."""
     from llpl.controllers import make_controller
     from llpl.data.logs import write_log
+    from llpl.files import atomic_write
     from llpl.learn.store import StoreError
     from llpl.report.figures import rollout_figure, save
     from llpl.sim.metrics import UNITS as METRIC_UNITS
@@ -76,7 +77,7 @@ def simulate(
     qp = getattr(ctrl, "outcomes", None)  # the MPC's QP outcomes
     if qp is not None:
         summary["qp_outcomes"] = dict(qp)
-    (out / "metrics.json").write_text(json.dumps(summary, indent=2))
+    atomic_write(out / "metrics.json", json.dumps(summary, indent=2))
     save(rollout_figure(path, {controller: result.log}, f"{controller} on {path.name}"), out / "rollout.png")
     console.print(metrics_table(result.metrics, f"{controller} on {path.name} ({veh.name}, {model.value})"))
     if safety is not None:

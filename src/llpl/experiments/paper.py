@@ -284,11 +284,13 @@ def diagnostics(result: dict) -> dict:
 
 
 # an update record's `rejected_by` (the check that refused it: `learn.gate.REJECTED_BY`, the updater's
-# "nothing_learned" and "store", the lifelong loop's "error", the experiments' "skipped") in words
+# "nothing_learned", "nothing_kept" and "store", the lifelong loop's "error", the experiments' "skipped"),
+# in words
 REJECTIONS = {
     "store": "not committed because the store's incumbent had changed meanwhile (a rollback)",
     "error": "that failed with an error",
     "nothing_learned": "where no epoch improved the new data's validation blocks",
+    "nothing_kept": "where the knowledge evaluation kept no sample of the drive",
     "closed_loop": "worse in the closed-loop re-drive of the stretch",
     "offline": "worse on held-out or memory data",
     "outputs": "with non-finite or out-of-range outputs",

@@ -66,6 +66,8 @@ def time_blocks(t: np.ndarray, block: float) -> np.ndarray:
     """Block id of each sample: `block`-second slices of time, restarting a new run where t goes back
     (logs concatenated one after the other)."""
     t = np.asarray(t, dtype=float)
+    if not len(t):
+        return np.zeros(0, dtype=np.int64)
     run = np.concatenate([[0], np.cumsum(np.diff(t) < 0)])
     start = np.zeros_like(t)
     for r in np.unique(run):

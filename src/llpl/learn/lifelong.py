@@ -249,6 +249,16 @@ class Updater:
             }
         )
         screening = time.perf_counter() - t0
+        if not len(kept):  # a familiar stretch: the knowledge evaluation kept none of it, nothing to train on
+            reason = (f"the knowledge evaluation kept none of the {len(train)} samples: the memory holds "
+                      "them, or better ones (eq. 13)")  # fmt: skip
+            record.update({"train_seconds": screening, "accepted": False, "memory_size": len(memory.delta),
+                           "gate_reasons": [reason], "rejected_by": "nothing_kept", "gate": {}})  # fmt: skip
+            if self.store is not None:
+                self.store.record_rejection(record)
+            record["seconds"], record["version"] = time.perf_counter() - t0, None
+            self.history.append(record)
+            return UpdateResult(False, None, self.policy, record)
         # one candidate per update ("best": A-GEM's and rehearsal's), each trained and judged on its own
         tried = [self._candidate(how, incumbent, kept, memory, heldout) for how in self._updates()]
         passed = [t for t in tried if t["accepted"]]
@@ -323,7 +333,9 @@ class Updater:
             candidate = incumbent.copy()
             fit = self._fit(candidate, kept, memory, how)
             candidate.normaliser = incumbent.normaliser.widen(kept.s)
-        candidate.meta = {**incumbent.meta, "trained_by": c.method, "parent": incumbent.meta.get("version")}
+        # its version is the store's to give when it commits (until then it has none, not its parent's)
+        candidate.meta = {**incumbent.meta, "trained_by": c.method, "parent": incumbent.meta.get("version"),
+                          "version": None}  # fmt: skip
         if how != "il":
             candidate.meta["update"] = how
         candidate.refresh()
@@ -535,15 +547,42 @@ class LifelongController:
         self._section = None
 
     def __call__(self, obs: Observation) -> float:
-        if self._t_last is None:
+        # a NaN or Inf time stamp (the recorder leaves that step out) neither starts nor ends an interval:
+        # taken as the start, it made every later interval NaN long and no update ever came due
+        finite = math.isfinite(obs.t)
+        if self._t_last is None and finite:
             self._t_last, self._section = obs.t, obs.section
-        due = obs.t - self._t_last >= self.config.t_update
-        boundary = self.config.update_at_sections and obs.section != self._section
+        started = self._t_last is not None
+        due = finite and started and obs.t - self._t_last >= self.config.t_update
+        boundary = started and self.config.update_at_sections and obs.section != self._section
         if (due or boundary) and not self._busy():
             self.flush()
-            self._t_last, self._section = obs.t, obs.section
+            self._section = obs.section
+            if finite:
+                self._t_last = obs.t
         self.recorder.add(obs)
         return self.controller(obs)
+
+    def close(self, timeout: float | None = None) -> UpdateResult | None:
+        """End the loop without losing what was driven: wait for an update in flight (up to `timeout` [s];
+        TimeoutError if it is still running), then update on what was collected since, in this thread.
+        Returns that update's result (None: too little to learn from). A loop stopped without `close` leaves
+        its buffered drive unlearned, and an update still running in the (daemon) thread ends with the
+        process, unrecorded."""
+        self.join(timeout)
+        if self._busy():
+            raise TimeoutError(f"the lifelong update still runs after {timeout} s; call close() again")
+        background, self.background = self.background, False
+        try:
+            return self.flush()
+        finally:
+            self.background = background
+
+    def __enter__(self) -> LifelongController:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
     def _busy(self) -> bool:
         return self._thread is not None and self._thread.is_alive()
@@ -586,8 +625,10 @@ class LifelongController:
             result = self.updater.update(data)
         except Exception as e:
             policy = self.updater.policy
-            record = {"accepted": False, "rejected_by": "error", "gate_reasons": [f"update failed: {e!r}"],
-                      "t_start": t_start}  # fmt: skip
+            record = {"method": self.config.method, "samples": len(recorded), "t_start": t_start,
+                      "screened": 0, "kept": 0, "memory_size": len(self.updater.memory.delta),
+                      "seconds": 0.0, "accepted": False, "rejected_by": "error",
+                      "gate_reasons": [f"update failed: {e!r}"], "version": None}  # fmt: skip
             warnings.warn(f"lifelong update failed, the policy in force stays: {e!r}", RuntimeWarning, 2)
             result = UpdateResult(False, None, policy, record)
         self.results.append(result)
