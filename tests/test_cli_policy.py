@@ -123,3 +123,14 @@ def test_evolve_prints_each_update_with_the_epoch_its_candidate_came_from():
     assert "agem epoch 0 of 50" in line and "[red]rejected: no epoch improved" in line
     il = {**base, "update": "il", "accepted": True, "fit": {"best_epoch": 12, "epochs": 40}}
     assert "epoch" not in update_line(il)  # retraining from the initial weights: its epochs are another count
+
+
+def test_damaged_json_in_a_store_is_named_not_a_traceback(lineage):
+    import sqlite3
+
+    folder, _ = lineage
+    with sqlite3.connect(folder / "store.db") as c:
+        c.execute("UPDATE versions SET meta = '{bad json' WHERE id = 1")
+    for argv in (("policy", "list", str(folder)), ("policy", "show", str(folder), "--version", "1")):
+        code, out = _run(*argv)
+        assert code == 2 and "versions row 1, column meta: not valid JSON" in " ".join(out.split()), out

@@ -173,6 +173,41 @@ def test_read_only_folder_is_refused_with_a_clear_error(tmp_path, rng):
         os.chmod(tmp_path / "lineage", 0o700)
 
 
+def test_a_read_only_store_can_be_inspected_and_exported_not_written(tmp_path, rng):
+    """A store shipped on a read-only file system (mode bits off: even root's open is read-only then)."""
+    store, vid, _ = _new_store(tmp_path, rng)
+    before = _snapshot(store)
+    store.close()
+    folder = tmp_path / "lineage"
+    for p in (folder / DB_NAME, folder):
+        os.chmod(p, 0o555 if p.is_dir() else 0o444)
+    try:
+        with pytest.raises(StoreError, match="read-only"):
+            KnowledgeStore(folder)
+        ro = KnowledgeStore(folder, readonly=True)
+        assert _snapshot(ro) == before and ro.incumbent()[0] == vid
+        new, data, rec = _update(ro, rng)
+        with pytest.raises(StoreError, match="read-only"):
+            ro.commit_update(b"policy-1", {}, new, data, rec)
+        ro.close()
+        assert sorted(q.name for q in folder.iterdir()) == [DB_NAME]  # nothing created beside it
+    finally:
+        os.chmod(folder, 0o755)
+        os.chmod(folder / DB_NAME, 0o644)
+    with pytest.raises(ValueError, match="created read-only"):
+        KnowledgeStore(tmp_path / "new", create=True, readonly=True)
+
+
+def test_an_empty_database_file_is_refused_and_left_empty(tmp_path):
+    folder = tmp_path / "empty"
+    folder.mkdir()
+    (folder / DB_NAME).write_bytes(b"")
+    for readonly in (False, True):
+        with pytest.raises(StoreError, match="is empty"):
+            KnowledgeStore(folder, readonly=readonly)
+    assert (folder / DB_NAME).stat().st_size == 0
+
+
 def test_corrupt_database_file_is_a_clear_error(tmp_path):
     folder = tmp_path / "broken"
     folder.mkdir()

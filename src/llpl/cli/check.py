@@ -315,7 +315,9 @@ CHECKS = {
 @app.command()
 def check(
     quick: bool = typer.Option(
-        False, "--quick", help="shorter runs: corpus subset, 12 kills, 5 seeds, 5 min soak"
+        False,
+        "--quick",
+        help="shorter runs: corpus subset, 12 kills, 5 seeds, a soak of 5 simulated minutes (2-4 min)",
     ),
     out: FsPath = typer.Option(FsPath("results/check"), help="folder for the JSON figures"),
     only: list[str] = typer.Option(

@@ -300,11 +300,11 @@ def evolve(
     console.print(f"mean |e_lat| {a:.4g} m -> {b:.4g} m{change}; wrote {out}/: {', '.join(written)}")
 
 
-def _open(store: FsPath):
+def _open(store: FsPath, readonly: bool = False):
     from llpl.learn.store import KnowledgeStore
 
     try:
-        return KnowledgeStore(store)
+        return KnowledgeStore(store, readonly=readonly)
     except Exception as exc:
         _fail(str(exc))
 
@@ -329,11 +329,15 @@ def _cell(value) -> str:
 @policy_app.command("list")
 def policy_list(store: FsPath = typer.Argument(..., help="knowledge store folder")):
     """Every version of the lineage and every update with its gate decision."""
-    st = _open(store)
+    st = _open(store, readonly=True)
+    try:
+        versions, updates = st.versions(), st.updates()
+    except Exception as exc:
+        _fail(str(exc))
     table = Table(title=f"versions in {store}")
     for col in ("id", "parent", "status", "created", "trained by", "sha256"):
         table.add_column(col)
-    for v in st.versions():
+    for v in versions:
         created = _when(v["created"])
         how = v["meta"].get("update")  # agem | rehearsal (versions before it was recorded: none)
         trained = str(v["meta"].get("trained_by", "")) + (f" ({how})" if how else "")
@@ -342,7 +346,7 @@ def policy_list(store: FsPath = typer.Argument(..., help="knowledge store folder
     table = Table(title="updates (llpl policy show STORE --update ID: one in full)")
     for col in ("id", "decision", "version", "screened", "kept", "memory", "training [s]", "reasons"):
         table.add_column(col)
-    for u in st.updates():
+    for u in updates:
         t = u["update_time"]
         rollback = [u["record"]["reason"]] if u["record"].get("reason") else []
         cells = (u["version"], u["screened"], u["kept"], u["memory_size"])
@@ -363,7 +367,9 @@ def policy_show(
     """Settings, normaliser, metadata and memory size of one version, or one update's whole record."""
     from llpl.policy.mlp import Policy
 
-    st = _open(store)
+    if update is not None and version is not None:
+        _fail("give --version (a policy version) or --update (an update's record), not both")
+    st = _open(store, readonly=True)
     if update is not None:
         rows = [u for u in st.updates() if u["id"] == update]
         st.close()
@@ -426,7 +432,7 @@ def policy_export(
     from llpl.files import atomic_write
     from llpl.policy.mlp import Policy
 
-    st = _open(store)
+    st = _open(store, readonly=True)
     try:
         if version is None:
             version, _, _ = st.incumbent()

@@ -143,10 +143,14 @@ class KnowledgeStore:
     or call close().
     """
 
-    def __init__(self, folder, create: bool = False):
+    def __init__(self, folder, create: bool = False, readonly: bool = False):
+        """`readonly`: to inspect, load or export (`llpl policy list|show|export`, a store as a controller);
+        any write is refused. It also opens a store on a read-only file system, as it was last closed."""
         self.folder = FsPath(folder)
         self.path = self.folder / DB_NAME
         self._lock = threading.RLock()
+        if create and readonly:
+            raise ValueError("a store cannot be created read-only")
         if create:
             try:
                 self.folder.mkdir(parents=True, exist_ok=True)
@@ -157,11 +161,16 @@ class KnowledgeStore:
                 f"no knowledge store at {self.folder} ({DB_NAME} missing; `llpl train --store` starts one, "
                 "KnowledgeStore(folder, create=True) in code)"
             )
+        if not create and self.path.stat().st_size == 0:  # opening it would write a database header into it
+            raise StoreError(f"{self.path} is empty: not a knowledge store (nothing was written to it)")
         for name in (DB_NAME, DB_NAME + "-wal", DB_NAME + "-shm"):
             self._inside(self.folder / name)
         # root passes os.access whatever the mode bits say: a folder or database with no write bit at all
         # is read-only by intent, so it is refused for everyone (a store is never opened read-only)
         protected = [p for p in (self.folder, self.path) if p.exists() and not p.stat().st_mode & 0o222]
+        if readonly:
+            self._open_readonly(writable=not protected and os.access(self.folder, os.W_OK))
+            return
         if (
             protected
             or not os.access(self.folder, os.W_OK)
@@ -190,6 +199,20 @@ class KnowledgeStore:
         if mode.lower() != "wal":
             self._close_quietly()
             raise StoreError(f"{self.path}: the file system does not support SQLite's WAL mode (got {mode})")
+
+    def _open_readonly(self, writable: bool) -> None:
+        """mode=ro; where nobody can write (a read-only folder) also immutable, since SQLite's WAL readers
+        would otherwise need to create the -shm file next to the database."""
+        uri = f"{self.path.resolve().as_uri()}?mode=ro" + ("" if writable else "&immutable=1")
+        try:
+            self._conn = sqlite3.connect(uri, uri=True, timeout=30.0, isolation_level=None,
+                                         check_same_thread=False)  # fmt: skip
+            self._check_format()
+        except sqlite3.DatabaseError as e:
+            self._close_quietly()
+            raise StoreError(
+                f"{self.path} is not a readable knowledge store (corrupt or not a database): {e}"
+            ) from e
 
     # ------------------------------------------------------------------ plumbing
     def _inside(self, p: FsPath) -> None:
@@ -565,7 +588,14 @@ class KnowledgeStore:
                 f"(stored {sha[:12]}..., actual {_sha256(weights)[:12]}...): "
                 "the store is corrupt; roll back to another version"
             )
-        return weights, json.loads(meta)
+        return weights, self._loads(meta, "versions", version_id, "meta")
+
+    def _loads(self, text, table: str, row, column: str):
+        """A JSON column, or a StoreError that says where it is damaged."""
+        try:
+            return json.loads(text)
+        except (TypeError, ValueError) as e:
+            raise StoreError(f"{self.path}: {table} row {row}, column {column}: not valid JSON ({e})") from e
 
     def incumbent(self) -> tuple[int, bytes, dict]:
         with self._lock:
@@ -585,7 +615,7 @@ class KnowledgeStore:
         keys = ("id", "parent", "created", "status", "sha256", "size", "meta", "metrics")
         out = [dict(zip(keys, r, strict=True)) for r in rows]
         for v in out:
-            v["meta"], v["metrics"] = json.loads(v["meta"]), json.loads(v["metrics"])
+            v["meta"], v["metrics"] = (self._loads(v[k], "versions", v["id"], k) for k in ("meta", "metrics"))
         return out
 
     def memory(self, version_id: int | None = None) -> Memory:
@@ -612,7 +642,9 @@ class KnowledgeStore:
                 "update_time", "reasons", "record")  # fmt: skip
         out = [dict(zip(keys, r, strict=True)) for r in rows]
         for u in out:
-            u["reasons"], u["record"] = json.loads(u["reasons"]), json.loads(u["record"])
+            u["reasons"], u["record"] = (
+                self._loads(u[k], "updates", u["id"], k) for k in ("reasons", "record")
+            )
         return out
 
     def data(self, kinds: tuple[str, ...] = ("demo", "update")) -> Samples:

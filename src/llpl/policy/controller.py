@@ -432,7 +432,7 @@ def load_policy(path: str | FsPath) -> Policy:
     if p.is_dir():
         from llpl.learn.store import KnowledgeStore
 
-        store = KnowledgeStore(p)
+        store = KnowledgeStore(p, readonly=True)
         try:
             _, data, _ = store.incumbent()
         finally:
