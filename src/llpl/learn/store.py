@@ -166,28 +166,27 @@ class KnowledgeStore:
         for name in (DB_NAME, DB_NAME + "-wal", DB_NAME + "-shm"):
             self._inside(self.folder / name)
         # root passes os.access whatever the mode bits say: a folder or database with no write bit at all
-        # is read-only by intent, so it is refused for everyone (a store is never opened read-only)
+        # is read-only by intent, so it is refused for everyone unless opened `readonly`
         protected = [p for p in (self.folder, self.path) if p.exists() and not p.stat().st_mode & 0o222]
-        if readonly:
-            self._open_readonly(writable=not protected and os.access(self.folder, os.W_OK))
-            return
-        if (
-            protected
-            or not os.access(self.folder, os.W_OK)
-            or (self.path.exists() and not os.access(self.path, os.W_OK))
-        ):
+        writable = not protected and os.access(self.folder, os.W_OK)
+        writable = writable and not (self.path.exists() and not os.access(self.path, os.W_OK))
+        if not (writable or readonly):
             raise StoreError(
                 f"knowledge store folder {self.folder} is read-only: a store needs write access to the "
                 f"folder (SQLite keeps its write-ahead log {DB_NAME}-wal next to the database)"
             )
         fresh = create and (not self.path.exists() or self.path.stat().st_size == 0)
+        # read-only: mode=ro, and where nobody can write also immutable (SQLite's WAL readers would otherwise
+        # need to create the -shm file next to the database)
+        target = f"{self.path.resolve().as_uri()}?mode=ro" + ("" if writable else "&immutable=1")
+        mode = "wal"
         try:
-            self._conn = sqlite3.connect(
-                self.path, timeout=30.0, isolation_level=None, check_same_thread=False
-            )
-            mode = self._conn.execute("PRAGMA journal_mode=WAL").fetchone()[0]
-            self._conn.execute("PRAGMA synchronous=FULL")
-            self._conn.execute("PRAGMA foreign_keys=ON")
+            self._conn = sqlite3.connect(target if readonly else self.path, uri=readonly, timeout=30.0,
+                                         isolation_level=None, check_same_thread=False)  # fmt: skip
+            if not readonly:
+                mode = self._conn.execute("PRAGMA journal_mode=WAL").fetchone()[0]
+                self._conn.execute("PRAGMA synchronous=FULL")
+                self._conn.execute("PRAGMA foreign_keys=ON")
             if fresh:
                 self._create_schema()
             self._check_format()
@@ -199,20 +198,6 @@ class KnowledgeStore:
         if mode.lower() != "wal":
             self._close_quietly()
             raise StoreError(f"{self.path}: the file system does not support SQLite's WAL mode (got {mode})")
-
-    def _open_readonly(self, writable: bool) -> None:
-        """mode=ro; where nobody can write (a read-only folder) also immutable, since SQLite's WAL readers
-        would otherwise need to create the -shm file next to the database."""
-        uri = f"{self.path.resolve().as_uri()}?mode=ro" + ("" if writable else "&immutable=1")
-        try:
-            self._conn = sqlite3.connect(uri, uri=True, timeout=30.0, isolation_level=None,
-                                         check_same_thread=False)  # fmt: skip
-            self._check_format()
-        except sqlite3.DatabaseError as e:
-            self._close_quietly()
-            raise StoreError(
-                f"{self.path} is not a readable knowledge store (corrupt or not a database): {e}"
-            ) from e
 
     # ------------------------------------------------------------------ plumbing
     def _inside(self, p: FsPath) -> None:
