@@ -199,7 +199,7 @@ def test_after_an_update_the_same_controller_drives_with_the_updated_weights(ini
     agent = _agent(initial, steps_per_update=20, batch=64)
     ctrl = agent.controller(bmw, explore=True, rng=np.random.default_rng(0))
     r = rollout(path, bmw, ctrl, s_end=40.0)
-    agent.update(r.log, path, bmw)
+    agent.update(r.log)
     ctrl.explore = False
     after = rollout(path, bmw, ctrl, s_end=60.0).log["control"]["command"]
     updated = rollout(path, bmw, PolicyController(agent.policy.copy(), bmw), s_end=60.0)
@@ -241,6 +241,6 @@ def test_an_update_on_a_log_the_last_controller_did_not_drive_is_refused(initial
     first = rollout(path, bmw, agent.controller(bmw, explore=True), s_end=20.0)
     rollout(path, bmw, agent.controller(bmw, explore=True), s_end=30.0)
     with pytest.raises(ValueError, match="not the drive of this log"):
-        agent.update(first.log, path, bmw)
+        agent.update(first.log)
     with pytest.raises(ValueError, match="not this log"):
         log_transitions(first.log, np.zeros((5, 4)), agent.policy.normaliser, agent.config)

@@ -79,7 +79,6 @@ from llpl.data.features import Samples
 from llpl.files import atomic_write
 from llpl.policy.controller import PolicyController, TargetConfig
 from llpl.policy.mlp import Normaliser, Policy, PolicyNet
-from llpl.track.path import Path
 from llpl.types import Log, Observation
 from llpl.vehicle.params import Vehicle
 
@@ -318,11 +317,10 @@ class ActorCriticAgent:
         return self._driver
 
     # ------------------------------------------------------------------ online
-    def update(self, section_log: Log, path: Path | None = None, vehicle: Vehicle | None = None) -> dict:
+    def update(self, section_log: Log) -> dict:
         """One update after a section driven by the last controller handed out: add its transitions (the
         states the controller recorded, `log_transitions`), then `steps_per_update` minibatch steps on the
-        demonstration plus all collected data. Returns this update's curve entry. `path` and `vehicle`
-        (those the section was driven on) are not needed: the states are the controller's record.
+        demonstration plus all collected data. Returns this update's curve entry.
         `rollout` calls the controller once per control step and the simulation logs a control row for
         each call (before the plant, so also on the step that ends the run): the record and the log's rows
         are one to one, and a record whose commands are not the log's is refused."""

@@ -145,7 +145,7 @@ def run_method(
             if keep_trace:
                 traces.append(trace(r.log, every))
             if k < len(spans) - 1:
-                u = agent.update(r.log, path, vehicle)
+                u = agent.update(r.log)
                 updates.append({k2: u[k2] for k2 in ("critic_loss", "actor_loss", "lambda", "transitions")})
     return {"sections": rows, "traces": traces, "updates": updates, "overall": overall(rows)}
 

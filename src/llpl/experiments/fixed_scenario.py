@@ -104,7 +104,7 @@ def run(
                         }
                     )
                     if it < counts[method] - 1:
-                        agent.update(r.log, path, vehicle)
+                        agent.update(r.log)
                     done += 1
                     if progress:
                         progress(done / total)
