@@ -300,13 +300,6 @@ def test_rejection_keeps_incumbent_and_memory(tmp_path, rng):
     assert len(store.data(("rejected",))) == 100
 
 
-def test_export_writes_the_checked_policy_bytes(tmp_path, rng):
-    store, v1, _ = _new_store(tmp_path, rng)
-    out = store.export(v1, tmp_path / "out" / "policy.safetensors")
-    assert out.read_bytes() == b"policy-0"
-    assert not [p for p in out.parent.iterdir() if p.name.startswith(".")]  # no temp file left
-
-
 def test_init_twice_is_refused(tmp_path, rng):
     store, _, demo = _new_store(tmp_path, rng)
     with pytest.raises(StoreError, match="already holds a lineage"):

@@ -650,16 +650,3 @@ class KnowledgeStore:
             for n, dim, s, d, t in rows
         ]
         return Samples.concat(parts)
-
-    def export(self, version_id: int, file) -> FsPath:
-        """Write a version's policy file (its safetensors bytes, checked) to `file`, atomically (temp file +
-        rename). `file` is the caller's explicit destination and may lie anywhere."""
-        b, _ = self.load_version(version_id)
-        dest = FsPath(file)
-        if dest.is_dir():
-            raise StoreError(f"export destination {dest} is a folder; give a file name")
-        dest.parent.mkdir(parents=True, exist_ok=True)
-        from llpl.files import atomic_write
-
-        atomic_write(dest, b)
-        return dest
