@@ -28,6 +28,8 @@ import numpy as np
 
 from llpl.vehicle import get_model, load_vehicle
 
+UPDATE_REPEATS = 3  # timed repeats of each whole update (after a warm-up), at most `BenchConfig.repeats`
+
 
 @dataclass(frozen=True)
 class BenchConfig:
@@ -237,10 +239,16 @@ def bench_update(config: BenchConfig) -> dict:
     data = data.subset(data.t <= data.t[0] + 16.0)
     memory = initial_memory(demo, min(5_000, len(demo)), np.random.default_rng(config.seed))
     lifelong = LifelongConfig(method="llpl", use_gate=False)
-    updater = Updater(policy, memory, lifelong, torch.Generator().manual_seed(1), demo=demo)
-    t0 = time.perf_counter()
-    result = updater.update(data)
-    t_llpl = time.perf_counter() - t0
+    repeats = min(config.repeats, UPDATE_REPEATS)
+
+    def update(settings, m=memory):  # one whole update from the same state: a fresh Updater each time
+        up = Updater(policy.copy(), m, settings, torch.Generator().manual_seed(1), demo=demo)
+        return up.update(data)
+
+    # like every figure here, after a warm-up: the first update of a process took 1.05-1.25 s where the
+    # same update repeated took 0.73-0.92 s (torch's first calls)
+    t_llpl = _median_time(lambda: update(lifelong), repeats)
+    result = update(lifelong)  # the candidate the IL retraining is measured against
     candidate = result.policy
     # the same update trained by rehearsal (LifelongConfig.update): eq. (8) on the memory plus the kept data;
     # each epoch passes over all of M, so it is timed on a memory four times larger too
@@ -248,17 +256,9 @@ def bench_update(config: BenchConfig) -> dict:
     t_rehearsal = {}
     for size in sorted({len(memory), min(4 * len(memory), len(demo))}):
         m = memory if size == len(memory) else initial_memory(demo, size, np.random.default_rng(config.seed))
-        rehearsing = Updater(policy, m, rehearsal, torch.Generator().manual_seed(1))
-        t0 = time.perf_counter()
-        rehearsing.update(data)
-        t_rehearsal[size] = time.perf_counter() - t0
+        t_rehearsal[size] = _median_time(lambda m=m: update(rehearsal, m), repeats)
     # both candidates, the gate keeping the better (update "best"; gate on, without its closed-loop drives)
-    both = Updater(
-        policy, memory, replace(lifelong, update="best", use_gate=True), torch.Generator().manual_seed(1)
-    )
-    t0 = time.perf_counter()
-    both.update(data)
-    t_best = time.perf_counter() - t0
+    t_best = _median_time(lambda: update(replace(lifelong, update="best", use_gate=True)), repeats)
     # IL retraining on all data, timed until its validation loss reaches the LLPL candidate's loss on the
     # very same validation blocks (the split is reproduced from the same generator seed)
     everything = Samples.concat([demo, Samples(data.s, data.delta, data.t + demo.t[-1] + 1.0, data.meta)])
