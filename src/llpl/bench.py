@@ -247,8 +247,9 @@ def bench_update(config: BenchConfig) -> dict:
 
     # like every figure here, after a warm-up: the first update of a process took 1.05-1.25 s where the
     # same update repeated took 0.73-0.92 s (torch's first calls)
-    t_llpl = _median_time(lambda: update(lifelong), repeats)
-    result = update(lifelong)  # the candidate the IL retraining is measured against
+    results = []  # every repeat's (all the same: same state and seed); the IL retraining needs its policy
+    t_llpl = _median_time(lambda: results.append(update(lifelong)), repeats)
+    result = results[-1]
     candidate = result.policy
     # the same update trained by rehearsal (LifelongConfig.update): eq. (8) on the memory plus the kept data;
     # each epoch passes over all of M, so it is timed on a memory four times larger too

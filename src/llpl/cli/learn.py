@@ -106,8 +106,8 @@ def update_line(u: dict) -> str:
     epoch = ""
     if u.get("update") in ("agem", "rehearsal") and "best_epoch" in fit and fit.get("epochs"):
         epoch = f"{u['update']} epoch {fit['best_epoch']} of {fit['epochs']}, "
-    return (f"  update: screened {u.get('screened', 0)}, kept {u.get('kept', 0)}, memory "
-            f"{u.get('memory_size', '?')}, {epoch}{u.get('seconds', 0.0):.2f} s; {gate}")  # fmt: skip
+    return (f"  update: screened {u['screened']}, kept {u['kept']}, memory {u['memory_size']}, {epoch}"
+            f"{u['seconds']:.2f} s; {gate}")  # fmt: skip
 
 
 @app.command()

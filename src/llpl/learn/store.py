@@ -168,8 +168,8 @@ class KnowledgeStore:
         # root passes os.access whatever the mode bits say: a folder or database with no write bit at all
         # is read-only by intent, so it is refused for everyone unless opened `readonly`
         protected = [p for p in (self.folder, self.path) if p.exists() and not p.stat().st_mode & 0o222]
-        writable = not protected and os.access(self.folder, os.W_OK)
-        writable = writable and not (self.path.exists() and not os.access(self.path, os.W_OK))
+        writable = (not protected and os.access(self.folder, os.W_OK)
+                    and (not self.path.exists() or os.access(self.path, os.W_OK)))  # fmt: skip
         if not (writable or readonly):
             raise StoreError(
                 f"knowledge store folder {self.folder} is read-only: a store needs write access to the "
