@@ -231,15 +231,33 @@ def test_prepare_caches_the_initial_policy_per_seed(cache):
 
 def test_dlc_revisits_runs_the_scheme_its_lifelong_config_names(cache):
     cfg = dlc_revisits.RevisitConfig(
-        setup=TINY, revisits=1, perturbation_length=40.0, ceiling_drives=0,
+        setup=TINY, revisits=1, perturbation_length=40.0, ceiling_drives=0, other_speeds=(),
         lifelong=replace(SHORT_DRIVES, method="lll"),
     )  # fmt: skip
     r = dlc_revisits.run(cfg, seeds=(0,), cache=cache)
     assert r["method"] == "lll" and r["per_seed"][0]["drives"][0]["update"]["method"] == "lll"
+    assert r["summary"]["other_speeds"] == {}  # none asked for: no drives, no table
+    from llpl.report.tables import dlc_other_speeds
+
+    assert dlc_other_speeds(r) is None
     from llpl.report.tables import dlc_revisits as revisit_table
 
     assert "LLL by A-GEM" in revisit_table(r)["title"]  # the report names the scheme that ran
     assert "LLL by A-GEM or rehearsal, the gate's pick" in revisit_table({**r, "update": "best"})["title"]
+
+
+def test_other_speeds_of_one_policy_change_nothing(cache):
+    from llpl.sim.rollout import SimConfig
+
+    cfg = dlc_revisits.RevisitConfig(setup=TINY, other_speeds=(8.0, 15.0))
+    p = common.prepare(TINY, 0, cache).policy
+    out = dlc_revisits.away(p, p, TINY.load_vehicle(), SimConfig(model=TINY.model), cfg, seed=0)
+    assert list(out) == ["8", "15"]
+    assert all(o["change"] == 0 and o["initial"] == o["final"] > 0 for o in out.values())
+    # each speed is its own drive of the scenario
+    assert out["8"]["initial"] != out["15"]["initial"]
+    with pytest.raises(ValueError, match="other_speeds"):
+        dlc_revisits.RevisitConfig(other_speeds=(0.0,))
 
 
 def test_dlc_revisits_miniature(cache, tmp_path):
@@ -249,8 +267,15 @@ def test_dlc_revisits_miniature(cache, tmp_path):
         perturbation_length=40.0,
         ceiling_drives=2,
         lifelong=SHORT_DRIVES,
+        other_speeds=(8.0,),
     )
     r = _json_round_trip(dlc_revisits.run(cfg, seeds=(0,), cache=cache))
+    # away from the learned speed: the initial and the final policy drove the scenario at 8 m/s
+    far = r["per_seed"][0]["other_speeds"]["8"]
+    assert far["initial"] > 0 and far["final"] > 0
+    assert far["change"] == pytest.approx(100 * (far["final"] / far["initial"] - 1))
+    assert r["summary"]["other_speeds"]["8"]["change"]["n"] == 1
+    assert r["summary"]["other_speeds"]["8"]["worse"] == int(far["change"] > 0)
     top = r["per_seed"][0]["ceiling"]
     # the ceiling learned from the demonstration plus two drives of the scenario, and drove it
     assert top["drives"] == 2 and top["scenario_samples"] > 0

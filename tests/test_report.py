@@ -54,6 +54,17 @@ def test_the_settling_distance_says_how_many_seeds_settled():
     assert rows["revisit 1"][4] == "31 [30, 32]"
 
 
+def test_other_speeds_table_counts_seeds_worse_and_completed():
+    spread = lambda *v: {"n": len(v), "median": sorted(v)[len(v) // 2], "min": min(v), "max": max(v)}  # noqa: E731
+    o = {"initial": spread(0.009, 0.0095), "final": spread(0.011, 0.0094), "change": spread(22.0, -1.1),
+         "worse": 1, "completed": 2}  # fmt: skip
+    result = {"summary": {"other_speeds": {"8": o}}, "seeds": [0, 1]}
+    t = tables.dlc_other_speeds(result)
+    assert t["rows"][0][0] == "8 m/s" and t["rows"][0][4:] == ["1 of 2", "2 of 2"]
+    assert "2 seeds" in t["title"]
+    assert tables.dlc_other_speeds({"summary": {}, "seeds": [0]}) is None  # results from before the field
+
+
 def test_markdown_table_escapes_cell_separators():
     md = tables.markdown(tables.table("T", ["a", "b"], [["x|y", "1"]]))
     assert "| x\\|y | 1 |" in md and md.count("\n") == 5

@@ -15,6 +15,11 @@ lifelong updates have, and `share_of_ceiling` how much of it the 2nd revisit too
 scale that stays meaningful where the ceiling itself is far from the paper's -66.76 %). `inverse_residual`
 is the incumbent's RMS steering error on its own execution data (the gate's held-out set), the signal an
 update learns from.
+
+Away from the learned speed (the paper's "without forgetting"): after the last revisit the initial and the
+final policy each drive the scenario at `other_speeds`, speeds the updates did not drive, and `other_speeds`
+in the results holds the final policy's change against the initial one's there (positive: worse). The
+revisits' own drives measure only what the updates gained at the speed they learned at.
 """
 
 from __future__ import annotations
@@ -68,8 +73,14 @@ class RevisitConfig:
     perturbation_length: float = 120.0  # straight road of the convergence test [m]
     settle_band: float = 0.1  # |e_lat| below which the vehicle counts as converged [m]
     ceiling_drives: int = 5  # drives of the test scenario for the ceiling policy (0: no ceiling)
+    # after the revisits, the initial and final policy drive the scenario at these speeds too [m/s]: one below
+    # the test speed that neither demonstration cruises at, and two cruise speeds of both demonstrations (what
+    # the initial memory holds). Only with a constant `speed`; () for none.
+    other_speeds: tuple[float, ...] = (8.0, 15.0, 20.0)
 
     def __post_init__(self):
+        if not all(v > 0 for v in self.other_speeds):
+            raise ValueError(f"other_speeds must be positive [m/s], got {self.other_speeds}")
         if not 0 <= self.ceiling_drives <= len(CEILING_DRIVES):
             raise ValueError(
                 f"ceiling_drives must be in [0, {len(CEILING_DRIVES)}], got {self.ceiling_drives}"
@@ -117,6 +128,29 @@ def ceiling(prepared, setup, path, vehicle, sim_config, config: RevisitConfig, s
     }
 
 
+def away(initial, final, vehicle, sim_config, config: RevisitConfig, seed: int) -> dict:
+    """The initial and the final policy drive the scenario at each of `other_speeds`: {speed: {"initial",
+    "final" (mean |e_lat| over `section` [m]), "change" [%], "completed": both drives completed}}."""
+    from llpl.policy.controller import PolicyController
+    from llpl.track import load_track
+
+    out = {}
+    for v in config.other_speeds:
+        path = load_track(config.track, v)
+        r = [rollout(path, vehicle, PolicyController(p, vehicle), sim_config, seed=seed)
+             for p in (initial, final)]  # fmt: skip
+        lat = [section_metrics(x.metrics, config.section)["lateral_mean_abs"] for x in r]
+        out[f"{v:g}"] = {"initial": lat[0], "final": lat[1], "change": reduction(lat[1], lat[0]),
+                         "completed": all(x.completed for x in r)}  # fmt: skip
+    return out
+
+
+def _away_summary(rows: list[dict]) -> dict:
+    """`away`'s drives at one speed over the seeds: spreads, and how many seeds were worse and completed."""
+    out = {key: spread(r[key] for r in rows) for key in ("initial", "final", "change")}
+    return out | {"worse": sum(r["change"] > 0 for r in rows), "completed": sum(r["completed"] for r in rows)}
+
+
 def run(config: RevisitConfig = RevisitConfig(), seeds=(0,), cache=None, progress: Progress = None) -> dict:
     from llpl.sim.rollout import SimConfig
     from llpl.track import load_track
@@ -126,7 +160,8 @@ def run(config: RevisitConfig = RevisitConfig(), seeds=(0,), cache=None, progres
     path = load_track(config.track, config.speed)
     sim = SimConfig(model=setup.model)
     per_seed = []
-    total = len(seeds) * (config.revisits + 1 + bool(config.ceiling_drives))
+    far = bool(config.other_speeds) and config.speed is not None  # drive the scenario at other speeds too
+    total = len(seeds) * (config.revisits + 1 + bool(config.ceiling_drives) + far)
     done = 0
     for seed in seeds:
         prepared = prepare(setup, seed, cache)
@@ -159,6 +194,11 @@ def run(config: RevisitConfig = RevisitConfig(), seeds=(0,), cache=None, progres
             done += 1
             if progress:
                 progress(done / total)
+        other = away(prepared.policy, updater.policy, vehicle, sim, config, seed) if far else {}
+        if far:
+            done += 1
+            if progress:
+                progress(done / total)
         room = reduction(top["metrics"]["lateral_mean_abs"], lat[0]) if top else math.nan
         gained = reduction(lat[-1], lat[0])
         per_seed.append(
@@ -171,6 +211,7 @@ def run(config: RevisitConfig = RevisitConfig(), seeds=(0,), cache=None, progres
                 "reduction_last_vs_initial": gained,
                 "reduction_last_vs_previous": reduction(lat[-1], lat[-2]) if len(lat) > 1 else float("nan"),
                 "heading_reduction_last_vs_initial": reduction(head[-1], head[0]),
+                "other_speeds": other,
             }
         )
     labels = [d["label"] for d in per_seed[0]["drives"]]
@@ -198,6 +239,9 @@ def run(config: RevisitConfig = RevisitConfig(), seeds=(0,), cache=None, progres
                 s["drives"][i]["update"]["inverse_residual"] for s in per_seed if s["drives"][i]["update"]
             )
             for i, lab in enumerate(labels[:-1])
+        },
+        "other_speeds": {
+            v: _away_summary([s["other_speeds"][v] for s in per_seed]) for v in per_seed[0]["other_speeds"]
         },
         "completed": sum(all(d["completed"] for d in s["drives"]) for s in per_seed),
         "updates_accepted": sum(

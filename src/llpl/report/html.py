@@ -58,7 +58,7 @@ def _tables(name: str, result: dict) -> list[dict]:
 
     kind = result.get("name", name)
     if kind == "dlc_revisits":
-        return [T.dlc_revisits(result)]
+        return [t for t in (T.dlc_revisits(result), T.dlc_other_speeds(result)) if t is not None]
     if kind == "robustness":
         return [T.robustness(result)]
     if kind == "six_epochs":

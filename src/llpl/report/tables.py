@@ -162,6 +162,26 @@ def dlc_revisits(result: dict) -> dict:
     )
 
 
+def dlc_other_speeds(result: dict) -> dict | None:
+    """The initial and the final policy at speeds the updates did not drive (None: not measured)."""
+    other = result["summary"].get("other_speeds")  # results from before the field lack it
+    if not other:
+        return None
+    seeds = len(result["seeds"])
+    rows = [
+        [f"{v} m/s", med(o["initial"]), med(o["final"]), med(o["change"], 3), f"{o['worse']} of {seeds}",
+         f"{o['completed']} of {seeds}"]
+        for v, o in other.items()
+    ]  # fmt: skip
+    return table(
+        f"Away from the learned speed: the scenario driven by the initial and the final policy at speeds the "
+        f"updates did not drive ({over_seeds(result)})",
+        ["speed", "initial: mean |e_lat| [m]", "final: mean |e_lat| [m]", "final vs initial [%]",
+         "seeds worse", "seeds completed both"],
+        rows,
+    )  # fmt: skip
+
+
 def robustness(result: dict) -> dict:
     n = len(result["seeds"])
     rows = []
