@@ -19,7 +19,8 @@ update learns from.
 Away from the learned speed (the paper's "without forgetting"): after the last revisit the initial and the
 final policy each drive the scenario at `other_speeds`, speeds the updates did not drive, and `other_speeds`
 in the results holds the final policy's change against the initial one's there (positive: worse). The
-revisits' own drives measure only what the updates gained at the speed they learned at.
+revisits' own drives measure only what the updates gained at the speed they learned at; these measure
+what they cost elsewhere.
 """
 
 from __future__ import annotations
@@ -73,10 +74,11 @@ class RevisitConfig:
     perturbation_length: float = 120.0  # straight road of the convergence test [m]
     settle_band: float = 0.1  # |e_lat| below which the vehicle counts as converged [m]
     ceiling_drives: int = 5  # drives of the test scenario for the ceiling policy (0: no ceiling)
-    # after the revisits, the initial and final policy drive the scenario at these speeds too [m/s]: one below
-    # the test speed that neither demonstration cruises at, and two cruise speeds of both demonstrations (what
-    # the initial memory holds). Only with a constant `speed`; () for none.
-    other_speeds: tuple[float, ...] = (8.0, 15.0, 20.0)
+    # after the revisits, the initial and final policy drive the scenario at these speeds too [m/s]: 8 m/s, a
+    # cruise speed of neither demonstration; 10, one of the paper's; 15, one of both (what the initial memory
+    # holds). Not 20: there the DLC asks 8.5 m/s^2, beyond the demonstrator's comfort bound (5.5 m/s^2,
+    # reached at 15), so it tests extrapolation, not memory. Only with a constant `speed`; () for none.
+    other_speeds: tuple[float, ...] = (8.0, 10.0, 15.0)
 
     def __post_init__(self):
         if not all(v > 0 for v in self.other_speeds):
