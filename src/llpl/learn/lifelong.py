@@ -103,8 +103,12 @@ class LifelongConfig:
     # gate's closed-loop check there -0.5 % against -6.0 %: it fits the noise too, so A-GEM stays the default.
     # "best" (the same seeds, 50 A-GEM epochs, `llpl reproduce --only dlc_gap --seeds 5 --update best`):
     # -30.5 % [-35, -20], 9 of 10 accepted, all rehearsal's (30 epochs: -23.8 %); field logs -5.4 % [-38, +12]
-    # (12 of 36, 30 epochs), at the cost of both trainings.
-    # docs/results.md, "Rehearsal in every experiment"
+    # (12 of 36, 30 epochs), at the cost of both trainings. Those figures are with the gate that re-drove
+    # the plant itself. With the single-track re-drive (a1ed5ef, `llpl reproduce --update ...`): the gap DLC
+    # rehearsal -26.6 % [-31, -20] (the same), best -23.8 % [-35, -19], A-GEM -6.1 % [-13, 0]; the field logs
+    # (6 seeds) rehearsal -0.8 % and -4.4 % on the held-out path against A-GEM's -6.2 % and +1.6 %, so the
+    # case against rehearsal is open again; A-GEM stays the default until a whole run decides it.
+    # docs/results.md, "Rehearsal in every experiment" and "The synthetic field logs"
     update: str = "agem"
     # the schedule of update = "rehearsal": eq. (8) on the memory plus the kept data, from the incumbent
     rehearsal: ILConfig = field(
