@@ -196,8 +196,9 @@ def run(config: RevisitConfig = RevisitConfig(), seeds=(0,), cache=None, progres
             done += 1
             if progress:
                 progress(done / total)
-        other = away(prepared.policy, updater.policy, vehicle, sim, config, seed) if far else {}
+        other = {}
         if far:
+            other = away(prepared.policy, updater.policy, vehicle, sim, config, seed)
             done += 1
             if progress:
                 progress(done / total)
