@@ -75,8 +75,9 @@ def test_bench_table_prints_every_update_figure_from_the_json_it_wrote():
 
     from llpl.cli.bench import bench_table
 
-    update = {"incremental_seconds": 16.0, "llpl_update_s": 0.4, "memory_samples": 5000,
-              "rehearsal_update_s": 0.6, "rehearsal_update_s_by_memory": {5000: 0.6, 20000: 2.1},
+    update = {"incremental_seconds": 16.0, "update": "rehearsal", "llpl_update_s": 0.6,
+              "memory_samples": 5000, "agem_update_s": 0.4,
+              "rehearsal_update_s_by_memory": {5000: 0.6, 20000: 2.1},
               "best_update_s": 1.1, "il_reached_llpl_loss": True, "il_retrain_s": 50.0,
               "ratio_il_over_llpl": 125.0}  # fmt: skip
     for r in ({"update": update}, json.loads(json.dumps({"update": update}))):  # in memory, and read back
@@ -84,6 +85,8 @@ def test_bench_table_prints_every_update_figure_from_the_json_it_wrote():
         console.print(bench_table(r))
         cells = [ln.split("│") for ln in console.export_text().splitlines() if ln.count("│") == 4]
         lines = {c[1].strip(): c[2].strip() for c in cells}
+        assert lines["LLPL update on 16 s of data (rehearsal)"] == "0.60 s"
+        assert lines["the same by A-GEM (--update agem, the paper's)"] == "0.40 s"
         assert lines["rehearsal with a memory of 20,000"] == "2.10 s"
         assert (
             lines["both, the gate keeping one (--update best)"] == "1.10 s" and lines["IL / LLPL"] == "125x"

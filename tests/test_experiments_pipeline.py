@@ -242,7 +242,7 @@ def test_dlc_revisits_runs_the_scheme_its_lifelong_config_names(cache):
     assert dlc_other_speeds(r) is None
     from llpl.report.tables import dlc_revisits as revisit_table
 
-    assert "LLL by A-GEM" in revisit_table(r)["title"]  # the report names the scheme that ran
+    assert "LLL by rehearsal" in revisit_table(r)["title"]  # the report names the scheme that ran
     assert "LLL by A-GEM or rehearsal, the gate's pick" in revisit_table({**r, "update": "best"})["title"]
 
 
@@ -291,8 +291,9 @@ def test_dlc_revisits_miniature(cache, tmp_path):
     assert r["labels"] == ["initial", "revisit 1"]
     d0 = r["per_seed"][0]["drives"][0]
     assert r["method"] == "llpl" and d0["update"]["method"] == "llpl"
-    # which A-GEM epoch the update kept (0: none improved) of how many it ran
-    assert 0 <= d0["update"]["best_epoch"] <= d0["update"]["epochs_run"] == SHORT_DRIVES.agem.epochs
+    # which epoch the update kept (0: none improved) of how many it ran: rehearsal's schedule, the default
+    assert d0["update"]["update"] == "rehearsal"
+    assert 0 <= d0["update"]["best_epoch"] <= d0["update"]["epochs_run"] == SHORT_DRIVES.rehearsal.max_epochs
     assert d0["update"]["screened"] > 0 and set(d0["convergence"]) >= {
         "settling_distance",
         "overshoot",
@@ -383,7 +384,7 @@ def test_the_gap_variants_are_their_experiments_with_a_15_20_demonstration():
 
 
 def test_six_epochs_miniature(cache, tmp_path):
-    # update "best" needs the gate to choose: the ungated LLL lineage trains A-GEM's candidate alone
+    # the gated LLPL lineage trains both candidates; the ungated LLL lineage is the paper's: A-GEM alone
     cfg = six_epochs.SixEpochConfig(setup=TINY, iterations=2, il_retrain=ILConfig(max_epochs=2, stride=8),
                                     lifelong=replace(SHORT_DRIVES, update="best"))  # fmt: skip
     r = _json_round_trip(six_epochs.run(cfg, seeds=(0,), cache=cache))
@@ -507,10 +508,10 @@ def test_the_update_option_reaches_every_lifelong_lineage_and_refuses_unknown_on
     from llpl.cli import app
     from llpl.experiments import configs
 
-    cfgs = configs(update="rehearsal")
+    cfgs = configs(update="agem")
     lineages = {n: c.lifelong.update for n, c in cfgs.items() if hasattr(c, "lifelong")}
-    assert len(lineages) == len(cfgs) - 1 and set(lineages.values()) == {"rehearsal"}  # all but robustness
-    assert {c.lifelong.update for c in configs().values() if hasattr(c, "lifelong")} == {"agem"}
+    assert len(lineages) == len(cfgs) - 1 and set(lineages.values()) == {"agem"}  # all but robustness
+    assert {c.lifelong.update for c in configs().values() if hasattr(c, "lifelong")} == {"rehearsal"}
     r = CliRunner().invoke(app, ["reproduce", "--only", "dlc_revisits", "--update", "replay"])
     assert r.exit_code == 2 and "--update must be one of agem, rehearsal" in r.output
 
@@ -525,6 +526,9 @@ def test_reproduce_without_the_gate_runs_every_lineage_as_the_paper_s_algorithm_
     assert len(lineages) == len(configs()) - 1  # all but robustness
     assert all(not c.use_gate and not c.select_epoch and c.update == "agem" for c in lineages)
     assert all(c.lifelong.use_gate for c in configs().values() if hasattr(c, "lifelong"))
+    # an update given with --no-gate is that update, ungated; the paper's baselines stay A-GEM (as_in_the_paper)
+    ungated = [c.lifelong for c in configs(update="rehearsal", gate=False).values() if hasattr(c, "lifelong")]
+    assert all(not c.use_gate and c.update == "rehearsal" for c in ungated)
     with pytest.raises(ValueError, match="needs the gate"):
         configs(update="best", gate=False)
     r = CliRunner().invoke(app, ["reproduce", "--only", "dlc_revisits", "--update", "best", "--no-gate"])

@@ -238,7 +238,7 @@ def bench_update(config: BenchConfig) -> dict:
     data = samples_from_log(driven.log)
     data = data.subset(data.t <= data.t[0] + 16.0)
     memory = initial_memory(demo, min(5_000, len(demo)), np.random.default_rng(config.seed))
-    lifelong = LifelongConfig(method="llpl", use_gate=False)
+    lifelong = LifelongConfig(method="llpl", use_gate=False)  # the default update (rehearsal)
     repeats = min(config.repeats, UPDATE_REPEATS)
 
     def update(settings, m=memory):  # one whole update from the same state: a fresh Updater each time
@@ -251,11 +251,12 @@ def bench_update(config: BenchConfig) -> dict:
     t_llpl = _median_time(lambda: results.append(update(lifelong)), repeats)
     result = results[-1]
     candidate = result.policy
-    # the same update trained by rehearsal (LifelongConfig.update): eq. (8) on the memory plus the kept data;
-    # each epoch passes over all of M, so it is timed on a memory four times larger too
+    # the paper's update, A-GEM (eq. 9-11): the memory only constrains the step
+    t_agem = _median_time(lambda: update(replace(lifelong, update="agem")), repeats)
+    # rehearsal passes over all of M each epoch, so it is timed on a memory four times larger too
     rehearsal = replace(lifelong, update="rehearsal")
-    t_rehearsal = {}
-    for size in sorted({len(memory), min(4 * len(memory), len(demo))}):
+    t_rehearsal = {len(memory): t_llpl} if lifelong.update == "rehearsal" else {}
+    for size in sorted({len(memory), min(4 * len(memory), len(demo))} - set(t_rehearsal)):
         m = memory if size == len(memory) else initial_memory(demo, size, np.random.default_rng(config.seed))
         t_rehearsal[size] = _median_time(lambda m=m: update(rehearsal, m), repeats)
     # both candidates, the gate keeping the better (update "best"; gate on, without its closed-loop drives)
@@ -274,8 +275,10 @@ def bench_update(config: BenchConfig) -> dict:
     return {
         "incremental_seconds": float(data.t[-1] - data.t[0]),
         "incremental_samples": len(data),
+        "update": lifelong.update,
         "llpl_update_s": t_llpl,
         "llpl_kept": result.record.get("kept"),
+        "agem_update_s": t_agem,
         "memory_samples": len(memory),
         "rehearsal_update_s": t_rehearsal[len(memory)],
         "rehearsal_update_s_by_memory": t_rehearsal,
@@ -286,7 +289,7 @@ def bench_update(config: BenchConfig) -> dict:
         "validation_mse": {"llpl_candidate": target, "il_best": stats["val_mse"]},
         "ratio_il_over_llpl": t_il / t_llpl,
         "demonstration_samples": len(demo),
-        "targets": {"llpl_update_s_max": 1.0, "rehearsal_update_s_max": 1.0, "ratio_il_over_llpl_min": 100.0},
+        "targets": {"llpl_update_s_max": 1.0, "agem_update_s_max": 1.0, "ratio_il_over_llpl_min": 100.0},
     }
 
 

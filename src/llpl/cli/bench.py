@@ -58,9 +58,8 @@ def bench_table(r: dict) -> Table:
     if "update" in r:
         u = r["update"]
         seconds = u["incremental_seconds"]
-        row(f"LLPL update on {seconds:.0f} s of data", f"{u['llpl_update_s']:.2f} s", "< 1 s")
-        if "rehearsal_update_s" in u:
-            row("  the same by rehearsal (--update rehearsal)", f"{u['rehearsal_update_s']:.2f} s", "< 1 s")
+        row(f"LLPL update on {seconds:.0f} s of data ({u['update']})", f"{u['llpl_update_s']:.2f} s", "< 1 s")
+        row("  the same by A-GEM (--update agem, the paper's)", f"{u['agem_update_s']:.2f} s", "< 1 s")
         for size, took in u.get("rehearsal_update_s_by_memory", {}).items():
             if int(size) != u.get("memory_samples"):
                 row(f"  rehearsal with a memory of {int(size):,}", f"{took:.2f} s")

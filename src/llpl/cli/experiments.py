@@ -65,11 +65,14 @@ def reproduce(
     ),
     update: str = typer.Option(
         None,
-        help="how the lifelong updates train a candidate: agem (the paper's, default), rehearsal "
-        "(eq. 8 on the memory plus the new data) or best (both; the gate keeps the better)",
+        help="how the lifelong updates train a candidate: rehearsal (default: eq. 8 on the memory plus the "
+        "new data), agem (the paper's) or best (both; the gate keeps the better); the paper's baselines "
+        "always run A-GEM",
     ),
     gate: bool = typer.Option(
-        True, help="the update gate; --no-gate runs every lineage as the paper's Algorithm 1, without it"
+        True,
+        help="the update gate; --no-gate runs every lineage as the paper's Algorithm 1 (A-GEM, no gate; "
+        "with --update: that update, ungated)",
     ),
 ):
     """The main job: every experiment of the paper's section IV, measured; writes OUT/report.html and .md."""

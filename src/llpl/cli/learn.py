@@ -177,10 +177,12 @@ def evolve(
     ctx: typer.Context,
     policy: FsPath = typer.Option(..., help="a policy file (then --logs is needed) or a knowledge store"),
     track: str = typer.Option("dlc", help=cli.TRACK_HELP),
-    method: str = typer.Option("llpl", help="llpl (knowledge evaluation + A-GEM), lll (A-GEM), il"),
+    method: str = typer.Option(
+        "llpl", help="llpl (knowledge evaluation), lll (a random 10 % memory, no evaluation), il (retraining)"
+    ),
     update: str = typer.Option(
-        "agem",
-        help="how llpl and lll train a candidate: agem (the paper's), rehearsal (eq. 8 on memory + new) "
+        "rehearsal",
+        help="how llpl and lll train a candidate: rehearsal (eq. 8 on memory + new), agem (the paper's) "
         "or best (both; the gate keeps the one that re-drives the stretch best)",
     ),
     iterations: int = typer.Option(2, help="revisits after the initial drive"),
@@ -189,7 +191,9 @@ def evolve(
     vehicle: VehicleName = typer.Option(VehicleName.bmw_320i),
     model: ModelName = typer.Option(ModelName.mb),
     speed: float = typer.Option(None, help="constant speed [m/s] instead of the track's profile"),
-    gate: bool = typer.Option(True, help="gate every update (off: the paper's Algorithm 1 as written)"),
+    gate: bool = typer.Option(
+        True, help="gate every update (off: every update taken, as in the paper's Algorithm 1)"
+    ),
     closed_loop: bool = typer.Option(True, help="the gate re-drives the track with the candidate"),
     seed: int = typer.Option(0),
     out: FsPath = typer.Option(

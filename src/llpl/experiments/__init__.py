@@ -24,8 +24,9 @@ from llpl.experiments import (
     robustness,
     six_epochs,
 )
-from llpl.experiments.common import Setup, as_in_the_paper, save_json, save_result, to_jsonable, versions
+from llpl.experiments.common import Setup, save_json, save_result, to_jsonable, versions
 from llpl.learn.imitation import ILConfig
+from llpl.learn.lifelong import as_in_the_paper
 
 # the gap variants: the same experiment from a demonstration at dlc_revisits.GAP_SPEEDS only (the test
 # speed outside its range), so that the updates have something to learn (docs/results.md says why)
@@ -53,8 +54,10 @@ def configs(
 ) -> dict:
     """The frozen config of every experiment at a scale. `setup` changes the vehicle/plant/demonstration,
     `track` the double-lane-change experiments' track (a CSV), `road` the sectioned road of experiments
-    3-4, `update` how every lifelong lineage trains its candidates (`LifelongConfig.update`); without
-    `gate` every lineage runs as the paper's Algorithm 1 (`common.as_in_the_paper`: no update gate)."""
+    3-4, `update` how the lifelong lineages train their candidates (`LifelongConfig.update`; the paper's
+    baselines, direct LLL and IL retraining, always run `learn.lifelong.as_in_the_paper`); without `gate`
+    every lineage runs as the paper's Algorithm 1 (`as_in_the_paper`: A-GEM, no update gate), with the
+    `update` given, if one is."""
     if scale not in SCALES:
         raise ValueError(f"scale must be one of {SCALES}, got {scale!r}")
     base = setup or Setup()
@@ -103,16 +106,16 @@ def configs(
             out["fixed_scenario"], section_fraction=1.0, iterations=20, ac_iterations=100
         )
         out["field_logs"] = replace(out["field_logs"], initial_minutes=36.0, updates=10)
-    if update is not None:
-        for name, cfg in out.items():
-            if hasattr(cfg, "lifelong"):
-                out[name] = replace(cfg, lifelong=replace(cfg.lifelong, update=update))
     if not gate:
         if update == "best":
             raise ValueError("update 'best' needs the gate: the gate chooses the candidate")
         for name, cfg in out.items():
             if hasattr(cfg, "lifelong"):
                 out[name] = replace(cfg, lifelong=as_in_the_paper(cfg.lifelong))
+    if update is not None:  # after the paper's settings: `--no-gate --update rehearsal` is rehearsal ungated
+        for name, cfg in out.items():
+            if hasattr(cfg, "lifelong"):
+                out[name] = replace(cfg, lifelong=replace(cfg.lifelong, update=update))
     for gap, source in GAP_VARIANTS.items():
         cfg = out[source]
         out[gap] = replace(cfg, setup=replace(cfg.setup, demo_speeds=dlc_revisits.GAP_SPEEDS))

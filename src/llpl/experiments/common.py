@@ -115,14 +115,6 @@ def lifelong_updater(prepared: Prepared, setup: Setup, method: str, lifelong=Non
     return Updater(prepared.policy.copy(), prepared.memory(setup), config, gen, demo=prepared.demo)
 
 
-def as_in_the_paper(lifelong):
-    """The settings of an ungated method, as the paper runs its baselines: no update gate, and A-GEM's
-    configured epochs without the epoch selection (which keeps an epoch only within the gate's memory bound,
-    a gate of its own); "best" needs the gate to choose, so A-GEM alone."""
-    update = "agem" if lifelong.update == "best" else lifelong.update
-    return replace(lifelong, use_gate=False, select_epoch=False, update=update)
-
-
 @dataclass
 class Drive:
     """One drive of a stretch and the update that followed it."""

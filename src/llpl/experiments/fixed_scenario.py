@@ -16,14 +16,13 @@ import torch
 from llpl.experiments.common import (
     Progress,
     Setup,
-    as_in_the_paper,
     drive_and_update,
     lifelong_updater,
     prepare,
     spread,
 )
 from llpl.experiments.curved_road import stretches
-from llpl.learn.lifelong import LifelongConfig
+from llpl.learn.lifelong import LifelongConfig, as_in_the_paper
 from llpl.sim.rollout import rollout
 
 NAME = "fixed_scenario"

@@ -16,7 +16,6 @@ from dataclasses import dataclass, field, replace
 from llpl.experiments.common import (
     Progress,
     Setup,
-    as_in_the_paper,
     drive_and_update,
     lifelong_updater,
     prepare,
@@ -24,7 +23,7 @@ from llpl.experiments.common import (
     spread,
 )
 from llpl.learn.imitation import ILConfig
-from llpl.learn.lifelong import LifelongConfig
+from llpl.learn.lifelong import LifelongConfig, as_in_the_paper
 
 NAME = "six_epochs"
 

@@ -1,5 +1,5 @@
 """The lifelong loop, Algorithm 1: drive, collect incremental data, evaluate it against the episodic memory,
-update with A-GEM, gate, persist, swap.
+update (by rehearsal, or A-GEM as the paper), gate, persist, swap.
 
 `LifelongController` wraps a `PolicyController`. Every control step it drives (Alg. 1 lines 5-6) and records
 what the sensors saw (line 7: speed, IMU yaw rate and the steering-angle sensor, the same streams a
@@ -9,11 +9,12 @@ as the demonstration, and `Updater.update` runs lines 9-12:
 
   - split the incremental data D_i by time blocks: `holdout_fraction` of it is held out for the gate
     (the candidate never trains on it);
-  - method "llpl": D_i* = screen(D_i, M) (eq. 12-13, `learn.knowledge`), A-GEM on D_i* against M
-    (eq. 9-11, 14-15, `learn.agem`), M <- update_memory(M, D_i*) (eq. 16-20);
+  - method "llpl": D_i* = screen(D_i, M) (eq. 12-13, `learn.knowledge`), the paper's A-GEM on D_i* against
+    M (eq. 9-11, 14-15, `learn.agem`), M <- update_memory(M, D_i*) (eq. 16-20);
   - method "lll" (the paper's direct LLL): A-GEM on all of D_i, M <- M + a random 10 % of D_i;
-  - with `update="rehearsal"` either of the two trains on M plus the kept data instead (eq. 8 from the
-    incumbent's weights), the memory trained on rather than only protected; with `update="best"` both
+  - with `update="rehearsal"` (the default) either of the two trains on M plus the kept data instead (eq. 8
+    from the incumbent's weights), the memory trained on rather than only protected; `update="agem"` is
+    the paper's A-GEM step, `as_in_the_paper` its whole scheme; with `update="best"` both
     candidates are trained, each goes to the gate, and the accepted one that re-drives the stretch best
     is kept (`_merit`);
   - method "il" (the paper's offline IL retraining): eq. (8) on the demonstration plus everything driven,
@@ -91,25 +92,18 @@ class LifelongConfig:
         default_factory=lambda: GateConfig(memory_rel_tol=0.25, memory_abs_tol=1e-6, slice_abs_tol=1e-5)
     )
     il: ILConfig = field(default_factory=ILConfig)  # the "il" scheme's retraining on all data (eq. 8)
-    # how "llpl" and "lll" train the candidate on the kept data: "agem" (the paper's eq. 9-11: the memory only
-    # constrains the step), "rehearsal" (eq. 8 on the memory plus the kept data, from the incumbent's weights,
-    # with Adam and the `rehearsal` schedule: the memory is trained on, not only protected) or "best" (both;
-    # the gate keeps the accepted one that re-drives the stretch best). Measured (experiments.dlc_revisits,
-    # 15/20 m/s demonstration, DLC at 12 m/s on MB, 5 seeds, 2nd revisit against the initial policy, median
-    # [min, max], with the gate): A-GEM (50 epochs) -7.0 % [-11.4, 0], 5 of 10 updates accepted (30 epochs:
-    # 0 % [-12, 0], 3 of 10); rehearsal -26 % [-30, -21], 7 of 10, 0.5-0.7 s per update; IL retraining -23 %
-    # [-32, -19] at 30-71 s. With the paper's demonstration (nothing to learn) rehearsal -0.4 % [-0.7, 0]. On
-    # the noisy synthetic field logs (6 seeds, LLPL vs IL-only) +10.3 % against A-GEM's -0.9 %, and with the
-    # gate's closed-loop check there -0.5 % against -6.0 %: it fits the noise too, so A-GEM stays the default.
-    # "best" (the same seeds, 50 A-GEM epochs, `llpl reproduce --only dlc_gap --seeds 5 --update best`):
-    # -30.5 % [-35, -20], 9 of 10 accepted, all rehearsal's (30 epochs: -23.8 %); field logs -5.4 % [-38, +12]
-    # (12 of 36, 30 epochs), at the cost of both trainings. Those figures are with the gate that re-drove
-    # the plant itself. With the single-track re-drive (a1ed5ef, `llpl reproduce --update ...`): the gap DLC
-    # rehearsal -26.6 % [-31, -20] (the same), best -23.8 % [-35, -19], A-GEM -6.1 % [-13, 0]; the field logs
-    # (6 seeds) rehearsal -0.8 % and -4.4 % on the held-out path against A-GEM's -6.2 % and +1.6 %, so the
-    # case against rehearsal is open again; A-GEM stays the default until a whole run decides it.
-    # docs/results.md, "Rehearsal in every experiment" and "The synthetic field logs"
-    update: str = "agem"
+    # how "llpl" and "lll" train the candidate on the kept data: "rehearsal" (the default: eq. 8 on the memory
+    # plus the kept data, from the incumbent's weights, with Adam and the `rehearsal` schedule: the memory is
+    # trained on, not only protected), "agem" (the paper's eq. 9-11: the memory only constrains the step) or
+    # "best" (both; the gate keeps the accepted one that re-drives the stretch best). Rehearsal is the
+    # default because, with the gate, it keeps what a drive teaches where A-GEM's gain is refused: the DLC
+    # from a 15/20 m/s demonstration (MB, 12 m/s, 5 seeds, 2nd revisit vs initial, `llpl reproduce --only
+    # dlc_gap --seeds 5 --update U`) rehearsal -26.6 % [-31, -20], 7 of 10 accepted, A-GEM -6.1 % [-13, 0],
+    # 3 of 10, best -23.8 %; the noisy field logs (6 seeds, held-out path vs IL-only) rehearsal -4.4 %
+    # [-35, +3.8], A-GEM +1.6 % [-14, +44]; the whole `llpl reproduce`: README. The paper's scheme as written
+    # is `as_in_the_paper` (the baselines and `--no-gate` run so). docs/results.md, "Rehearsal in every
+    # experiment" and "What the gate costs, and what it keeps out"
+    update: str = "rehearsal"
     # the schedule of update = "rehearsal": eq. (8) on the memory plus the kept data, from the incumbent
     rehearsal: ILConfig = field(
         default_factory=lambda: ILConfig(max_epochs=30, patience=30, block=2.0, monotone=0.0)
@@ -128,6 +122,14 @@ class LifelongConfig:
 
         if self.evaluate not in EVALUATORS:
             raise ValueError(f"evaluate must be one of {', '.join(EVALUATORS)}, got {self.evaluate!r}")
+
+
+def as_in_the_paper(config: LifelongConfig) -> LifelongConfig:
+    """The paper's Algorithm 1 as written: A-GEM (eq. 9-11) for its configured epochs without the epoch
+    selection (which keeps an epoch only within the gate's memory bound, a gate of its own), and no update
+    gate. The paper's baselines (direct LLL, IL retraining) run so, and `llpl reproduce --no-gate` runs
+    every lineage so."""
+    return replace(config, use_gate=False, select_epoch=False, update="agem")
 
 
 @dataclass

@@ -114,7 +114,7 @@ def _writer(mode: str, folder: str, seed: int, conn) -> None:
         from llpl.learn.lifelong import LifelongConfig, Updater, open_lineage
 
         store, policy = open_lineage(folder)
-        cfg = LifelongConfig(method="llpl", agem=AgemConfig(epochs=10))
+        cfg = LifelongConfig(method="llpl", update="agem", agem=AgemConfig(epochs=10))  # a short update
         up = Updater(policy, store.memory(), cfg, torch.Generator().manual_seed(seed), store)
         i = 0
         while True:

@@ -16,6 +16,7 @@ import hashlib
 import json
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path as FsPath
 
 import numpy as np
@@ -100,13 +101,15 @@ def update_case(seed: int = 0, other: int = 1) -> dict:
         mem = initial_memory(demo, fraction=0.1, rng=np.random.default_rng(0))
         # without the gate the result is always the trained candidate (a rejection would hand back the
         # incumbent, identical for every seed); the gate's own determinism shows in the record
-        cfg = LifelongConfig(method="llpl", agem=AgemConfig(epochs=5), use_gate=False)
+        # the default update (rehearsal), cut to 5 epochs
+        short = replace(LifelongConfig().rehearsal, max_epochs=5, patience=5)
+        cfg = LifelongConfig(method="llpl", use_gate=False, agem=AgemConfig(epochs=5), rehearsal=short)
         up = Updater(policy.copy(), mem, cfg, torch.Generator().manual_seed(sd))
         res = up.update(data)
         rec = json.dumps(_strip_timing(res.record), sort_keys=True, default=str)
         out.append((res.policy.to_bytes(), memory_hash(up.memory), rec))
     return {
-        "what": "lifelong update (llpl: hold-out split, screening, A-GEM, memory)",
+        "what": "lifelong update (llpl: hold-out split, screening, rehearsal, memory)",
         "same_seed_identical": out[0] == out[1],
         "bytes": len(out[0][0]),
         "sha256": _sha(out[0][0])[:16],

@@ -117,7 +117,8 @@ def fault_trial(folder: FsPath, case: str, seed: int, config: FaultConfig = Faul
     store, policy = open_lineage(folder)
     before = _store_state(store)
     db_before = store.versions()[0]["sha256"]
-    cfg = LifelongConfig(method="llpl", agem=AgemConfig(epochs=config.agem_epochs))
+    # A-GEM: the faults are installed in its training step (`_faulty_training`); the gate judges either update
+    cfg = LifelongConfig(method="llpl", update="agem", agem=AgemConfig(epochs=config.agem_epochs))
     up = Updater(policy, store.memory(), cfg, torch.Generator().manual_seed(seed), store)
     data = arcs(config.samples, np.random.default_rng(1000 + seed), t0=100.0)
     n = policy.normaliser

@@ -106,7 +106,7 @@ def run_soak(config: SoakConfig = SoakConfig(), cache: FsPath | None = None, pro
         store.close()
         store, policy = open_lineage(FsPath(tmp) / "store")
         lifelong = LifelongConfig(method="llpl", t_update=config.t_update, update_at_sections=False,
-                                  agem=AgemConfig(epochs=config.agem_epochs))  # fmt: skip
+                                  update="agem", agem=AgemConfig(epochs=config.agem_epochs))  # fmt: skip
         updater = Updater(policy, store.memory(), lifelong, torch.Generator().manual_seed(config.seed), store)
         ctrl = LifelongController(PolicyController(policy, vehicle), updater, background=True)
         n_max = int(round(config.sim_seconds / PERIOD))
