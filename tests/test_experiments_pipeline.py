@@ -526,7 +526,7 @@ def test_reproduce_without_the_gate_runs_every_lineage_as_the_paper_s_algorithm_
     assert len(lineages) == len(configs()) - 1  # all but robustness
     assert all(not c.use_gate and not c.select_epoch and c.update == "agem" for c in lineages)
     assert all(c.lifelong.use_gate for c in configs().values() if hasattr(c, "lifelong"))
-    # an update given with --no-gate is that update, ungated; the paper's baselines stay A-GEM (as_in_the_paper)
+    # an update given with --no-gate is that update, ungated (the paper's baselines stay A-GEM)
     ungated = [c.lifelong for c in configs(update="rehearsal", gate=False).values() if hasattr(c, "lifelong")]
     assert all(not c.use_gate and c.update == "rehearsal" for c in ungated)
     with pytest.raises(ValueError, match="needs the gate"):

@@ -231,6 +231,15 @@ def test_a_matches_llpl_claim_counts_the_other_method_s_iterations_more_is_llpl_
     seed["methods"]["lll"]["matches_llpl_at"] = 12
     rows = {r["key"]: r for r in paper.compare({"fixed_scenario": result})}
     assert rows["fixed_lll_matches"]["status"] == "matches"
+    # LLPL reaching its own level later than the paper's 2nd iteration because it kept improving: said so,
+    # not blamed on the rejected updates
+    seed["methods"]["llpl"]["matches_llpl_at"] = 3
+    row = {r["key"]: r for r in paper.compare({"fixed_scenario": result})}["fixed_llpl_converges"]
+    assert row["status"] == "short" and "updates were rejected" not in row["sentence"]
+    assert (
+        "LLPL goes on improving after the paper's 2nd iteration: it ends at 0.0034 m RMSE, 0.68"
+        in row["sentence"]
+    )
 
 
 def test_reports_and_results_are_readable_as_a_plain_write_would_leave_them(tmp_path):

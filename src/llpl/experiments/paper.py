@@ -351,6 +351,13 @@ def _cause(d: dict, claim: Claim) -> str:
             sooner = f"{words} reaches LLPL's level sooner than in the paper (LLPL's advantage is smaller)"
             return f"{sooner}; {ends}."
         return ends + ", not within the tolerance of LLPL's level."
+    if claim.key == "fixed_llpl_converges" and d.get("llpl_improved") and "last_rmse" in d:
+        last, ratio = d["last_rmse"]["llpl"], d["llpl_ratio"]
+        return (
+            f"LLPL goes on improving after the paper's 2nd iteration: it ends at {last:.3g} m RMSE, "
+            f"{ratio:.2f} of its first drive's, and the iteration counted is the first within the "
+            "tolerance of that last level."
+        )
     if claim.key == "il_over_llpl_time":
         return (
             "our IL retraining uses a cut-down schedule to fit the time budget (six_epochs config "
