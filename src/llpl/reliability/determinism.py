@@ -88,7 +88,6 @@ def demonstration_case(folder: FsPath, seed: int = 0, other: int = 1, minutes: f
 def update_case(seed: int = 0, other: int = 1) -> dict:
     import torch
 
-    from llpl.learn.agem import AgemConfig
     from llpl.learn.knowledge import initial_memory
     from llpl.learn.lifelong import LifelongConfig, Updater
     from llpl.reliability.crash import arcs, memory_hash, rough_policy
@@ -103,7 +102,7 @@ def update_case(seed: int = 0, other: int = 1) -> dict:
         # incumbent, identical for every seed); the gate's own determinism shows in the record
         # the default update (rehearsal), cut to 5 epochs
         short = replace(LifelongConfig().rehearsal, max_epochs=5, patience=5)
-        cfg = LifelongConfig(method="llpl", use_gate=False, agem=AgemConfig(epochs=5), rehearsal=short)
+        cfg = LifelongConfig(method="llpl", use_gate=False, rehearsal=short)
         up = Updater(policy.copy(), mem, cfg, torch.Generator().manual_seed(sd))
         res = up.update(data)
         rec = json.dumps(_strip_timing(res.record), sort_keys=True, default=str)
