@@ -502,6 +502,23 @@ def test_reproduce_demo_speeds_option_sets_the_demonstration_and_refuses_bad_val
         assert r.exit_code != 0 and "--demo-speeds" in r.output
 
 
+def test_the_other_speeds_option_reaches_both_dlc_experiments_and_none_turns_the_drives_off():
+    from typer.testing import CliRunner
+
+    from llpl.cli import app
+    from llpl.experiments import configs
+
+    assert configs()["dlc_gap"].other_speeds == dlc_revisits.RevisitConfig().other_speeds
+    cfgs = configs(other_speeds=(9.0, 14.0))
+    assert cfgs["dlc_revisits"].other_speeds == cfgs["dlc_gap"].other_speeds == (9.0, 14.0)
+    assert configs(other_speeds=())["dlc_gap"].other_speeds == ()
+    for bad in ("fast", "10,-5", ","):
+        r = CliRunner().invoke(app, ["reproduce", "--only", "dlc_revisits", "--other-speeds", bad])
+        assert r.exit_code == 2 and "--other-speeds" in r.output, r.output
+    r = CliRunner().invoke(app, ["reproduce", "--only", "nope", "--other-speeds", "none"])
+    assert r.exit_code == 2 and "unknown experiment" in r.output  # 'none' itself was accepted
+
+
 def test_the_update_option_reaches_every_lifelong_lineage_and_refuses_unknown_ones():
     from typer.testing import CliRunner
 

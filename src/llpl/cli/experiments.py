@@ -13,6 +13,17 @@ from rich.markup import escape
 from llpl.cli import ModelName, VehicleName, _csv_list, _fail, app, console, progress_bar
 
 
+def _speeds(text: str, what: str) -> tuple[float, ...]:
+    """Comma-separated positive speeds [m/s] of the option --`what`."""
+    try:
+        speeds = tuple(float(v) for v in _csv_list(text, what))
+    except ValueError:
+        _fail(f"--{what} must be comma-separated speeds in m/s, got {text!r}")
+    if min(speeds) <= 0:
+        _fail(f"--{what} must be positive [m/s], got {text!r}")
+    return speeds
+
+
 def _setup(vehicle: str, model: str, demo_minutes: float | None, demo_speeds: str | None = None):
     from dataclasses import replace
 
@@ -22,13 +33,7 @@ def _setup(vehicle: str, model: str, demo_minutes: float | None, demo_speeds: st
     if demo_minutes:
         setup = replace(setup, demo_minutes=demo_minutes)
     if demo_speeds:
-        try:
-            speeds = tuple(float(v) for v in _csv_list(demo_speeds, "demo-speeds"))
-        except ValueError:
-            _fail(f"--demo-speeds must be comma-separated speeds in m/s, got {demo_speeds!r}")
-        if min(speeds) <= 0:
-            _fail(f"--demo-speeds must be positive [m/s], got {demo_speeds!r}")
-        setup = replace(setup, demo_speeds=speeds)
+        setup = replace(setup, demo_speeds=_speeds(demo_speeds, "demo-speeds"))
     return setup
 
 
@@ -63,6 +68,11 @@ def reproduce(
         help="cruise speeds of the synthetic demonstration, comma-separated [m/s] (default 5,10,15,20; "
         "dlc_gap and six_gap always use 15,20)",
     ),
+    other_speeds: str = typer.Option(
+        None,
+        help="speeds [m/s] at which dlc_revisits and dlc_gap also drive the initial and the final policy "
+        "after the revisits, comma-separated (default 8,10,15; none: no such drives)",
+    ),
     update: str = typer.Option(
         None,
         help="how the lifelong updates train a candidate: rehearsal (default: eq. 8 on the memory plus the "
@@ -91,6 +101,9 @@ def reproduce(
         _fail(f"--update must be one of {', '.join(UPDATES)}, got {update!r}")
     if update == "best" and not gate:
         _fail("--update best needs the gate: the gate chooses the candidate")
+    away = None
+    if other_speeds is not None:
+        away = () if other_speeds.strip().lower() == "none" else _speeds(other_speeds, "other-speeds")
     names = _csv_list(only, "only") if only else None
     bad = [x for x in names or () if x not in EXPERIMENTS]
     if bad:
@@ -119,6 +132,7 @@ def reproduce(
                 command=" ".join(["llpl", *sys.argv[1:]]),
                 update=update,
                 gate=gate,
+                other_speeds=away,
             )
         except (ValueError, FileNotFoundError) as exc:
             _fail(str(exc))

@@ -51,13 +51,15 @@ def configs(
     road: str | None = None,
     update: str | None = None,
     gate: bool = True,
+    other_speeds: tuple[float, ...] | None = None,
 ) -> dict:
     """The frozen config of every experiment at a scale. `setup` changes the vehicle/plant/demonstration,
     `track` the double-lane-change experiments' track (a CSV), `road` the sectioned road of experiments
     3-4, `update` how the lifelong lineages train their candidates (`LifelongConfig.update`; the paper's
     baselines, direct LLL and IL retraining, always run `learn.lifelong.as_in_the_paper`); without `gate`
     every lineage runs as the paper's Algorithm 1 (`as_in_the_paper`: A-GEM, no update gate), with the
-    `update` given, if one is."""
+    `update` given, if one is; `other_speeds` the speeds the DLC experiments drive away from the learned one
+    (`RevisitConfig.other_speeds`; () none)."""
     if scale not in SCALES:
         raise ValueError(f"scale must be one of {SCALES}, got {scale!r}")
     base = setup or Setup()
@@ -116,6 +118,8 @@ def configs(
         for name, cfg in out.items():
             if hasattr(cfg, "lifelong"):
                 out[name] = replace(cfg, lifelong=replace(cfg.lifelong, update=update))
+    if other_speeds is not None:
+        out["dlc_revisits"] = replace(out["dlc_revisits"], other_speeds=tuple(other_speeds))
     for gap, source in GAP_VARIANTS.items():
         cfg = out[source]
         out[gap] = replace(cfg, setup=replace(cfg.setup, demo_speeds=dlc_revisits.GAP_SPEEDS))
@@ -140,6 +144,7 @@ def reproduce(
     command: str = "",
     update: str | None = None,
     gate: bool = True,
+    other_speeds: tuple[float, ...] | None = None,
 ) -> dict:
     """Run the experiments, write out/<name>/{config,result}.json, out/results.json and the report.
     `progress(name)` returns the callback for that experiment's fraction done."""
@@ -147,7 +152,7 @@ def reproduce(
 
     out = FsPath(out)
     out.mkdir(parents=True, exist_ok=True)
-    cfgs = configs(scale, setup, track, road, update, gate)
+    cfgs = configs(scale, setup, track, road, update, gate, other_speeds)
     names = [n for n in EXPERIMENTS if only is None or n in only]
     unknown = [n for n in (only or ()) if n not in EXPERIMENTS]
     if unknown:
