@@ -294,6 +294,9 @@ def test_dlc_revisits_miniature(cache, tmp_path):
     # which epoch the update kept (0: none improved) of how many it ran: rehearsal's schedule, the default
     assert d0["update"]["update"] == "rehearsal"
     assert 0 <= d0["update"]["best_epoch"] <= d0["update"]["epochs_run"] == SHORT_DRIVES.rehearsal.max_epochs
+    # the gate's re-drive on its model, kept with the update: candidate and incumbent mean |e_lat|
+    if d0["update"]["rejected_by"] not in ("offline", "nothing_kept", "nothing_learned", "outputs"):
+        assert d0["update"]["gate_drive"]["candidate"] > 0 and d0["update"]["gate_drive"]["incumbent"] > 0
     assert d0["update"]["screened"] > 0 and set(d0["convergence"]) >= {
         "settling_distance",
         "overshoot",

@@ -202,6 +202,9 @@ def update_summary(record: dict | None) -> dict | None:
         out["candidates"] = record["candidates"]
     # the incumbent's RMS steering error [rad] on the held-out part of its own execution data
     out["inverse_residual"] = record.get("incumbent_residual")
+    loop = (record.get("gate") or {}).get("closed_loop")
+    if isinstance(loop, dict) and "candidate" in loop:  # the gate's re-drive on its model: mean |e_lat| [m]
+        out["gate_drive"] = {k: loop[k]["lateral_mean_abs"] for k in ("candidate", "incumbent")}
     fit = record.get("fit") or {}
     # the epoch kept (0: none improved) and how many ran (rehearsal's schedule may stop early)
     if "best_epoch" in fit:
