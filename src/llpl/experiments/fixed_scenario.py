@@ -38,7 +38,7 @@ class FixedScenarioConfig:
     iterations: int = 10  # drives for llpl and lll
     ac_iterations: int = 30  # drives for the actor-critic (paper: about 100)
     methods: tuple[str, ...] = METHODS
-    # methods whose updates pass the update gate; the paper's direct LLL has none (`common.as_in_the_paper`)
+    # methods whose updates pass the update gate; the paper's direct LLL has none (`as_in_the_paper`)
     gated: tuple[str, ...] = ("llpl",)
     closed_loop: bool = True  # the gate's closed-loop check (gated methods only)
     lifelong: LifelongConfig = field(default_factory=LifelongConfig)

@@ -37,7 +37,7 @@ class SixEpochConfig:
     iterations: int = 6  # drives per method (paper: six)
     methods: tuple[str, ...] = ("il", "lll", "llpl")
     gated: tuple[str, ...] = ("llpl",)  # methods whose updates pass the update gate (the paper's baselines
-    # have none: IL retrains, direct LLL takes every update; `common.as_in_the_paper`)
+    # have none: IL retrains, direct LLL takes every update; `learn.lifelong.as_in_the_paper`)
     closed_loop: bool = True  # the gate's closed-loop check (gated methods only)
     lifelong: LifelongConfig = field(default_factory=LifelongConfig)
     il_retrain: ILConfig = field(default_factory=lambda: ILConfig(stride=4, max_epochs=40, patience=10))
