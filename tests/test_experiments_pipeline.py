@@ -400,6 +400,13 @@ def test_six_epochs_miniature(cache, tmp_path):
     lll = r["per_seed"][0]["methods"]["lll"][0]
     # direct LLL adds a random 10 % of what it trained on to the memory
     assert lll["stored_increment"] == round(0.1 * lll["screened"])
+    # the gated lineage keeps the gate's re-drive on its model whenever the gate got that far
+    assert lll["gate_drive"] is None
+    llpl = r["per_seed"][0]["methods"]["llpl"][0]
+    if llpl["rejected_by"] in ("", "closed_loop"):
+        assert llpl["gate_drive"]["candidate"] > 0 and llpl["gate_drive"]["incumbent"] > 0
+    else:
+        assert llpl["gate_drive"] is None
     # a variant's result gets the experiment's table and figure under the variant's own name
     from llpl.report.html import build_report
 
