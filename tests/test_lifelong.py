@@ -464,14 +464,19 @@ def test_closed_loop_check_rule_and_one_drive_per_policy(monkeypatch, rough_poli
         assert check(cand, inc)[0] is expected, result
     assert sum(c[0] is inc for c in calls) == 1  # the incumbent drove once for four candidates
     assert {(c[1], c[2]) for c in calls} == {(5.0, 50.0)}
-    # the default bound has no slack: equal passes, a tenth of a per cent worse does not
+    # the default bound asks for a gain: 0.25 % better passes; equal, 0.2 % better or worse do not
     strict = closed_loop_check("path", bmw, None, 0)
-    for e, expected in ((0.050, True), (0.04995, True), (0.05005, False)):
+    for e, expected in ((0.04987, True), (0.0498, True), (0.0499, False), (0.050, False), (0.05005, False)):
         cand = pol.copy()
         outcome[id(cand)] = (True, e, False)
         ok, details = strict(cand, inc)
         assert ok is expected and bool(details["reason"]) is not expected, e
-    assert details["reason"] == "mean |e_lat| 0.05005 m against the incumbent's 0.05 m (bound 0.05 m)"
+    assert details["reason"] == "mean |e_lat| 0.05005 m against the incumbent's 0.05 m (bound 0.04988 m)"
+    # a tolerance of 0 is the bound without slack: equal passes
+    tie = closed_loop_check("path", bmw, None, 0, tol=0.0)
+    cand = pol.copy()
+    outcome[id(cand)] = (True, 0.050, False)
+    assert tie(cand, inc)[0]
     cand = pol.copy()
     outcome[id(cand)] = (True, 0.01, True)
     assert strict(cand, inc)[1]["reason"] == "the candidate left the lane, the incumbent did not"

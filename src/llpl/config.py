@@ -45,7 +45,7 @@ RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "LifelongConfig.eta_D": (0.0, INF, True, True),
     "LifelongConfig.eta_M": (0.0, INF, True, True),
     "EvolveConfig.iterations": (0, 1000, False, False),
-    "EvolveConfig.closed_loop_tol": (0.0, 10.0, False, False),
+    "EvolveConfig.closed_loop_tol": (-1.0, 10.0, True, False),  # negative: the candidate must be better
     "EvolveConfig.closed_loop_abs": (0.0, 10.0, False, False),  # [m]
     # policy.controller
     "TargetConfig.lookahead": (0.0, 10.0, False, False),  # [s]

@@ -681,8 +681,9 @@ def open_lineage(folder) -> tuple[object, Policy]:
     return store, policy
 
 
-# the closed-loop gate check's bound (`closed_loop_check`): no worse than the incumbent's mean |e_lat|
-CLOSED_LOOP_TOL, CLOSED_LOOP_ABS = 0.0, 0.0
+# the closed-loop gate check's bound (`closed_loop_check`): a negative tolerance, so the candidate must drive
+# the stretch at least this share better than the incumbent, in mean |e_lat|; a tie is no evidence of a gain
+CLOSED_LOOP_TOL, CLOSED_LOOP_ABS = -0.0025, 0.0
 # the vehicle model the closed-loop gate check simulates (`closed_loop_check`): a model of the vehicle, not
 # the plant being driven, as on a real vehicle (CommonRoad's single-track model, linear tyres, no roll)
 GATE_MODEL = "st"
@@ -693,7 +694,8 @@ class EvolveConfig:
     iterations: int = 2  # revisits after the initial drive (the paper's DLC: 1st and 2nd revisit)
     update_every: str = "revisit"  # "revisit": after each full drive; "section": at every section boundary
     closed_loop: bool = True  # the gate's closed-loop check: the candidate re-drives the last stretch
-    closed_loop_tol: float = CLOSED_LOOP_TOL  # it may be this much worse in mean |e_lat| than the incumbent
+    # it may be this much worse in mean |e_lat| than the incumbent; negative (the default): this much better
+    closed_loop_tol: float = CLOSED_LOOP_TOL
     closed_loop_abs: float = CLOSED_LOOP_ABS  # ... plus this [m]
     gate_model: str = GATE_MODEL  # the vehicle model the closed-loop check simulates (ks, st, std, mb)
     # how the policy sees the path, in the drives and in the closed-loop check
@@ -724,12 +726,18 @@ def closed_loop_check(
     next drive of the stretch (the simulation is deterministic and noise-free by default): the gate would
     select each update on the very drive that then measures it.
 
-    The default bound is no slack at all: both drives are the same deterministic simulation (same seed,
-    same sensor noise), so a candidate that drives the stretch worse is worse there, not unlucky. A bound
-    of +5 % and 1 mm let updates through that made the next drive of the DLC up to 1.7 % worse (paper's
-    demonstration), and 2-3 % worse twice in a row on a vehicle with 30 % less cornering stiffness than
-    the demonstration's; an earlier +10 % and 1 cm let a candidate through that was up to three times
-    worse (the incumbents drive the scenarios at 5-25 mm mean |e_lat|). `EvolveConfig` can loosen it."""
+    The default bound has no slack, and more: the candidate must drive the stretch 0.25 % better
+    (`CLOSED_LOOP_TOL`). Both drives are the same deterministic simulation (same seed, same sensor noise), so
+    a candidate that drives the stretch worse is worse there, not unlucky; but the model is not the plant, and
+    a candidate the model finds no better is no evidence of a gain. Of 33 accepted updates whose re-drive was
+    kept (six 5-seed experiments at e4d7710 and a2674cf, docs/results.md), the two the model found 0.06 and
+    0.08 % better drove the plant 1.6 and 4.6 % worse; every update that drove the plant better was at least
+    0.41 % better on the model. 0.5 % would also refuse two of those (0.12 and 0.86 % gains). The five other
+    losses (0.1-1.5 %) the model saw 1.5-3.7 % better: no margin tells them apart. A bound of +5 % and 1 mm
+    let updates through that made the next drive of the DLC up to 1.7 % worse (paper's demonstration), and 2-3
+    % worse twice in a row on a vehicle with 30 % less cornering stiffness than the demonstration's; an
+    earlier +10 % and 1 cm let a candidate through that was up to three times worse (the incumbents drive the
+    scenarios at 5-25 mm mean |e_lat|). `EvolveConfig` can set it."""
     from llpl.sim.rollout import SimConfig, rollout
 
     sim_config = replace(sim_config or SimConfig(), model=model)
