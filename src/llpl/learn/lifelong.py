@@ -756,7 +756,7 @@ def closed_loop_check(
 
     def check(candidate: Policy, incumbent: Policy) -> tuple[bool, dict]:
         c, i = drive(candidate), drive(incumbent)
-        # no worse than the incumbent: a failure the incumbent also has is no reason to keep the incumbent
+        # a failure the incumbent also has is no reason to keep the incumbent; the bound: `closed_loop_check`
         bound = (1 + tol) * i["lateral_mean_abs"] + abs_tol
         if not c["completed"] and i["completed"]:
             reason = "the candidate lost the path, the incumbent did not"
