@@ -42,6 +42,15 @@ def test_the_controllers_target_is_an_evolve_setting(tmp_path):
     assert load_config(fn, learn_schema())["evolve"].target == TargetConfig(predict=0.3, course_frame=False)
 
 
+def test_the_closed_loop_tolerance_may_ask_for_a_gain_or_take_a_tie(tmp_path):
+    from llpl.learn.lifelong import EvolveConfig
+
+    assert EvolveConfig().closed_loop_tol < 0  # the default asks the candidate to drive better
+    for tol in (-0.01, 0.0):
+        fn = _write(tmp_path, "c.toml", f"[evolve]\nclosed_loop_tol = {tol}\n")
+        assert load_config(fn, learn_schema())["evolve"].closed_loop_tol == tol
+
+
 def test_json_and_toml_give_the_same_config(tmp_path):
     a = load_config(_write(tmp_path, "a.json", '{"lifelong": {"agem": {"lr": 0.001}}}'), learn_schema())
     b = load_config(_write(tmp_path, "b.toml", "[lifelong.agem]\nlr = 0.001\n"), learn_schema())
@@ -67,6 +76,8 @@ def test_json_and_toml_give_the_same_config(tmp_path):
         ),
         ("[lifelong]\nmethod = 'magic'\n", "key 'lifelong': method must be one of"),
         ("[evolve.target]\npredict = 5.0\n", "'evolve.target.predict' = 5.0 is outside [0, 2]"),
+        # a negative closed-loop tolerance asks for a gain (the default); -1 would ask for a perfect drive
+        ("[evolve]\nclosed_loop_tol = -1.0\n", "'evolve.closed_loop_tol' = -1.0 is outside (-1, 10]"),
         ("[nope]\n", "unknown section 'nope'"),
         ("lifelong = 3\n", "'lifelong': expected a table of LifelongConfig settings"),
     ],
