@@ -448,6 +448,13 @@ def test_fixed_scenario_miniature(cache):
     assert fixed_scenario.first_match([0.5, 0.3, 0.105, 0.09], 0.1, 0.1) == 3
     assert fixed_scenario.first_match([0.5, 0.3], 0.1, 0.1) is None
     assert s["actor-critic"]["running_mean"][0] == pytest.approx(s["actor-critic"]["rmse"][0])
+    # the gated lineage keeps the gate's re-drive whenever the gate got that far; the last drive updates none
+    first, last = s["llpl"]["iterations"]
+    if first["accepted"] is not None and first["rejected_by"] in ("", "closed_loop"):
+        assert first["gate_drive"]["candidate"] > 0 and first["gate_drive"]["incumbent"] > 0
+    else:
+        assert first["gate_drive"] is None
+    assert last["gate_drive"] is None
 
 
 def test_field_logs_miniature(tmp_path, monkeypatch):

@@ -20,6 +20,7 @@ from llpl.experiments.common import (
     lifelong_updater,
     prepare,
     spread,
+    update_summary,
 )
 from llpl.experiments.curved_road import stretches
 from llpl.learn.lifelong import LifelongConfig, as_in_the_paper
@@ -134,6 +135,8 @@ def run(
                             "gate_reasons": u.get("gate_reasons", []),
                             "rejected_by": u.get("rejected_by", ""),
                             "kept": u.get("kept"),
+                            # the gate's re-drive on its model (candidate, incumbent mean |e_lat|), if any
+                            "gate_drive": (update_summary(u) or {}).get("gate_drive"),
                         }
                     )
                     done += 1
