@@ -734,13 +734,13 @@ def closed_loop_check(
     0.08 % better drove the plant 1.6 and 4.6 % worse; every update that drove the plant better was at least
     0.41 % better on the model. 0.5 % would also refuse two of those (0.12 and 0.86 % gains). The five other
     losses (0.1-1.5 %) the model saw 1.5-3.7 % better: no margin tells them apart. Ties are not all losses:
-    the A-GEM run from the 15/20 m/s demonstration at 936050c had one the model found 0.18 % better that would
-    have driven the plant 11.4 % better, and the margin refuses it. Of the three ties seen, two were losses:
-    the gate errs on the incumbent's side. A bound of +5 % and 1 mm let updates through that made the next
-    drive of the DLC up to 1.7 % worse (paper's demonstration), and 2-3 % worse twice in a row on a vehicle
-    with 30 % less cornering stiffness than the demonstration's; an earlier +10 % and 1 cm let a candidate
-    through that was up to three times worse (the incumbents drive the scenarios at 5-25 mm mean |e_lat|).
-    `EvolveConfig` can set it."""
+    two seen after it was set (A-GEM, 0.17 and 0.18 % better on the model) drove the plant 2.0 and 11.4 %
+    better, and the margin refuses them too. Of the four ties in 64 accepted updates two were losses: a tie
+    says nothing either way, and the gate errs on the incumbent's side. A bound of +5 % and 1 mm let updates
+    through that made the next drive of the DLC up to 1.7 % worse (paper's demonstration), and 2-3 % worse
+    twice in a row on a vehicle with 30 % less cornering stiffness than the demonstration's; an earlier +10 %
+    and 1 cm let a candidate through that was up to three times worse (the incumbents drive the scenarios at
+    5-25 mm mean |e_lat|). `EvolveConfig` can set it."""
     from llpl.sim.rollout import SimConfig, rollout
 
     sim_config = replace(sim_config or SimConfig(), model=model)
