@@ -180,6 +180,15 @@ def skipped_update(updater, samples: int, reason: str) -> dict:
     }
 
 
+def gate_drive(record: dict | None) -> dict | None:
+    """The gate's closed-loop re-drive of an update record on its model: {candidate, incumbent} mean |e_lat|
+    [m]; None when the check did not run (off, or the offline checks refused the candidate first)."""
+    loop = ((record or {}).get("gate") or {}).get("closed_loop")
+    if isinstance(loop, dict) and "candidate" in loop:
+        return {k: loop[k]["lateral_mean_abs"] for k in ("candidate", "incumbent")}
+    return None
+
+
 def update_summary(record: dict | None) -> dict | None:
     """What the results keep of an update record (`Updater.update`, `skipped_update`)."""
     if record is None:
@@ -202,9 +211,9 @@ def update_summary(record: dict | None) -> dict | None:
         out["candidates"] = record["candidates"]
     # the incumbent's RMS steering error [rad] on the held-out part of its own execution data
     out["inverse_residual"] = record.get("incumbent_residual")
-    loop = (record.get("gate") or {}).get("closed_loop")
-    if isinstance(loop, dict) and "candidate" in loop:  # the gate's re-drive on its model: mean |e_lat| [m]
-        out["gate_drive"] = {k: loop[k]["lateral_mean_abs"] for k in ("candidate", "incumbent")}
+    drive = gate_drive(record)
+    if drive is not None:
+        out["gate_drive"] = drive
     fit = record.get("fit") or {}
     # the epoch kept (0: none improved) and how many ran (rehearsal's schedule may stop early)
     if "best_epoch" in fit:

@@ -17,10 +17,10 @@ from llpl.experiments.common import (
     Progress,
     Setup,
     drive_and_update,
+    gate_drive,
     lifelong_updater,
     prepare,
     spread,
-    update_summary,
 )
 from llpl.experiments.curved_road import stretches
 from llpl.learn.lifelong import LifelongConfig, as_in_the_paper
@@ -135,8 +135,7 @@ def run(
                             "gate_reasons": u.get("gate_reasons", []),
                             "rejected_by": u.get("rejected_by", ""),
                             "kept": u.get("kept"),
-                            # the gate's re-drive on its model (candidate, incumbent mean |e_lat|), if any
-                            "gate_drive": (update_summary(u) or {}).get("gate_drive"),
+                            "gate_drive": gate_drive(u),
                         }
                     )
                     done += 1

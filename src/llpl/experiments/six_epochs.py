@@ -17,11 +17,11 @@ from llpl.experiments.common import (
     Progress,
     Setup,
     drive_and_update,
+    gate_drive,
     lifelong_updater,
     prepare,
     section_metrics,
     spread,
-    update_summary,
 )
 from llpl.learn.imitation import ILConfig
 from llpl.learn.lifelong import LifelongConfig, as_in_the_paper
@@ -105,8 +105,7 @@ def run(config: SixEpochConfig = SixEpochConfig(), seeds=(0,), cache=None, progr
                             "gate_reasons": u["gate_reasons"],
                             "rejected_by": u["rejected_by"],
                             "update": u.get("update"),  # how the kept candidate was trained
-                            # the gate's re-drive on its model (candidate, incumbent mean |e_lat|), if any
-                            "gate_drive": (update_summary(u) or {}).get("gate_drive"),
+                            "gate_drive": gate_drive(u),
                         }
                     )
                     memory_before = memory_after
