@@ -40,6 +40,8 @@ def test_the_controllers_target_is_an_evolve_setting(tmp_path):
 
     fn = _write(tmp_path, "c.toml", "[evolve.target]\npredict = 0.3\ncourse_frame = false\n")
     assert load_config(fn, learn_schema())["evolve"].target == TargetConfig(predict=0.3, course_frame=False)
+    fn = _write(tmp_path, "f.toml", "[evolve.target]\nslip_filter = 0.1\n")
+    assert load_config(fn, learn_schema())["evolve"].target == TargetConfig(slip_filter=0.1)
 
 
 def test_the_closed_loop_tolerance_may_ask_for_a_gain_or_take_a_tie(tmp_path):
@@ -76,6 +78,7 @@ def test_json_and_toml_give_the_same_config(tmp_path):
         ),
         ("[lifelong]\nmethod = 'magic'\n", "key 'lifelong': method must be one of"),
         ("[evolve.target]\npredict = 5.0\n", "'evolve.target.predict' = 5.0 is outside [0, 2]"),
+        ("[evolve.target]\nslip_filter = -0.1\n", "'evolve.target.slip_filter' = -0.1 is outside [0, 10]"),
         # a negative closed-loop tolerance asks for a gain (the default); -1 would ask for a perfect drive
         ("[evolve]\nclosed_loop_tol = -1.0\n", "'evolve.closed_loop_tol' = -1.0 is outside (-1, 10]"),
         ("[nope]\n", "unknown section 'nope'"),

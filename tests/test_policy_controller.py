@@ -477,6 +477,33 @@ def test_controller_sees_the_path_from_the_rear_axles_course(bmw):
     assert heading.slip == 0.0 and abs(heading.last_z[3] - ref.last_z[3]) > 1e-3
 
 
+def test_slip_filter_low_passes_the_measured_slip(bmw):
+    # the same motion as above, a slip of 0.03 rad from the second step on: raw (the default) the controller
+    # takes it at once; with a time constant tau it moves towards it by dt / (tau + dt) of the gap each step
+    path, pol = _straight(), _spy()
+    b, beta, dt, tau = bmw.p.b, 0.03, 0.01, 0.09
+
+    def drive(target, steps):
+        ctrl = PolicyController(pol, bmw, clip_to_training_range=False, target=target)
+        slips = []
+        for k in range(steps):
+            rx = 50.0 + 0.12 * k
+            ctrl(_obs(path, x=rx + b * math.cos(beta), y=b * math.sin(beta), yaw=beta))
+            slips.append(ctrl.slip)
+        return slips
+
+    assert drive(TargetConfig(predict=0.0), 3) == pytest.approx([0.0, beta, beta])
+    filtered = drive(TargetConfig(predict=0.0, slip_filter=tau), 6)
+    alpha = dt / (tau + dt)
+    expected = [0.0] + [beta * (1.0 - (1.0 - alpha) ** n) for n in range(1, 6)]
+    assert filtered == pytest.approx(expected, rel=1e-9, abs=1e-12)
+    assert 0.0 < filtered[1] < filtered[-1] < beta
+    with pytest.raises(ValueError, match="slip_filter"):
+        TargetConfig(slip_filter=-0.1)
+    with pytest.raises(ValueError, match="slip_filter"):
+        TargetConfig(slip_filter=math.inf)
+
+
 def test_delay_compensation_changes_nothing_on_a_circle_with_no_error(bmw):
     # on a constant-curvature path, driven exactly, the predicted pose is on the path again: the target
     # with prediction equals the target without it

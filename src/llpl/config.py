@@ -53,6 +53,7 @@ RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "TargetConfig.predict": (0.0, 2.0, False, False),  # [s]
     "TargetConfig.extrapolate": (0.0, 10.0, False, False),
     "TargetConfig.flatten_margin": (0.0, 100.0, False, False),  # [std]
+    "TargetConfig.slip_filter": (0.0, 10.0, False, False),  # [s]
     # learn.agem
     "AgemConfig.epochs": (0, 10_000, False, False),
     "AgemConfig.batch_size": (1, 1 << 20, False, False),

@@ -7,7 +7,19 @@ Per control step:
    `llpl.data.features`' own code, the one that made the training samples from logs, so training and
    driving cannot drift apart. The slip comes from two poses 10 ms apart, so it needs a localisation that
    is precise from one step to the next (the simulation's, an INS); with raw GNSS fixes, turn it off
-   (`TargetConfig(course_frame=False)`) or give the controller a filtered pose.
+   (`TargetConfig(course_frame=False)`) or give the controller a filtered pose. `TargetConfig.slip_filter`
+   low-passes the measured slip (first order, its time constant; off by default). On the MB plant the raw
+   slip carries a 2.1 Hz oscillation of about 1 mrad (the real rear-axle slip: it matches the plant's own
+   to a correlation of 0.98) that the course frame feeds back into the steering (2.5 mrad RMS of command
+   in 1.7-2.6 Hz on the DLC at 12 m/s, 0.25 on ST; 2.7 mrad on a gentle sine road, 3 m amplitude and 377 m
+   wavelength, at 12 m/s, where ST has none). Measured with 0.1 s (hand-run; initial policies, seeds 0-4, mean
+   |e_y| over the DLC's manoeuvre at 12 m/s / the whole curved road, MB): -10.5 / -11.3 % from the paper's
+   demonstration, -7.6 / -11.4 % from the 15/20 m/s one, and on the ST and STD plants (seeds 0-2) -8.6 /
+   -13.9 % and -7.6 / -13.2 %, so not only the oscillation; 0.05 s about half of that, 0.15 s better on the
+   road and worse on the DLC. Against it (`llpl reproduce --only robustness --seeds 5`, side by side): no
+   drive failed, but the DLC on the 0.2 s servo came out +6.8 % (max +28 %), the 20 m/s straight's overshoot
+   from 1 m off 0.043 -> 0.077 m, and the sine road's mean |e_y| +27 % (0.95 -> 1.21 mm). Not the default:
+   it would move every figure of the README, which are to be measured again with it first.
 1b. The amended target (paper Fig. 2; `llpl.data.features.arc_target`, on by default): the pose `window`
    ahead along the arc that rejoins the path at `lookahead` (0.3 s by default, see 1c) ahead, but at least
    `min_lookahead` (7 m) ahead once the vehicle is `FULL_OFFSET` (0.25 m) or more off the path (in
@@ -224,7 +236,7 @@ def _extrapolated(g, frac, window, mean, inv_std, z_lo, z_hi, ws, bs, steer_max,
 # `policy_step`'s settings, one float array (`step_settings`): one argument instead of nine, since every
 # argument of a compiled call costs its unboxing on each control step
 SETTINGS = ("rear", "lookahead", "min_lookahead", "predict", "extrapolate", "flatten_margin", "ood_margin",
-            "course_frame", "clip")  # fmt: skip
+            "course_frame", "clip", "slip_alpha")  # fmt: skip
 
 
 @numba.njit(cache=True)
@@ -240,13 +252,14 @@ def policy_step(xs, ys, psis, x, y, yaw, s, speed, yaw_rate, state, settings, wi
     its range and blends in their extrapolation)."""
     rear, lookahead, min_lookahead, predict = settings[0], settings[1], settings[2], settings[3]
     extrapolate, flatten, margin = settings[4], settings[5], settings[6]
-    course_frame, clip = settings[7] != 0.0, settings[8] != 0.0
+    course_frame, clip, slip_alpha = settings[7] != 0.0, settings[8] != 0.0, settings[9]
     mean, inv_std, z_lo, z_hi = norm[0], norm[1], norm[2], norm[3]
     slip = state[3]
     rx, ry = x - rear * math.cos(yaw), y - rear * math.sin(yaw)
     if course_frame:
         if not math.isnan(state[0]):
-            slip = course_slip(state[0], state[1], state[2], rx, ry, yaw, slip)
+            measured = course_slip(state[0], state[1], state[2], rx, ry, yaw, slip)
+            slip = measured if slip_alpha >= 1.0 else slip + slip_alpha * (measured - slip)
             state[3] = slip
         state[0], state[1], state[2] = rx, ry, yaw
     course, sr = yaw - slip, s - rear
@@ -296,6 +309,7 @@ class TargetConfig:
     predict: float = 0.2  # delay compensation horizon [s]; 0: none (step 1c)
     extrapolate: float = 1.0  # near the path, up to (1 + this) x the sharpest known arc; 0: never (step 2b)
     course_frame: bool = True  # see the path from the rear axle's course (step 1); False: from the heading
+    slip_filter: float = 0.0  # the course frame's slip angle low-passed with this time constant [s]; 0: raw
     # a request beyond the range by more than this [std] is flattened to the sharpest arc within it (step 2c);
     # how the policy drives, apart from `SafetyConfig.ood_margin`, which says when a fallback takes over
     flatten_margin: float = 1.0
@@ -309,11 +323,14 @@ class TargetConfig:
             raise ValueError(f"min_lookahead must be >= 0 m, got {self.min_lookahead}")
         if not self.flatten_margin >= 0:
             raise ValueError(f"flatten_margin must be >= 0 std, got {self.flatten_margin}")
+        if not 0 <= self.slip_filter < math.inf:
+            raise ValueError(f"slip_filter must be a finite time >= 0 s, got {self.slip_filter}")
 
 
-def step_settings(rear: float, target: TargetConfig, ood_margin: float, clip: bool) -> np.ndarray:
-    """`policy_step`'s settings array, in the order of `SETTINGS`."""
-    values = {"rear": rear, "ood_margin": ood_margin, "clip": clip, **vars(target)}
+def step_settings(rear: float, target: TargetConfig, ood_margin: float, clip: bool, dt: float) -> np.ndarray:
+    """`policy_step`'s settings array, in the order of `SETTINGS`; dt: the control period [s]."""
+    alpha = dt / (target.slip_filter + dt)  # the slip filter's weight of each new measurement (1: none)
+    values = {"rear": rear, "ood_margin": ood_margin, "clip": clip, "slip_alpha": alpha, **vars(target)}
     return np.array([float(values[k]) for k in SETTINGS])
 
 
@@ -339,7 +356,8 @@ class PolicyController:
         self._target = target
         # the rear axle's x, y and yaw at the last step (NaN: none yet) and its slip angle [rad]
         self._state = np.array([np.nan, np.nan, np.nan, 0.0])
-        self._settings = step_settings(self.rear_offset, target, config.ood_margin, clip_to_training_range)
+        self._settings = step_settings(self.rear_offset, target, config.ood_margin, clip_to_training_range,
+                                       config.dt)  # fmt: skip
         self._first = True
         self.set_policy(policy)
         # for inspection, overwritten by each step (copy to keep): the standardised input (unclipped) and what
