@@ -18,8 +18,9 @@ Per control step:
    -13.9 % and -7.6 / -13.2 %, so not only the oscillation; 0.05 s about half of that, 0.15 s better on the
    road and worse on the DLC. Against it (`llpl reproduce --only robustness --seeds 5`, side by side): no
    drive failed, but the DLC on the 0.2 s servo came out +6.8 % (max +28 %), the 20 m/s straight's overshoot
-   from 1 m off 0.043 -> 0.077 m, and the sine road's mean |e_y| +27 % (0.95 -> 1.21 mm). Not the default:
-   it would move every figure of the README, which are to be measured again with it first.
+   from 1 m off 0.043 -> 0.077 m, and the sine road's mean |e_y| +27 % (0.95 -> 1.21 mm); and the lifelong
+   lineage from the 15/20 m/s demonstration ended its two revisits at 0.0165 m with it, 0.0154 m without
+   (docs/results.md, "The slip filter"). Not the default.
 1b. The amended target (paper Fig. 2; `llpl.data.features.arc_target`, on by default): the pose `window`
    ahead along the arc that rejoins the path at `lookahead` (0.3 s by default, see 1c) ahead, but at least
    `min_lookahead` (7 m) ahead once the vehicle is `FULL_OFFSET` (0.25 m) or more off the path (in
