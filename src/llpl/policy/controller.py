@@ -234,7 +234,7 @@ def _extrapolated(g, frac, window, mean, inv_std, z_lo, z_hi, ws, bs, steer_max,
     return min(max(d, -steer_max), steer_max)
 
 
-# `policy_step`'s settings, one float array (`step_settings`): one argument instead of nine, since every
+# `policy_step`'s settings, one float array (`step_settings`): one argument instead of ten, since every
 # argument of a compiled call costs its unboxing on each control step
 SETTINGS = ("rear", "lookahead", "min_lookahead", "predict", "extrapolate", "flatten_margin", "ood_margin",
             "course_frame", "clip", "slip_alpha")  # fmt: skip
