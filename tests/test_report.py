@@ -92,6 +92,18 @@ def test_every_paper_claim_has_a_row_even_when_not_measured():
     assert {r["paper"] for r in rows} >= {-66.76, -23.78, -46.82, -41.22, -85.6, -75.7, -23.30, -21.64}
 
 
+def test_a_claims_scenario_is_the_track_the_run_drove():
+    # `--track my/wave.csv`: the DLC rows name the track driven, the paper's scenario names stay otherwise
+    result = {"track": "my/wave.csv", "per_seed": []}
+    road = {"track": "curved-road", "per_seed": []}
+    rows = {r["key"]: r for r in paper.compare({"dlc_revisits": result, "curved_road": road})}
+    assert rows["dlc_2nd_vs_initial"]["what"] == (
+        "wave (not the paper's DLC): mean lateral deviation, 2nd revisit vs initial (Fig. 4)"
+    )
+    assert rows["curved_overall_lateral"]["what"].startswith("Curved road: overall lateral deviation")
+    assert rows["dlc_gap_2nd_vs_initial"]["what"].startswith("DLC, demonstration at 15/20 m/s only")
+
+
 def test_report_embeds_figures_in_html_and_links_them_in_markdown(tmp_path):
     html_fn, md_fn = build_report(tmp_path, _sweep_doc())
     html, md = html_fn.read_text(), md_fn.read_text()

@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path as FsPath
 
 import numpy as np
 
@@ -405,6 +406,20 @@ def _cause(d: dict, claim: Claim) -> str:
     )
 
 
+# the scenario each claim's words begin with, and the track name its experiment records when it drove it
+SCENARIOS = {"DLC": "dlc", "Curved road": "curved-road", "S4 repeated": "curved-road"}
+
+
+def _what(claim: Claim, result: dict | None) -> str:
+    """The claim's words, naming the track driven where the run drove another than the paper's scenario (a
+    CSV given with `--track` or `--road`)."""
+    track = str((result or {}).get("track") or "")
+    for label, name in SCENARIOS.items():
+        if claim.what.startswith(label) and track and track != name:
+            return f"{FsPath(track).stem} (not the paper's {label}){claim.what[len(label) :]}"
+    return claim.what
+
+
 def compare(results: dict[str, dict]) -> list[dict]:
     """One row per paper claim: the paper's number, ours (median and spread over seeds), status, sentence."""
     rows = []
@@ -421,7 +436,7 @@ def compare(results: dict[str, dict]) -> list[dict]:
             {
                 "key": c.key,
                 "experiment": c.experiment,
-                "what": c.what,
+                "what": _what(c, r),
                 "paper": c.paper,
                 "unit": c.unit,
                 "ours": ours,
