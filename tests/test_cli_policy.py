@@ -123,6 +123,10 @@ def test_evolve_prints_each_update_with_the_epoch_its_candidate_came_from():
     assert "agem epoch 0 of 50" in line and "[red]rejected: no epoch improved" in line
     il = {**base, "update": "il", "accepted": True, "fit": {"best_epoch": 12, "epochs": 40}}
     assert "epoch" not in update_line(il)  # retraining from the initial weights: its epochs are another count
+    back = {**none, "road": {"rolled_back": True, "to": 3, "reason": "the road: it drove dlc +4.1 %"}}
+    assert update_line(back).startswith("  update: [yellow]rolled back to version 3: the road: it drove dlc")
+    kept = {**agem, "road": {"rolled_back": False, "version": 4, "change": -2.5}}
+    assert "the road kept version 4 (-2.50 % mean |e_lat|); screened 1441" in update_line(kept)
 
 
 def test_damaged_json_in_a_store_is_named_not_a_traceback(lineage):

@@ -79,6 +79,7 @@ def test_json_and_toml_give_the_same_config(tmp_path):
         ("[lifelong]\nmethod = 'magic'\n", "key 'lifelong': method must be one of"),
         ("[evolve.target]\npredict = 5.0\n", "'evolve.target.predict' = 5.0 is outside [0, 2]"),
         ("[evolve.target]\nslip_filter = -0.1\n", "'evolve.target.slip_filter' = -0.1 is outside [0, 10]"),
+        ("[lifelong]\nroad_tol = -0.01\n", "'lifelong.road_tol' = -0.01 is outside [0, 10]"),
         # a negative closed-loop tolerance asks for a gain (the default); -1 would ask for a perfect drive
         ("[evolve]\nclosed_loop_tol = -1.0\n", "'evolve.closed_loop_tol' = -1.0 is outside (-1, 10]"),
         ("[nope]\n", "unknown section 'nope'"),

@@ -554,3 +554,83 @@ def test_close_waits_for_the_update_in_flight_and_learns_the_rest_of_the_drive()
         for k in range(300):  # 3 s: one update due at 2 s, 1 s left in the buffer
             lc(_obs(k * 0.01, 0.0))
     assert len(up.calls) == 2 and not lc._busy() and len(lc.recorder) == 0
+
+
+def _driven(samples, lateral, s=(0.0, 300.0), path="wave"):
+    """Samples as the lifelong loop hands them over: with the drive's stretch and tracking (`drive()`)."""
+    samples.meta["drive"] = {"path": path, "s": list(s), "lateral_mean_abs": lateral}
+    return samples
+
+
+def _model_says(candidate, incumbent):
+    """A closed-loop check whose model always finds the candidate 20 % better (0.8 against 1.0 cm)."""
+    return True, {"candidate": {"lateral_mean_abs": 0.008}, "incumbent": {"lateral_mean_abs": 0.010},
+                  "reason": ""}  # fmt: skip
+
+
+def test_the_road_rolls_back_a_version_that_drove_its_stretch_worse_and_widens_the_model_s_margin(
+    rough_policy, tmp_path
+):
+    """A version the model found 20 % better drives the same stretch 10 % worse: the road rolls it back (the
+    store's incumbent is its parent again, with its memory), and the model's optimism there, 1.1 / 0.8,
+    makes the next candidate the model finds 20 % better fail: 0.8 x 1.375 = 1.1 times the incumbent."""
+    pol, demo = rough_policy
+    up, store = _updater(pol, demo, tmp_path / "ks", road_check=True)
+    up.closed_loop = _model_says
+    memory_1 = len(store.memory(1))
+    first = up.update(_driven(_arcs(1600, np.random.default_rng(1), t0=100.0), 0.010))
+    assert first.accepted and first.version == 2 and "road" not in first.record  # nothing to compare yet
+    res = up.update(_driven(_arcs(1600, np.random.default_rng(3), t0=200.0), 0.011))
+    road = res.record["road"]
+    assert road["rolled_back"] and road["to"] == 1 and road["version"] == 2
+    assert road["change"] == pytest.approx(10.0) and road["model_change"] == pytest.approx(-20.0)
+    assert up.road_margin({"path": "wave", "s": [1.0, 302.0]}) == pytest.approx(1.1 / 0.8)
+    assert up.road_margin({"path": "wave", "s": [100.0, 300.0]}) == 1.0  # another stretch: nothing seen
+    # the candidate trained from version 1 on the drive's data: the offline checks pass, the margin refuses
+    assert not res.accepted and res.record["rejected_by"] == "closed_loop", res.record["gate_reasons"]
+    assert "optimistic" in res.record["gate_reasons"][0]
+    assert res.record["gate"]["closed_loop"]["road_margin"] == pytest.approx(1.375)
+    assert store.incumbent()[0] == 1 and up.policy.meta["version"] == 1 and res.policy is up.policy
+    assert len(up.memory) == memory_1 == res.record["memory_size"]
+    assert [u["decision"] for u in store.updates()] == ["init", "accepted", "rollback", "rejected"]
+    assert [v["status"] for v in store.versions()] == ["incumbent", "rolled-back"]
+    store.close()
+
+
+@pytest.mark.parametrize(
+    "case",
+    ["no worse", "another stretch", "another path", "off"],
+)
+def test_the_road_keeps_a_version_that_drove_no_worse_and_judges_only_its_own_stretch(
+    rough_policy, tmp_path, case
+):
+    pol, demo = rough_policy
+    up, store = _updater(pol, demo, tmp_path / "ks", road_check=case != "off")
+    up.closed_loop = _model_says
+    assert up.update(_driven(_arcs(1600, np.random.default_rng(1), t0=100.0), 0.010)).accepted
+    second = {"another stretch": {"s": (0.0, 200.0)}, "another path": {"path": "dlc"}}.get(case, {})
+    lateral = 0.0099 if case == "no worse" else 0.011  # 1 % better; else 10 % worse
+    res = up.update(_driven(_arcs(1600, np.random.default_rng(3), t0=200.0), lateral, **second))
+    if case == "no worse":
+        assert res.record["road"]["rolled_back"] is False and res.record["road"]["change"] < 0
+    else:  # off, or a drive that is not of the stretch the version was accepted on: nothing compared
+        assert "road" not in res.record
+    assert "rollback" not in [u["decision"] for u in store.updates()]
+    assert up.road_margin({"path": "wave", "s": [0.0, 300.0]}) == 1.0
+    store.close()
+
+
+def test_the_recorder_sums_up_the_drive_s_stretch_and_tracking():
+    from llpl.track import load_track
+
+    path = load_track("dlc", 12.0)
+    rec = ObservationRecorder()
+    assert rec.drive() is None  # nothing driven
+    for k in range(10):
+        rec.add(_obs(k * 0.01, 0.0)._replace(path=path, s=5.0 + 0.12 * k, e_lat=(-1) ** k * 0.01 * k))
+    rec.add(_obs(0.1, 0.0)._replace(path=path, s=6.2, e_lat=float("nan")))  # a localisation dropout
+    drive = rec.drive()
+    assert drive["path"] == path.name and drive["s"] == pytest.approx([5.0, 5.0 + 0.12 * 9])
+    assert drive["lateral_mean_abs"] == pytest.approx(0.045)
+    rec.log()
+    assert rec.drive() is None  # drained with the log

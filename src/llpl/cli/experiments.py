@@ -84,6 +84,12 @@ def reproduce(
         help="the update gate; --no-gate runs every lineage as the paper's Algorithm 1 (A-GEM, no gate; "
         "with --update: that update, ungated)",
     ),
+    road_check: bool = typer.Option(
+        None,
+        "--road-check/--no-road-check",
+        help="the road's verdict in the gated lineages: a version that drives its stretch worse than the "
+        "drive it learned from is rolled back (default: LifelongConfig's)",
+    ),
 ):
     """The main job: every experiment of the paper's section IV, measured; writes OUT/report.html and .md."""
     from llpl.experiments import EXPERIMENTS
@@ -133,6 +139,7 @@ def reproduce(
                 update=update,
                 gate=gate,
                 other_speeds=away,
+                road_check=road_check,
             )
         except (ValueError, FileNotFoundError) as exc:
             _fail(str(exc))

@@ -106,8 +106,13 @@ def update_line(u: dict) -> str:
     epoch = ""
     if u.get("update") in ("agem", "rehearsal") and "best_epoch" in fit and fit.get("epochs"):
         epoch = f"{u['update']} epoch {fit['best_epoch']} of {fit['epochs']}, "
-    return (f"  update: screened {u['screened']}, kept {u['kept']}, memory {u['memory_size']}, {epoch}"
-            f"{u['seconds']:.2f} s; {gate}")  # fmt: skip
+    road = u.get("road") or {}
+    if road.get("rolled_back"):  # the road's verdict on the version that drove (LifelongConfig.road_check)
+        road = f"[yellow]rolled back to version {road.get('to')}: {road['reason']}[/]; "
+    elif road:
+        road = f"the road kept version {road.get('version')} ({road['change']:+.2f} % mean |e_lat|); "
+    return (f"  update: {road or ''}screened {u['screened']}, kept {u['kept']}, memory {u['memory_size']}, "
+            f"{epoch}{u['seconds']:.2f} s; {gate}")  # fmt: skip
 
 
 @app.command()
@@ -195,6 +200,11 @@ def evolve(
         True, help="gate every update (off: every update taken, as in the paper's Algorithm 1)"
     ),
     closed_loop: bool = typer.Option(True, help="the gate re-drives the track with the candidate"),
+    road_check: bool = typer.Option(
+        True,
+        help="the road's verdict: a version that drives the track worse than the drive it learned from is "
+        "rolled back, and the gate's re-drive is read with the model's optimism seen there",
+    ),
     seed: int = typer.Option(0),
     out: FsPath = typer.Option(
         FsPath("out/evolve"),
@@ -225,7 +235,12 @@ def evolve(
         lifelong = _given(
             ctx,
             settings["lifelong"],
-            {"method": ("method", method), "update": ("update", update), "gate": ("use_gate", gate)},
+            {
+                "method": ("method", method),
+                "update": ("update", update),
+                "gate": ("use_gate", gate),
+                "road_check": ("road_check", road_check),
+            },
         )
         config = _given(
             ctx,

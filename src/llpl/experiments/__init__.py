@@ -52,6 +52,7 @@ def configs(
     update: str | None = None,
     gate: bool = True,
     other_speeds: tuple[float, ...] | None = None,
+    road_check: bool | None = None,
 ) -> dict:
     """The frozen config of every experiment at a scale. `setup` changes the vehicle/plant/demonstration,
     `track` the double-lane-change experiments' track (a CSV), `road` the sectioned road of experiments
@@ -59,7 +60,8 @@ def configs(
     baselines, direct LLL and IL retraining, always run `learn.lifelong.as_in_the_paper`); without `gate`
     every lineage runs as the paper's Algorithm 1 (`as_in_the_paper`: A-GEM, no update gate), with the
     `update` given, if one is; `other_speeds` the speeds the DLC experiments drive away from the learned one
-    (`RevisitConfig.other_speeds`; () none)."""
+    (`RevisitConfig.other_speeds`; () none); `road_check` whether the gated lineages take the road's verdict
+    on each version (`LifelongConfig.road_check`; None: its default)."""
     if scale not in SCALES:
         raise ValueError(f"scale must be one of {SCALES}, got {scale!r}")
     base = setup or Setup()
@@ -118,6 +120,11 @@ def configs(
         for name, cfg in out.items():
             if hasattr(cfg, "lifelong"):
                 out[name] = replace(cfg, lifelong=replace(cfg.lifelong, update=update))
+    if road_check is not None:  # the road's verdict: for gated lineages (the paper's baselines have no gate)
+        for name, cfg in out.items():
+            if hasattr(cfg, "lifelong"):
+                on = road_check and cfg.lifelong.use_gate
+                out[name] = replace(cfg, lifelong=replace(cfg.lifelong, road_check=on))
     if other_speeds is not None:
         out["dlc_revisits"] = replace(out["dlc_revisits"], other_speeds=tuple(other_speeds))
     for gap, source in GAP_VARIANTS.items():
@@ -145,6 +152,7 @@ def reproduce(
     update: str | None = None,
     gate: bool = True,
     other_speeds: tuple[float, ...] | None = None,
+    road_check: bool | None = None,
 ) -> dict:
     """Run the experiments, write out/<name>/{config,result}.json, out/results.json and the report.
     `progress(name)` returns the callback for that experiment's fraction done."""
@@ -152,7 +160,7 @@ def reproduce(
 
     out = FsPath(out)
     out.mkdir(parents=True, exist_ok=True)
-    cfgs = configs(scale, setup, track, road, update, gate, other_speeds)
+    cfgs = configs(scale, setup, track, road, update, gate, other_speeds, road_check)
     names = [n for n in EXPERIMENTS if only is None or n in only]
     unknown = [n for n in (only or ()) if n not in EXPERIMENTS]
     if unknown:

@@ -205,6 +205,7 @@ def update_summary(record: dict | None) -> dict | None:
         "gate_reasons",
         "rejected_by",
         "update",  # how the kept candidate was trained (agem | rehearsal | il)
+        "road",  # the road's verdict on the version that drove (LifelongConfig.road_check)
     )
     out = {k: record.get(k) for k in keep}
     if "candidates" in record:  # update "best": each candidate's verdict

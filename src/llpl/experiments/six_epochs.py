@@ -106,6 +106,7 @@ def run(config: SixEpochConfig = SixEpochConfig(), seeds=(0,), cache=None, progr
                             "rejected_by": u["rejected_by"],
                             "update": u.get("update"),  # how the kept candidate was trained
                             "gate_drive": gate_drive(u),
+                            "road": u.get("road"),  # the road's verdict (LifelongConfig.road_check)
                         }
                     )
                     memory_before = memory_after

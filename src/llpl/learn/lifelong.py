@@ -22,7 +22,13 @@ as the demonstration, and `Updater.update` runs lines 9-12:
   - the gate (`learn.gate`) compares candidate and incumbent on the held-out data and the memory (and an
     optional closed-loop check); the knowledge store records the accepted version with its memory and data
     in one transaction, or records the rejection with its reasons (`learn.store`);
-  - an accepted candidate is published with `PolicyController.set_policy` (line 11).
+  - an accepted candidate is published with `PolicyController.set_policy` (line 11);
+  - the road's verdict (`road_check`, on by default; `Updater._road`): the drive after an accepted update,
+    when it is of the same stretch, says whether the new version drives it better than the drive it learned
+    from did. If it drove it worse, the version is rolled back (its parent and the parent's memory incumbent
+    again, in the store too) before that drive's update, and the gate's re-drive of the stretch is from
+    then on read with the model's optimism the road showed there (`road_margin`): the model can only vouch
+    for what it has, and the road says where it has not.
 
 The incumbent is never trained in place: the update works on a copy, so the policy driving the car is
 always a complete one. In simulation the update runs synchronously between two control steps; with
@@ -108,6 +114,12 @@ class LifelongConfig:
     rehearsal: ILConfig = field(
         default_factory=lambda: ILConfig(max_epochs=30, patience=30, block=2.0, monotone=0.0)
     )
+    # the road's verdict (`Updater._road`): when a version accepted on a drive of a stretch then drives the
+    # same stretch worse than the drive it learned from (mean |e_lat| more than `road_tol` worse), it is
+    # rolled back, its parent and the parent's memory incumbent again, and the gate's re-drive of that
+    # stretch is from then on read with the model's optimism the road has shown there (`road_margin`)
+    road_check: bool = True
+    road_tol: float = 0.0  # [share]: how much worse the next drive may be before the road refuses a version
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -128,8 +140,8 @@ def as_in_the_paper(config: LifelongConfig) -> LifelongConfig:
     """The paper's Algorithm 1 as written: A-GEM (eq. 9-11) for its configured epochs without the epoch
     selection (which keeps an epoch only within the gate's memory bound, a gate of its own), and no update
     gate. The paper's baselines (direct LLL, IL retraining) run so, and `llpl reproduce --no-gate` runs
-    every lineage so."""
-    return replace(config, use_gate=False, select_epoch=False, update="agem")
+    every lineage so. Nor does it take the road's verdict (`road_check`), a gate of the driven stretch."""
+    return replace(config, use_gate=False, select_epoch=False, update="agem", road_check=False)
 
 
 @dataclass
@@ -173,6 +185,10 @@ class Updater:
         self.history: list[dict] = []
         self._lock = threading.Lock()  # one update at a time
         self._thresholds: tuple[float, float] | None = None  # fixed for the lineage once computed
+        # the road's verdict (`_road`): the last accepted update's stretch, drive and parent, and the model's
+        # optimism the road has shown per stretch [(drive, factor)]
+        self._accepted: dict | None = None
+        self._optimism: list[tuple[dict, float]] = []
 
     def _scored(self, memory):
         """The memory with EVAL (`config.evaluate`) of every sample: what a store holds is each sample's
@@ -208,13 +224,17 @@ class Updater:
         torch.set_num_threads(1)  # shared cores: small matrix products are 10x slower with two threads
         c = self.config
         t0 = time.perf_counter()
-        incumbent = self.policy
-        norm = incumbent.normaliser
+        drive = data.meta.get("drive")
         record: dict = {
             "method": c.method,
             "samples": len(data),
             "t_start": float(data.t[0]) if len(data) else 0,
         }
+        road = self._road(drive)  # may make the last version's parent incumbent again
+        if road is not None:
+            record["road"] = road
+        incumbent = self.policy
+        norm = incumbent.normaliser
         if "nonfinite" in data.meta:  # steps the lifelong loop left out for a non-finite sensor value
             record["nonfinite"] = int(data.meta["nonfinite"])
         # held-out blocks for the gate; the candidate trains on the rest
@@ -266,7 +286,8 @@ class Updater:
             self.history.append(record)
             return UpdateResult(False, None, self.policy, record)
         # one candidate per update ("best": A-GEM's and rehearsal's), each trained and judged on its own
-        tried = [self._candidate(how, incumbent, kept, memory, heldout) for how in self._updates()]
+        margin = self.road_margin(drive)
+        tried = [self._candidate(how, incumbent, kept, memory, heldout, margin) for how in self._updates()]
         passed = [t for t in tried if t["accepted"]]
         chosen = min(passed, key=_merit) if passed else tried[0]
         candidate, fit, accepted = chosen["policy"], chosen["fit"], chosen["accepted"]
@@ -305,6 +326,9 @@ class Updater:
                 self.policy, self.memory = self._store_incumbent()
                 record["memory_size"] = len(self.memory.delta)
         if accepted:
+            if drive is not None:  # what the road's verdict on the next drive of this stretch compares with
+                self._accepted = {"drive": drive, "policy": candidate, "parent": (incumbent, memory),
+                                  "model": _loop_ratio(chosen["gate"])}  # fmt: skip
             self.policy, self.memory = candidate, new_memory
         elif self.store is not None:
             self.store.record_rejection(record)
@@ -312,6 +336,50 @@ class Updater:
         record["version"] = version
         self.history.append(record)
         return UpdateResult(accepted, version, self.policy, record)
+
+    def _road(self, drive: dict | None) -> dict | None:
+        """The road's verdict on the version in force, from the drive that just ended (`drive`, as
+        `ObservationRecorder.drive`): when that version was accepted on the drive before, of the same stretch,
+        and now drove it more than `road_tol` worse in mean |e_lat|, it is rolled back (its parent and the
+        parent's memory are incumbent again; in the store too, unless an operator has chosen another
+        incumbent meanwhile), and the ratio of the road's change to the gate's re-drive's (the model's
+        optimism on the stretch) is kept for `road_margin`. The drive's data are still learned from: they are
+        the vehicle's true inverse dynamics, whichever policy steered. None when there was nothing to judge.
+
+        Only the direct case is judged: a version whose next drive is of another stretch (a road's next
+        section) is not compared later, since a rollback then would undo the updates of the stretches between.
+        """
+        last, self._accepted = self._accepted, None
+        if not (self.config.road_check and drive and last and last.get("policy") is self.policy
+                and _same_stretch(drive, last["drive"])):  # fmt: skip
+            return None
+        before, after = last["drive"]["lateral_mean_abs"], drive["lateral_mean_abs"]
+        ratio = after / before if before > 0 else math.inf
+        out = {"version": self.policy.meta.get("version"), "before": before, "after": after,
+               "change": 100.0 * (ratio - 1.0), "model_change": None if last["model"] is None
+               else 100.0 * (last["model"] - 1.0), "rolled_back": False}  # fmt: skip
+        if not ratio > 1.0 + self.config.road_tol:
+            return out
+        if last["model"] is not None:
+            self._optimism.append((drive, ratio / last["model"]))
+        parent, memory = last["parent"]
+        reason = (f"the road: it drove {drive['path']} {out['change']:+.2f} % in mean |e_lat| against the "
+                  f"drive it learned from ({after:.4g} m against {before:.4g} m)")  # fmt: skip
+        if self.store is not None:
+            if self.store.incumbent()[0] != self.policy.meta.get("version"):  # the operator's choice wins
+                return out | {"reason": "the store's incumbent changed meanwhile: no rollback"}
+            self.store.rollback(parent.meta["version"], reason)
+            parent, memory = self._store_incumbent()
+        self.policy, self.memory = parent, memory
+        return out | {"rolled_back": True, "reason": reason, "to": parent.meta.get("version")}
+
+    def road_margin(self, drive: dict | None) -> float:
+        """The model's optimism the road has shown on the stretch of `drive` (1: none seen): the largest
+        ratio of the road's change in mean |e_lat| to the gate's re-drive's over the rollbacks there. The
+        gate's re-drive then passes a candidate only if its mean |e_lat| on the model times this is no worse
+        than the incumbent's."""
+        factors = [f for d, f in self._optimism if drive and _same_stretch(d, drive)]
+        return max(factors, default=1.0)
 
     def _store_incumbent(self):
         """(policy, memory) of the store's incumbent, as `open_lineage` loads them."""
@@ -326,8 +394,11 @@ class Updater:
             return ("il",)
         return ("agem", "rehearsal") if self.config.update == "best" else (self.config.update,)
 
-    def _candidate(self, how: str, incumbent: Policy, kept: Samples, memory, heldout: Samples) -> dict:
-        """Train one candidate from the incumbent (`how`: agem | rehearsal | il) and put it to the gate."""
+    def _candidate(
+        self, how: str, incumbent: Policy, kept: Samples, memory, heldout: Samples, margin: float = 1.0
+    ) -> dict:
+        """Train one candidate from the incumbent (`how`: agem | rehearsal | il) and put it to the gate
+        (`margin`: the road's, `road_margin`)."""
         c, t0 = self.config, time.perf_counter()
         if how == "il":  # offline retraining from the initial policy's weights on all data
             everything = Samples.concat(([self.demo] if self.demo is not None else []) + self.driven)
@@ -353,7 +424,7 @@ class Updater:
             reasons = [f"no A-GEM epoch improved the validation blocks of the new data (MSE "
                        f"{fit['val_mse'][0]:.4g} rad^2 unchanged) within the memory bound"]  # fmt: skip
         else:  # the gate judges on the memory the candidate was constrained by, M_{i-1} (see learn.gate)
-            d = self._gate(candidate, incumbent, heldout, memory)
+            d = self._gate(candidate, incumbent, heldout, memory, margin)
             accepted, reasons, gate, rejected_by = d.accepted, list(d.reasons), d.stats, d.rejected_by
         return {"update": how, "policy": candidate, "fit": fit, "train_seconds": seconds, "gate": gate,
                 "accepted": accepted, "reasons": reasons, "rejected_by": rejected_by}  # fmt: skip
@@ -399,7 +470,7 @@ class Updater:
             t, ILConfig(val_fraction=c.holdout_fraction, block=c.holdout_block), self.generator
         )
 
-    def _gate(self, candidate: Policy, incumbent: Policy, heldout: Samples, memory):
+    def _gate(self, candidate: Policy, incumbent: Policy, heldout: Samples, memory, margin: float = 1.0):
         if not self.config.use_gate:
             return GateDecision(True, ())
 
@@ -407,12 +478,38 @@ class Updater:
         if self.closed_loop is not None:  # run lazily: the gate calls it only after the offline checks pass
 
             def closed():
-                return self.closed_loop(candidate, incumbent)
+                return _with_margin(*self.closed_loop(candidate, incumbent), margin)
 
         return evaluate_gate(
             candidate.predict, incumbent.predict, heldout, memory, incumbent.steer_max,
             closed_loop=closed, config=self.config.gate,
         )  # fmt: skip
+
+
+# two drives are of the same stretch when they start and end within this of each other on the same path [m]
+STRETCH_TOL = 5.0
+
+
+def _same_stretch(a: dict, b: dict) -> bool:
+    near = all(abs(x - y) <= STRETCH_TOL for x, y in zip(a["s"], b["s"], strict=True))
+    return a["path"] == b["path"] and near
+
+
+def _with_margin(ok: bool, details, margin: float) -> tuple[bool, dict]:
+    """A closed-loop check's verdict read with the road's margin (`Updater.road_margin`): the candidate's
+    mean |e_lat| on the model times `margin` must be no worse than the incumbent's."""
+    if margin <= 1.0 or not isinstance(details, dict) or "candidate" not in details:
+        return ok, details
+    c, i = details["candidate"]["lateral_mean_abs"], details["incumbent"]["lateral_mean_abs"]
+    details = {**details, "road_margin": margin}
+    if ok and not c * margin <= i:
+        ok = False
+        details["reason"] = (
+            f"the road has seen the model {100 * (margin - 1):.1f} % optimistic on this stretch: the "
+            f"candidate's mean |e_lat| {c:.4g} m on it is {100 * (c / i - 1):+.2f} % against the incumbent's "
+            f"{i:.4g} m, {100 * (c * margin / i - 1):+.2f} % on the road by that"
+        )
+    return ok, details
 
 
 def _loop_lateral(gate: dict) -> float | None:
@@ -423,6 +520,14 @@ def _loop_lateral(gate: dict) -> float | None:
         if isinstance(loop, dict) and "candidate" in loop
         else None
     )
+
+
+def _loop_ratio(gate: dict) -> float | None:
+    """The candidate's mean |e_lat| over the incumbent's in the gate's closed-loop drive (None: not driven,
+    or a ratio that cannot be taken)."""
+    c, loop = _loop_lateral(gate), gate.get("closed_loop")
+    i = loop["incumbent"]["lateral_mean_abs"] if c is not None else 0.0
+    return c / i if c is not None and c > 0 and i > 0 else None
 
 
 def _merit(tried: dict) -> float:
@@ -482,6 +587,10 @@ class ObservationRecorder:
         self.steer_t: list[float] = []
         self.steer: list[float] = []
         self.nonfinite = 0  # steps (or steering samples) left out for a non-finite value
+        # the drive's own tracking (localisation against the reference path): what `drive()` sums up
+        self.path_name: str | None = None
+        self.s_range: list[float] = []  # [first, last] arc length [m]
+        self.lateral_abs_sum, self.lateral_n = 0.0, 0
 
     def __len__(self) -> int:
         return len(self.t)
@@ -490,7 +599,13 @@ class ObservationRecorder:
         """Record one control step. A step with a non-finite time, speed, yaw rate or acceleration (a sensor
         dropout) is left out and counted (`nonfinite`): the stretch then has a 10 ms gap, which the features
         interpolate over, where a NaN would spoil every sample whose window or filter it reaches (2 s of
-        them). A non-finite steering angle leaves out only that steering sample."""
+        them). A non-finite steering angle leaves out only that steering sample. The pose's errors against
+        the reference path (localisation, not the sensor streams) are summed up for `drive()`."""
+        if obs.path is not None and math.isfinite(obs.s) and math.isfinite(obs.e_lat):
+            self.path_name = obs.path.name
+            self.s_range = [obs.s if not self.s_range else self.s_range[0], obs.s]
+            self.lateral_abs_sum += abs(obs.e_lat)
+            self.lateral_n += 1
         if not all(map(math.isfinite, (obs.t, obs.speed, obs.yaw_rate, obs.accel_x, obs.accel_y))):
             self.nonfinite += 1
             return
@@ -510,6 +625,14 @@ class ObservationRecorder:
         ):
             self.steer_t.append(obs.t)
             self.steer.append(obs.steer)
+
+    def drive(self) -> dict | None:
+        """What the recorded stretch was and how well it was driven: {"path": name, "s": [first, last] [m],
+        "lateral_mean_abs": mean |e_lat| [m]}; None without a reference path."""
+        if not self.lateral_n:
+            return None
+        return {"path": self.path_name, "s": list(self.s_range),
+                "lateral_mean_abs": self.lateral_abs_sum / self.lateral_n}  # fmt: skip
 
     def log(self) -> Log:
         t = np.asarray(self.t)
@@ -623,11 +746,13 @@ class LifelongController:
         update's record (`record["nonfinite"]`)."""
         t_start = recorded.t[0] if recorded.t else None
         try:
-            nonfinite = recorded.nonfinite
+            nonfinite, drive = recorded.nonfinite, recorded.drive()
             data = samples_from_log(recorded.log(), window=window)
             if len(data) < self.config.min_samples:  # gaps removed more than expected
                 return None
             data.meta["nonfinite"] = nonfinite  # into the update's record, and so the store's history
+            if drive is not None:  # the stretch and its tracking, for the road's verdict (`Updater._road`)
+                data.meta["drive"] = drive
             result = self.updater.update(data)
         except Exception as e:
             policy = self.updater.policy
