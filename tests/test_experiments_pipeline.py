@@ -216,6 +216,12 @@ def test_verdict_matches_or_names_the_cause_from_the_numbers():
     text = paper.verdict(c, common.spread([-1.0]), d)[1]
     assert "3 of 4 updates were rejected (2 worse in the closed-loop re-drive of the stretch; " in text
     assert "; 1 worse on held-out or memory data)" in text
+    # a version the road rolled back (the record of the update after it says so) is named with the rest
+    result["per_seed"][0]["updates"][1]["road"] = {"rolled_back": True}
+    d = paper.diagnostics(result)
+    assert d["rolled_back"] == 1 and d["accepted"] == 1
+    text = paper.verdict(c, common.spread([-1.0]), d)[1]
+    assert "data), and the road rolled back 1 of the 1 accepted after their next drive, so" in text
 
 
 # ------------------------------------------------------------------------------------------ miniatures

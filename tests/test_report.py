@@ -172,6 +172,11 @@ def test_evolve_figure_draws_every_drive_and_update_with_the_gate_decision():
         it["safety"] = {"steps": 1000, "ood": ood, "fallback": 0}
     drives, updates, share = evolve_figure(summary).axes
     assert list(share.get_lines()[0].get_ydata()) == [3.0, 1.0, 1.0]  # % of the steps, per drive
+    no["road"] = {"rolled_back": True}  # the 2nd update began by rolling back the version the 1st accepted
+    _, updates, _ = evolve_figure(summary).axes
+    lines = {ln.get_label(): ln for ln in updates.get_lines()}
+    assert list(lines["rolled back by the road"].get_xdata()) == [1]
+    assert "1 of 2 accepted, 1 rolled back by the road" in updates.get_title()
 
 
 def test_fig7_table_counts_per_update_over_seeds():

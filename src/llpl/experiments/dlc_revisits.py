@@ -251,6 +251,13 @@ def run(config: RevisitConfig = RevisitConfig(), seeds=(0,), cache=None, progres
             1 for s in per_seed for d in s["drives"] if (d["update"] or {}).get("accepted")
         ),
         "updates": sum(1 for s in per_seed for d in s["drives"] if d["update"] is not None),
+        # accepted versions the road's verdict rolled back after their next drive (LifelongConfig.road_check)
+        "rolled_back": sum(
+            1
+            for s in per_seed
+            for d in s["drives"]
+            if ((d["update"] or {}).get("road") or {}).get("rolled_back")
+        ),
     }
     return {
         "name": NAME,

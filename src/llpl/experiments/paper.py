@@ -209,12 +209,13 @@ def diagnostics(result: dict) -> dict:
     """Accepted/total updates, drives completed, the initial error: from any experiment's result."""
     name = result.get("name")
     d = {"updates": 0, "accepted": 0, "drives": 0, "completed": 0, "initial_error": float("nan"),
-         "rejected_by": {}}  # fmt: skip
+         "rejected_by": {}, "rolled_back": 0}  # fmt: skip
 
     def count(u):
         if u:
             d["updates"] += 1
             d["accepted"] += bool(u.get("accepted"))
+            d["rolled_back"] += bool((u.get("road") or {}).get("rolled_back"))  # the version before it
             if not u.get("accepted"):
                 why = REJECTIONS.get(u.get("rejected_by") or "", "")
                 d["rejected_by"][why] = d["rejected_by"].get(why, 0) + 1
@@ -385,9 +386,11 @@ def _cause(d: dict, claim: Claim) -> str:
             or "no reasons recorded"
         )
         rejected = d["updates"] - d["accepted"]
+        back = (f", and the road rolled back {d['rolled_back']} of the {d['accepted']} accepted after their "
+                "next drive" if d.get("rolled_back") else "")  # fmt: skip
         return (
-            f"{rejected} of {d['updates']} updates were rejected ({why}), so the policy mostly stayed the "
-            "initial one."
+            f"{rejected} of {d['updates']} updates were rejected ({why}){back}, so the policy mostly stayed "
+            "the initial one."
         )
     if d["drives"] and d["completed"] < d["drives"]:
         return (

@@ -409,8 +409,15 @@ def evolve_figure(summary: dict, metric: str = "lateral_mean_abs"):
     ok = np.array([u["accepted"] for u in updates], dtype=bool)
     ax[1].plot(n[ok], np.full(ok.sum(), top), "o", color="C2", label="accepted")
     ax[1].plot(n[~ok], np.full((~ok).sum(), top), "x", color="C3", label="rejected")
+    # the road's verdict at the start of an update: the version accepted by the update before drove worse
+    back = np.array([bool((u.get("road") or {}).get("rolled_back")) for u in updates], dtype=bool)
+    if back.any():
+        ax[1].plot(
+            n[back] - 1, np.full(back.sum(), 0.93 * top), "v", color="C1", label="rolled back by the road"
+        )
     why = Counter(u.get("rejected_by") or "gate" for u in updates if not u["accepted"])
     title = f"each update: {ok.sum()} of {len(updates)} accepted"
+    title += f", {back.sum()} rolled back by the road" if back.any() else ""
     title += f" (refused: {', '.join(f'{k} {v}' for k, v in why.most_common())})" if why else ""
     ax[1].set_xticks(n)
     ax[1].set(xlabel="update", ylabel="samples", ylim=(0, 1.3 * top), title=title)

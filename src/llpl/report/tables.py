@@ -147,10 +147,11 @@ def dlc_revisits(result: dict) -> dict:
     scheme = result.get("method", "llpl").upper()  # results from before the field: LLPL with A-GEM
     if scheme != "IL":
         scheme += f" by {UPDATE_NAMES.get(result.get('update', 'agem'), result.get('update'))}"
+    back = f", {s['rolled_back']} of them rolled back by the road" if s.get("rolled_back") else ""
     return table(
         f"Double lane change revisits ({result['track']}, {scheme}, {s['updates_accepted']} of "
-        f"{s['updates']} updates accepted, {s['completed']} of {len(result['seeds'])} seeds completed every "
-        f"drive; {over_seeds(result)})",
+        f"{s['updates']} updates accepted{back}, {s['completed']} of {len(result['seeds'])} seeds completed "
+        f"every drive; {over_seeds(result)})",
         [
             "drive",
             "mean |e_lat| [m]",
