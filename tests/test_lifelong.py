@@ -634,3 +634,19 @@ def test_the_recorder_sums_up_the_drive_s_stretch_and_tracking():
     assert drive["lateral_mean_abs"] == pytest.approx(0.045)
     rec.log()
     assert rec.drive() is None  # drained with the log
+
+
+def test_the_loop_hands_the_drive_s_stretch_and_tracking_to_the_update():
+    from llpl.track import load_track
+
+    path = load_track("dlc", 12.0)
+    up = _CountingUpdater()
+    seen = []
+    up.update = lambda data: seen.append(data.meta.get("drive")) or UpdateResult(False, None, up.policy, {})
+    lc = LifelongController(_Ctrl(), up)
+    for k in range(150):  # 1.5 s on the path (before t_update), 2 cm to the left
+        lc(_obs(k * 0.01, 0.0)._replace(path=path, s=0.12 * k, e_lat=0.02))
+    lc.flush()
+    [drive] = seen
+    assert drive["path"] == path.name and drive["s"] == pytest.approx([0.0, 0.12 * 149])
+    assert drive["lateral_mean_abs"] == pytest.approx(0.02)
