@@ -597,6 +597,41 @@ def test_the_road_rolls_back_a_version_that_drove_its_stretch_worse_and_widens_t
     store.close()
 
 
+def test_the_road_s_verdict_survives_a_restart_of_the_loop(rough_policy, tmp_path):
+    """The lineage is reopened between the drives (a restart): the next drive is still judged against the
+    drive the incumbent learned from, and the model's optimism on the stretch is read back from the store."""
+    from llpl.learn.lifelong import open_lineage
+
+    pol, demo = rough_policy
+    up, store = _updater(pol, demo, tmp_path / "ks")  # road_check is on by default
+    up.closed_loop = _model_says
+    assert up.update(_driven(_arcs(1600, np.random.default_rng(1), t0=100.0), 0.010)).accepted
+    store.close()
+
+    def reopened():
+        st, policy = open_lineage(tmp_path / "ks")
+        return Updater(
+            policy, st.memory(), up.config, torch.Generator().manual_seed(0), st, demo, _model_says
+        ), st
+
+    again, store = reopened()
+    res = again.update(_driven(_arcs(1600, np.random.default_rng(3), t0=200.0), 0.011))
+    assert (
+        res.record["road"]["rolled_back"] and store.incumbent()[0] == 1 and again.policy.meta["version"] == 1
+    )
+    assert res.record["rejected_by"] == "closed_loop" and "optimistic" in res.record["gate_reasons"][0]
+    rollback = [u for u in store.updates() if u["kind"] == "rollback"][0]["record"]
+    assert rollback["factor"] == pytest.approx(1.375) and rollback["stretch"] == {
+        "path": "wave",
+        "s": [0.0, 300.0],
+    }
+    store.close()
+    third, store = reopened()
+    assert third.road_margin({"path": "wave", "s": [0.0, 300.0]}) == pytest.approx(1.375)
+    assert third._accepted is None  # the last row is a rejection: the next drive has nothing to be judged by
+    store.close()
+
+
 @pytest.mark.parametrize(
     "case",
     ["no worse", "another stretch", "another path", "off"],

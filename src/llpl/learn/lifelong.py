@@ -186,9 +186,11 @@ class Updater:
         self._lock = threading.Lock()  # one update at a time
         self._thresholds: tuple[float, float] | None = None  # fixed for the lineage once computed
         # the road's verdict (`_road`): the last accepted update's stretch, drive and parent, and the model's
-        # optimism the road has shown per stretch [(drive, factor)]
+        # optimism the road has shown per stretch [(stretch, factor)]; a store's history has both
         self._accepted: dict | None = None
         self._optimism: list[tuple[dict, float]] = []
+        if store is not None:
+            self._road_history()
 
     def _scored(self, memory):
         """The memory with EVAL (`config.evaluate`) of every sample: what a store holds is each sample's
@@ -230,6 +232,8 @@ class Updater:
             "samples": len(data),
             "t_start": float(data.t[0]) if len(data) else 0,
         }
+        if drive is not None:  # the stretch learned from and how well it was driven (for the road's verdict)
+            record["drive"] = drive
         road = self._road(drive)  # may make the last version's parent incumbent again
         if road is not None:
             record["road"] = road
@@ -328,6 +332,7 @@ class Updater:
         if accepted:
             if drive is not None:  # what the road's verdict on the next drive of this stretch compares with
                 self._accepted = {"drive": drive, "policy": candidate, "parent": (incumbent, memory),
+                                  "parent_version": incumbent.meta.get("version"),
                                   "model": _loop_ratio(chosen["gate"])}  # fmt: skip
             self.policy, self.memory = candidate, new_memory
         elif self.store is not None:
@@ -360,18 +365,40 @@ class Updater:
                else 100.0 * (last["model"] - 1.0), "rolled_back": False}  # fmt: skip
         if not ratio > 1.0 + self.config.road_tol:
             return out
-        if last["model"] is not None:
-            self._optimism.append((drive, ratio / last["model"]))
-        parent, memory = last["parent"]
+        stretch = {"path": drive["path"], "s": list(drive["s"])}
+        factor = ratio / last["model"] if last["model"] is not None else None
+        out |= {"stretch": stretch, "factor": factor}
         reason = (f"the road: it drove {drive['path']} {out['change']:+.2f} % in mean |e_lat| against the "
                   f"drive it learned from ({after:.4g} m against {before:.4g} m)")  # fmt: skip
         if self.store is not None:
             if self.store.incumbent()[0] != self.policy.meta.get("version"):  # the operator's choice wins
                 return out | {"reason": "the store's incumbent changed meanwhile: no rollback"}
-            self.store.rollback(parent.meta["version"], reason)
+            # one transaction, with what the margin needs: a restarted loop reads it back (`_road_history`)
+            self.store.rollback(last["parent_version"], reason, {"stretch": stretch, "factor": factor})
             parent, memory = self._store_incumbent()
+        else:
+            parent, memory = last["parent"]
+        if factor is not None:
+            self._optimism.append((stretch, factor))
         self.policy, self.memory = parent, memory
         return out | {"rolled_back": True, "reason": reason, "to": parent.meta.get("version")}
+
+    def _road_history(self) -> None:
+        """What the road's verdict knows, from the store's history: the factors of its rollbacks and, when
+        the last row is the accepted update that made the incumbent, the drive that update learned from (so
+        the loop's next drive is judged after a restart too)."""
+        rows = self.store.updates()
+        for u in rows:
+            rec = u["record"] or {}
+            if u["kind"] == "rollback" and rec.get("factor") is not None and rec.get("stretch"):
+                self._optimism.append((rec["stretch"], float(rec["factor"])))
+        last = rows[-1] if rows else None
+        rec = (last or {}).get("record") or {}
+        if (last and last["kind"] == "update" and last["decision"] == "accepted" and rec.get("drive")
+                and last["version"] == self.policy.meta.get("version")):  # fmt: skip
+            model = _loop_ratio(rec.get("gate") or {})
+            self._accepted = {"drive": rec["drive"], "policy": self.policy, "parent": None,
+                              "parent_version": last["parent"], "model": model}  # fmt: skip
 
     def road_margin(self, drive: dict | None) -> float:
         """The model's optimism the road has shown on the stretch of `drive` (1: none seen): the largest

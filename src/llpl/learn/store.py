@@ -539,9 +539,9 @@ class KnowledgeStore:
             self._write_data(c, uid, vid, "rejected", data_samples)
         return uid
 
-    def rollback(self, version_id: int, reason: str = "") -> int:
+    def rollback(self, version_id: int, reason: str = "", details: dict | None = None) -> int:
         """Make an earlier version incumbent again, with the memory it had; the current incumbent becomes
-        'rolled-back'. Recorded in the history. Returns version_id."""
+        'rolled-back'. Recorded in the history (with `details` in its record). Returns version_id."""
         with self._lock, self._txn() as c:
             row = c.execute("SELECT status FROM versions WHERE id = ?", (int(version_id),)).fetchone()
             if row is None:
@@ -554,7 +554,7 @@ class KnowledgeStore:
             c.execute("UPDATE versions SET status = 'rolled-back' WHERE id = ?", (current,))
             c.execute("UPDATE versions SET status = 'incumbent' WHERE id = ?", (int(version_id),))
             size = len(self._live(c, int(version_id), values=False)[0])
-            rec = {"reason": reason, "from": current, "to": int(version_id)}
+            rec = {**(details or {}), "reason": reason, "from": current, "to": int(version_id)}
             self._write_history(c, "rollback", int(version_id), current, "rollback", rec, size)
         return int(version_id)
 
