@@ -685,3 +685,19 @@ def test_the_loop_hands_the_drive_s_stretch_and_tracking_to_the_update():
     [drive] = seen
     assert drive["path"] == path.name and drive["s"] == pytest.approx([0.0, 0.12 * 149])
     assert drive["lateral_mean_abs"] == pytest.approx(0.02)
+
+
+def test_the_road_s_margin_is_read_against_the_closed_loop_check_s_own_bound():
+    from llpl.learn.lifelong import _with_margin
+
+    def details(c, bound=None):
+        d = {"candidate": {"lateral_mean_abs": c}, "incumbent": {"lateral_mean_abs": 0.010}, "reason": ""}
+        return d | ({"bound": bound} if bound is not None else {})
+
+    # 0.0078 m x 1.28 = 0.009984 m: no worse than the incumbent's 0.010 m, but not 0.25 % better (0.009975)
+    assert _with_margin(True, details(0.0078), 1.28)[0]
+    ok, out = _with_margin(True, details(0.0078, bound=0.009975), 1.28)
+    assert not ok and "optimistic" in out["reason"] and out["road_margin"] == 1.28
+    assert _with_margin(True, details(0.0077, bound=0.009975), 1.28)[0]  # 0.009856: within it
+    assert _with_margin(True, details(0.0078, bound=0.009975), 1.0) == (True, details(0.0078, 0.009975))
+    assert not _with_margin(False, details(0.001, bound=0.009975), 1.28)[0]  # a refusal stays one

@@ -524,12 +524,13 @@ def _same_stretch(a: dict, b: dict) -> bool:
 
 def _with_margin(ok: bool, details, margin: float) -> tuple[bool, dict]:
     """A closed-loop check's verdict read with the road's margin (`Updater.road_margin`): the candidate's
-    mean |e_lat| on the model times `margin` must be no worse than the incumbent's."""
+    mean |e_lat| on the model times `margin` must be within the check's own bound (`closed_loop_check`:
+    the incumbent's, 0.25 % better; a check that gives no bound: the incumbent's)."""
     if margin <= 1.0 or not isinstance(details, dict) or "candidate" not in details:
         return ok, details
     c, i = details["candidate"]["lateral_mean_abs"], details["incumbent"]["lateral_mean_abs"]
     details = {**details, "road_margin": margin}
-    if ok and not c * margin <= i:
+    if ok and not c * margin <= details.get("bound", i):
         ok = False
         details["reason"] = (
             f"the road has seen the model {100 * (margin - 1):.1f} % optimistic on this stretch: the "
@@ -922,7 +923,7 @@ def closed_loop_check(
                       f"{i['lateral_mean_abs']:.4g} m (bound {bound:.4g} m)")  # fmt: skip
         else:
             reason = ""
-        return not reason, {"candidate": c, "incumbent": i, "reason": reason}
+        return not reason, {"candidate": c, "incumbent": i, "bound": bound, "reason": reason}
 
     return check
 
