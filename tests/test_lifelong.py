@@ -701,3 +701,26 @@ def test_the_road_s_margin_is_read_against_the_closed_loop_check_s_own_bound():
     assert _with_margin(True, details(0.0077, bound=0.009975), 1.28)[0]  # 0.009856: within it
     assert _with_margin(True, details(0.0078, bound=0.009975), 1.0) == (True, details(0.0078, 0.009975))
     assert not _with_margin(False, details(0.001, bound=0.009975), 1.28)[0]  # a refusal stays one
+
+
+def test_after_a_rollback_the_next_version_is_judged_against_the_parent_s_drive(rough_policy, tmp_path):
+    """v2 (learned from v1's drive, 10 mm) drives 11 mm: rolled back. v3, from v1 on that 11 mm drive, passes
+    the margin; its drive of 10.5 mm beats the 11 mm it learned from but not v1's 10 mm: rolled back too."""
+    pol, demo = rough_policy
+    up, store = _updater(pol, demo, tmp_path / "ks")
+    up.closed_loop = _model_says
+    assert up.update(_driven(_arcs(1600, np.random.default_rng(1), t0=100.0), 0.010)).accepted
+    much_better = {"candidate": {"lateral_mean_abs": 0.005}, "incumbent": {"lateral_mean_abs": 0.010},
+                   "bound": 0.009975}  # fmt: skip
+    up.closed_loop = lambda c, i: (True, much_better)
+    res = up.update(_driven(_arcs(1600, np.random.default_rng(3), t0=200.0), 0.011))
+    assert res.record["road"]["rolled_back"] and res.accepted and res.version == 3, res.record["gate_reasons"]
+    assert (
+        res.record["baseline"]["lateral_mean_abs"] == 0.010
+        and res.record["drive"]["lateral_mean_abs"] == 0.011
+    )
+    res = up.update(_driven(_arcs(1600, np.random.default_rng(4), t0=300.0), 0.0105))
+    road = res.record["road"]
+    assert road["rolled_back"] and road["before"] == 0.010 and road["change"] == pytest.approx(5.0)
+    assert road["to"] == 1 and store.incumbent()[0] == up.policy.meta["version"]
+    store.close()

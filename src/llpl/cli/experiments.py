@@ -88,7 +88,7 @@ def reproduce(
         None,
         "--road-check/--no-road-check",
         help="the road's verdict in the gated lineages: a version that drives its stretch worse than the "
-        "drive it learned from is rolled back (default: LifelongConfig's)",
+        "version it replaced is rolled back (default: LifelongConfig's)",
     ),
 ):
     """The main job: every experiment of the paper's section IV, measured; writes OUT/report.html and .md."""

@@ -202,7 +202,7 @@ def evolve(
     closed_loop: bool = typer.Option(True, help="the gate re-drives the track with the candidate"),
     road_check: bool = typer.Option(
         True,
-        help="the road's verdict: a version that drives the track worse than the drive it learned from is "
+        help="the road's verdict: a version that drives the track worse than the version it replaced is "
         "rolled back, and the gate's re-drive is read with the model's optimism seen there",
     ),
     seed: int = typer.Option(0),

@@ -24,8 +24,8 @@ as the demonstration, and `Updater.update` runs lines 9-12:
     in one transaction, or records the rejection with its reasons (`learn.store`);
   - an accepted candidate is published with `PolicyController.set_policy` (line 11);
   - the road's verdict (`road_check`, on by default; `Updater._road`): the drive after an accepted update,
-    when it is of the same stretch, says whether the new version drives it better than the drive it learned
-    from did. If it drove it worse, the version is rolled back (its parent and the parent's memory incumbent
+    when it is of the same stretch, says whether the new version drives it better than its parent did. If
+    it drove it worse, the version is rolled back (its parent and the parent's memory incumbent
     again, in the store too) before that drive's update, and the gate's re-drive of the stretch is from
     then on read with the model's optimism the road showed there (`road_margin`): the model can only vouch
     for what it has, and the road says where it has not.
@@ -115,7 +115,7 @@ class LifelongConfig:
         default_factory=lambda: ILConfig(max_epochs=30, patience=30, block=2.0, monotone=0.0)
     )
     # the road's verdict (`Updater._road`): when a version accepted on a drive of a stretch then drives the
-    # same stretch worse than the drive it learned from (mean |e_lat| more than `road_tol` worse), it is
+    # same stretch worse than its parent did (mean |e_lat| more than `road_tol` worse), it is
     # rolled back, its parent and the parent's memory incumbent again, and the gate's re-drive of that
     # stretch is from then on read with the model's optimism the road has shown there (`road_margin`)
     road_check: bool = True
@@ -232,11 +232,14 @@ class Updater:
             "samples": len(data),
             "t_start": float(data.t[0]) if len(data) else 0,
         }
-        if drive is not None:  # the stretch learned from and how well it was driven (for the road's verdict)
-            record["drive"] = drive
         road = self._road(drive)  # may make the last version's parent incumbent again
         if road is not None:
             record["road"] = road
+        if drive is not None:  # the stretch learned from and how well it was driven (for the road's verdict)
+            # and the incumbent's own drive of it, what the candidate's next drive is compared with: this one,
+            # or, when the road has just rolled back the version that drove it, the parent's drive before
+            baseline = road["baseline"] if road and road["rolled_back"] else drive
+            record.update({"drive": drive, "baseline": baseline})
         incumbent = self.policy
         norm = incumbent.normaliser
         if "nonfinite" in data.meta:  # steps the lifelong loop left out for a non-finite sensor value
@@ -331,7 +334,7 @@ class Updater:
                 record["memory_size"] = len(self.memory.delta)
         if accepted:
             if drive is not None:  # what the road's verdict on the next drive of this stretch compares with
-                self._accepted = {"drive": drive, "policy": candidate, "parent": (incumbent, memory),
+                self._accepted = {"baseline": baseline, "policy": candidate, "parent": (incumbent, memory),
                                   "parent_version": incumbent.meta.get("version"),
                                   "model": _loop_ratio(chosen["gate"])}  # fmt: skip
             self.policy, self.memory = candidate, new_memory
@@ -345,7 +348,9 @@ class Updater:
     def _road(self, drive: dict | None) -> dict | None:
         """The road's verdict on the version in force, from the drive that just ended (`drive`, as
         `ObservationRecorder.drive`): when that version was accepted on the drive before, of the same stretch,
-        and now drove it more than `road_tol` worse in mean |e_lat|, it is rolled back (its parent and the
+        and now drove it more than `road_tol` worse in mean |e_lat| than its parent had (the baseline: the
+        parent's drive of the stretch, the one the version learned from unless that was itself a rolled-back
+        version's), it is rolled back (its parent and the
         parent's memory are incumbent again; in the store too, unless an operator has chosen another
         incumbent meanwhile), and the ratio of the road's change to the gate's re-drive's (the model's
         optimism on the stretch) is kept for `road_margin`. The drive's data are still learned from: they are
@@ -356,9 +361,9 @@ class Updater:
         """
         last, self._accepted = self._accepted, None
         if not (self.config.road_check and drive and last and last.get("policy") is self.policy
-                and _same_stretch(drive, last["drive"])):  # fmt: skip
+                and _same_stretch(drive, last["baseline"])):  # fmt: skip
             return None
-        before, after = last["drive"]["lateral_mean_abs"], drive["lateral_mean_abs"]
+        before, after = last["baseline"]["lateral_mean_abs"], drive["lateral_mean_abs"]
         ratio = after / before if before > 0 else math.inf
         out = {"version": self.policy.meta.get("version"), "before": before, "after": after,
                "change": 100.0 * (ratio - 1.0), "model_change": None if last["model"] is None
@@ -368,8 +373,8 @@ class Updater:
         stretch = {"path": drive["path"], "s": list(drive["s"])}
         factor = ratio / last["model"] if last["model"] is not None else None
         out |= {"stretch": stretch, "factor": factor}
-        reason = (f"the road: it drove {drive['path']} {out['change']:+.2f} % in mean |e_lat| against the "
-                  f"drive it learned from ({after:.4g} m against {before:.4g} m)")  # fmt: skip
+        reason = (f"the road: it drove {drive['path']} {out['change']:+.2f} % in mean |e_lat| against its "
+                  f"parent's drive ({after:.4g} m against {before:.4g} m)")  # fmt: skip
         if self.store is not None:
             if self.store.incumbent()[0] != self.policy.meta.get("version"):  # the operator's choice wins
                 return out | {"reason": "the store's incumbent changed meanwhile: no rollback"}
@@ -381,12 +386,13 @@ class Updater:
         if factor is not None:
             self._optimism.append((stretch, factor))
         self.policy, self.memory = parent, memory
-        return out | {"rolled_back": True, "reason": reason, "to": parent.meta.get("version")}
+        return out | {"rolled_back": True, "reason": reason, "to": parent.meta.get("version"),
+                      "baseline": last["baseline"]}  # fmt: skip
 
     def _road_history(self) -> None:
         """What the road's verdict knows, from the store's history: the factors of its rollbacks and, when
-        the last row is the accepted update that made the incumbent, the drive that update learned from (so
-        the loop's next drive is judged after a restart too)."""
+        the last row is the accepted update that made the incumbent, its baseline (so the loop's next drive
+        is judged after a restart too)."""
         rows = self.store.updates()
         for u in rows:
             rec = u["record"] or {}
@@ -394,10 +400,10 @@ class Updater:
                 self._optimism.append((rec["stretch"], float(rec["factor"])))
         last = rows[-1] if rows else None
         rec = (last or {}).get("record") or {}
-        if (last and last["kind"] == "update" and last["decision"] == "accepted" and rec.get("drive")
+        if (last and last["kind"] == "update" and last["decision"] == "accepted" and rec.get("baseline")
                 and last["version"] == self.policy.meta.get("version")):  # fmt: skip
             model = _loop_ratio(rec.get("gate") or {})
-            self._accepted = {"drive": rec["drive"], "policy": self.policy, "parent": None,
+            self._accepted = {"baseline": rec["baseline"], "policy": self.policy, "parent": None,
                               "parent_version": last["parent"], "model": model}  # fmt: skip
 
     def road_margin(self, drive: dict | None) -> float:
