@@ -44,7 +44,7 @@ RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "LifelongConfig.memory_fraction": (0.0, 1.0, False, False),
     "LifelongConfig.eta_D": (0.0, INF, True, True),
     "LifelongConfig.eta_M": (0.0, INF, True, True),
-    "LifelongConfig.road_tol": (0.0, 10.0, False, False),  # a share of the last drive's mean |e_lat|
+    "LifelongConfig.road_tol": (0.0, 10.0, False, False),  # a share of the parent's drive's mean |e_lat|
     "EvolveConfig.iterations": (0, 1000, False, False),
     "EvolveConfig.closed_loop_tol": (-1.0, 10.0, True, False),  # negative: the candidate must be better
     "EvolveConfig.closed_loop_abs": (0.0, 10.0, False, False),  # [m]

@@ -238,7 +238,7 @@ class Updater:
         if drive is not None:  # the stretch learned from and how well it was driven (for the road's verdict)
             # and the incumbent's own drive of it, what the candidate's next drive is compared with: this one,
             # or, when the road has just rolled back the version that drove it, the parent's drive before
-            baseline = road["baseline"] if road and road["rolled_back"] else drive
+            baseline = road.pop("baseline", drive) if road else drive
             record.update({"drive": drive, "baseline": baseline})
         incumbent = self.policy
         norm = incumbent.normaliser
@@ -334,7 +334,9 @@ class Updater:
                 record["memory_size"] = len(self.memory.delta)
         if accepted:
             if drive is not None:  # what the road's verdict on the next drive of this stretch compares with
-                self._accepted = {"baseline": baseline, "policy": candidate, "parent": (incumbent, memory),
+                # the parent itself only without a store (with one, its version id is enough to roll back)
+                parent = (incumbent, memory) if self.store is None else None
+                self._accepted = {"baseline": baseline, "policy": candidate, "parent": parent,
                                   "parent_version": incumbent.meta.get("version"),
                                   "model": _loop_ratio(chosen["gate"])}  # fmt: skip
             self.policy, self.memory = candidate, new_memory
@@ -350,11 +352,11 @@ class Updater:
         `ObservationRecorder.drive`): when that version was accepted on the drive before, of the same stretch,
         and now drove it more than `road_tol` worse in mean |e_lat| than its parent had (the baseline: the
         parent's drive of the stretch, the one the version learned from unless that was itself a rolled-back
-        version's), it is rolled back (its parent and the
-        parent's memory are incumbent again; in the store too, unless an operator has chosen another
-        incumbent meanwhile), and the ratio of the road's change to the gate's re-drive's (the model's
-        optimism on the stretch) is kept for `road_margin`. The drive's data are still learned from: they are
-        the vehicle's true inverse dynamics, whichever policy steered. None when there was nothing to judge.
+        version's), it is rolled back (its parent and the parent's memory are incumbent again; in the store
+        too, unless an operator has chosen another incumbent meanwhile), and the ratio of the road's change
+        to the gate's re-drive's (the model's optimism on the stretch) is kept for `road_margin`. The drive's
+        data are still learned from: they are the vehicle's true inverse dynamics, whichever policy steered.
+        None when there was nothing to judge.
 
         Only the direct case is judged: a version whose next drive is of another stretch (a road's next
         section) is not compared later, since a rollback then would undo the updates of the stretches between.
@@ -409,8 +411,8 @@ class Updater:
     def road_margin(self, drive: dict | None) -> float:
         """The model's optimism the road has shown on the stretch of `drive` (1: none seen): the largest
         ratio of the road's change in mean |e_lat| to the gate's re-drive's over the rollbacks there. The
-        gate's re-drive then passes a candidate only if its mean |e_lat| on the model times this is no worse
-        than the incumbent's."""
+        gate's re-drive then passes a candidate only if its mean |e_lat| on the model times this is within
+        the check's own bound (`_with_margin`)."""
         factors = [f for d, f in self._optimism if drive and _same_stretch(d, drive)]
         return max(factors, default=1.0)
 
@@ -559,9 +561,9 @@ def _loop_lateral(gate: dict) -> float | None:
 def _loop_ratio(gate: dict) -> float | None:
     """The candidate's mean |e_lat| over the incumbent's in the gate's closed-loop drive (None: not driven,
     or a ratio that cannot be taken)."""
-    c, loop = _loop_lateral(gate), gate.get("closed_loop")
-    i = loop["incumbent"]["lateral_mean_abs"] if c is not None else 0.0
-    return c / i if c is not None and c > 0 and i > 0 else None
+    c = _loop_lateral(gate)
+    i = gate["closed_loop"]["incumbent"]["lateral_mean_abs"] if c is not None else 0.0
+    return c / i if c and i > 0 else None
 
 
 def _merit(tried: dict) -> float:
@@ -623,7 +625,7 @@ class ObservationRecorder:
         self.nonfinite = 0  # steps (or steering samples) left out for a non-finite value
         # the drive's own tracking (localisation against the reference path): what `drive()` sums up
         self.path_name: str | None = None
-        self.s_range: list[float] = []  # [first, last] arc length [m]
+        self.s_first = self.s_last = math.nan  # arc length [m]
         self.lateral_abs_sum, self.lateral_n = 0.0, 0
 
     def __len__(self) -> int:
@@ -636,8 +638,9 @@ class ObservationRecorder:
         them). A non-finite steering angle leaves out only that steering sample. The pose's errors against
         the reference path (localisation, not the sensor streams) are summed up for `drive()`."""
         if obs.path is not None and math.isfinite(obs.s) and math.isfinite(obs.e_lat):
-            self.path_name = obs.path.name
-            self.s_range = [obs.s if not self.s_range else self.s_range[0], obs.s]
+            if not self.lateral_n:
+                self.path_name, self.s_first = obs.path.name, obs.s
+            self.s_last = obs.s
             self.lateral_abs_sum += abs(obs.e_lat)
             self.lateral_n += 1
         if not all(map(math.isfinite, (obs.t, obs.speed, obs.yaw_rate, obs.accel_x, obs.accel_y))):
@@ -665,7 +668,7 @@ class ObservationRecorder:
         "lateral_mean_abs": mean |e_lat| [m]}; None without a reference path."""
         if not self.lateral_n:
             return None
-        return {"path": self.path_name, "s": list(self.s_range),
+        return {"path": self.path_name, "s": [self.s_first, self.s_last],
                 "lateral_mean_abs": self.lateral_abs_sum / self.lateral_n}  # fmt: skip
 
     def log(self) -> Log:
