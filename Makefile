@@ -1,5 +1,5 @@
 # The two commands of the README: `make reproduce` (the main job) and `make test`.
-# Each sets up the virtual environment on first use.
+# Each sets up the virtual environment on first use; ARGS=... passes options to llpl reproduce.
 PY ?= python3.11
 VENV := .venv
 BIN := $(VENV)/bin
@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml constraints.txt
 setup: $(STAMP)
 
 reproduce: $(STAMP)
-	$(BIN)/llpl reproduce --out results
+	$(BIN)/llpl reproduce --out results $(ARGS)
 
 test: $(STAMP)
 	$(BIN)/ruff check src tests

@@ -82,6 +82,70 @@ def test_versions_name_the_machine_and_the_commit_a_result_came_from(tmp_path, m
     assert common._commit() == "unknown"
 
 
+def test_the_code_fingerprint_covers_every_llpl_module_the_code_runs():
+    import sys
+
+    sources = common._llpl_sources(*common.INITIAL_POLICY_CODE)
+    probe = (f"import sys; import {', '.join(common.INITIAL_POLICY_CODE)}; "
+             "print(' '.join(m for m in sys.modules if m.split('.')[0] == 'llpl'))")  # fmt: skip
+    ran = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True)
+    assert set(ran.stdout.split()) <= set(sources)  # imports inside functions too: more, never fewer
+    assert {"llpl.vehicle.models", "llpl.sim.rollout", "llpl.learn.imitation"} <= set(sources)
+    assert "llpl.learn.lifelong" not in sources  # a change to the updates keeps the cached initial policies
+    assert len(common.code_fingerprint(*common.INITIAL_POLICY_CODE)) == 16
+
+
+def test_caches_and_finished_experiments_are_keyed_by_their_code(monkeypatch):
+    setup_key, bags_key = TINY.key(), field_logs.bags_key(field_logs.FieldConfig(setup=TINY))
+    assert TINY.key() == setup_key and replace(TINY, memory_fraction=0.2).key() == setup_key
+    assert replace(TINY, demo_minutes=2.0).key() != setup_key
+    bags = field_logs.FieldConfig(setup=TINY)
+    assert field_logs.bags_key(replace(bags, lifelong=LifelongConfig(road_check=False))) == bags_key
+    assert field_logs.bags_key(replace(bags, mass_factor=1.3)) != bags_key  # the logged vehicle
+    monkeypatch.setattr(common, "code_fingerprint", lambda *modules: "other code")
+    monkeypatch.setattr(field_logs, "code_fingerprint", lambda *modules: "other code")
+    assert TINY.key() != setup_key and field_logs.bags_key(bags) != bags_key
+
+
+def test_reproduce_resume_takes_only_what_an_earlier_run_finished_the_same_way(tmp_path, monkeypatch):
+    import llpl.experiments as experiments
+    import llpl.report.html as html
+
+    runs = []
+
+    def robustness_run(config, seeds, cache, progress):
+        runs.append(tuple(seeds))
+        return {"seeds": list(seeds), "value": len(runs)}
+
+    cfg_class, _ = experiments.EXPERIMENTS["robustness"]
+    monkeypatch.setitem(experiments.EXPERIMENTS, "robustness", (cfg_class, robustness_run))
+    monkeypatch.setattr(experiments.paper, "compare", lambda results: [])
+    monkeypatch.setattr(html, "build_report", lambda out, doc: None)
+
+    def go(seeds=(0,), resume=True, **kw):
+        return experiments.reproduce(tmp_path, "quick", seeds, ("robustness",), resume=resume, **kw)
+
+    assert go()["meta"]["resumed"] == {} and len(runs) == 1
+    doc = go()  # finished the same way: taken from there
+    assert len(runs) == 1 and list(doc["meta"]["resumed"]) == ["robustness"]
+    assert doc["results"]["robustness"] == {"seeds": [0], "value": 1}
+    go(seeds=(0, 1))  # other seeds
+    go(seeds=(0, 1), track=str(_csv_track(tmp_path)))  # another config
+    go(seeds=(0, 1), track=str(_csv_track(tmp_path)), resume=False)  # without --resume: run again
+    assert len(runs) == 4
+    (tmp_path / "robustness" / "run.json").write_text("{trunc")  # an interrupted write: not finished
+    go(seeds=(0, 1), track=str(_csv_track(tmp_path)))
+    monkeypatch.setattr(experiments, "code_fingerprint", lambda *modules: "other code")
+    go(seeds=(0, 1), track=str(_csv_track(tmp_path)))
+    assert len(runs) == 6
+
+
+def _csv_track(folder):
+    fn = folder / "track.csv"
+    fn.write_text("x,y\n" + "".join(f"{x},0\n" for x in range(0, 200, 10)))
+    return fn
+
+
 def test_overall_weights_section_means_by_samples():
     rows = [
         {"samples": 100, "completed": True, **dict.fromkeys(curved_road.KEYS, 1.0)},

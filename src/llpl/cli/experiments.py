@@ -90,6 +90,11 @@ def reproduce(
         help="the road's verdict in the gated lineages: a version that drives its stretch worse than the "
         "version it replaced is rolled back (default: LifelongConfig's)",
     ),
+    resume: bool = typer.Option(
+        False,
+        help="take each experiment an earlier run into OUT finished with the same settings, seeds and code "
+        "from there instead of running it again (after an interruption); the report names them",
+    ),
 ):
     """The main job: every experiment of the paper's section IV, measured; writes OUT/report.html and .md."""
     from llpl.experiments import EXPERIMENTS
@@ -140,9 +145,18 @@ def reproduce(
                 gate=gate,
                 other_speeds=away,
                 road_check=road_check,
+                resume=resume,
             )
         except (ValueError, FileNotFoundError) as exc:
             _fail(str(exc))
+        except KeyboardInterrupt:
+            bar.stop()
+            saved = sorted(p.parent.name for p in out.glob("*/run.json"))
+            kept = f"the finished ones are in {out}/ ({', '.join(saved)})" if saved else "none finished"
+            console.print(f"[red]interrupted[/]: {kept}; the same command with --resume goes on from there")
+            raise typer.Exit(130) from None
+    if doc["meta"]["resumed"]:
+        console.print(f"taken from the earlier run into {out}/: {', '.join(doc['meta']['resumed'])}")
     _print_headline(doc)
     console.print(
         f"experiments {doc['meta']['wall_seconds']:.0f} s (the report's wall time), "

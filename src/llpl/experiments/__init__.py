@@ -10,6 +10,7 @@ Scales (measured wall times are in the report and the README):
 
 from __future__ import annotations
 
+import json
 import time
 from collections.abc import Callable
 from dataclasses import replace
@@ -24,7 +25,15 @@ from llpl.experiments import (
     robustness,
     six_epochs,
 )
-from llpl.experiments.common import Setup, save_json, save_result, to_jsonable, versions
+from llpl.experiments.common import (
+    Setup,
+    code_fingerprint,
+    load_json,
+    save_json,
+    save_result,
+    to_jsonable,
+    versions,
+)
 from llpl.learn.imitation import ILConfig
 from llpl.learn.lifelong import as_in_the_paper
 
@@ -133,6 +142,22 @@ def configs(
     return {name: out[name] for name in EXPERIMENTS}
 
 
+def finished(out: FsPath, name: str, config, seeds, code: str) -> tuple[dict, dict] | None:
+    """(result, run record) of experiment `name` as an earlier run into `out` finished it, if that run had the
+    same config, seeds and code (`code_fingerprint`); None otherwise, or where its files are missing or
+    unreadable (then it is run again)."""
+    folder = FsPath(out) / name
+    try:
+        run, saved = load_json(folder / "run.json"), load_json(folder / "config.json")
+        if run.get("seeds") != list(seeds) or run.get("code") != code:
+            return None
+        if json.dumps(saved, sort_keys=True) != json.dumps(to_jsonable(config), sort_keys=True):
+            return None
+        return load_json(folder / "result.json"), run
+    except (OSError, ValueError, AttributeError):
+        return None
+
+
 def _first_section(road: str) -> str:
     from llpl.track import load_track
 
@@ -153,9 +178,12 @@ def reproduce(
     gate: bool = True,
     other_speeds: tuple[float, ...] | None = None,
     road_check: bool | None = None,
+    resume: bool = False,
 ) -> dict:
-    """Run the experiments, write out/<name>/{config,result}.json, out/results.json and the report.
-    `progress(name)` returns the callback for that experiment's fraction done."""
+    """Run the experiments, write out/<name>/{config,result,run}.json, out/results.json and the report.
+    `progress(name)` returns the callback for that experiment's fraction done. With `resume`, an experiment
+    that an earlier run into `out` finished with the same config, seeds and code (`finished`) is taken from
+    there instead of run again (after an interruption); meta["resumed"] names them."""
     from llpl.report.html import build_report
 
     out = FsPath(out)
@@ -167,16 +195,25 @@ def reproduce(
         raise ValueError(f"unknown experiment(s) {unknown}; choose from {list(EXPERIMENTS)}")
     started = time.strftime("%Y-%m-%dT%H:%M:%S")
     t0 = time.perf_counter()
-    results, seconds = {}, {}
+    results, seconds, resumed = {}, {}, {}
     cache = out / "cache"
+    code = code_fingerprint(__name__)
     for name in names:
         _, fn = EXPERIMENTS[name]
+        tick = progress(name) if progress else None
+        done = finished(out, name, cfgs[name], seeds, code) if resume else None
+        if done is not None:
+            results[name], run = done
+            seconds[name], resumed[name] = run["seconds"], run["finished"]
+            if tick:
+                tick(1.0)
+            continue
         t = time.perf_counter()
-        results[name] = fn(
-            cfgs[name], seeds=tuple(seeds), cache=cache, progress=progress(name) if progress else None
-        )
+        results[name] = fn(cfgs[name], seeds=tuple(seeds), cache=cache, progress=tick)
         seconds[name] = time.perf_counter() - t
-        save_result(name, cfgs[name], results[name], out)
+        run = {"seeds": list(seeds), "code": code, "seconds": seconds[name],
+               "finished": time.strftime("%Y-%m-%dT%H:%M:%S")}  # fmt: skip
+        save_result(name, cfgs[name], results[name], out, run)
     comparison = paper.compare(results)
     doc = {
         "meta": {
@@ -189,6 +226,7 @@ def reproduce(
             "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
             "wall_seconds": time.perf_counter() - t0,
             "experiment_seconds": seconds,
+            "resumed": resumed,
             "versions": versions(),
         },
         "configs": {n: to_jsonable(cfgs[n]) for n in names},

@@ -9,6 +9,7 @@ demonstration samples in the results folder, so the five experiments of `llpl re
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import math
@@ -32,6 +33,11 @@ from llpl.types import Log
 from llpl.vehicle.params import Vehicle
 
 Progress = Callable[[float], None] | None
+# the modules `prepare` records a demonstration and trains the initial policy with (their llpl imports are
+# followed by `code_fingerprint`)
+INITIAL_POLICY_CODE = ("llpl.sim.drivers", "llpl.data.features", "llpl.learn.imitation")
+# the libraries whose versions can change a result (`versions`)
+NUMERIC_LIBRARIES = ("numpy", "scipy", "torch", "numba", "osqp", "commonroad-vehicle-models")
 
 
 @dataclass(frozen=True)
@@ -53,8 +59,11 @@ class Setup:
         return load_vehicle(self.vehicle, dict(self.vehicle_overrides))
 
     def key(self) -> str:
-        """A short hash of everything that determines the initial policy (the cache key)."""
+        """A short hash of everything that determines the initial policy (the cache key): these settings, the
+        code that records the demonstration and trains on it (`INITIAL_POLICY_CODE`), and the numerical
+        libraries' versions. A cache written by other code is not read."""
         d = {k: v for k, v in to_jsonable(self).items() if k != "memory_fraction"}
+        d["code"] = code_fingerprint(*INITIAL_POLICY_CODE)
         return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:12]
 
 
@@ -315,11 +324,16 @@ def load_json(filename: str | FsPath):
         raise ValueError(f"{fn}: not valid JSON: {exc}") from exc
 
 
-def save_result(name: str, config, result: dict, out: FsPath) -> FsPath:
-    """`out/<name>/config.json` (the frozen config) and `out/<name>/result.json`."""
+def save_result(name: str, config, result: dict, out: FsPath, run: dict | None = None) -> FsPath:
+    """`out/<name>/config.json` (the frozen config), `out/<name>/result.json` and, last, `run.json` (the run's
+    seeds, code and time: an experiment is finished once it is there). Returns result.json's path."""
     folder = FsPath(out) / name
+    (folder / "run.json").unlink(missing_ok=True)  # until the new result is whole, none is finished
     save_json(config, folder / "config.json")
-    return save_json(result, folder / "result.json")
+    fn = save_json(result, folder / "result.json")
+    if run is not None:
+        save_json(run, folder / "run.json")
+    return fn
 
 
 def versions() -> dict[str, str]:
@@ -327,16 +341,60 @@ def versions() -> dict[str, str]:
     CPU or numpy/numba/scipy build (`make setup` holds those at `constraints.txt`, a plain install does not),
     and a gate decision on a knife's edge then flips, so a result is only comparable with the machine and
     the commit that made it."""
-    from importlib.metadata import PackageNotFoundError, version
-
     out = {"python": platform.python_version(), "platform": platform.platform(), "cpu": _cpu(),
            "cores": str(os.cpu_count()), "commit": _commit()}  # fmt: skip
-    for name in ("llpl", "numpy", "scipy", "torch", "numba", "osqp", "commonroad-vehicle-models", "rosbags"):
+    return out | _installed("llpl", *NUMERIC_LIBRARIES, "rosbags")
+
+
+def _installed(*packages: str) -> dict[str, str]:
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {}
+    for name in packages:
         try:
             out[name] = version(name)
         except PackageNotFoundError:
             out[name] = "not installed"
     return out
+
+
+@functools.cache
+def code_fingerprint(*modules: str) -> str:
+    """A hash of the code `modules` run (`_llpl_sources`) and of the Python and `NUMERIC_LIBRARIES` versions:
+    what a cache or a finished result is keyed by, so that another version of the code, committed or not,
+    never reads it."""
+    sources = _llpl_sources(*modules)
+    h = hashlib.sha256()
+    for name in sorted(sources):
+        h.update(f"{name}\n{len(sources[name])}\n".encode() + sources[name])
+    lib = {"python": platform.python_version(), **_installed(*NUMERIC_LIBRARIES)}
+    h.update(json.dumps(lib, sort_keys=True).encode())
+    return h.hexdigest()[:16]
+
+
+def _llpl_sources(*modules: str) -> dict[str, bytes]:
+    """The source of `modules` and of every llpl module they import, by module name: the import graph
+    followed statically, imports inside functions included, so that it errs on the side of more."""
+    import ast
+
+    root = FsPath(__file__).resolve().parent.parent.parent  # the folder holding the llpl package
+    sources: dict[str, bytes] = {}
+    todo = list(modules)
+    while todo:
+        parts = todo.pop().split(".")
+        for name in (".".join(parts[: i + 1]) for i in range(len(parts))):  # a module's packages run too
+            stem = root.joinpath(*name.split("."))
+            file = next((f for f in (stem.with_suffix(".py"), stem / "__init__.py") if f.is_file()), None)
+            if name in sources or file is None:
+                continue
+            sources[name] = text = file.read_bytes()
+            for node in ast.walk(ast.parse(text)):
+                if isinstance(node, ast.Import):
+                    todo += [a.name for a in node.names if a.name.split(".")[0] == "llpl"]
+                elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                    if node.module.split(".")[0] == "llpl":
+                        todo += [node.module, *(f"{node.module}.{a.name}" for a in node.names)]
+    return sources
 
 
 def _cpu() -> str:

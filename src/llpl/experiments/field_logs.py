@@ -26,6 +26,8 @@ updates learned holds on a road they did not see.
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
 import os
 import shutil
@@ -39,9 +41,11 @@ from llpl.experiments.common import (
     Prepared,
     Progress,
     Setup,
+    code_fingerprint,
     lifelong_updater,
     reduction,
     spread,
+    to_jsonable,
     trace,
     update_summary,
 )
@@ -199,6 +203,15 @@ def write_bag(log: Log, folder: str | FsPath, latency: float = 0.004, seed: int 
     return folder
 
 
+def bags_key(config: FieldConfig) -> str:
+    """A short hash of what the field bags of a seed are recorded from (the cache key): the field vehicle,
+    terrain, sensors and lengths of `config` (not how the policies learn from them), its setup and code."""
+    learning = ("lifelong", "closed_loop", "path_smoothing")
+    d = {k: v for k, v in to_jsonable(config).items() if k not in learning}
+    d["setup"], d["code"] = config.setup.key(), code_fingerprint(__name__)
+    return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:12]
+
+
 def publish_bag(log: Log, bag: FsPath, seed: int = 0) -> None:
     """`write_bag` into a folder of this process's own, then renamed to `bag`: a bag appears complete or not
     at all, and two runs sharing a cache never write into one folder (the first to finish wins; the other
@@ -272,8 +285,7 @@ def run(config: FieldConfig = FieldConfig(), seeds=(0,), cache=None, progress: P
             progress(done / steps)
 
     for seed in seeds:
-        tag = f"{config.initial_minutes:g}min-{config.updates}x{config.update_seconds:g}s"
-        folder = work / f"field-bags-seed-{seed}-{tag}"
+        folder = work / f"field-bags-seed-{seed}-{bags_key(config)}"
         bags = {"initial": folder / "initial", "further": folder / "further"}
         minutes = {
             "initial": config.initial_minutes,
