@@ -31,7 +31,7 @@ def wide_console(monkeypatch):
 
 
 def _run(*argv):
-    r = CliRunner().invoke(app, list(argv))
+    r = CliRunner().invoke(app, [str(a) for a in argv])
     return r.exit_code, r.output
 
 
@@ -138,3 +138,33 @@ def test_damaged_json_in_a_store_is_named_not_a_traceback(lineage):
     for argv in (("policy", "list", str(folder)), ("policy", "show", str(folder), "--version", "1")):
         code, out = _run(*argv)
         assert code == 2 and "versions row 1, column meta: not valid JSON" in " ".join(out.split()), out
+
+
+def test_an_interrupted_evolve_writes_the_drives_before_it_and_exits_130(lineage, tmp_path, monkeypatch):
+    import llpl.learn.lifelong as lifelong
+    from llpl.baselines.geometric import Stanley
+    from llpl.sim.rollout import rollout
+
+    def two_drives_then_ctrl_c(policy, path, vehicle, *args, on_drive=None, **kwargs):
+        r = rollout(path, vehicle, Stanley(vehicle))
+        safety = {"steps": len(r.log["control"]["t"]), "nan": 0, "ood": 0}
+        drive = {"iteration": 0, "label": "initial", "policy_version": 1, "completed": r.completed,
+                 "metrics": r.metrics, "safety": safety, "updates": []}  # fmt: skip
+        on_drive({"method": "llpl", "iterations": [drive]}, [r.log])
+        raise KeyboardInterrupt  # the user's Ctrl-C during the first revisit
+
+    monkeypatch.setattr(lifelong, "evolve", two_drives_then_ctrl_c)
+    folder, _ = lineage
+    track = tmp_path / "straight.csv"
+    track.write_text("x,y\n" + "".join(f"{x},0\n" for x in range(0, 80, 5)))
+    out = tmp_path / "evolve"
+    code, text = _run("evolve", "--policy", str(folder), "--track", str(track), "--speed", "8", "--out", out)
+    assert code == 130, text
+    assert "interrupted during revisit 1: wrote" in " ".join(text.split()), text
+    assert "initial (policy version 1)" in text  # the drive's table, printed as it finished
+    assert json.loads((out / "results.json").read_text())["interrupted"] == "revisit 1"
+    for name in ("drive_0.parquet", "drives.png", "progress.png", "settings.toml"):
+        assert (out / name).stat().st_size > 0, name
+    store, incumbent = open_lineage(folder)  # the store is untouched
+    assert incumbent.meta["version"] == 2
+    store.close()

@@ -221,7 +221,6 @@ def evolve(
     import numpy as np
     import torch
 
-    from llpl.data.logs import write_log
     from llpl.learn.lifelong import evolve, new_lineage, open_lineage
     from llpl.policy.mlp import Policy
     from llpl.sim.rollout import SimConfig
@@ -271,6 +270,17 @@ def evolve(
             store = new_lineage(pol, demo, store_dir, 0.1, np.random.default_rng(seed))
     except Exception as exc:
         _fail(str(exc))
+    done: tuple[dict, list] = ({"iterations": []}, [])  # what the drives so far gave (on_drive)
+
+    def on_drive(summary, logs):
+        nonlocal done
+        done = summary, logs
+        it = summary["iterations"][-1]
+        console.print(metrics_table(it["metrics"], f"{it['label']} (policy version {it['policy_version']})"))
+        console.print(safety_line(it["safety"]))
+        for u in it["updates"]:
+            console.print(update_line(u))
+
     with progress_bar() as bar:
         tasks = {}
 
@@ -281,42 +291,58 @@ def evolve(
 
         gen = torch.Generator().manual_seed(seed)
         sim = SimConfig(model=model.value)
-        summary, run_logs = evolve(pol, path, veh, lifelong, config, sim, store=store, demo=demo, seed=seed,
-                                   generator=gen, progress=progress)  # fmt: skip
-    for it in summary["iterations"]:
-        console.print(metrics_table(it["metrics"], f"{it['label']} (policy version {it['policy_version']})"))
-        console.print(safety_line(it["safety"]))
-        for u in it["updates"]:
-            console.print(update_line(u))
+        try:
+            evolve(pol, path, veh, lifelong, config, sim, store=store, demo=demo, seed=seed, generator=gen,
+                   progress=progress, on_drive=on_drive)  # fmt: skip
+        except KeyboardInterrupt:
+            bar.stop()
+            n = len(done[0]["iterations"])
+            done[0]["interrupted"] = "initial drive" if n == 0 else f"revisit {n}"
+    summary, run_logs = done
     summary["store"] = str(store.folder)
     summary["written"] = time.strftime("%Y-%m-%dT%H:%M:%S")
     store.close()
+    written = _evolve_outputs(out, summary, run_logs, path, {"lifelong": lifelong, "evolve": config})
+    if "interrupted" in summary:
+        console.print(f"[red]interrupted[/] during {summary['interrupted']}: wrote {out}/: "
+                      f"{', '.join(written)} of the drives before it; the store holds every committed "
+                      "update")  # fmt: skip
+        raise typer.Exit(130)
+    first, last = summary["iterations"][0]["metrics"]["all"], summary["iterations"][-1]["metrics"]["all"]
+    a, b = first["lateral_mean_abs"], last["lateral_mean_abs"]
+    change = f" ({100 * (b / a - 1):+.1f} %)" if a > 0 else ""
+    console.print(f"mean |e_lat| {a:.4g} m -> {b:.4g} m{change}; wrote {out}/: {', '.join(written)}")
+
+
+def _evolve_outputs(out: FsPath, summary: dict, run_logs: list, path, settings: dict) -> list[str]:
+    """results.json, settings.toml, the drives' logs and the figures of `llpl evolve` in `out`; what was
+    written. The small files first: a full disk then costs the drives' logs and figures, not the results."""
     from llpl.config import render_toml
+    from llpl.data.logs import write_log
     from llpl.files import atomic_write
     from llpl.report.figures import evolve_figure, rollout_figure, save
 
     header = (f"The settings of `llpl {' '.join(sys.argv[1:])}`: the learning's, not the track, vehicle or\n"
               "seed; to run it again, give that command line with --config this file.")  # fmt: skip
     written = []
-    try:  # the small files first: a full disk then costs the drives' logs and figures, not the results
+    try:
         atomic_write(out / "results.json", json.dumps(summary, indent=2, default=str))
-        atomic_write(out / "settings.toml", render_toml({"lifelong": lifelong, "evolve": config}, header))
+        atomic_write(out / "settings.toml", render_toml(settings, header))
         written.append("results.json, settings.toml")
+        if not run_logs:
+            return written
         for it, log in zip(summary["iterations"], run_logs, strict=True):
             write_log(log, out / f"drive_{it['iteration']}.parquet")
         written.append("drives")
         drives = {f"{it['label']} (version {it['policy_version']})": log
                   for it, log in zip(summary["iterations"], run_logs, strict=True)}  # fmt: skip
-        save(rollout_figure(path, drives, f"{method} on {path.name}"), out / "drives.png")
+        save(rollout_figure(path, drives, f"{summary['method']} on {path.name}"), out / "drives.png")
         save(evolve_figure(summary), out / "progress.png")
         written.append("figures")
     except OSError as exc:
         done = f"; wrote {', '.join(written)}" if written else "; wrote nothing"
         _fail(f"cannot write the outputs in {out}: {exc}{done} (the store holds every committed update)")
-    first, last = summary["iterations"][0]["metrics"]["all"], summary["iterations"][-1]["metrics"]["all"]
-    a, b = first["lateral_mean_abs"], last["lateral_mean_abs"]
-    change = f" ({100 * (b / a - 1):+.1f} %)" if a > 0 else ""
-    console.print(f"mean |e_lat| {a:.4g} m -> {b:.4g} m{change}; wrote {out}/: {', '.join(written)}")
+    return written
 
 
 def _open(store: FsPath, readonly: bool = False):

@@ -950,11 +950,14 @@ def evolve(
     seed: int = 0,
     generator: torch.Generator | None = None,
     progress=None,
+    on_drive=None,
 ) -> tuple[dict, list]:
     """Drive `path` 1 + iterations times with the lifelong controller; returns (results, logs).
 
     results: per drive ("iterations"): metrics per section, completed, and the update records (screened,
-    kept, memory size, seconds, gate decision and reasons); logs: the executed log of every drive."""
+    kept, memory size, seconds, gate decision and reasons); logs: the executed log of every drive.
+    `on_drive(results, logs)` is called after each drive and its update with both as far as they go (what
+    an interrupted run has to show)."""
     from llpl.sim.rollout import SimConfig, rollout
 
     sim_config = sim_config or SimConfig()
@@ -971,6 +974,16 @@ def evolve(
     updater = Updater(policy, memory, lifelong, generator, store, demo, check)
     ctrl = LifelongController(PolicyController(policy, vehicle, target=config.target), updater)
     results, logs = [], []
+    summary = {
+        "method": lifelong.method,
+        "track": path.name,
+        "vehicle": vehicle.name,
+        "seed": seed,
+        "lifelong": _jsonable(lifelong),
+        "evolve": _jsonable(config),
+        "memory_size": len(updater.memory),
+        "iterations": results,
+    }
     for it in range(config.iterations + 1):
         version = ctrl.controller.policy.meta.get("version")
         n_before = len(ctrl.results)
@@ -991,14 +1004,7 @@ def evolve(
             }
         )
         logs.append(r.log)
-    summary = {
-        "method": lifelong.method,
-        "track": path.name,
-        "vehicle": vehicle.name,
-        "seed": seed,
-        "lifelong": _jsonable(lifelong),
-        "evolve": _jsonable(config),
-        "memory_size": len(updater.memory),
-        "iterations": results,
-    }
+        summary["memory_size"] = len(updater.memory)
+        if on_drive is not None:
+            on_drive(summary, logs)
     return summary, logs
