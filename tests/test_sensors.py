@@ -52,3 +52,29 @@ def test_same_seed_same_log_other_seed_other_noise(bmw):
     a, b, c = _run(bmw, noisy, 5.0, seed=1), _run(bmw, noisy, 5.0, seed=1), _run(bmw, noisy, 5.0, seed=2)
     assert np.array_equal(a["imu"]["accel_y"], b["imu"]["accel_y"])
     assert not np.array_equal(a["imu"]["accel_y"], c["imu"]["accel_y"])
+
+
+def test_the_sensor_noise_option_drives_with_the_field_sensors_scaled(tmp_path):
+    import json
+
+    from typer.testing import CliRunner
+
+    from llpl.cli import app, sim_config
+    from llpl.data.logs import read_log
+
+    assert sim_config("mb", 0.0).sensors == SensorConfig()
+    noisy = sim_config("st", 2.0)
+    assert noisy.sensors == SensorConfig.field_grade(2.0) and noisy.model == "st"
+    track = tmp_path / "straight.csv"
+    track.write_text("x,y\n" + "".join(f"{x},0\n" for x in range(0, 120, 10)))
+    yaw = {}
+    for noise in (0.0, 1.0):
+        out = tmp_path / f"noise-{noise}"
+        args = ["--model", "st", "--sensor-noise", str(noise), "--out", str(out)]
+        r = CliRunner().invoke(app, ["simulate", "--track", str(track), *args])
+        assert r.exit_code == 0, r.output
+        assert json.loads((out / "metrics.json").read_text())["sensor_noise"] == noise
+        yaw[noise] = read_log(out / "log.parquet")["imu"]["yaw_rate"]
+    assert np.std(yaw[1.0] - yaw[0.0][: len(yaw[1.0])]) > 0.005  # the field IMU's 0.01 rad/s noise
+    r = CliRunner().invoke(app, ["simulate", "--track", str(track), "--sensor-noise", "-1"])
+    assert r.exit_code == 2 and "--sensor-noise must be in [0, 10]" in " ".join(r.output.split())

@@ -104,6 +104,24 @@ def _fail(message: str) -> None:
     raise typer.Exit(2)
 
 
+SENSOR_NOISE_HELP = (
+    "sensor noise as a share of a field vehicle's (SensorConfig.field_grade: a MEMS IMU, wheel encoders "
+    "and a steering encoder, with their bias and time-stamp jitter): 0 ideal sensors, 1 the field's, 2 twice "
+    "its noise"
+)
+
+
+def sim_config(model: str, sensor_noise: float = 0.0):
+    """The `SimConfig` of a command's --model and --sensor-noise (`SENSOR_NOISE_HELP`)."""
+    from llpl.sim.rollout import SimConfig
+    from llpl.sim.sensors import SensorConfig
+
+    if not 0.0 <= sensor_noise <= 10.0:
+        _fail(f"--sensor-noise must be in [0, 10] (a share of the field sensors' noise), got {sensor_noise}")
+    sensors = SensorConfig.field_grade(sensor_noise) if sensor_noise > 0 else SensorConfig()
+    return SimConfig(model=model, sensors=sensors)
+
+
 def _csv_list(values: str | list[str], what: str) -> tuple[str, ...]:
     """The items of a list option, given comma-separated, repeated (`--only a --only b`) or both."""
     texts = [values] if isinstance(values, str) else list(values)

@@ -196,6 +196,7 @@ def evolve(
     vehicle: VehicleName = typer.Option(VehicleName.bmw_320i),
     model: ModelName = typer.Option(ModelName.mb),
     speed: float = typer.Option(None, help="constant speed [m/s] instead of the track's profile"),
+    sensor_noise: float = typer.Option(0.0, help=cli.SENSOR_NOISE_HELP),
     gate: bool = typer.Option(
         True, help="gate every update (off: every update taken, as in the paper's Algorithm 1)"
     ),
@@ -223,10 +224,10 @@ def evolve(
 
     from llpl.learn.lifelong import evolve, new_lineage, open_lineage
     from llpl.policy.mlp import Policy
-    from llpl.sim.rollout import SimConfig
     from llpl.track import load_track
     from llpl.vehicle import load_vehicle
 
+    sim = cli.sim_config(model.value, sensor_noise)
     try:
         path = load_track(track, speed)
         veh = load_vehicle(vehicle.value)
@@ -290,7 +291,6 @@ def evolve(
             bar.update(tasks[it], completed=f)
 
         gen = torch.Generator().manual_seed(seed)
-        sim = SimConfig(model=model.value)
         try:
             evolve(pol, path, veh, lifelong, config, sim, store=store, demo=demo, seed=seed, generator=gen,
                    progress=progress, on_drive=on_drive)  # fmt: skip
@@ -299,6 +299,7 @@ def evolve(
             n = len(done[0]["iterations"])
             done[0]["interrupted"] = "initial drive" if n == 0 else f"revisit {n}"
     summary, run_logs = done
+    summary["sensor_noise"] = sensor_noise
     summary["store"] = str(store.folder)
     summary["written"] = time.strftime("%Y-%m-%dT%H:%M:%S")
     store.close()

@@ -28,6 +28,7 @@ def simulate(
         "(default 0.2; 0: hand back at once)",
     ),
     speed: float = typer.Option(None, help="constant speed [m/s] instead of the track's profile"),
+    sensor_noise: float = typer.Option(0.0, help=cli.SENSOR_NOISE_HELP),
     seed: int = typer.Option(0),
     out: FsPath = typer.Option(FsPath("out/simulate"), help="output folder"),
 ):
@@ -38,7 +39,7 @@ def simulate(
     from llpl.learn.store import StoreError
     from llpl.report.figures import rollout_figure, save
     from llpl.sim.metrics import UNITS as METRIC_UNITS
-    from llpl.sim.rollout import SimConfig, rollout
+    from llpl.sim.rollout import rollout
     from llpl.track import load_track
     from llpl.vehicle import load_vehicle
 
@@ -48,7 +49,7 @@ def simulate(
         ctrl = make_controller(controller, veh, path, fallback, fallback_hold)
     except (ValueError, FileNotFoundError, StoreError) as exc:
         _fail(str(exc))
-    config = SimConfig(model=model.value)
+    config = cli.sim_config(model.value, sensor_noise)
     handed = [] if getattr(ctrl, "fallback", None) is not None else None  # per step: the fallback steered
     on_step = (lambda obs, command: handed.append(ctrl.last_fallback)) if handed is not None else None
     with progress_bar() as bar:
@@ -65,6 +66,7 @@ def simulate(
         "model": model.value,
         "controller": controller,
         "speed": speed,  # [m/s]; None: the track's own profile
+        "sensor_noise": sensor_noise,
         "seed": seed,
         "completed": result.completed,
         "real_time_factor": result.real_time_factor,
