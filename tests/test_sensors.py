@@ -78,3 +78,15 @@ def test_the_sensor_noise_option_drives_with_the_field_sensors_scaled(tmp_path):
     assert np.std(yaw[1.0] - yaw[0.0][: len(yaw[1.0])]) > 0.005  # the field IMU's 0.01 rad/s noise
     r = CliRunner().invoke(app, ["simulate", "--track", str(track), "--sensor-noise", "-1"])
     assert r.exit_code == 2 and "--sensor-noise must be in [0, 10]" in " ".join(r.output.split())
+
+
+def test_evolve_on_noisy_sensors_says_what_the_road_s_verdict_then_judges(tmp_path):
+    from typer.testing import CliRunner
+
+    from llpl.cli import app
+
+    args = ["evolve", "--policy", str(tmp_path / "none"), "--sensor-noise", "1", "--out", str(tmp_path / "o")]
+    r = CliRunner().invoke(app, args)  # stops at the missing policy, after the note
+    assert r.exit_code == 2 and "judges each version by one noisy drive" in " ".join(r.output.split())
+    r = CliRunner().invoke(app, [*args, "--no-road-check"])
+    assert r.exit_code == 2 and "noisy drive" not in r.output

@@ -252,6 +252,12 @@ def evolve(
             },
         )
         method = lifelong.method
+        if sensor_noise > 0 and lifelong.road_check and lifelong.use_gate:
+            console.print(
+                "[yellow]note:[/] with --sensor-noise the road's verdict judges each version by "
+                'one noisy drive (docs/results.md, "The road\'s verdict on noisy sensors": 5 '
+                "of 8 rollbacks took back a better version); --no-road-check turns it off"
+            )
         if not policy.exists():
             raise ValueError(f"{policy}: no such policy file or lineage folder")
         if not policy.is_dir() and not logs:
