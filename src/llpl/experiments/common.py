@@ -64,7 +64,7 @@ class Setup:
         libraries' versions. A cache written by other code is not read."""
         d = {k: v for k, v in to_jsonable(self).items() if k != "memory_fraction"}
         d["code"] = code_fingerprint(*INITIAL_POLICY_CODE)
-        return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:12]
+        return short_hash(d)
 
 
 @dataclass
@@ -356,6 +356,11 @@ def _installed(*packages: str) -> dict[str, str]:
         except PackageNotFoundError:
             out[name] = "not installed"
     return out
+
+
+def short_hash(obj) -> str:
+    """12 hex digits of the sha256 of `obj` as sorted JSON: a cache folder's key."""
+    return hashlib.sha256(json.dumps(to_jsonable(obj), sort_keys=True).encode()).hexdigest()[:12]
 
 
 @functools.cache

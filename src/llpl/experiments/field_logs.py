@@ -26,8 +26,6 @@ updates learned holds on a road they did not see.
 
 from __future__ import annotations
 
-import hashlib
-import json
 import math
 import os
 import shutil
@@ -44,6 +42,7 @@ from llpl.experiments.common import (
     code_fingerprint,
     lifelong_updater,
     reduction,
+    short_hash,
     spread,
     to_jsonable,
     trace,
@@ -209,7 +208,7 @@ def bags_key(config: FieldConfig) -> str:
     learning = ("lifelong", "closed_loop", "path_smoothing")
     d = {k: v for k, v in to_jsonable(config).items() if k not in learning}
     d["setup"], d["code"] = config.setup.key(), code_fingerprint(__name__)
-    return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:12]
+    return short_hash(d)
 
 
 def publish_bag(log: Log, bag: FsPath, seed: int = 0) -> None:
