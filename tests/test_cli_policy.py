@@ -168,3 +168,59 @@ def test_an_interrupted_evolve_writes_the_drives_before_it_and_exits_130(lineage
     store, incumbent = open_lineage(folder)  # the store is untouched
     assert incumbent.meta["version"] == 2
     store.close()
+
+
+def _straight_track(tmp_path):
+    track = tmp_path / "straight.csv"
+    track.write_text("x,y\n" + "".join(f"{x},0\n" for x in range(0, 80, 5)))
+    return track
+
+
+@pytest.mark.parametrize(
+    ("learned_on", "given", "drives", "note"),
+    [
+        ("vw_vanagon", None, "vw_vanagon", None),  # the vehicle of the policy's logs, unasked
+        ("vw_vanagon", "bmw_320i", "bmw_320i", "the policy learned on vw_vanagon; this drives bmw_320i"),
+        ("my_car", None, "bmw_320i", "the policy learned on my_car; this drives bmw_320i (not a preset"),
+        (None, None, "bmw_320i", None),  # a policy file from before its vehicle was recorded
+    ],
+)
+def test_simulate_drives_the_vehicle_the_policy_learned_on(tmp_path, rng, learned_on, given, drives, note):
+    """Without --vehicle a policy drives the vehicle its logs came from, not always the BMW; a vehicle other
+    than that one is said, since the policy's inverse dynamics are then another vehicle's."""
+    s = rng.normal([8.0, 0.0, 0.0, 0.0], [2.0, 0.2, 0.3, 0.1], size=(500, 4))
+    policy = _policy(0, s)
+    if learned_on:
+        policy.meta["vehicle"] = learned_on
+    policy.save(tmp_path / "p.safetensors")
+    out = tmp_path / "run"
+    argv = ["simulate", "--track", _straight_track(tmp_path), "--controller", tmp_path / "p.safetensors",
+            "--speed", "8", "--out", out] + (["--vehicle", given] if given else [])  # fmt: skip
+    code, text = _run(*argv)
+    assert code == 0, text
+    assert json.loads((out / "metrics.json").read_text())["vehicle"] == drives
+    flat = " ".join(text.split())
+    assert (note in flat) if note else ("learned on" not in flat), text
+
+
+def test_evolve_drives_the_vehicle_the_lineage_learned_on(tmp_path, rng, monkeypatch):
+    import llpl.learn.lifelong as lifelong
+
+    driven = []
+
+    def record_the_vehicle(policy, path, vehicle, *args, **kwargs):
+        driven.append(vehicle.name)
+        raise KeyboardInterrupt  # stop before any drive: only the vehicle matters here
+
+    monkeypatch.setattr(lifelong, "evolve", record_the_vehicle)
+    s = rng.normal([8.0, 0.0, 0.0, 0.0], [2.0, 0.2, 0.3, 0.1], size=(500, 4))
+    demo = Samples(s, 0.05 * rng.normal(size=500), np.arange(500) / 100.0, {"window": 0.3})
+    policy = _policy(0, s)
+    policy.meta["vehicle"] = "ford_escort"  # as `llpl train` records it from the logs
+    new_lineage(policy, demo, tmp_path / "store").close()
+    argv = ["evolve", "--policy", tmp_path / "store", "--track", _straight_track(tmp_path), "--speed", "8"]
+    code, text = _run(*argv, "--out", tmp_path / "a")
+    assert code == 130 and driven == ["ford_escort"] and "learned on" not in text, text
+    code, text = _run(*argv, "--vehicle", "vw_vanagon", "--out", tmp_path / "b")
+    assert code == 130 and driven[-1] == "vw_vanagon", text
+    assert "the policy learned on ford_escort; this drives vw_vanagon" in " ".join(text.split()), text

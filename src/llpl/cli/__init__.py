@@ -111,6 +111,25 @@ SENSOR_NOISE_HELP = (
 )
 
 
+VEHICLE_HELP = "CommonRoad parameter set (default: the one the policy learned on, else bmw_320i)"
+DEFAULT_VEHICLE = "bmw_320i"
+
+
+def driven_vehicle(given: str | None, learned_on: str | None):
+    """The `Vehicle` a command drives: --vehicle if given, else the preset the policy learned on (its
+    metadata's "vehicle", set by `llpl train` from the logs), else `DEFAULT_VEHICLE`; and a note to print,
+    or None, where the vehicle driven is not the one the policy learned on (its inverse dynamics are then
+    another vehicle's: docs/results.md, "Nor does a vehicle that differs from the demonstration's")."""
+    from llpl.vehicle import VEHICLES, load_vehicle
+
+    name = given or (learned_on if learned_on in VEHICLES else DEFAULT_VEHICLE)
+    note = None
+    if learned_on and learned_on != name:
+        pick = "" if given else f" (not a preset: --vehicle picks one of {', '.join(VEHICLES)})"
+        note = f"the policy learned on {learned_on}; this drives {name}{pick}"
+    return load_vehicle(name), note
+
+
 def sim_config(model: str, sensor_noise: float = 0.0):
     """The `SimConfig` of a command's --model and --sensor-noise (`SENSOR_NOISE_HELP`)."""
     from llpl.sim.rollout import SimConfig

@@ -193,7 +193,7 @@ def evolve(
     iterations: int = typer.Option(2, help="revisits after the initial drive"),
     update_every: str = typer.Option("revisit", help="revisit | section"),
     logs: list[FsPath] = typer.Option(None, "--logs", help="demonstration log(s) for the initial memory"),
-    vehicle: VehicleName = typer.Option(VehicleName.bmw_320i),
+    vehicle: VehicleName = typer.Option(None, help=cli.VEHICLE_HELP),
     model: ModelName = typer.Option(ModelName.mb),
     speed: float = typer.Option(None, help="constant speed [m/s] instead of the track's profile"),
     sensor_noise: float = typer.Option(0.0, help=cli.SENSOR_NOISE_HELP),
@@ -225,12 +225,10 @@ def evolve(
     from llpl.learn.lifelong import evolve, new_lineage, open_lineage
     from llpl.policy.mlp import Policy
     from llpl.track import load_track
-    from llpl.vehicle import load_vehicle
 
     sim = cli.sim_config(model.value, sensor_noise)
     try:
         path = load_track(track, speed)
-        veh = load_vehicle(vehicle.value)
         settings = _settings(config_file)
         lifelong = _given(
             ctx,
@@ -275,8 +273,11 @@ def evolve(
                     f"{store_dir} already holds a lineage; choose another --out or pass it as --policy"
                 )
             store = new_lineage(pol, demo, store_dir, 0.1, np.random.default_rng(seed))
+        veh, note = cli.driven_vehicle(vehicle and vehicle.value, pol.meta.get("vehicle"))
     except Exception as exc:
         _fail(str(exc))
+    if note:
+        console.print(f"[yellow]note:[/] {note}")
     done: tuple[dict, list] = ({"iterations": []}, [])  # what the drives so far gave (on_drive)
 
     def on_drive(summary, logs):

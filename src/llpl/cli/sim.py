@@ -15,7 +15,7 @@ from llpl.cli import ModelName, VehicleName, _fail, app, console, metrics_table,
 @app.command()
 def simulate(
     track: str = typer.Option("curved-road", help=cli.TRACK_HELP),
-    vehicle: VehicleName = typer.Option(VehicleName.bmw_320i, help="CommonRoad parameter set"),
+    vehicle: VehicleName = typer.Option(None, help=cli.VEHICLE_HELP),
     model: ModelName = typer.Option(ModelName.mb, help="vehicle model: ks, st, std, mb (multi-body)"),
     controller: str = typer.Option("stanley", help="stanley, pure-pursuit, mpc, or a policy folder/store"),
     fallback: str = typer.Option(
@@ -33,7 +33,7 @@ def simulate(
     out: FsPath = typer.Option(FsPath("out/simulate"), help="output folder"),
 ):
     """Drive one controller along a track in closed loop; write log.parquet, metrics.json and a plot."""
-    from llpl.controllers import make_controller
+    from llpl.controllers import REGISTRY, make_controller
     from llpl.data.logs import write_log
     from llpl.files import atomic_write
     from llpl.learn.store import StoreError
@@ -41,14 +41,20 @@ def simulate(
     from llpl.sim.metrics import UNITS as METRIC_UNITS
     from llpl.sim.rollout import rollout
     from llpl.track import load_track
-    from llpl.vehicle import load_vehicle
 
     try:
         path = load_track(track, speed)
-        veh = load_vehicle(vehicle.value)
+        learned_on = None
+        if controller not in REGISTRY and FsPath(controller).exists():
+            from llpl.policy.controller import load_policy
+
+            learned_on = load_policy(controller).meta.get("vehicle")
+        veh, note = cli.driven_vehicle(vehicle and vehicle.value, learned_on)
         ctrl = make_controller(controller, veh, path, fallback, fallback_hold)
     except (ValueError, FileNotFoundError, StoreError) as exc:
         _fail(str(exc))
+    if note:
+        console.print(f"[yellow]note:[/] {note}")
     config = cli.sim_config(model.value, sensor_noise)
     handed = [] if getattr(ctrl, "fallback", None) is not None else None  # per step: the fallback steered
     on_step = (lambda obs, command: handed.append(ctrl.last_fallback)) if handed is not None else None
