@@ -111,7 +111,7 @@ def test_rollback_and_export_round_trip(lineage, tmp_path):
 
 
 def test_evolve_prints_each_update_with_the_epoch_its_candidate_came_from():
-    from llpl.cli.learn import update_line
+    from llpl.cli.learn import road_text, update_line
 
     base = {"screened": 1441, "kept": 495, "memory_size": 6656, "seconds": 0.71, "gate_reasons": []}
     agem = {**base, "update": "agem", "accepted": True, "fit": {"best_epoch": 47, "epochs": 50}}
@@ -127,6 +127,9 @@ def test_evolve_prints_each_update_with_the_epoch_its_candidate_came_from():
     assert update_line(back).startswith("  update: [yellow]rolled back to version 3: the road: it drove dlc")
     kept = {**agem, "road": {"rolled_back": False, "version": 4, "change": -2.5}}
     assert "the road kept version 4 (-2.50 % mean |e_lat|); screened 1441" in update_line(kept)
+    # the last drive has no update, only the verdict (`llpl evolve` prints it alone)
+    assert road_text(kept["road"]) == "the road kept version 4 (-2.50 % mean |e_lat|)"
+    assert road_text(None) == ""
 
 
 def test_damaged_json_in_a_store_is_named_not_a_traceback(lineage):

@@ -597,6 +597,51 @@ def test_the_road_rolls_back_a_version_that_drove_its_stretch_worse_and_widens_t
     store.close()
 
 
+@pytest.mark.parametrize(("lateral", "rolled_back"), [(0.0105, True), (0.0100, False)])
+def test_the_last_drive_of_a_run_is_judged_by_the_road_too(rough_policy, tmp_path, lateral, rolled_back):
+    """No update follows the last drive of `llpl evolve`, yet the road's verdict on the version that drove it
+    comes (`Updater.judge`): 5 % worse than its parent's drive of the stretch, it is rolled back, in the store
+    too; no worse, it stays. Judged once, it is not judged again."""
+    pol, demo = rough_policy
+    up, store = _updater(pol, demo, tmp_path / "ks", road_check=True)
+    up.closed_loop = _model_says
+    assert up.update(_driven(_arcs(1600, np.random.default_rng(1), t0=100.0), 0.010)).accepted
+    last = {"path": "wave", "s": [0.0, 300.0], "lateral_mean_abs": lateral}
+    road = up.judge(last)
+    assert road["version"] == 2 and road["rolled_back"] is rolled_back and "baseline" not in road
+    assert road["change"] == pytest.approx(100 * (lateral / 0.010 - 1))
+    assert store.incumbent()[0] == up.policy.meta["version"] == (1 if rolled_back else 2)
+    assert up.judge(last) is None
+    store.close()
+
+
+class _JudgingUpdater(_CountingUpdater):
+    def __init__(self, successor):
+        super().__init__()
+        self.judged, self.successor = [], successor
+
+    def judge(self, drive):
+        self.judged.append(drive)
+        self.policy = self.successor  # as after a rollback
+        return {"rolled_back": True}
+
+
+def test_the_lifelong_loop_ends_with_the_road_s_verdict_on_what_it_drove_not_an_update():
+    path = type("Path", (), {"name": "wave"})()  # the recorder reads only its name
+    parent = _Ctrl.policy
+    up = _JudgingUpdater(parent)
+    steered = []
+    ctrl = _Ctrl()
+    ctrl.set_policy = steered.append
+    ctrl.policy = object()  # the version that drove
+    lc = LifelongController(ctrl, up)
+    for k in range(100):
+        lc(_obs(k * 0.01, 0.0)._replace(path=path, s=k * 0.1, e_lat=0.02))
+    assert lc.judge() == {"rolled_back": True} and up.calls == []  # a verdict, no update
+    assert up.judged[0]["lateral_mean_abs"] == pytest.approx(0.02) and len(lc.recorder) == 0
+    assert steered == [parent]  # the parent steers from the next step on
+
+
 def test_the_road_s_verdict_survives_a_restart_of_the_loop(rough_policy, tmp_path):
     """The lineage is reopened between the drives (a restart): the next drive is still judged against the
     drive the incumbent learned from, and the model's optimism on the stretch is read back from the store."""

@@ -106,13 +106,19 @@ def update_line(u: dict) -> str:
     epoch = ""
     if u.get("update") in ("agem", "rehearsal") and "best_epoch" in fit and fit.get("epochs"):
         epoch = f"{u['update']} epoch {fit['best_epoch']} of {fit['epochs']}, "
-    road = u.get("road") or {}
-    if road.get("rolled_back"):  # the road's verdict on the version that drove (LifelongConfig.road_check)
-        road = f"[yellow]rolled back to version {road.get('to')}: {road['reason']}[/]; "
-    elif road:
-        road = f"the road kept version {road.get('version')} ({road['change']:+.2f} % mean |e_lat|); "
-    return (f"  update: {road or ''}screened {u['screened']}, kept {u['kept']}, memory {u['memory_size']}, "
-            f"{epoch}{u['seconds']:.2f} s; {gate}")  # fmt: skip
+    road = road_text(u.get("road"))
+    return (f"  update: {road + '; ' if road else ''}screened {u['screened']}, kept {u['kept']}, "
+            f"memory {u['memory_size']}, {epoch}{u['seconds']:.2f} s; {gate}")  # fmt: skip
+
+
+def road_text(road: dict | None) -> str:
+    """The road's verdict on the version that drove (`Updater.judge`, LifelongConfig.road_check) in words;
+    "" when there was nothing to judge."""
+    if not road:
+        return ""
+    if road.get("rolled_back"):
+        return f"[yellow]rolled back to version {road.get('to')}: {road['reason']}[/]"
+    return f"the road kept version {road.get('version')} ({road['change']:+.2f} % mean |e_lat|)"
 
 
 @app.command()
@@ -288,6 +294,8 @@ def evolve(
         console.print(safety_line(it["safety"]))
         for u in it["updates"]:
             console.print(update_line(u))
+        if it.get("road"):  # the last drive: no update, the road's verdict on the version that drove it
+            console.print(f"  {road_text(it['road'])}")
 
     with progress_bar() as bar:
         tasks = {}
@@ -319,7 +327,8 @@ def evolve(
     first, last = summary["iterations"][0]["metrics"]["all"], summary["iterations"][-1]["metrics"]["all"]
     a, b = first["lateral_mean_abs"], last["lateral_mean_abs"]
     change = f" ({100 * (b / a - 1):+.1f} %)" if a > 0 else ""
-    console.print(f"mean |e_lat| {a:.4g} m -> {b:.4g} m{change}; wrote {out}/: {', '.join(written)}")
+    console.print(f"mean |e_lat| {a:.4g} m -> {b:.4g} m{change}; the store's incumbent is version "
+                  f"{summary.get('incumbent_version')}; wrote {out}/: {', '.join(written)}")  # fmt: skip
 
 
 def _evolve_outputs(out: FsPath, summary: dict, run_logs: list, path, settings: dict) -> list[str]:

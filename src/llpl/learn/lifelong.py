@@ -219,6 +219,17 @@ class Updater:
         with self._lock:
             return self._update(data)
 
+    def judge(self, drive: dict | None) -> dict | None:
+        """The road's verdict (`_road`) on the version in force from a drive no update follows: the last
+        drive of a run, which would otherwise leave the last accepted version unjudged. The same verdict
+        an update would have given first (a version that drove its stretch worse than its parent is
+        rolled back, in the store too); None when there was nothing to judge."""
+        with self._lock:
+            road = self._road(drive)
+        if road is not None:
+            road.pop("baseline", None)
+        return road
+
     def _update(self, data: Samples) -> UpdateResult:
         from llpl.learn import knowledge
         from llpl.learn.store import IncumbentChanged
@@ -753,6 +764,17 @@ class LifelongController:
     def _busy(self) -> bool:
         return self._thread is not None and self._thread.is_alive()
 
+    def judge(self) -> dict | None:
+        """The road's verdict (`Updater.judge`) on the drive collected since the last update, instead of an
+        update on it: how a run ends. The buffer is dropped; after a rollback the parent steers."""
+        self.join()
+        drive = self.recorder.drive()
+        self.recorder.clear()
+        road = self.updater.judge(drive)
+        if self.updater.policy is not self.controller.policy:
+            self.controller.set_policy(self.updater.policy)
+        return road
+
     def flush(self) -> UpdateResult | None:
         """Run an update on what was collected since the last one (Alg. 1 lines 9-13).
 
@@ -989,8 +1011,11 @@ def evolve(
         n_before = len(ctrl.results)
         r = rollout(path, vehicle, ctrl, sim_config, seed=seed + it,
                     progress=(lambda f, it=it: progress(it, f)) if progress else None)  # fmt: skip
+        road = None
         if it < config.iterations:  # the data of the last part (or the whole drive) -> one more update
             ctrl.flush()
+        else:  # no update after the last drive, but the road's verdict on the version that drove it
+            road = ctrl.judge()
         updates = [u.record for u in ctrl.results[n_before:]]
         results.append(
             {
@@ -1003,8 +1028,11 @@ def evolve(
                 "updates": _jsonable(updates),
             }
         )
+        if road is not None:
+            results[-1]["road"] = _jsonable(road)
         logs.append(r.log)
         summary["memory_size"] = len(updater.memory)
+        summary["incumbent_version"] = updater.policy.meta.get("version")
         if on_drive is not None:
             on_drive(summary, logs)
     return summary, logs
