@@ -606,6 +606,37 @@ def test_the_other_speeds_option_reaches_both_dlc_experiments_and_none_turns_the
     assert r.exit_code == 2 and "unknown experiment" in r.output  # 'none' itself was accepted
 
 
+def test_the_drive_vehicle_options_reach_both_dlc_experiments_and_refuse_bad_factors():
+    """The revisits drive another vehicle than the demonstration's (`--drive-vehicle`, `--drive-scale`): both
+    DLC experiments, only they, and the demonstration stays the setup's."""
+    from typer.testing import CliRunner
+
+    from llpl.cli import app
+    from llpl.cli.experiments import _factors
+    from llpl.experiments import configs
+
+    base = common.Setup().load_vehicle()
+    assert dlc_revisits.RevisitConfig().driven().p == base.p  # by default the demonstration's vehicle
+    cfgs = configs(drive_vehicle="vw_vanagon", drive_scale=(("tire.p_ky1", 0.7),))
+    for name in ("dlc_revisits", "dlc_gap"):
+        v = cfgs[name].driven()
+        assert v.name == "vw_vanagon" and cfgs[name].setup.vehicle == "bmw_320i"
+    assert cfgs["dlc_gap"].setup.demo_speeds == dlc_revisits.GAP_SPEEDS
+    assert not hasattr(cfgs["six_epochs"], "drive_vehicle")
+    heavy = configs(drive_scale=(("m", 1.3),))["dlc_revisits"].driven()
+    assert heavy.name == "bmw_320i" and heavy.p.m == pytest.approx(1.3 * base.p.m)
+    assert _factors("tire.p_ky1=0.7, m=1.3", "drive-scale") == (("tire.p_ky1", 0.7), ("m", 1.3))
+    with pytest.raises(ValueError, match="unknown vehicle parameter"):
+        dlc_revisits.RevisitConfig(drive_scale=(("grip", 0.7),))
+    with pytest.raises(ValueError, match="finite and > 0"):
+        dlc_revisits.RevisitConfig(drive_scale=(("m", 0.0),))
+    for bad in ("m", "m=0", "m=heavy", "=1.3"):
+        r = CliRunner().invoke(app, ["reproduce", "--only", "dlc_revisits", "--drive-scale", bad])
+        assert r.exit_code == 2 and "--drive-scale takes comma-separated name=factor" in r.output, r.output
+    r = CliRunner().invoke(app, ["reproduce", "--only", "dlc_revisits", "--drive-scale", "grip=0.7"])
+    assert r.exit_code == 2 and "unknown vehicle parameter(s): grip" in r.output, r.output
+
+
 def test_the_update_option_reaches_every_lifelong_lineage_and_refuses_unknown_ones():
     from typer.testing import CliRunner
 

@@ -52,6 +52,16 @@ def test_the_settling_distance_says_how_many_seeds_settled():
     rows = {row[0]: row for row in tables.dlc_revisits(result)["rows"]}
     assert rows["initial"][4] == "33.7 (1 of 3 seeds settled)"
     assert rows["revisit 1"][4] == "31 [30, 32]"
+    assert tables.dlc_revisits(result)["title"].startswith("Double lane change revisits (dlc, LLPL")
+    other = {
+        **result,
+        "vehicle": "vw_vanagon",
+        "demonstration_vehicle": "bmw_320i",
+        "drive_scale": {"m": 1.3},
+    }
+    title = tables.dlc_revisits(other)["title"]  # the revisits drove another vehicle: the title says which
+    assert title.startswith("Double lane change revisits (dlc, driven on vw_vanagon (m x 1.3), not the "
+                            "demonstration's bmw_320i, LLPL")  # fmt: skip
 
 
 def test_other_speeds_table_counts_seeds_worse_and_completed():

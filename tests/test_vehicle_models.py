@@ -119,6 +119,15 @@ def test_parameter_overrides_change_only_the_named_field():
     assert heavy.p.a == base.p.a and heavy.p.tire.p_dy1 == base.p.tire.p_dy1
 
 
+def test_parameter_scale_multiplies_the_set_s_own_values_after_the_overrides():
+    base = load_vehicle("vw_vanagon")
+    v = load_vehicle("vw_vanagon", {"m": 2000.0}, {"m": 1.3, "tire.p_ky1": 0.7})
+    assert v.p.m == pytest.approx(2600.0) and v.p.tire.p_ky1 == pytest.approx(0.7 * base.p.tire.p_ky1)
+    assert v.p.I_z == base.p.I_z and v.name == "vw_vanagon"
+    with pytest.raises(ValueError, match="unknown vehicle parameter"):
+        load_vehicle("bmw_320i", scale={"tire.grip": 0.7})
+
+
 def test_unknown_vehicle_or_parameter_is_a_clear_error():
     with pytest.raises(ValueError, match="unknown vehicle 'tesla'"):
         load_vehicle("tesla")

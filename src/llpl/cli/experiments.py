@@ -24,6 +24,22 @@ def _speeds(text: str, what: str) -> tuple[float, ...]:
     return speeds
 
 
+def _factors(text: str, what: str) -> tuple[tuple[str, float], ...]:
+    """Comma-separated `name=factor` pairs of the option --`what` (vehicle parameters, dotted names)."""
+    pairs = []
+    for item in _csv_list(text, what):
+        name, sep, value = item.partition("=")
+        try:
+            factor = float(value) if sep and name.strip() else float("nan")
+        except ValueError:
+            factor = float("nan")
+        if not 0 < factor < float("inf"):
+            _fail(f"--{what} takes comma-separated name=factor pairs with factors > 0 (e.g. "
+                  f"tire.p_ky1=0.7,m=1.3), got {item!r}")  # fmt: skip
+        pairs.append((name.strip(), factor))
+    return tuple(pairs)
+
+
 def _setup(vehicle: str, model: str, demo_minutes: float | None, demo_speeds: str | None = None):
     from dataclasses import replace
 
@@ -95,6 +111,16 @@ def reproduce(
         help="take each experiment an earlier run into OUT finished with the same settings, seeds and code "
         "from there instead of running it again (after an interruption); the report names them",
     ),
+    drive_vehicle: VehicleName = typer.Option(
+        None,
+        help="dlc_revisits and dlc_gap drive this vehicle instead of the demonstration's (--vehicle): the "
+        "policies learned on one vehicle, their updates on another",
+    ),
+    drive_scale: str = typer.Option(
+        None,
+        help="factors on the driven vehicle's parameters, comma-separated name=factor (dotted names, e.g. "
+        "tire.p_ky1=0.7 for 30 % less cornering stiffness, m=1.3,I_z=1.3 for a loaded car)",
+    ),
 ):
     """The main job: every experiment of the paper's section IV, measured; writes OUT/report.html and .md."""
     from llpl.experiments import EXPERIMENTS
@@ -146,6 +172,8 @@ def reproduce(
                 other_speeds=away,
                 road_check=road_check,
                 resume=resume,
+                drive_vehicle=drive_vehicle and drive_vehicle.value,
+                drive_scale=_factors(drive_scale, "drive-scale") if drive_scale else (),
             )
         except (ValueError, FileNotFoundError) as exc:
             _fail(str(exc))

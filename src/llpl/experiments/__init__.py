@@ -62,6 +62,8 @@ def configs(
     gate: bool = True,
     other_speeds: tuple[float, ...] | None = None,
     road_check: bool | None = None,
+    drive_vehicle: str | None = None,
+    drive_scale: tuple[tuple[str, float], ...] = (),
 ) -> dict:
     """The frozen config of every experiment at a scale. `setup` changes the vehicle/plant/demonstration,
     `track` the double-lane-change experiments' track (a CSV), `road` the sectioned road of experiments
@@ -70,7 +72,8 @@ def configs(
     every lineage runs as the paper's Algorithm 1 (`as_in_the_paper`: A-GEM, no update gate), with the
     `update` given, if one is; `other_speeds` the speeds the DLC experiments drive away from the learned one
     (`RevisitConfig.other_speeds`; () none); `road_check` whether the gated lineages take the road's verdict
-    on each version (`LifelongConfig.road_check`; None: its default)."""
+    on each version (`LifelongConfig.road_check`; None: its default); `drive_vehicle` and `drive_scale` the
+    vehicle the DLC revisits drive instead of the demonstration's (`RevisitConfig`)."""
     if scale not in SCALES:
         raise ValueError(f"scale must be one of {SCALES}, got {scale!r}")
     base = setup or Setup()
@@ -136,6 +139,9 @@ def configs(
                 out[name] = replace(cfg, lifelong=replace(cfg.lifelong, road_check=on))
     if other_speeds is not None:
         out["dlc_revisits"] = replace(out["dlc_revisits"], other_speeds=tuple(other_speeds))
+    if drive_vehicle is not None or drive_scale:
+        out["dlc_revisits"] = replace(out["dlc_revisits"], drive_vehicle=drive_vehicle,
+                                      drive_scale=tuple(drive_scale))  # fmt: skip
     for gap, source in GAP_VARIANTS.items():
         cfg = out[source]
         out[gap] = replace(cfg, setup=replace(cfg.setup, demo_speeds=dlc_revisits.GAP_SPEEDS))
@@ -179,6 +185,8 @@ def reproduce(
     other_speeds: tuple[float, ...] | None = None,
     road_check: bool | None = None,
     resume: bool = False,
+    drive_vehicle: str | None = None,
+    drive_scale: tuple[tuple[str, float], ...] = (),
 ) -> dict:
     """Run the experiments, write out/<name>/{config,result,run}.json, out/results.json and the report.
     `progress(name)` returns the callback for that experiment's fraction done. With `resume`, an experiment
@@ -188,7 +196,9 @@ def reproduce(
 
     out = FsPath(out)
     out.mkdir(parents=True, exist_ok=True)
-    cfgs = configs(scale, setup, track, road, update, gate, other_speeds, road_check)
+    cfgs = configs(
+        scale, setup, track, road, update, gate, other_speeds, road_check, drive_vehicle, drive_scale
+    )
     names = [n for n in EXPERIMENTS if only is None or n in only]
     unknown = [n for n in (only or ()) if n not in EXPERIMENTS]
     if unknown:

@@ -79,10 +79,28 @@ class RevisitConfig:
     # holds). Not 20: there the DLC asks 8.5 m/s^2, beyond the demonstrator's comfort bound (5.5 m/s^2,
     # reached at 15), so it tests extrapolation, not memory. Only with a constant `speed`; () for none.
     other_speeds: tuple[float, ...] = (8.0, 10.0, 15.0)
+    # the vehicle the policies drive (revisits, ceiling, other speeds), when it is not the demonstration's:
+    # a CommonRoad preset (None: the setup's), and factors on its parameters, e.g. (("tire.p_ky1", 0.7),)
+    drive_vehicle: str | None = None
+    drive_scale: tuple[tuple[str, float], ...] = ()
 
     def __post_init__(self):
         if not all(v > 0 for v in self.other_speeds):
             raise ValueError(f"other_speeds must be positive [m/s], got {self.other_speeds}")
+        if not all(math.isfinite(f) and f > 0 for _, f in self.drive_scale):
+            raise ValueError(f"drive_scale factors must be finite and > 0, got {self.drive_scale}")
+        self.driven()  # a clear error for an unknown vehicle or parameter
+
+    def driven(self):
+        """The `Vehicle` the policies drive: the setup's (with its overrides) unless `drive_vehicle` names
+        another preset, with `drive_scale` on it."""
+        from llpl.vehicle import load_vehicle
+
+        if self.drive_vehicle is None:
+            overrides, name = dict(self.setup.vehicle_overrides), self.setup.vehicle
+        else:
+            overrides, name = {}, self.drive_vehicle
+        return load_vehicle(name, overrides, dict(self.drive_scale))
         if not 0 <= self.ceiling_drives <= len(CEILING_DRIVES):
             raise ValueError(
                 f"ceiling_drives must be in [0, {len(CEILING_DRIVES)}], got {self.ceiling_drives}"
@@ -158,7 +176,7 @@ def run(config: RevisitConfig = RevisitConfig(), seeds=(0,), cache=None, progres
     from llpl.track import load_track
 
     setup = config.setup
-    vehicle = setup.load_vehicle()
+    vehicle = config.driven()
     path = load_track(config.track, config.speed)
     sim = SimConfig(model=setup.model)
     per_seed = []
@@ -265,6 +283,8 @@ def run(config: RevisitConfig = RevisitConfig(), seeds=(0,), cache=None, progres
         "update": config.lifelong.update,
         "track": path.name,
         "vehicle": vehicle.name,
+        "drive_scale": dict(config.drive_scale),
+        "demonstration_vehicle": setup.vehicle,
         "seeds": list(seeds),
         "labels": labels,
         "per_seed": per_seed,

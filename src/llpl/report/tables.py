@@ -149,9 +149,9 @@ def dlc_revisits(result: dict) -> dict:
         scheme += f" by {UPDATE_NAMES.get(result.get('update', 'agem'), result.get('update'))}"
     back = f", {s['rolled_back']} of them rolled back by the road" if s.get("rolled_back") else ""
     return table(
-        f"Double lane change revisits ({result['track']}, {scheme}, {s['updates_accepted']} of "
-        f"{s['updates']} updates accepted{back}, {s['completed']} of {len(result['seeds'])} seeds completed "
-        f"every drive; {over_seeds(result)})",
+        f"Double lane change revisits ({result['track']}{_driven_on(result)}, {scheme}, "
+        f"{s['updates_accepted']} of {s['updates']} updates accepted{back}, {s['completed']} of "
+        f"{len(result['seeds'])} seeds completed every drive; {over_seeds(result)})",
         [
             "drive",
             "mean |e_lat| [m]",
@@ -161,6 +161,17 @@ def dlc_revisits(result: dict) -> dict:
         ],
         rows,
     )
+
+
+def _driven_on(result: dict) -> str:
+    """ ", driven on vw_vanagon (tire.p_ky1 x 0.7), not the demonstration's bmw_320i" where the revisits drove
+    another vehicle than the demonstration's (`RevisitConfig.drive_vehicle`, `drive_scale`); "" otherwise."""
+    scale = result.get("drive_scale") or {}
+    demo = result.get("demonstration_vehicle", result.get("vehicle"))
+    if not scale and result.get("vehicle") == demo:
+        return ""
+    factors = f" ({', '.join(f'{k} x {v:g}' for k, v in scale.items())})" if scale else ""
+    return f", driven on {result['vehicle']}{factors}, not the demonstration's {demo}"
 
 
 def dlc_other_speeds(result: dict) -> dict | None:

@@ -108,9 +108,23 @@ class Vehicle:
         return k * fz_front, k * fz_rear
 
 
-def load_vehicle(name: str = "bmw_320i", overrides: dict[str, float] | None = None) -> Vehicle:
-    """Load one of CommonRoad's parameter sets by name, optionally changing some parameters."""
+def load_vehicle(
+    name: str = "bmw_320i", overrides: dict[str, float] | None = None, scale: dict[str, float] | None = None
+) -> Vehicle:
+    """Load one of CommonRoad's parameter sets by name, optionally changing some parameters: `overrides` sets
+    them [SI units], `scale` multiplies them (after the overrides; e.g. {"tire.p_ky1": 0.7}: 30 % less
+    cornering stiffness). Both may name nested fields as `tire.p_ky1`."""
     if name not in VEHICLES:
         raise ValueError(f"unknown vehicle {name!r}; choose one of {', '.join(VEHICLES)}")
     p = setup_vehicle_parameters(vehicle_id=VEHICLES[name])
-    return Vehicle(name=name, p=to_namedtuple(p, overrides))
+    nt = to_namedtuple(p, overrides)
+    if scale:
+        to_namedtuple(p, dict.fromkeys(scale, 0.0))  # a clear error for an unknown name
+        scaled = {}
+        for key, factor in scale.items():
+            value = nt
+            for part in key.split("."):
+                value = getattr(value, part)
+            scaled[key] = factor * value
+        nt = to_namedtuple(p, {**(overrides or {}), **scaled})
+    return Vehicle(name=name, p=nt)
