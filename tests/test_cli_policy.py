@@ -186,11 +186,18 @@ def _straight_track(tmp_path):
         ("vw_vanagon", "bmw_320i", "bmw_320i", "the policy learned on vw_vanagon; this drives bmw_320i"),
         ("my_car", None, "bmw_320i", "the policy learned on my_car; this drives bmw_320i (not a preset"),
         (None, None, "bmw_320i", None),  # a policy file from before its vehicle was recorded
+        (
+            "ford_escort",
+            "m=1.3",
+            "ford_escort",
+            "the policy learned on ford_escort; this drives ford_escort (m x 1.3)",
+        ),
     ],
 )
 def test_simulate_drives_the_vehicle_the_policy_learned_on(tmp_path, rng, learned_on, given, drives, note):
     """Without --vehicle a policy drives the vehicle its logs came from, not always the BMW; a vehicle other
-    than that one is said, since the policy's inverse dynamics are then another vehicle's."""
+    than that one is said, since the policy's inverse dynamics are then another vehicle's; so is one whose
+    parameters --vehicle-scale changed ("given" = "m=1.3")."""
     s = rng.normal([8.0, 0.0, 0.0, 0.0], [2.0, 0.2, 0.3, 0.1], size=(500, 4))
     policy = _policy(0, s)
     if learned_on:
@@ -198,21 +205,29 @@ def test_simulate_drives_the_vehicle_the_policy_learned_on(tmp_path, rng, learne
     policy.save(tmp_path / "p.safetensors")
     out = tmp_path / "run"
     argv = ["simulate", "--track", _straight_track(tmp_path), "--controller", tmp_path / "p.safetensors",
-            "--speed", "8", "--out", out] + (["--vehicle", given] if given else [])  # fmt: skip
+            "--speed", "8", "--out", out]  # fmt: skip
+    scale = given and "=" in given
+    if given:
+        argv += ["--vehicle-scale" if scale else "--vehicle", given]
     code, text = _run(*argv)
     assert code == 0, text
-    assert json.loads((out / "metrics.json").read_text())["vehicle"] == drives
+    summary = json.loads((out / "metrics.json").read_text())
+    assert summary["vehicle"] == drives and summary["vehicle_scale"] == ({"m": 1.3} if scale else {})
     flat = " ".join(text.split())
     assert (note in flat) if note else ("learned on" not in flat), text
+    if scale:
+        code, text = _run(*argv[:-2], "--vehicle-scale", "m=-1")
+        assert code == 2 and "--vehicle-scale takes comma-separated name=factor pairs" in text, text
 
 
 def test_evolve_drives_the_vehicle_the_lineage_learned_on(tmp_path, rng, monkeypatch):
     import llpl.learn.lifelong as lifelong
 
-    driven = []
+    driven, masses = [], []
 
     def record_the_vehicle(policy, path, vehicle, *args, **kwargs):
         driven.append(vehicle.name)
+        masses.append(vehicle.p.m)
         raise KeyboardInterrupt  # stop before any drive: only the vehicle matters here
 
     monkeypatch.setattr(lifelong, "evolve", record_the_vehicle)
@@ -227,3 +242,6 @@ def test_evolve_drives_the_vehicle_the_lineage_learned_on(tmp_path, rng, monkeyp
     code, text = _run(*argv, "--vehicle", "vw_vanagon", "--out", tmp_path / "b")
     assert code == 130 and driven[-1] == "vw_vanagon", text
     assert "the policy learned on ford_escort; this drives vw_vanagon" in " ".join(text.split()), text
+    code, text = _run(*argv, "--vehicle-scale", "m=1.5", "--out", tmp_path / "c")
+    assert code == 130 and driven[-1] == "ford_escort" and masses[-1] == pytest.approx(1.5 * masses[0])
+    assert "this drives ford_escort (m x 1.5)" in " ".join(text.split()), text

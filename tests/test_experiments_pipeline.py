@@ -611,8 +611,7 @@ def test_the_drive_vehicle_options_reach_both_dlc_experiments_and_refuse_bad_fac
     DLC experiments, only they, and the demonstration stays the setup's."""
     from typer.testing import CliRunner
 
-    from llpl.cli import app
-    from llpl.cli.experiments import _factors
+    from llpl.cli import app, factor_pairs
     from llpl.experiments import configs
 
     base = common.Setup().load_vehicle()
@@ -625,7 +624,7 @@ def test_the_drive_vehicle_options_reach_both_dlc_experiments_and_refuse_bad_fac
     assert not hasattr(cfgs["six_epochs"], "drive_vehicle")
     heavy = configs(drive_scale=(("m", 1.3),))["dlc_revisits"].driven()
     assert heavy.name == "bmw_320i" and heavy.p.m == pytest.approx(1.3 * base.p.m)
-    assert _factors("tire.p_ky1=0.7, m=1.3", "drive-scale") == (("tire.p_ky1", 0.7), ("m", 1.3))
+    assert factor_pairs("tire.p_ky1=0.7, m=1.3", "drive-scale") == (("tire.p_ky1", 0.7), ("m", 1.3))
     with pytest.raises(ValueError, match="unknown vehicle parameter"):
         dlc_revisits.RevisitConfig(drive_scale=(("grip", 0.7),))
     with pytest.raises(ValueError, match="finite and > 0"):

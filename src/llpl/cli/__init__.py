@@ -115,19 +115,47 @@ VEHICLE_HELP = "CommonRoad parameter set (default: the one the policy learned on
 DEFAULT_VEHICLE = "bmw_320i"
 
 
-def driven_vehicle(given: str | None, learned_on: str | None):
+VEHICLE_SCALE_HELP = (
+    "factors on the vehicle's parameters, comma-separated name=factor (CommonRoad's names, dotted for nested "
+    "ones: tire.p_ky1=0.7 for 30 % less cornering stiffness, m=1.3,I_z=1.3 for a loaded car)"
+)
+
+
+def factor_pairs(text: str | None, option: str) -> tuple[tuple[str, float], ...]:
+    """The `name=factor` pairs of a comma-separated option (`VEHICLE_SCALE_HELP`); () for none."""
+    pairs = []
+    for item in _csv_list(text, option) if text else ():
+        name, sep, value = item.partition("=")
+        try:
+            factor = float(value) if sep and name.strip() else float("nan")
+        except ValueError:
+            factor = float("nan")
+        if not 0 < factor < float("inf"):
+            _fail(f"--{option} takes comma-separated name=factor pairs with factors > 0 (e.g. "
+                  f"tire.p_ky1=0.7,m=1.3), got {item!r}")  # fmt: skip
+        pairs.append((name.strip(), factor))
+    return tuple(pairs)
+
+
+def driven_vehicle(given: str | None, learned_on: str | None, scale: tuple[tuple[str, float], ...] = ()):
     """The `Vehicle` a command drives: --vehicle if given, else the preset the policy learned on (its
-    metadata's "vehicle", set by `llpl train` from the logs), else `DEFAULT_VEHICLE`; and a note to print,
-    or None, where the vehicle driven is not the one the policy learned on (its inverse dynamics are then
-    another vehicle's: docs/results.md, "Nor does a vehicle that differs from the demonstration's")."""
+    metadata's "vehicle", set by `llpl train` from the logs), else `DEFAULT_VEHICLE`, with the factors of
+    `scale` on its parameters; and a note to print, or None, where the vehicle driven is not the one the
+    policy learned on (its inverse dynamics are then another vehicle's: docs/results.md, "Nor does a vehicle
+    that differs from the demonstration's")."""
     from llpl.vehicle import VEHICLES, load_vehicle
 
     name = given or (learned_on if learned_on in VEHICLES else DEFAULT_VEHICLE)
+    factors = f" ({', '.join(f'{k} x {v:g}' for k, v in scale)})" if scale else ""
     note = None
-    if learned_on and learned_on != name:
-        pick = "" if given else f" (not a preset: --vehicle picks one of {', '.join(VEHICLES)})"
-        note = f"the policy learned on {learned_on}; this drives {name}{pick}"
-    return load_vehicle(name), note
+    if learned_on and (learned_on != name or scale):
+        pick = (
+            ""
+            if given or learned_on == name
+            else f" (not a preset: --vehicle picks one of {', '.join(VEHICLES)})"
+        )
+        note = f"the policy learned on {learned_on}; this drives {name}{factors}{pick}"
+    return load_vehicle(name, scale=dict(scale)), note
 
 
 def sim_config(model: str, sensor_noise: float = 0.0):

@@ -10,6 +10,7 @@ from pathlib import Path as FsPath
 import typer
 from rich.markup import escape
 
+from llpl import cli
 from llpl.cli import ModelName, VehicleName, _csv_list, _fail, app, console, progress_bar
 
 
@@ -22,22 +23,6 @@ def _speeds(text: str, what: str) -> tuple[float, ...]:
     if min(speeds) <= 0:
         _fail(f"--{what} must be positive [m/s], got {text!r}")
     return speeds
-
-
-def _factors(text: str, what: str) -> tuple[tuple[str, float], ...]:
-    """Comma-separated `name=factor` pairs of the option --`what` (vehicle parameters, dotted names)."""
-    pairs = []
-    for item in _csv_list(text, what):
-        name, sep, value = item.partition("=")
-        try:
-            factor = float(value) if sep and name.strip() else float("nan")
-        except ValueError:
-            factor = float("nan")
-        if not 0 < factor < float("inf"):
-            _fail(f"--{what} takes comma-separated name=factor pairs with factors > 0 (e.g. "
-                  f"tire.p_ky1=0.7,m=1.3), got {item!r}")  # fmt: skip
-        pairs.append((name.strip(), factor))
-    return tuple(pairs)
 
 
 def _setup(vehicle: str, model: str, demo_minutes: float | None, demo_speeds: str | None = None):
@@ -118,8 +103,7 @@ def reproduce(
     ),
     drive_scale: str = typer.Option(
         None,
-        help="factors on the driven vehicle's parameters, comma-separated name=factor (dotted names, e.g. "
-        "tire.p_ky1=0.7 for 30 % less cornering stiffness, m=1.3,I_z=1.3 for a loaded car)",
+        help="for --drive-vehicle (or the demonstration's vehicle): " + cli.VEHICLE_SCALE_HELP,
     ),
 ):
     """The main job: every experiment of the paper's section IV, measured; writes OUT/report.html and .md."""
@@ -173,7 +157,7 @@ def reproduce(
                 road_check=road_check,
                 resume=resume,
                 drive_vehicle=drive_vehicle and drive_vehicle.value,
-                drive_scale=_factors(drive_scale, "drive-scale") if drive_scale else (),
+                drive_scale=cli.factor_pairs(drive_scale, "drive-scale"),
             )
         except (ValueError, FileNotFoundError) as exc:
             _fail(str(exc))

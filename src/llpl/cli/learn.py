@@ -200,6 +200,7 @@ def evolve(
     update_every: str = typer.Option("revisit", help="revisit | section"),
     logs: list[FsPath] = typer.Option(None, "--logs", help="demonstration log(s) for the initial memory"),
     vehicle: VehicleName = typer.Option(None, help=cli.VEHICLE_HELP),
+    vehicle_scale: str = typer.Option(None, help=cli.VEHICLE_SCALE_HELP),
     model: ModelName = typer.Option(ModelName.mb),
     speed: float = typer.Option(None, help="constant speed [m/s] instead of the track's profile"),
     sensor_noise: float = typer.Option(0.0, help=cli.SENSOR_NOISE_HELP),
@@ -233,6 +234,7 @@ def evolve(
     from llpl.track import load_track
 
     sim = cli.sim_config(model.value, sensor_noise)
+    scale = cli.factor_pairs(vehicle_scale, "vehicle-scale")
     try:
         path = load_track(track, speed)
         settings = _settings(config_file)
@@ -279,7 +281,7 @@ def evolve(
                     f"{store_dir} already holds a lineage; choose another --out or pass it as --policy"
                 )
             store = new_lineage(pol, demo, store_dir, 0.1, np.random.default_rng(seed))
-        veh, note = cli.driven_vehicle(vehicle and vehicle.value, pol.meta.get("vehicle"))
+        veh, note = cli.driven_vehicle(vehicle and vehicle.value, pol.meta.get("vehicle"), scale)
     except Exception as exc:
         _fail(str(exc))
     if note:
@@ -315,6 +317,7 @@ def evolve(
             done[0]["interrupted"] = "initial drive" if n == 0 else f"revisit {n}"
     summary, run_logs = done
     summary["sensor_noise"] = sensor_noise
+    summary["vehicle_scale"] = dict(scale)
     summary["store"] = str(store.folder)
     summary["written"] = time.strftime("%Y-%m-%dT%H:%M:%S")
     store.close()

@@ -16,6 +16,7 @@ from llpl.cli import ModelName, VehicleName, _fail, app, console, metrics_table,
 def simulate(
     track: str = typer.Option("curved-road", help=cli.TRACK_HELP),
     vehicle: VehicleName = typer.Option(None, help=cli.VEHICLE_HELP),
+    vehicle_scale: str = typer.Option(None, help=cli.VEHICLE_SCALE_HELP),
     model: ModelName = typer.Option(ModelName.mb, help="vehicle model: ks, st, std, mb (multi-body)"),
     controller: str = typer.Option("stanley", help="stanley, pure-pursuit, mpc, or a policy folder/store"),
     fallback: str = typer.Option(
@@ -49,7 +50,8 @@ def simulate(
             from llpl.policy.controller import load_policy
 
             learned_on = load_policy(controller).meta.get("vehicle")
-        veh, note = cli.driven_vehicle(vehicle and vehicle.value, learned_on)
+        scale = cli.factor_pairs(vehicle_scale, "vehicle-scale")
+        veh, note = cli.driven_vehicle(vehicle and vehicle.value, learned_on, scale)
         ctrl = make_controller(controller, veh, path, fallback, fallback_hold)
     except (ValueError, FileNotFoundError, StoreError) as exc:
         _fail(str(exc))
@@ -69,6 +71,7 @@ def simulate(
     summary = {
         "track": path.name,
         "vehicle": veh.name,
+        "vehicle_scale": dict(scale),
         "model": model.value,
         "controller": controller,
         "speed": speed,  # [m/s]; None: the track's own profile
