@@ -629,6 +629,8 @@ def test_the_drive_vehicle_options_reach_both_dlc_experiments_and_refuse_bad_fac
         dlc_revisits.RevisitConfig(drive_scale=(("grip", 0.7),))
     with pytest.raises(ValueError, match="finite and > 0"):
         dlc_revisits.RevisitConfig(drive_scale=(("m", 0.0),))
+    with pytest.raises(ValueError, match="ceiling_drives must be in"):  # the checks before it still run
+        dlc_revisits.RevisitConfig(ceiling_drives=99)
     for bad in ("m", "m=0", "m=heavy", "=1.3"):
         r = CliRunner().invoke(app, ["reproduce", "--only", "dlc_revisits", "--drive-scale", bad])
         assert r.exit_code == 2 and "--drive-scale takes comma-separated name=factor" in r.output, r.output

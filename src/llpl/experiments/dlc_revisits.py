@@ -89,6 +89,10 @@ class RevisitConfig:
             raise ValueError(f"other_speeds must be positive [m/s], got {self.other_speeds}")
         if not all(math.isfinite(f) and f > 0 for _, f in self.drive_scale):
             raise ValueError(f"drive_scale factors must be finite and > 0, got {self.drive_scale}")
+        if not 0 <= self.ceiling_drives <= len(CEILING_DRIVES):
+            raise ValueError(
+                f"ceiling_drives must be in [0, {len(CEILING_DRIVES)}], got {self.ceiling_drives}"
+            )
         self.driven()  # a clear error for an unknown vehicle or parameter
 
     def driven(self):
@@ -101,10 +105,6 @@ class RevisitConfig:
         else:
             overrides, name = {}, self.drive_vehicle
         return load_vehicle(name, overrides, dict(self.drive_scale))
-        if not 0 <= self.ceiling_drives <= len(CEILING_DRIVES):
-            raise ValueError(
-                f"ceiling_drives must be in [0, {len(CEILING_DRIVES)}], got {self.ceiling_drives}"
-            )
 
 
 def convergence(policy, vehicle, sim_config, config: RevisitConfig, seed: int) -> dict:

@@ -164,8 +164,9 @@ def dlc_revisits(result: dict) -> dict:
 
 
 def _driven_on(result: dict) -> str:
-    """ ", driven on vw_vanagon (tire.p_ky1 x 0.7), not the demonstration's bmw_320i" where the revisits drove
-    another vehicle than the demonstration's (`RevisitConfig.drive_vehicle`, `drive_scale`); "" otherwise."""
+    """The title's words for revisits that drove another vehicle than the demonstration's
+    (`RevisitConfig.drive_vehicle`, `drive_scale`), as ", driven on vw_vanagon (m x 1.3), not the
+    demonstration's bmw_320i"; "" where they drove the demonstration's."""
     scale = result.get("drive_scale") or {}
     demo = result.get("demonstration_vehicle", result.get("vehicle"))
     if not scale and result.get("vehicle") == demo:
