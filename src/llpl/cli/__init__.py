@@ -113,8 +113,6 @@ SENSOR_NOISE_HELP = (
 
 VEHICLE_HELP = "CommonRoad parameter set (default: the one the policy learned on, else bmw_320i)"
 DEFAULT_VEHICLE = "bmw_320i"
-
-
 VEHICLE_SCALE_HELP = (
     "factors on the vehicle's parameters, comma-separated name=factor (CommonRoad's names, dotted for nested "
     "ones: tire.p_ky1=0.7 for 30 % less cornering stiffness, m=1.3,I_z=1.3 for a loaded car)"
@@ -149,11 +147,9 @@ def driven_vehicle(given: str | None, learned_on: str | None, scale: tuple[tuple
     factors = f" ({', '.join(f'{k} x {v:g}' for k, v in scale)})" if scale else ""
     note = None
     if learned_on and (learned_on != name or scale):
-        pick = (
-            ""
-            if given or learned_on == name
-            else f" (not a preset: --vehicle picks one of {', '.join(VEHICLES)})"
-        )
+        pick = ""
+        if not given and learned_on != name:  # its name is not a preset's
+            pick = f" (not a preset: --vehicle picks one of {', '.join(VEHICLES)})"
         note = f"the policy learned on {learned_on}; this drives {name}{factors}{pick}"
     return load_vehicle(name, scale=dict(scale)), note
 
