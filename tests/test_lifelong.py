@@ -642,6 +642,34 @@ def test_the_lifelong_loop_ends_with_the_road_s_verdict_on_what_it_drove_not_an_
     assert steered == [parent]  # the parent steers from the next step on
 
 
+def test_the_verdict_at_the_end_waits_for_an_update_still_running_in_the_background():
+    """On a vehicle the update runs in a thread: the end-of-run verdict must judge the version that update
+    leaves in force, so it waits for it first."""
+    import time
+
+    order = []
+
+    class Slow(_JudgingUpdater):
+        def update(self, data):
+            time.sleep(0.5)  # still running when the drive ends, even on a loaded machine
+            order.append("update")
+            return super().update(data)
+
+        def judge(self, drive):
+            order.append("judge")
+            return super().judge(drive)
+
+    path = type("Path", (), {"name": "wave"})()
+    ctrl = _Ctrl()
+    ctrl.set_policy = lambda policy: None
+    lc = LifelongController(ctrl, Slow(_Ctrl.policy), background=True)
+    for k in range(300):  # 3 s: an update due at 2 s starts in the thread, 1 s of driving after it
+        lc(_obs(k * 0.01, 0.0)._replace(path=path, s=k * 0.1, e_lat=0.01))
+    assert lc._busy()
+    lc.judge()
+    assert order == ["update", "judge"] and not lc._busy()
+
+
 def test_the_road_s_verdict_survives_a_restart_of_the_loop(rough_policy, tmp_path):
     """The lineage is reopened between the drives (a restart): the next drive is still judged against the
     drive the incumbent learned from, and the model's optimism on the stretch is read back from the store."""
