@@ -93,7 +93,8 @@ class RevisitConfig:
             raise ValueError(
                 f"ceiling_drives must be in [0, {len(CEILING_DRIVES)}], got {self.ceiling_drives}"
             )
-        self.driven()  # a clear error for an unknown vehicle or parameter
+        if self.drive_vehicle is not None or self.drive_scale:
+            self.driven()  # a clear error for an unknown vehicle or parameter (the setup's is checked there)
 
     def driven(self):
         """The `Vehicle` the policies drive: the setup's (with its overrides) unless `drive_vehicle` names
