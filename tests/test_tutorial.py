@@ -15,7 +15,7 @@ from llpl.cli import app
 TUTORIAL = Path(__file__).resolve().parents[1] / "docs" / "tutorial.md"
 # the test's smaller sizes: (tutorial text, what the test runs instead)
 SMALLER = (
-    ("--store my_store --vehicle bmw_320i", "--store my_store --vehicle bmw_320i --max-epochs 3"),
+    ("--store my_store", "--store my_store --max-epochs 3"),
     ("--quick", "--quick --demo-minutes 0.5"),
 )
 
@@ -72,6 +72,8 @@ def test_tutorial_commands_run(tmp_path, monkeypatch):
         elif lang == "csv":
             (tmp_path / "my_track.csv").write_text(body)
     runner = CliRunner()
+    for old, _ in SMALLER:  # a substitution the tutorial no longer matches would run the full size unseen
+        assert old in text, old
     python: dict = {}  # the python blocks share one namespace, as in one session
     printed: dict = {}  # each command's output, by subcommand
     for lang, body in blocks(text):
