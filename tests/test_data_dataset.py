@@ -86,3 +86,19 @@ def test_data_command_errors_print_units_literally():
     assert r.exit_code == 2
     text = " ".join(r.output.split())
     assert "[m/s]" in text and "\\[" not in text, r.output
+
+
+@pytest.mark.parametrize("speeds", ["nan", "5,inf", "-5", "0", "10,-inf"])
+def test_demo_data_refuses_speeds_that_are_not_finite_and_positive(tmp_path, speeds):
+    r = CliRunner().invoke(app, ["demo-data", "--speeds", speeds, "--out", str(tmp_path / "x.parquet")])
+    assert r.exit_code == 2, r.output
+    assert "--speeds must be finite numbers > 0" in " ".join(r.output.split())
+    assert not (tmp_path / "x.parquet").exists()
+
+
+@pytest.mark.parametrize("speed", ["-1", "80", "nan"])
+def test_drive_refuses_a_speed_outside_the_manual_drivers_range(tmp_path, speed):
+    # checked before a window opens: -1 crashed, 80 started above the manual driver's max_speed (30)
+    r = CliRunner().invoke(app, ["drive", "--speed", speed, "--out", str(tmp_path / "m.parquet")])
+    assert r.exit_code == 2, r.output
+    assert "--speed must be in [0, 30] m/s" in " ".join(r.output.split())

@@ -121,6 +121,14 @@ def _as_bool(stream, ch):
     return f
 
 
+def _strings_and_duplicate(log):
+    c = log.streams["control"]
+    c["mode"] = np.array(["auto"] * len(c["t"]))  # a string column: isnan cannot compare it
+    c["t"] = c["t"].copy()
+    c["t"][10] = c["t"][9]
+    return log
+
+
 def _int_ns(stream):
     def f(log):
         log.streams[stream]["t"] = (log.streams[stream]["t"] * 1e9).astype(np.int64)
@@ -187,6 +195,20 @@ LOG_CASES = [
     ("string-values", _as_strings("speed", "speed"), ["speed.speed", "wrong dtype"]),
     ("bool-values", _as_bool("imu", "yaw_rate"), ["imu.yaw_rate", "wrong dtype"]),
     ("stamps-in-ns", _int_ns("imu"), ["imu.t", "not in seconds"]),
+    ("bool-optional", _as_bool("control", "command"), ["control.command", "wrong dtype bool"]),
+    (
+        "string-optional-duplicate",
+        _strings_and_duplicate,
+        ["control.mode", "wrong dtype", "control.t, row 10"],
+    ),
+    ("version-string", _meta("format_version", "1"), ["metadata 'format_version'", "not a format version"]),
+    ("version-float", _meta("format_version", 1.0), ["metadata 'format_version'", "not a format version"]),
+    ("version-bool", _meta("format_version", True), ["metadata 'format_version'", "not a format version"]),
+    ("version-negative", _meta("format_version", -5), ["metadata 'format_version'", "not a format version"]),
+    ("rates-not-object", _meta("rates", [100.0]), ["metadata 'rates'", "must be an object"]),
+    ("rate-string", _meta("rates", {"imu": "100"}), ["metadata 'rates'", "stream 'imu' must be a finite"]),
+    ("rate-negative", _meta("rates", {"imu": -100.0}), ["metadata 'rates'", "stream 'imu' must be a finite"]),
+    ("rate-unknown-stream", _meta("rates", {"IMU": 100.0}), ["metadata 'rates'", "names stream 'IMU'"]),
 ]
 
 
@@ -263,11 +285,16 @@ FILE_CASES = [
     ("csv-not-parquet", _file_text, ["not a readable parquet"]),
     ("missing-file", _file_removed, ["no such file"]),
     ("bad-metadata-json", _file_bad_json, ["metadata 'llpl'", "not valid json"]),
-    ("no-stream-column", _file_drop("stream"), ["metadata 'stream'", "column 'stream' missing"]),
+    ("no-stream-column", _file_drop("stream"), ["Parquet column 'stream'", "column 'stream' missing"]),
     ("no-t-column", _file_drop("t"), ["column 't' missing"]),
     ("no-rows", _file_no_rows, ["no rows"]),
     ("null-value", _file_null("imu.accel_y", 10), ["imu.accel_y", "row 10 (file row 10)", "null"]),
     ("null-stamp", _file_null("t", 2005), ["speed.t", "row 5 (file row 2005)", "null"]),
+    (
+        "null-stream-name",
+        _file_null("stream", 7),
+        ["Parquet column 'stream', file row 7", "stream name is null"],
+    ),
 ]
 
 
@@ -352,3 +379,87 @@ def test_every_problem_is_listed_not_only_the_first(tmp_path):
         read_log(fn)
     assert len(err.value.issues) == 2
     assert "imu.yaw_rate, row 7" in str(err.value) and "speed.speed, row 3" in str(err.value)
+
+
+def _insert_copy(log, stream, at, change=None):
+    """Row `at` of a stream once more after itself; `change`: a channel made to differ in the copy."""
+    s = log.streams[stream]
+    for k in s:
+        s[k] = np.insert(s[k].astype(float) if k == change else s[k], at + 1, s[k][at])
+    if change:
+        s[change][at + 1] += 0.01
+    return log
+
+
+@pytest.mark.parametrize("repair", [False, True])
+def test_the_first_differing_duplicate_is_named_and_no_repair_is_offered(tmp_path, repair):
+    # an exact duplicate (row 101) before one with other values (row 302): a repair cannot fix the log
+    log = _insert_copy(_insert_copy(good_log(), "imu", 300, change="yaw_rate"), "imu", 100)
+    fn = tmp_path / "dups.parquet"
+    write_log(log, fn)
+    with pytest.raises(LogValidationError) as err:
+        read_log(fn, repair=repair)
+    (issue,) = err.value.issues
+    assert (
+        str(issue)
+        == "imu.t, row 302 (file row 302): duplicated timestamp 3.000000 s: same timestamp, different values"
+    )
+
+
+def test_the_repair_hint_names_the_commands_that_exist(tmp_path):
+    fn = tmp_path / "dup.parquet"
+    write_log(_insert_copy(_insert_copy(good_log(), "imu", 300), "imu", 100), fn)
+    with pytest.raises(LogValidationError) as err:
+        read_log(fn)
+    assert "imu.t, row 101 (file row 101): duplicated timestamp 1.000000 s: exact duplicate" in str(err.value)
+    assert "(2 such rows; read with repair=True, `llpl import csv|rosbag --repair`" in str(err.value)
+    assert len(read_log(fn, repair=True)["imu"]["t"]) == len(good_log()["imu"]["t"])
+
+
+def test_after_a_repair_later_problems_name_the_right_file_row(tmp_path):
+    log = _insert_copy(_insert_copy(good_log(), "speed", 200), "speed", 100)
+    log.streams["speed"]["t"][502] = 1.0  # row 502 of the file's speed rows goes backwards
+    fn = tmp_path / "dup-back.parquet"
+    write_log(log, fn)
+    n_imu = len(log.streams["imu"]["t"])
+    with pytest.raises(LogValidationError) as err:
+        read_log(fn, repair=True)
+    # row 500 of the repaired stream, two duplicates dropped before it: file row n_imu + 502
+    assert f"speed.t, row 500 (file row {n_imu + 502}): timestamp goes backwards" in str(err.value)
+
+
+def test_a_repair_that_leaves_one_sample_is_an_error_not_a_crash(tmp_path):
+    log = good_log()
+    log.streams["steering"] = {"t": np.array([5.0, 5.0]), "angle": np.array([0.01, 0.01])}
+    fn = tmp_path / "one.parquet"
+    write_log(log, fn)
+    with pytest.raises(LogValidationError, match="stream 'steering': 1 sample"):
+        read_log(fn, repair=True)
+
+
+def test_write_log_goes_through_atomic_write(tmp_path, monkeypatch):
+    """A failure while the file is flushed to disk (ENOSPC) leaves the old log and no temporary file."""
+    import errno
+    import os
+
+    from llpl import files
+
+    fn = tmp_path / "a.parquet"
+    write_log(good_log(), fn)
+    old = fn.read_bytes()
+
+    def full(fd):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(files.os, "fsync", full)
+    with pytest.raises(OSError, match="No space"):
+        write_log(good_log(5.0), fn)
+    assert fn.read_bytes() == old and sorted(p.name for p in tmp_path.iterdir()) == ["a.parquet"]
+
+
+def test_format_version_1_is_read():
+    from llpl.data import validate_log
+
+    log = good_log()
+    log.meta["format_version"] = 1
+    validate_log(log)

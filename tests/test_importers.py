@@ -2,6 +2,7 @@
 
 import json
 import math
+import re
 
 import numpy as np
 import pytest
@@ -198,6 +199,111 @@ def test_wrong_field_names_the_fields_there_are(tmp_path):
         )
 
 
+def _write_ros1(path, connections):
+    """A ROS 1 bag of the weaving signals with connections of our choice: (topic, msgtype, callerid, which)
+    where `which` picks the IMU messages a connection carries (i -> bool) or is "ack" (AckermannDriveStamped
+    steering and speed at 10 Hz) or "float" (Float64 at 10 Hz)."""
+    ts = get_typestore(Stores.ROS1_NOETIC)
+    ts.register(get_types_from_msg(ACKERMANN_MSG, "ackermann_msgs/msg/AckermannDriveStamped"))
+    T = ts.types
+    V3 = T["geometry_msgs/msg/Vector3"]
+
+    def header(t, i):
+        stamp = T["builtin_interfaces/msg/Time"](sec=int(t), nanosec=int(round((t - int(t)) * 1e9)))
+        return T["std_msgs/msg/Header"](seq=i, stamp=stamp, frame_id="base_link")
+
+    sig = _signals()
+    msgs = []
+    with Writer1(path) as writer:
+        for topic, msgtype, caller, which in connections:
+            conn = writer.add_connection(topic, msgtype, typestore=ts, callerid=caller)
+            if which in ("ack", "float"):
+                for i, (t, a) in enumerate(zip(*sig["steering"], strict=True)):
+                    if which == "float":
+                        m = T["std_msgs/msg/Float64"](data=a)
+                    else:
+                        drive = T["ackermann_msgs/msg/AckermannDrive"](
+                            steering_angle=a,
+                            steering_angle_velocity=0.0,
+                            speed=10.0,
+                            acceleration=0.0,
+                            jerk=0.0,
+                        )
+                        m = T[msgtype](header=header(T0 + t, i), drive=drive)
+                    msgs.append((t, conn, ts.serialize_ros1(m, msgtype)))
+                continue
+            for i, (t, r, ax, ay) in enumerate(zip(*sig["imu"], strict=True)):
+                if not which(i):
+                    continue
+                m = T["sensor_msgs/msg/Imu"](
+                    header=header(T0 + t, i),
+                    orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0),
+                    orientation_covariance=np.zeros(9),
+                    angular_velocity=V3(x=0.0, y=0.0, z=r),
+                    angular_velocity_covariance=np.zeros(9),
+                    linear_acceleration=V3(x=ax, y=ay, z=9.81),
+                    linear_acceleration_covariance=np.zeros(9),
+                )
+                msgs.append((t, conn, ts.serialize_ros1(m, "sensor_msgs/msg/Imu")))
+        for t, conn, raw in sorted(msgs, key=lambda x: x[0]):
+            writer.write(conn, int(round((T0 + t) * 1e9)), raw)
+    return sig
+
+
+ACK = "ackermann_msgs/msg/AckermannDriveStamped"
+IMU = "sensor_msgs/msg/Imu"
+
+
+def test_one_ackermann_topic_gives_both_steering_and_speed(tmp_path):
+    sig = _write_ros1(tmp_path / "a.bag", [("/imu", IMU, "/a", lambda i: True), ("/ack", ACK, "/a", "ack")])
+    log = import_rosbag(tmp_path / "a.bag", "/imu", "/ack", "/ack", vehicle_meta=VEH)
+    np.testing.assert_allclose(log["steering"]["angle"], sig["steering"][1], atol=1e-7)  # float32
+    np.testing.assert_allclose(log["steering"]["t"], T0 + sig["steering"][0], atol=2e-6)
+    np.testing.assert_allclose(log["speed"]["speed"], 10.0)
+    np.testing.assert_array_equal(log["speed"]["t"], log["steering"]["t"])  # each message read once
+
+
+def test_every_publisher_of_a_topic_is_read(tmp_path):
+    # two nodes publish on /imu (one connection each, ROS 1): every IMU message is imported
+    sig = _write_ros1(
+        tmp_path / "two.bag",
+        [("/imu", IMU, "/a", lambda i: i % 2 == 0), ("/imu", IMU, "/b", lambda i: i % 2 == 1),
+         ("/ack", ACK, "/a", "ack")],
+    )  # fmt: skip
+    log = import_rosbag(tmp_path / "two.bag", "/imu", "/ack", "/ack", vehicle_meta=VEH)
+    np.testing.assert_allclose(log["imu"]["t"], T0 + sig["imu"][0], atol=2e-6)
+    np.testing.assert_allclose(log["imu"]["yaw_rate"], sig["imu"][1], atol=1e-12)
+
+
+def test_a_topic_published_with_two_message_types_is_refused(tmp_path):
+    _write_ros1(
+        tmp_path / "mixed.bag",
+        [("/imu", IMU, "/a", lambda i: True), ("/steer", ACK, "/a", "ack"),
+         ("/steer", "std_msgs/msg/Float64", "/b", "float")],
+    )  # fmt: skip
+    with pytest.raises(
+        ValueError, match=r"mixed\.bag: topic /steer is published with different message types"
+    ):
+        import_rosbag(tmp_path / "mixed.bag", "/imu", "/steer", "/steer", vehicle_meta=VEH)
+
+
+@pytest.mark.parametrize(
+    "field, message",
+    [
+        (
+            "twist.linear",
+            "field 'twist.linear' is a geometry_msgs__msg__Vector3 message (fields ['x', 'y', 'z'])",
+        ),
+        ("header.frame_id", "field 'header.frame_id' is str 'base_link', not a number"),
+    ],
+)
+def test_a_field_that_holds_no_number_is_named(tmp_path, field, message):
+    _write_bag(tmp_path / "bag", "ros2")
+    with pytest.raises(ValueError) as err:
+        import_rosbag(tmp_path / "bag", "/imu", "/steering", "/speed", speed_field=field, vehicle_meta=VEH)
+    assert f"{tmp_path / 'bag'}: topic /speed: {message}" in str(err.value)
+
+
 def test_not_a_bag_is_rejected(tmp_path):
     (tmp_path / "x.bag").write_text("hello")
     with pytest.raises(LogValidationError, match="not a readable ROS bag"):
@@ -288,12 +394,89 @@ def _renamed(key, typo):
         ),
         (_mapping_with("yaw_rate", {"column": "gyro_z", "unit": "deg/s"}), "name it stream.channel"),
         ({"channels": {}}, "needs 'time' and 'channels'"),
+        # malformed entries: each a ValueError naming the mapping's key, never a KeyError or TypeError
+        (_mapping_with("truth.x", {"col": "v"}), "mapping truth.x: needs {'column'"),
+        (_mapping_with("truth.x", "v"), "mapping truth.x: needs {'column'"),
+        (
+            _mapping_with("truth.x", {"column": "v", "scale": "abc"}),
+            "mapping truth.x: 'scale' must be a finite",
+        ),
+        (_mapping_with("speed.speed", {"column": "v", "unit": "km/h", "scale": "abc"}), "'scale' must be a"),
+        (_mapping_with("speed.speed", {"column": "v", "unit": "km/h", "scale": 0}), "'scale' 0"),
+        (
+            _mapping_with("speed.speed", {"column": "v", "unit": ["km/h"]}),
+            "mapping speed.speed: unit must be",
+        ),
+        (_mapping_with("speed.speed", {"column": "v", "unit": "km/h", "sacle": 2}), "unknown key(s) 'sacle'"),
+        (
+            _mapping_with("truth.x", {"column": "v", "unit": "furlong"}),
+            "mapping truth.x: unit 'furlong' is not",
+        ),
+        (_mapping_with("imu.t", {"column": "v"}), "mapping channel 'imu.t': t is the time column"),
+        ({"time": MAPPING["time"], "channels": []}, "mapping channels: needs an object"),
+        ({"time": "time_ms", "channels": MAPPING["channels"]}, "mapping time: needs {'column'"),
+        ({**MAPPING, "delimiter": ""}, "mapping delimiter: one character"),
+        ({**MAPPING, "delimiter": ";;"}, "mapping delimiter: one character"),
+        ({**MAPPING, "delimeter": ";"}, "mapping: unknown key(s) 'delimeter'"),
+        ([MAPPING], "mapping: a dict or a JSON file's path"),
     ],
 )
 def test_bad_csv_mapping_is_rejected_clearly(tmp_path, mapping, message):
     _write_csv(tmp_path / "drive.csv")
-    with pytest.raises(ValueError, match=message):
+    with pytest.raises(ValueError) as err:
         import_csv(tmp_path / "drive.csv", mapping, VEH)
+    assert message in str(err.value) or re.search(message, str(err.value)), str(err.value)
+
+
+def test_a_malformed_mapping_file_is_named(tmp_path):
+    _write_csv(tmp_path / "drive.csv")
+    (tmp_path / "map.json").write_text(json.dumps(_mapping_with("truth.x", "v")))
+    with pytest.raises(ValueError, match=r"map\.json: mapping truth\.x: needs"):
+        import_csv(tmp_path / "drive.csv", tmp_path / "map.json", VEH)
+    (tmp_path / "list.json").write_text("[1]")
+    with pytest.raises(ValueError, match=r"list\.json: mapping: must be a JSON object"):
+        import_csv(tmp_path / "drive.csv", tmp_path / "list.json", VEH)
+
+
+def test_a_declared_unit_converts_a_channel_of_an_optional_stream(tmp_path):
+    _write_csv(tmp_path / "drive.csv")
+    m = _mapping_with("truth.yaw_rate", {"column": "gyro_z", "unit": "deg/s"})
+    m["channels"]["odometry.speed"] = {"column": "v", "unit": "km/h", "scale": 2.0}
+    log = import_csv(tmp_path / "drive.csv", m, VEH)
+    np.testing.assert_allclose(log["truth"]["yaw_rate"], log["imu"]["yaw_rate"], rtol=1e-12)  # rad/s
+    np.testing.assert_allclose(log["odometry"]["speed"], 2.0 * log["speed"]["speed"], rtol=1e-12)
+
+
+def test_csv_lines_are_counted_across_blank_lines(tmp_path):
+    def blank_then(edit):
+        def f(lines):
+            lines = edit(lines)
+            lines.insert(20, "")  # line 21 blank: every later row one line further down
+            return lines
+
+        return f
+
+    for edit, message in (
+        (blank_then(_replace_cell(100, 1, "nan")), "imu.yaw_rate, row 98 (file row 101): value is nan"),
+        (
+            blank_then(_replace_cell(100, 1, "oops")),
+            "CSV column 'gyro_z', file row 101: 'oops' is not a number",
+        ),
+        (blank_then(_replace_cell(102, 2, "")), "stream 'imu', file row 103: column(s) acc_x empty"),
+    ):
+        _write_csv(tmp_path / "drive.csv", edit=edit)
+        with pytest.raises(LogValidationError) as err:
+            import_csv(tmp_path / "drive.csv", MAPPING, VEH)
+        assert message in str(err.value), str(err.value)
+
+
+def test_a_column_named_twice_in_the_csv_header_is_refused(tmp_path):
+    def twice(lines):
+        return [line + ("," + line.split(",")[4]) for line in lines]  # the speed column "v" once more
+
+    _write_csv(tmp_path / "drive.csv", edit=twice)
+    with pytest.raises(LogValidationError, match="CSV column 'v', file row 1: appears twice in the header"):
+        import_csv(tmp_path / "drive.csv", MAPPING, VEH)
 
 
 def test_an_extra_channel_beside_the_required_one_it_resembles_is_kept(tmp_path):
@@ -317,8 +500,8 @@ def _replace_cell(line_no, col, value):
 @pytest.mark.parametrize(
     "edit, message",
     [
-        (_replace_cell(42, 1, "oops"), "CSV column 'gyro_z', row 40 (file row 42): 'oops' is not a number"),
-        (_replace_cell(52, 2, ""), "CSV line 52: column(s) acc_x empty"),
+        (_replace_cell(42, 1, "oops"), "CSV column 'gyro_z', file row 42: 'oops' is not a number"),
+        (_replace_cell(52, 2, ""), "stream 'imu', file row 52: column(s) acc_x empty"),
         (_replace_cell(12, 1, "nan"), "imu.yaw_rate, row 10 (file row 12): value is nan"),
         (_replace_cell(30, 0, "2.0"), "imu.t, row 28 (file row 30): timestamp goes backwards"),
         (lambda lines: [*lines[:60], lines[60][:5]], "line 61 has another number of cells than the header"),

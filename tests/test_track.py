@@ -138,6 +138,17 @@ def test_csv_track_roundtrip(tmp_path):
         ("x,y\n0,0\n0,0\n1,0\n", "row 3 repeats the previous waypoint"),
         ("x,y\n0,0\n100,0\n", "row 3 is 100.0 m from the previous waypoint"),
         ("x,y,half_width\n0,0,1\n1,0,0\n", "row 3, column 'half_width'"),
+        ("x,y\n0,0\n\n1,zz\n2,0\n", "row 4, column 'y': 'zz' is not a number"),  # blank line 3 counted
+        ("x,y\n0,0,99\n1,0\n2,0\n", "row 2 has 3 cells, the header 2"),
+        ("x,y,speed\n0,0,10\n1,0\n2,0,10\n", "row 3 has 2 cells, the header 3"),
+        ("x,y,x\n0,0,5\n1,0,6\n", "column 'x' appears twice in the header"),
+        ("x,y\n0,0\n1,0\n2,0\n1.5,0\n3,0\n", "row 5 turns back by 180 deg"),
+        ("x,y\n0,0\n\n2,0\n1.5,0\n3,0\n", "row 5 turns back by 180 deg"),
+        # latitude/longitude as x, y: a few millimetres of "track"
+        (
+            "x,y\n" + "\n".join(f"{11.5 + 1e-5 * i:.7f},{48.1 + 1e-5 * i:.7f}" for i in range(50)),
+            r"at least 2 samples .*coordinates in metres\?",
+        ),
     ],
 )
 def test_malformed_track_csv_is_rejected_naming_the_row(tmp_path, text, message):
@@ -145,6 +156,21 @@ def test_malformed_track_csv_is_rejected_naming_the_row(tmp_path, text, message)
     fn.write_text(text)
     with pytest.raises(TrackFileError, match=message):
         read_track_csv(fn)
+
+
+def test_a_track_csv_from_a_spreadsheet_with_a_byte_order_mark_reads(tmp_path):
+    fn = tmp_path / "bom.csv"
+    fn.write_text("\ufeffx,y,speed\n0,0,10\n10,0,10\n20,1,10\n", encoding="utf-8")
+    path = read_track_csv(fn)
+    assert path.length == pytest.approx(20.0, abs=0.2) and np.all(path.speed == 10.0)
+
+
+def test_a_path_shorter_than_one_sample_step_is_refused():
+    with pytest.raises(ValueError, match=r"at least 2 samples .* got 1"):
+        Path.from_points([0.0, 0.05], [0.0, 0.0])
+    line = Path.from_points([0.0, 10.0], [0.0, 0.0])
+    with pytest.raises(ValueError, match="at least 2 samples"):
+        line.sub_path(5.0, 5.0)  # one sample: the projection would read past the end
 
 
 def test_missing_track_file_is_a_clear_error(tmp_path):

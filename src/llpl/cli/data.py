@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import time
 from pathlib import Path as FsPath
 
@@ -17,8 +18,8 @@ def _parse_speeds(text: str) -> tuple[float, ...]:
         speeds = tuple(float(s) for s in text.split(",") if s.strip())
     except ValueError:
         _fail(f"--speeds must be comma-separated numbers [m/s], got {text!r}")
-    if not speeds or min(speeds) <= 0:
-        _fail(f"--speeds must be positive [m/s], got {text!r}")
+    if not speeds or not all(math.isfinite(v) and v > 0 for v in speeds):  # NaN > 0 is False: refused
+        _fail(f"--speeds must be finite numbers > 0 [m/s], got {text!r}")
     return speeds
 
 
@@ -235,6 +236,9 @@ def drive(
     from llpl.sim.sensors import SensorConfig
     from llpl.vehicle import load_vehicle
 
+    top = ManualConfig().max_speed  # the up arrow stops there too
+    if not 0.0 <= speed <= top:  # NaN fails this too
+        _fail(f"--speed must be in [0, {top:g}] m/s (the manual driver's max_speed), got {speed}")
     veh = load_vehicle(vehicle.value)
     sensors = SensorConfig.field_grade() if noise else SensorConfig()
     console.print("driving: arrows steer and change the cruise speed, a wheel/gamepad uses axis 0; Esc stops")

@@ -18,15 +18,16 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from llpl.data.schema import FORMAT_VERSION, Issue, LogValidationError, validate_log
+from llpl.files import atomic_write
 from llpl.types import Log
 
 META_KEY = b"llpl"
 
 
 def write_log(log: Log, filename: str | FsPath) -> None:
-    """Write atomically (temporary file, then rename), so a crash never leaves half a log."""
+    """Write through `llpl.files.atomic_write` (a temporary file beside it, flushed to disk, then a
+    rename), so no reader and no crash sees half a log. The folder is created."""
     fn = FsPath(filename)
-    fn.parent.mkdir(parents=True, exist_ok=True)
     names, ts, columns = [], [], {}
     total = sum(len(s["t"]) for s in log.streams.values())
     offset = 0
@@ -52,13 +53,9 @@ def write_log(log: Log, filename: str | FsPath) -> None:
         arrays[key] = pa.array(values, mask=mask)
     meta = {"format_version": FORMAT_VERSION, **{k: v for k, v in log.meta.items() if k != "validation"}}
     table = pa.table(arrays).replace_schema_metadata({META_KEY: json.dumps(meta).encode()})
-    tmp = fn.with_name(fn.name + ".tmp")
-    try:
-        pq.write_table(table, tmp, compression="zstd")
-        tmp.replace(fn)
-    except BaseException:  # a full disk or a kill mid-write: no half-written temp file left behind
-        tmp.unlink(missing_ok=True)
-        raise
+    sink = pa.BufferOutputStream()
+    pq.write_table(table, sink, compression="zstd")
+    atomic_write(fn, sink.getvalue().to_pybytes())
 
 
 def read_log_unvalidated(filename: str | FsPath) -> Log:
@@ -78,8 +75,8 @@ def read_log_unvalidated(filename: str | FsPath) -> Log:
     return Log(streams, meta)
 
 
-def _fail(fn, message, stream=None, fld=None, row=None):
-    raise LogValidationError(str(fn), [Issue(stream, fld, row, message)])
+def _fail(fn, message, fld=None, scope="metadata", file_row=None):
+    raise LogValidationError(str(fn), [Issue(None, fld, None, message, file_row, scope)])
 
 
 def read_log(filename: str | FsPath, repair: bool = False) -> Log:
@@ -103,13 +100,14 @@ def read_log(filename: str | FsPath, repair: bool = False) -> Log:
         _fail(fn, "metadata under key 'llpl' must be a JSON object", fld="llpl")
     for col in ("stream", "t"):
         if col not in table.column_names:
-            _fail(fn, f"column '{col}' missing; a log has columns stream, t and stream.channel", fld=col)
+            message = f"column '{col}' missing; a log has columns stream, t and stream.channel"
+            _fail(fn, message, fld=col, scope="Parquet column")
     if table.num_rows == 0:
         _fail(fn, "the file holds no rows")
     stream_col = table.column("stream")
     if stream_col.null_count:
         row = int(np.flatnonzero(stream_col.is_null().to_numpy(zero_copy_only=False))[0])
-        _fail(fn, "stream name is null", fld="stream", row=row)
+        _fail(fn, "stream name is null", fld="stream", scope="Parquet column", file_row=row)
     names = stream_col.cast(pa.string()).to_numpy(zero_copy_only=False).astype(str)
     issues = []
     t_col = table.column("t")

@@ -7,9 +7,9 @@ in SI units and REP-145 conventions (body frame x forward, y left, z up):
   speed     t, speed [m/s]
   steering  t, angle [rad] (front wheels, left positive)
 
-`control`, `truth` and any other stream are optional; their numeric columns are checked for finiteness and
-their clocks for order. The metadata must name the vehicle and give its wheelbase [m] and steering limit
-[rad], which both the features and the unit checks need.
+`control`, `truth` and any other stream are optional; their columns must be finite numbers (not strings
+or booleans) and their clocks in order. The metadata must name the vehicle and give its wheelbase [m] and
+steering limit [rad], which both the features and the unit checks need.
 
 `validate_log` never changes a log silently: it raises `LogValidationError` listing every problem with the
 file, the field and the row, or (with `repair=True`) applies only the repairs it can make exactly and lists
@@ -59,7 +59,8 @@ MAX_LISTED = 12  # problems spelled out in an error message
 @dataclass(frozen=True)
 class Issue:
     """One problem: where (stream, field, row) and what. `row` is the row within the stream; `file_row`
-    the row in the Parquet file (long format), when known."""
+    the row in the file (the Parquet file's row in long format, a CSV file's line), when known. A problem
+    in no stream's row (a CSV cell that is not a number) has a `file_row` alone."""
 
     stream: str | None
     field: str | None
@@ -78,6 +79,8 @@ class Issue:
             parts.append(
                 f"row {self.row}" + (f" (file row {self.file_row})" if self.file_row is not None else "")
             )
+        elif self.file_row is not None:
+            parts.append(f"file row {self.file_row}")
         return ", ".join(parts)
 
     def __str__(self) -> str:
@@ -142,10 +145,6 @@ def _first(mask: np.ndarray) -> int | None:
     return int(idx[0]) if len(idx) else None
 
 
-def _column_dtype_ok(values: np.ndarray) -> bool:
-    return values.dtype.kind in "fiu"
-
-
 def _check_metadata(meta: dict) -> list[Issue]:
     issues = []
     for key in REQUIRED_META:
@@ -164,58 +163,69 @@ def _check_metadata(meta: dict) -> list[Issue]:
             hint = " (degrees instead of rad?)" if key == "steer_max" and v > hi else ""
             issues.append(Issue(None, key, None, f"{v} {unit} is outside [{lo}, {hi}]{hint}"))
     version = meta.get("format_version", FORMAT_VERSION)
-    if not isinstance(version, int) or version > FORMAT_VERSION:
-        issues.append(
-            Issue(
-                None, "format_version", None, f"{version!r} is newer than this llpl reads ({FORMAT_VERSION})"
-            )
-        )
+    if isinstance(version, bool) or not isinstance(version, int) or version < 1:
+        # llpl has only ever written the integer: "1", 1.0 or True are not its logs
+        message = f"{version!r} is not a format version (llpl writes the integer {FORMAT_VERSION})"
+        issues.append(Issue(None, "format_version", None, message))
+    elif version > FORMAT_VERSION:
+        message = f"{version!r} is newer than this llpl reads ({FORMAT_VERSION})"
+        issues.append(Issue(None, "format_version", None, message))
+    rates = meta.get("rates")
+    if rates is not None and not isinstance(rates, dict):
+        issues.append(Issue(None, "rates", None, f"must be an object {{stream: rate [Hz]}}, got {rates!r}"))
+    elif rates:
+        for name, hz in rates.items():
+            if isinstance(hz, bool) or not isinstance(hz, int | float) or not (math.isfinite(hz) and hz > 0):
+                message = f"the rate of stream {name!r} must be a finite number > 0 [Hz], got {hz!r}"
+                issues.append(Issue(None, "rates", None, message))
     return issues
 
 
+def _same_as_previous(stream: dict, i: int) -> bool:
+    """Row i equals row i - 1 in every column (NaN equal to NaN, in float columns only: isnan takes no
+    strings)."""
+    return all(np.array_equal(v[i], v[i - 1], equal_nan=v.dtype.kind in "fc") for v in stream.values())
+
+
 def _check_clock(name: str, t: np.ndarray, rows, repair: bool, stream: dict, report: ValidationReport):
-    """Finite, strictly increasing stamps. Exact duplicate rows are dropped if `repair`; returns the
-    (possibly repaired) stream and the issues."""
+    """Finite, strictly increasing stamps. With `repair`, duplicated stamps are dropped when every one of
+    them is an exact duplicate of the row before; returns the (possibly repaired) stream, its file rows
+    (`rows` without the dropped ones, so later messages name the right file row) and the issues."""
     issues = []
     bad = ~np.isfinite(t)
     if bad.any():
         i = _first(bad)
-        return stream, [Issue(name, "t", i, f"timestamp is {t[i]}", _row(rows, i))]
-    d = np.diff(t)
-    dup = np.flatnonzero(d == 0) + 1  # second row of each equal pair
+        return stream, rows, [Issue(name, "t", i, f"timestamp is {t[i]}", _row(rows, i))]
+    dup = np.flatnonzero(np.diff(t) == 0) + 1  # second row of each equal pair
     if len(dup):
-        same = np.array(
-            [all(np.array_equal(v[i], v[i - 1], equal_nan=True) for v in stream.values()) for i in dup]
+        same = np.array([_same_as_previous(stream, int(i)) for i in dup])
+        if not same.all():  # the first that a repair cannot drop
+            i = int(dup[np.argmin(same)])
+            message = f"duplicated timestamp {t[i]:.6f} s: same timestamp, different values"
+            return stream, rows, [Issue(name, "t", i, message, _row(rows, i))]
+        if not repair:
+            i = int(dup[0])
+            message = (
+                f"duplicated timestamp {t[i]:.6f} s: exact duplicate of the previous row ({len(dup)} such "
+                "rows; read with repair=True, `llpl import csv|rosbag --repair`, to drop exact duplicates)"
+            )
+            return stream, rows, [Issue(name, "t", i, message, _row(rows, i))]
+        keep = np.ones(len(t), dtype=bool)
+        keep[dup] = False
+        stream = {k: v[keep] for k, v in stream.items()}
+        rows = None if rows is None else np.asarray(rows)[keep]
+        report.repairs.append(
+            f"{name}: dropped {len(dup)} exactly duplicated row(s) (first: row {int(dup[0])}, "
+            f"t = {t[dup[0]]:.6f} s)"
         )
-        if repair and same.all():
-            keep = np.ones(len(t), dtype=bool)
-            keep[dup] = False
-            stream = {k: v[keep] for k, v in stream.items()}
-            report.repairs.append(
-                f"{name}: dropped {len(dup)} exactly duplicated row(s) (first: row {int(dup[0])}, "
-                f"t = {t[dup[0]]:.6f} s)"
-            )
-            t = stream["t"]
-            d = np.diff(t)
-        else:
-            i = int(dup[0] if repair else dup[0])
-            what = "exact duplicate of the previous row" if same[0] else "same timestamp, different values"
-            fix = (
-                " (read with repair=True, `llpl import --repair`, to drop exact duplicates)"
-                if same[0] and not repair
-                else ""
-            )
-            issues.append(
-                Issue(name, "t", i, f"duplicated timestamp {t[i]:.6f} s: {what}{fix}", _row(rows, i))
-            )
-            return stream, issues
-    back = np.flatnonzero(d < 0)
+        t = stream["t"]
+    back = np.flatnonzero(np.diff(t) < 0)
     if len(back):
         i = int(back[0]) + 1
         issues.append(
             Issue(name, "t", i, f"timestamp goes backwards: {t[i - 1]:.6f} -> {t[i]:.6f} s", _row(rows, i))
         )
-    return stream, issues
+    return stream, rows, issues
 
 
 def _row(rows, i):
@@ -227,7 +237,7 @@ def _check_values(name: str, stream: dict, rows, meta: dict) -> list[Issue]:
     for ch, v in stream.items():
         if ch == "t":
             continue
-        if not _column_dtype_ok(v) and not (name not in REQUIRED and v.dtype.kind == "b"):
+        if v.dtype.kind not in "fiu":  # booleans and strings are not numbers, in any stream
             issues.append(Issue(name, ch, None, f"wrong dtype {v.dtype} (expected a number)"))
             continue
         if v.dtype.kind == "f":
@@ -323,8 +333,6 @@ def _check_cross_streams(streams: dict, meta: dict) -> list[Issue]:
     the steering angle against the kinematic one (`_check_steering_scale`)."""
     issues = []
     imu, spd = streams["imu"], streams["speed"]
-    if len(imu["t"]) < 2 or len(spd["t"]) < 2:
-        return issues
     v = np.interp(imu["t"], spd["t"], spd["speed"])
     vr = v * imu["yaw_rate"]  # (N,) centripetal acceleration [m/s^2]
     big = np.abs(vr) > LATERAL_ACCEL_MAX
@@ -420,16 +428,16 @@ def validate_log(
             issues.append(Issue(name, "t", None, f"wrong dtype {t.dtype} (expected seconds as a float)"))
             continue
         stream["t"] = t = t.astype(np.float64)
-        if name in REQUIRED and len(t) < 2:
+        value_issues = _check_values(name, stream, srows, log.meta)
+        stream, srows, clock_issues = _check_clock(name, t, srows, repair, stream, report)
+        issues += value_issues + clock_issues
+        t = stream["t"]
+        if name in REQUIRED and len(t) < 2:  # counted after a repair, which may drop rows
             issues.append(Issue(name, None, None, f"{len(t)} sample(s); a stream needs at least 2"))
             continue
-        value_issues = _check_values(name, stream, srows, log.meta)
-        stream, clock_issues = _check_clock(name, t, srows, repair, stream, report)
-        issues += value_issues + clock_issues
         if value_issues or clock_issues:
             continue
-        t = stream["t"]
-        if len(t) >= 2:
+        if len(t) >= 2:  # stamps strictly increase here: the period is > 0
             period = float(np.median(np.diff(t)))
             if name in REQUIRED and period > MAX_PERIOD:
                 issues.append(
@@ -441,7 +449,7 @@ def validate_log(
                         f"stream is far too slow",
                     )
                 )
-            report.rates[name] = 1.0 / period if period > 0 else float("inf")
+            report.rates[name] = 1.0 / period
             report.spans[name] = (float(t[0]), float(t[-1]))
             report.gaps += find_gaps(name, t)
         streams[name] = stream
@@ -461,10 +469,14 @@ def validate_log(
             )
         else:
             issues += _check_cross_streams(streams, log.meta)
-    declared = log.meta.get("rates") or {}
-    if not issues and isinstance(declared, dict):
+    declared = log.meta.get("rates")
+    if isinstance(declared, dict):  # its values were checked with the metadata
+        clean = not issues
         for name, hz in declared.items():
-            if name in report.rates and isinstance(hz, int | float) and hz > 0:
+            if name not in log.streams:
+                have = ", ".join(log.streams)
+                issues.append(Issue(None, "rates", None, f"names stream {name!r}, not in the log ({have})"))
+            elif clean and name in report.rates:
                 ratio = report.rates[name] / hz
                 if not 0.67 < ratio < 1.5:
                     issues.append(

@@ -3,43 +3,58 @@
 from __future__ import annotations
 
 import csv
+import math
 from pathlib import Path as FsPath
 
 import numpy as np
 
 from llpl.track.path import Path
 
+TURN_BACK = 170.0  # [deg] a turn this sharp between consecutive segments: waypoints out of order
+
 
 class TrackFileError(ValueError):
     """A track CSV that cannot be used; the message names the file, the row and the column."""
 
 
-def read_track_csv(filename: str | FsPath, smooth: float = 0.0) -> Path:
+def read_track_csv(filename: str | FsPath) -> Path:
+    """A track from a CSV file of waypoints (UTF-8, a byte-order mark allowed). A row is named by its line
+    in the file (1: the header, blank lines counted); each row has one cell per header column."""
     fn = FsPath(filename)
     if not fn.exists():
         raise TrackFileError(f"{fn}: no such track file (expected 'dlc', 'curved-road' or a CSV path)")
     try:
-        with open(fn, newline="") as fh:
-            reader = csv.DictReader(fh)
-            cols = [c.strip() for c in (reader.fieldnames or [])]
-            rows = list(reader)
+        with open(fn, newline="", encoding="utf-8-sig") as fh:  # -sig: the BOM a spreadsheet writes
+            reader = csv.reader(fh)
+            cols = [c.strip() for c in next(reader, [])]
+            rows = [
+                (reader.line_num, cells) for cells in reader if cells
+            ]  # (line, cells); blank lines skipped
     except (UnicodeDecodeError, csv.Error) as exc:
         raise TrackFileError(f"{fn}: not a readable CSV file ({exc})") from None
+    twice = [c for c in dict.fromkeys(cols) if c and cols.count(c) > 1]
+    if twice:
+        raise TrackFileError(f"{fn}: column {twice[0]!r} appears twice in the header")
     for required in ("x", "y"):
         if required not in cols:
             raise TrackFileError(f"{fn}: missing column {required!r} (found: {', '.join(cols) or 'none'})")
     if len(rows) < 2:
         raise TrackFileError(f"{fn}: a track needs at least 2 rows, found {len(rows)}")
     data: dict[str, list] = {c: [] for c in ("x", "y", "speed", "half_width", "section")}
-    for row_no, raw in enumerate(rows, start=2):  # row 1 is the header
-        row = {k.strip(): (v.strip() if isinstance(v, str) else v) for k, v in raw.items() if k}
+    for row_no, cells in rows:
+        if len(cells) != len(cols):
+            raise TrackFileError(
+                f"{fn}: row {row_no} has {len(cells)} cells, the header {len(cols)} (a cell too many or "
+                "missing?)"
+            )
+        row = {k: v.strip() for k, v in zip(cols, cells, strict=True)}
         for col in ("x", "y", "speed", "half_width"):
             if col not in cols:
                 continue
-            text = row.get(col)
+            text = row[col]
             try:
                 value = float(text)
-            except (TypeError, ValueError):
+            except ValueError:
                 raise TrackFileError(
                     f"{fn}: row {row_no}, column {col!r}: {text!r} is not a number"
                 ) from None
@@ -51,27 +66,41 @@ def read_track_csv(filename: str | FsPath, smooth: float = 0.0) -> Path:
                 raise TrackFileError(f"{fn}: row {row_no}, column 'half_width': {value} m must be positive")
             data[col].append(value)
         if "section" in cols:
-            data["section"].append(row.get("section") or "")
+            data["section"].append(row["section"])
+    lines = [row_no for row_no, _ in rows]
     x, y = np.array(data["x"]), np.array(data["y"])
-    step = np.hypot(np.diff(x), np.diff(y))
+    dx, dy = np.diff(x), np.diff(y)
+    step = np.hypot(dx, dy)
     if np.any(step < 1e-6):
-        bad = int(np.argmax(step < 1e-6)) + 3
-        raise TrackFileError(f"{fn}: row {bad} repeats the previous waypoint")
-    if np.any(step > 50.0):
-        bad = int(np.argmax(step > 50.0)) + 3
         raise TrackFileError(
-            f"{fn}: row {bad} is {step[bad - 3]:.1f} m from the previous waypoint (max 50 m: the spline "
+            f"{fn}: row {lines[int(np.argmax(step < 1e-6)) + 1]} repeats the previous waypoint"
+        )
+    if np.any(step > 50.0):
+        k = int(np.argmax(step > 50.0))
+        raise TrackFileError(
+            f"{fn}: row {lines[k + 1]} is {step[k]:.1f} m from the previous waypoint (max 50 m: the spline "
             "between waypoints further apart does not follow a road; add points in between)"
         )
-    return Path.from_points(
-        x,
-        y,
-        speed=np.array(data["speed"]) if data["speed"] else None,
-        section=np.array(data["section"]) if data["section"] else None,
-        half_width=np.array(data["half_width"]) if data["half_width"] else None,
-        name=fn.stem,
-        smooth=smooth,
-    )
+    cos_turn = (dx[:-1] * dx[1:] + dy[:-1] * dy[1:]) / (step[:-1] * step[1:])
+    back = np.flatnonzero(cos_turn < math.cos(math.radians(TURN_BACK)))
+    if back.size:
+        k = int(back[0])
+        turn = math.degrees(math.acos(max(-1.0, float(cos_turn[k]))))
+        raise TrackFileError(
+            f"{fn}: row {lines[k + 2]} turns back by {turn:.0f} deg from the segment before it (waypoints "
+            "out of order? a hairpin needs waypoints around it)"
+        )
+    try:
+        return Path.from_points(
+            x,
+            y,
+            speed=np.array(data["speed"]) if data["speed"] else None,
+            section=np.array(data["section"]) if data["section"] else None,
+            half_width=np.array(data["half_width"]) if data["half_width"] else None,
+            name=fn.stem,
+        )
+    except ValueError as exc:
+        raise TrackFileError(f"{fn}: {exc}") from None
 
 
 def write_track_csv(path: Path, filename: str | FsPath, every: int = 10) -> None:

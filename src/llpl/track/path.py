@@ -123,6 +123,14 @@ class Path:
     name: str = "path"
     meta: dict = field(default_factory=dict)
 
+    def __post_init__(self):
+        # the projection and the pose lookup read segment i + 1: a path needs one segment
+        if len(self.s) < 2:
+            raise ValueError(
+                f"a path needs at least 2 samples ({DS} m apart), got {len(self.s)}: it is shorter than "
+                f"{DS} m (coordinates in metres? latitude/longitude must be projected first)"
+            )
+
     # ---------------------------------------------------------------- construction
     @classmethod
     def from_points(
