@@ -1,5 +1,5 @@
 """The policy's features (eq. 4-6): what samples_from_log computes against the ground truth, and that
-training (from logs) and driving (from the path, target_from_path) produce the same numbers.
+training (from logs) and driving (from the path, path_target) produce the same numbers.
 
 Stated tolerances (measured on this code, with margin; see each test):
 - a kinematic log along a path: features equal the path's targets to 1e-3 m and 1e-4 rad;
@@ -21,9 +21,9 @@ from llpl.data.features import (
     FEATURES,
     Samples,
     dead_reckon,
+    path_target,
     resample,
     samples_from_log,
-    target_from_path,
     window_displacement,
 )
 from llpl.sim.rollout import SimConfig, rollout
@@ -99,7 +99,9 @@ def test_log_driven_exactly_along_a_path_yields_the_paths_own_targets():
     for i in k:
         rx, ry, psi = path.pose_at(sr[i])
         cx, cy = rx + rear * math.cos(psi), ry + rear * math.sin(psi)  # centre of gravity
-        targets.append(target_from_path(path, cx, cy, psi, sr[i] + rear, v, v * path.kappa[0], rear, W))
+        targets.append(
+            path_target(path.x, path.y, path.psi, cx, cy, psi, sr[i] + rear, v, v * path.kappa[0], rear, W)
+        )
     targets = np.asarray(targets)
     np.testing.assert_allclose(s.s[:, 2], targets[:, 2], atol=1e-3)  # d_lat [m]
     np.testing.assert_allclose(s.s[:, 3], targets[:, 3], atol=1e-4)  # d_yaw [rad]

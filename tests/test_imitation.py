@@ -159,6 +159,35 @@ def test_non_finite_labels_are_refused_naming_the_row():
         train_il(data)
 
 
+@pytest.mark.parametrize("row", [5, 1501, 2999])
+def test_non_finite_features_are_refused_naming_the_rows_own_index(row):
+    """A NaN in a validation row (2999 here) made the validation MSE NaN and ended in a TypeError (no best
+    weights to restore); one in a training row was reported at its index among every stride-th training row
+    (and 1501, not a stride-2 row, passed unseen)."""
+    data = _kinematic_arcs(3000, np.random.default_rng(4))
+    data.s[row, 2] = np.nan
+    for stride in (1, 2):
+        with pytest.raises(ValueError, match=f"non-finite feature 'd_lat' in row {row}$"):
+            train_il(data, ILConfig(max_epochs=1, stride=stride), torch.Generator().manual_seed(0))
+
+
+def test_features_too_large_to_standardise_are_refused():
+    data = _kinematic_arcs(3000, np.random.default_rng(4))
+    data.s[10, 0] = 1e300  # finite, but its square overflows: std inf, every z 0 or NaN, a TypeError after
+    with pytest.raises(ValueError, match="feature 'speed' is too large to standardise"):
+        train_il(data, ILConfig(max_epochs=1), torch.Generator().manual_seed(0))
+
+
+def test_validation_never_holds_out_every_block_and_other_splits_are_unchanged():
+    t = np.arange(2000) * 0.01  # two 10 s blocks: 0.75 of them rounded was both, and nothing left to train
+    tr, va = block_split(t, ILConfig(val_fraction=0.75, block=10.0), torch.Generator().manual_seed(0))
+    assert len(tr) == len(va) == 1000
+    for blocks in range(2, 60):  # the split in use (0.2): round(0.2 n) blocks, at least one, as before
+        t = np.arange(blocks * 100) * 0.1
+        _, va = block_split(t, ILConfig(block=10.0), torch.Generator().manual_seed(blocks))
+        assert len(np.unique(t[va] // 10)) == max(1, round(0.2 * blocks))
+
+
 @pytest.mark.slow
 def test_initial_policy_tracks_the_dlc_at_12_mps_for_at_least_9_of_10_seeds(bmw):
     """Issue 4's robustness claim: one 10-minute synthetic human demonstration (5/10/15/20 m/s, seed 0),

@@ -11,7 +11,6 @@ from llpl.learn.knowledge import (
     initial_memory,
     lateral_acceleration,
     nn_sq_distances,
-    random_memory,
     screen,
     update_memory,
 )
@@ -172,7 +171,7 @@ def test_repeated_identical_scenario_keeps_less_and_less():
     demo = _demo(rng)
     mean, std = demo.s.mean(0), demo.s.std(0)
     eta_D, eta_M = default_thresholds((demo.s - mean) / std, rng=rng)
-    memory = random_memory(demo, 0.1, rng)
+    memory = initial_memory(demo, fraction=0.1, rng=rng)
     s, delta = _scenario(rng)
     kept, grown = _feed(memory, [(s, delta)] * 4, mean, std, eta_D, eta_M)
     # measured (seed 0): kept 1215, 26, 26, 26; memory +14, 0, 0, 0
@@ -187,7 +186,7 @@ def test_revisiting_a_scenario_adds_less_each_time():
     demo = _demo(rng)
     mean, std = demo.s.mean(0), demo.s.std(0)
     eta_D, eta_M = default_thresholds((demo.s - mean) / std, rng=rng)
-    memory = random_memory(demo, 0.1, rng)
+    memory = initial_memory(demo, fraction=0.1, rng=rng)
     runs = [_scenario(rng, jitter=1.0) for _ in range(5)]
     kept, grown = _feed(memory, runs, mean, std, eta_D, eta_M)
     # measured (seed 0): kept 1193, 28, 95, 59, 84; memory +19, -3, -2, -6, 0 (replacements can merge samples)
@@ -195,23 +194,25 @@ def test_revisiting_a_scenario_adds_less_each_time():
     assert max(kept[1:]) < 0.2 * kept[0]
 
 
-def test_random_memory_draws_the_fraction_without_replacement():
+def test_initial_memory_draws_the_fraction_without_replacement():
     s = np.arange(40.0).reshape(10, 4)
-    mem = random_memory(Samples(s, np.arange(10.0), np.arange(10.0)), 0.3, np.random.default_rng(0))
+    mem = initial_memory(
+        Samples(s, np.arange(10.0), np.arange(10.0)), fraction=0.3, rng=np.random.default_rng(0)
+    )
     assert len(mem) == 3 and len(np.unique(mem.s[:, 0])) == 3
     np.testing.assert_allclose(mem.score, mem.delta**2)
     with pytest.raises(ValueError, match="fraction"):
-        random_memory(Samples(s, np.arange(10.0), np.arange(10.0)), 1.5, np.random.default_rng(0))
+        initial_memory(
+            Samples(s, np.arange(10.0), np.arange(10.0)), fraction=1.5, rng=np.random.default_rng(0)
+        )
 
 
-def test_initial_memory_size_fraction_and_thinning():
+def test_initial_memory_size_and_fraction():
     rng = np.random.default_rng(3)
     demo = Samples(rng.normal(size=(1000, 4)), rng.normal(size=1000), np.arange(1000.0))
     assert len(initial_memory(demo, 100, rng)) == 100
     assert len(initial_memory(demo, 0.2, rng)) == 200
     assert len(initial_memory(demo, fraction=0.05, rng=rng)) == 50
-    thin = initial_memory(demo, 500, rng, eta_M=0.5, mean=np.zeros(4), std=np.ones(4))
-    assert len(thin) < 500 and nn_sq_distances(thin.s).min() >= 0.5
     with pytest.raises(ValueError, match="outside"):
         initial_memory(demo, 2000, rng)
 
@@ -246,7 +247,7 @@ def test_fig7_on_the_simulated_double_lane_change(bmw):
 
     demo = samples_from_log(record_demonstration(4.0, bmw, seed=0))
     mean, std = demo.s.mean(0), demo.s.std(0)
-    memory = random_memory(demo, 0.1, np.random.default_rng(0))
+    memory = initial_memory(demo, fraction=0.1, rng=np.random.default_rng(0))
     eta_D, eta_M = default_thresholds((memory.s - mean) / std, fraction=1.0)
     path = double_lane_change(speed=12.0, vehicle_width=bmw.width)
     cfg = SimConfig(sensors=SensorConfig.field_grade())

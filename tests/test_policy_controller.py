@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from llpl.data.features import Samples, target_from_path
+from llpl.data.features import Samples, path_target
 from llpl.policy.controller import PolicyController, TargetConfig
 from llpl.policy.mlp import Normaliser, Policy, PolicyNet
 from llpl.track.path import Path
@@ -43,14 +43,16 @@ def test_controller_feeds_the_training_features_hand_computed_on_a_straight(bmw)
     np.testing.assert_allclose(s, [10.0, 0.02, -0.4, 0.0], atol=1e-9)
 
 
-def test_controller_features_equal_target_from_path_on_a_curve(bmw):
+def test_controller_features_equal_path_target_on_a_curve(bmw):
     th = np.linspace(0, 1.5, 400)
     path = Path.from_points(60 * np.sin(th), 60 * (1 - np.cos(th)), speed=12.0, name="arc")
     pol = _spy(window=0.5)
     obs = _obs(path, x=20.0, y=3.6, yaw=0.3, speed=12.0, yaw_rate=0.2)
     ctrl = PolicyController(pol, bmw, clip_to_training_range=False, target=PLAIN)
     ctrl(obs)
-    want = target_from_path(path, obs.x, obs.y, obs.yaw, obs.s, obs.speed, obs.yaw_rate, bmw.p.b, 0.5)
+    want = path_target(
+        path.x, path.y, path.psi, obs.x, obs.y, obs.yaw, obs.s, obs.speed, obs.yaw_rate, bmw.p.b, 0.5
+    )
     np.testing.assert_allclose(ctrl.last_input * pol.normaliser.std + pol.normaliser.mean, want, atol=1e-12)
 
 
@@ -86,12 +88,16 @@ def _norm():
 
 
 def _arc(n, f, margin=1.0):
-    """Step 2a-b as the control step does them."""
-    from llpl.policy.controller import _beyond, at_demonstrated_speed, flatten_into_range
+    """Steps 2a and 2c as the control step (`policy_step`) does them."""
+    from llpl.policy.controller import _arc_at, _beyond, at_demonstrated_speed, edge_fraction
 
     args = (0.3, n.mean, 1 / n.std, n.z_lo, n.z_hi)
     g = at_demonstrated_speed(np.asarray(f, float), *args)
-    return flatten_into_range(g, *args) if _beyond(g, n.mean, 1 / n.std, n.z_lo, n.z_hi, margin) else g
+    return (
+        _arc_at(g, edge_fraction(g, *args), 0.3)
+        if _beyond(g, n.mean, 1 / n.std, n.z_lo, n.z_hi, margin)
+        else g
+    )
 
 
 def test_a_demonstrated_request_passes_unchanged():
@@ -171,21 +177,25 @@ def _linear_policy():
 
 
 def _along_arc(pol, f, extrapolate):
-    from llpl.policy.controller import along_arc
+    """Step 2b as the control step (`policy_step`) does it: (command, whether the step applies)."""
+    from llpl.policy.controller import _extrapolated, edge_fraction
 
-    return along_arc(np.asarray(f, float), pol.window, pol._mean, pol._inv_std, pol._z_lo, pol._z_hi, pol._wt,
-                     pol._bt, pol.steer_max, extrapolate)  # fmt: skip
+    g, norm = np.asarray(f, float), (pol.window, pol._mean, pol._inv_std, pol._z_lo, pol._z_hi)
+    frac = edge_fraction(g, *norm)
+    if not 0.0 < frac < 1.0:
+        return 0.0, False
+    return _extrapolated(g, frac, *norm, pol._wt, pol._bt, pol.steer_max, extrapolate), True
 
 
 def test_near_the_path_a_request_beyond_the_range_is_extrapolated_along_its_arc():
     from llpl.data.features import arc_features
-    from llpl.policy.controller import flatten_into_range
+    from llpl.policy.controller import _arc_at, edge_fraction
 
     pol = _linear_policy()
     n = pol.normaliser
     kappa = 0.03  # at 15 m/s: d_lat 0.30 m, beyond the range's 0.2 m; the sharpest arc in range ~0.0198 1/m
     f = arc_features(15.0, 0.0, kappa, 0.3)
-    edge = flatten_into_range(f, 0.3, pol._mean, pol._inv_std, pol._z_lo, pol._z_hi)
+    edge = _arc_at(f, edge_fraction(f, 0.3, pol._mean, pol._inv_std, pol._z_lo, pol._z_hi), 0.3)
     frac = edge[3] / f[3]
     assert 0.6 < frac < 0.7
 
@@ -400,7 +410,7 @@ def test_set_policy_swap_never_exposes_a_half_updated_policy(bmw):
 
 
 def test_arc_target_equals_the_paths_own_target_on_a_circle_with_no_error(bmw):
-    from llpl.data.features import arc_target, target_from_path
+    from llpl.data.features import arc_target
     from llpl.track.path import Path
 
     th = np.linspace(0, np.pi, 400)
@@ -409,7 +419,7 @@ def test_arc_target_equals_the_paths_own_target_on_a_circle_with_no_error(bmw):
     x_r, y_r, psi = circle.pose_at(s0 - bmw.p.b)  # rear axle on the circle, heading along it
     x, y = x_r + bmw.p.b * np.cos(psi), y_r + bmw.p.b * np.sin(psi)
     args = (x, y, psi, s0, 12.0, 0.2, bmw.p.b, 0.3)
-    plain = target_from_path(circle, *args)
+    plain = path_target(circle.x, circle.y, circle.psi, *args)
     arc = arc_target(circle.x, circle.y, circle.psi, *args, 0.5, 0.0)
     np.testing.assert_allclose(arc, plain, atol=2e-3)
     assert arc[3] == pytest.approx(12.0 * 0.3 / 60.0, rel=1e-2)  # heading change = v dt kappa
@@ -626,7 +636,7 @@ def test_simulate_with_a_fallback_logs_and_counts_where_it_drove(tmp_path):
     assert r.exit_code == 2 and "no knowledge store" in r.output, r.output  # a folder without store.db
 
 
-@pytest.mark.parametrize("field", ["speed", "yaw_rate", "x"])
+@pytest.mark.parametrize("field", ["speed", "yaw_rate", "x", "s"])  # s: an index into the path
 @pytest.mark.parametrize("bad", [math.nan, math.inf])
 def test_a_non_finite_sensor_value_holds_the_last_command_with_a_fallback_too(bmw, field, bad):
     """Stanley turned a NaN into full lock (its clamps were comparisons) and the handover let it steer; the

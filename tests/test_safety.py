@@ -174,3 +174,18 @@ def test_a_fallback_hold_must_be_a_finite_time():  # (no parametrize: `llpl chec
     for hold in (-0.1, float("inf"), float("nan")):
         with pytest.raises(ValueError, match="fallback_hold"):
             SafetyConfig(0.5, 0.4, 0.01, fallback_hold=hold)
+
+
+def test_an_unreasonable_or_non_finite_ood_margin_is_refused():  # (no parametrize: `llpl check`)
+    """A margin of inf raised OverflowError building the coverage table, 1e3 a MemoryError, 8 std took
+    minutes: the table's cost grows with margin^4."""
+    from llpl.policy.safety import MAX_OOD_MARGIN
+
+    one = np.zeros((1, 4), np.int16)
+    for margin in (-0.1, MAX_OOD_MARGIN + 0.5, 1e3, math.inf, math.nan):
+        with pytest.raises(ValueError, match=r"ood_margin must be in \[0, 4.0\] std"):
+            SafetyConfig(0.5, 0.4, 0.01, ood_margin=margin)
+        with pytest.raises(ValueError, match=r"coverage margin must be in \[0, 4.0\] std"):
+            Coverage.of(one, margin)
+    cover = Coverage.of(one, SafetyConfig(0.5, 0.4, 0.01, ood_margin=MAX_OOD_MARGIN).ood_margin)
+    assert cover.mask.size == 33**4  # 16 cells on either side of the one learned cell

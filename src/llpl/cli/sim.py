@@ -53,7 +53,7 @@ def simulate(
         scale = cli.factor_pairs(vehicle_scale, "vehicle-scale")
         veh, note = cli.driven_vehicle(vehicle and vehicle.value, learned_on, scale)
         ctrl = make_controller(controller, veh, path, fallback, fallback_hold)
-    except (ValueError, FileNotFoundError, StoreError) as exc:
+    except (ValueError, OSError, StoreError) as exc:  # a bad policy file: PolicyFileError, a ValueError
         _fail(str(exc))
     if note:
         console.print(f"[yellow]note:[/] {note}")

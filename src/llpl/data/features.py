@@ -8,7 +8,7 @@ Why the rear axle: with only IMU and speed there is no measurement of side slip,
 assume the measured point moves along the heading. That holds well at the rear axle (its slip angle is the
 rear tyres' slip angle, small at normal lateral accelerations) and badly at the centre of gravity. The same
 point is used when driving: the target is the reference path's pose `window` seconds ahead at the current
-speed, seen from the rear axle (`target_from_path`). Training (from logs) and driving (from the path) share
+speed, seen from the rear axle (`path_target`). Training (from logs) and driving (from the path) share
 `window_displacement`, so they cannot drift apart. Small is not nothing, though: the controller sees the
 path from the rear axle's course (heading minus the slip angle it measures from successive poses,
 `course_slip`), which is how dead reckoning saw the demonstration. Seen from the heading instead, every
@@ -32,7 +32,11 @@ from llpl.track.path import pose_at_arrays
 from llpl.types import Log
 
 FEATURES = ("speed", "yaw_rate", "d_lat", "d_yaw")
-DEFAULT_WINDOW = 0.3  # dt [s]; see docs/architecture.md for the experiment behind it
+# dt [s]. From feasibility runs made before this code (their scripts and logs are not in the tree; MB plant,
+# BMW 320i, DLC at 12 m/s), where the window mattered most: with 0.5 s the initial policy oscillated (mean
+# |e_y| 0.82 m) and revisits plateaued near 0.4 m; with 0.3 s it drove with a steady offset (1.38 m, heading
+# RMSE 0.04 rad) that three revisits took to 0.105 m
+DEFAULT_WINDOW = 0.3
 DEFAULT_RATE = 100.0  # resampling clock [Hz]
 # a stream gap longer than this many nominal periods is not bridged by interpolation
 GAP_PERIODS = 3.5
@@ -154,7 +158,9 @@ def samples_from_log(log: Log, window: float = DEFAULT_WINDOW, rate: float = DEF
 
 @numba.njit(cache=True)
 def path_target(xs, ys, psis, x, y, yaw, s, speed, yaw_rate, rear_offset, window):
-    """`target_from_path` on the path's arrays (compiled, so the policy's control step can call it)."""
+    """The policy input when driving (compiled: the policy's control step calls it): (v, r) now, and the
+    reference pose `window` ahead at the current speed seen from the rear axle, on the path's arrays xs, ys,
+    psis. x, y: centre of gravity [m]; s: its arc length [m]; rear_offset: CoG to rear axle [m]."""
     rx = x - rear_offset * math.cos(yaw)
     ry = y - rear_offset * math.sin(yaw)
     gx, gy, gpsi = pose_at_arrays(xs, ys, psis, s - rear_offset + max(speed, 0.0) * window)
@@ -229,12 +235,3 @@ def course_slip(px, py, pyaw, x, y, yaw, previous):
         return previous
     mean_yaw = pyaw + 0.5 * ((yaw - pyaw + np.pi) % (2.0 * np.pi) - np.pi)
     return (mean_yaw - math.atan2(dy, dx) + np.pi) % (2.0 * np.pi) - np.pi
-
-
-def target_from_path(path, x, y, yaw, s, speed, yaw_rate, rear_offset, window=DEFAULT_WINDOW):
-    """The policy input when driving: (v, r) now, and the reference pose `window` ahead at the current
-    speed seen from the rear axle. x, y: centre of gravity [m]; rear_offset: CoG to rear axle [m]."""
-    return path_target(
-        path.x, path.y, path.psi, float(x), float(y), float(yaw), float(s), float(speed), float(yaw_rate),
-        float(rear_offset), float(window),
-    )  # fmt: skip

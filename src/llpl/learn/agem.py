@@ -13,10 +13,13 @@ closed-form solution, eq. (11), projects g onto the half-space where it does not
 `project_gradient` is that formula on flat tensors; `agem_fit` is a thin loop around it.
 
 Optimiser: the paper's A-GEM is a projected *gradient* step. Here the projected gradient g~ is written into
-the parameters' .grad and handed to the configured optimiser. With "sgd" (the default) that is exactly
-A-GEM; with "adam" Adam rescales g~ per parameter with its moment estimates, so the step actually taken is
-not guaranteed to satisfy g~ . g_ref >= 0 - only its input is (the feasibility runs recorded in
-docs/architecture.md used it; it needs fewer epochs, and forgets: see `AgemConfig.optimiser`).
+the parameters' .grad and handed to the configured optimiser. With "sgd" (the default) and no weight decay
+that is exactly A-GEM. With `weight_decay` > 0 torch's SGD adds weight_decay * theta to g~ after the
+projection, so the step is -lr (g~ + weight_decay theta), whose decay term is not projected: it may oppose
+g_ref. With "adam" Adam rescales g~ per parameter with its moment estimates, so the step actually taken is
+not guaranteed to satisfy g~ . g_ref >= 0 - only its input is (feasibility runs made before this code,
+not in the tree, used A-GEM with Adam at lr 3e-4 for 30 epochs a revisit; it needs fewer epochs, and
+forgets: see `AgemConfig.optimiser`).
 """
 
 from __future__ import annotations
@@ -33,8 +36,10 @@ OPTIMISERS = ("adam", "sgd")
 def project_gradient(g: torch.Tensor, g_ref: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
     """Eq. (11): g~ for flat gradients g, g_ref (P,). Returns g itself when no projection is needed.
 
-    Guard: when |g_ref|^2 < eps the memory is already fitted (or the batch is degenerate) and there is no
-    direction to protect; dividing by ~0 would blow g~ up, so g is returned unchanged.
+    Guard: when |g_ref|^2 < eps, g is returned unchanged. Only g_ref = 0 needs it (0 / 0: no direction to
+    protect); a small g_ref cannot blow g~ up, since the removed term's norm |g . g_ref| / |g_ref| never
+    exceeds |g| (Cauchy-Schwarz). eps = 1e-12 also skips the projection for a g_ref below 1e-6 in norm (the
+    memory fitted there, or a degenerate batch).
     """
     dot = torch.dot(g, g_ref)
     ref_sq = torch.dot(g_ref, g_ref)
@@ -49,7 +54,8 @@ class AgemConfig:
     batch_size: int = 256  # new-data minibatch [samples]
     memory_batch_size: int = 1024  # memory batch for g_ref, drawn afresh every step [samples]
     lr: float = 0.02  # optimiser step size
-    # "sgd": exact A-GEM (the step is the projected gradient); "adam": the projected gradient fed to Adam,
+    # "sgd": exact A-GEM (the step is the projected gradient; with weight_decay > 0 plus the decay, which is
+    # not projected: see the module doc); "adam": the projected gradient fed to Adam,
     # which rescales it per parameter (see the module doc). Measured on a DLC drive's data (16 s): Adam at lr
     # 3e-4 halved the held-out error but tripled the memory's (even lr 1e-5 doubled it); SGD at 0.02 with a
     # memory batch of 1024 cut the held-out error by a third for +18 % on the memory. On the 15/20 m/s

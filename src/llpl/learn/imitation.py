@@ -30,7 +30,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import torch
 
-from llpl.data.features import DEFAULT_WINDOW, Samples, arc_features_batch
+from llpl.data.features import DEFAULT_WINDOW, FEATURES, Samples, arc_features_batch
 from llpl.policy.mlp import HIDDEN, Normaliser, Policy, PolicyNet
 
 
@@ -78,12 +78,13 @@ def time_blocks(t: np.ndarray, block: float) -> np.ndarray:
 
 
 def block_split(t: np.ndarray, config: ILConfig, generator: torch.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """(train_idx, val_idx): whole time blocks, a random val_fraction of them held out."""
+    """(train_idx, val_idx): whole time blocks, a random val_fraction of them held out (rounded, at least
+    one, and at most all blocks but one: something is left to train on)."""
     ids = time_blocks(t, config.block)
     uniq = np.unique(ids)
     if len(uniq) < 2:
         raise ValueError(f"need at least two {config.block} s blocks of data for validation, got {len(uniq)}")
-    n_val = max(1, int(round(config.val_fraction * len(uniq))))
+    n_val = min(max(1, int(round(config.val_fraction * len(uniq)))), len(uniq) - 1)
     perm = torch.randperm(len(uniq), generator=generator).numpy()
     val_blocks = uniq[perm[:n_val]]
     is_val = np.isin(ids, val_blocks)
@@ -150,6 +151,11 @@ def train_il(
     if not np.isfinite(samples.delta).all():
         row = int(np.flatnonzero(~np.isfinite(samples.delta))[0])
         raise ValueError(f"non-finite steering label delta in row {row}")
+    bad = ~np.isfinite(samples.s).all(axis=1)  # every row (training and validation), before the split
+    if bad.any():
+        row = int(np.flatnonzero(bad)[0])
+        col = FEATURES[int(np.flatnonzero(~np.isfinite(samples.s[row]))[0])]
+        raise ValueError(f"non-finite feature '{col}' in row {row}")
     window = float(window if window is not None else samples.meta.get("window", DEFAULT_WINDOW))
     if steer_max is None:
         steer_max = float(np.max(np.abs(samples.delta))) * 1.05
@@ -197,6 +203,8 @@ def train_il(
             break
         if progress is not None:
             progress(epoch + 1, config.max_epochs, best_mse)
+    if best_state is None:  # every epoch's validation loss NaN: the training diverged
+        raise ValueError(f"the validation loss was never finite ({history[:3]}...): training diverged")
     net.load_state_dict(best_state)
     net.eval()
     stats = {

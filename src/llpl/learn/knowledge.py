@@ -222,11 +222,12 @@ def update_memory(
     - S_k empty: k is not represented -> added;
     - k evaluates strictly better than every sample of S_k: eq. (17) selects k -> S_k is replaced by k;
     - otherwise a memory sample is at least as good -> the memory keeps it and k is rejected.
-    Decisions use M_{i-1}, so they do not depend on the order of the data. Then, so that the memory stays
-    evenly spread (the paper's aim for eq. 16) and a 100 Hz log does not add runs of near-copies, the new
-    samples are thinned among themselves best-first: a sample within eta_M of a better one added in the
+    These decisions use M_{i-1}, so they do not depend on the order of the data. Then, so that the memory
+    stays evenly spread (the paper's aim for eq. 16) and a 100 Hz log does not add runs of near-copies, the
+    new samples are thinned among themselves best-first: a sample within eta_M of a better one added in the
     same update is represented by it and dropped ("thinned"). Every added sample is thus >= eta_M from every
-    other sample of M_i.
+    other sample of M_i. Among samples of equal EVAL the earlier in the data goes first, so with ties (EVAL =
+    delta^2 ties for delta and -delta, and for every delta = 0) which of them enters depends on the order.
 
     Returns (M_i, stats) with stats: candidates, added (novel), replaced (new samples that replaced memory
     samples), removed (memory samples replaced), rejected (memory better), thinned, size.
@@ -289,35 +290,20 @@ def update_memory(
 
 
 # --- initial memory
-def random_memory(
-    samples: Samples, fraction: float, rng: np.random.Generator, evaluate: Evaluate = control_effort
-) -> Memory:
-    """A uniformly random `fraction` of the samples, without replacement (direct LLL's 10% memory)."""
-    if not 0.0 < fraction <= 1.0:
-        raise ValueError(f"fraction must be in (0, 1], got {fraction}")
-    n = len(samples)
-    m = int(round(fraction * n))
-    idx = np.sort(rng.choice(n, size=m, replace=False)) if m else np.zeros(0, dtype=np.int64)
-    return Memory.from_samples(samples.s[idx], samples.delta[idx], evaluate)
-
-
 def initial_memory(
     demo_samples: Samples,
     size: int | float | None = None,
     rng: np.random.Generator | None = None,
     *,
     fraction: float | None = None,
-    eta_M: float | None = None,
-    mean=None,
-    std=None,
     evaluate: Evaluate = control_effort,
 ) -> Memory:
-    """Algorithm 1 line 2: M initialised with random samples of the demonstration D_d.
+    """Algorithm 1 line 2: M initialised with random samples of the demonstration D_d, drawn uniformly
+    without replacement (also direct LLL's memory share of each drive's data).
 
-    size: a number of samples (int) or a fraction of D_d (float in (0, 1]); or pass fraction=. With eta_M
-    (and the normaliser's mean, std) the random draw is then passed through update_memory from an empty
-    memory, so the initial memory is already evenly spread and free of near-copies (the paper's "initial
-    episodic memory sampling with knowledge evaluation").
+    size: a number of samples (int) or a fraction of D_d (float in (0, 1], rounded); or pass fraction=.
+    (The paper samples it "with knowledge evaluation"; here it is not thinned: the default thresholds are
+    quantiles of the memory's own nearest-neighbour distances, so thinning first would move them.)
     """
     rng = rng if rng is not None else np.random.default_rng(0)
     n = len(demo_samples)
@@ -332,13 +318,7 @@ def initial_memory(
     if not 0 <= int(size) <= n:
         raise ValueError(f"memory size {size} outside [0, {n}] (the demonstration has {n} samples)")
     idx = np.sort(rng.choice(n, size=int(size), replace=False))
-    mem = Memory.from_samples(demo_samples.s[idx], demo_samples.delta[idx], evaluate)
-    if eta_M is None:
-        return mem
-    if mean is None or std is None:
-        raise ValueError("initial_memory with eta_M needs the normaliser's mean and std")
-    thinned, _ = update_memory(Memory.empty(mem.s.shape[1]), mem.s, mem.delta, mean, std, eta_M, evaluate)
-    return thinned
+    return Memory.from_samples(demo_samples.s[idx], demo_samples.delta[idx], evaluate)
 
 
 # --- thresholds
@@ -360,8 +340,9 @@ def default_thresholds(
 ) -> tuple[float, float]:
     """(eta_D, eta_M) from the density of the standardised demonstration s_std (N, 4).
 
-    Why data-derived: a fixed threshold means nothing without the data's density; the feasibility runs found
-    that 0.05 on squared standardised distance kept nearly every sample (docs/architecture.md). Why on a
+    Why data-derived: a fixed threshold means nothing without the data's density; in feasibility runs made
+    before this code (not in the tree) a fixed 0.05 on squared standardised distance kept nearly every
+    sample (docs/results.md, section "The double lane change", measures what other quantiles trade). Why on a
     memory-sized random subset (`fraction`, the memory's share of D_d) rather than on all of D_d: at 100 Hz a
     sample's nearest neighbour is the sample 10 ms before it, so all-pairs nearest-neighbour distances
     measure the sampling rate, not how densely the memory covers the state space. The memory is what new

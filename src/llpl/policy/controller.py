@@ -1,7 +1,7 @@
 """The policy as a `Controller` for the one rollout loop: reference path -> target -> policy -> safety.
 
 Per control step:
-1. s = target_from_path(...): speed and yaw rate now, and the reference pose `window` seconds ahead at the
+1. s = `path_target`(...): speed and yaw rate now, and the reference pose `window` seconds ahead at the
    current speed seen from the rear axle, in the frame of its course (heading minus the slip angle that
    `course_slip` measures between this step's pose and the last; `llpl.data.features` says why). This is
    `llpl.data.features`' own code, the one that made the training samples from logs, so training and
@@ -71,7 +71,7 @@ Per control step:
    demonstration contains; at a speed the demonstration lacks, every target does. What an MLP outputs there
    is an accident of extrapolation (it can steer the wrong way). The request is made one the policy knows,
    on z = (s - mean) / std and the training range [z_lo, z_hi] the normaliser stores
-   (`at_demonstrated_speed`, `along_arc`, `flatten_into_range`):
+   (`at_demonstrated_speed`; `edge_fraction` with `_extrapolated` for b, with `_arc_at` for c):
    a. at a speed outside the range, the same arc (the same curvature, so the same path) at the nearest
       speed inside it;
    b. near the path, an arc beyond the range is steered by extrapolating the policy along the arc:
@@ -110,7 +110,8 @@ Per control step:
    command, gained less than 1 (seed 0: 0.050 m). Seed 1 of the 2-minute demonstration steers the wrong
    way under every variant: at a yaw rate to one side and a request to the other, a pair its 2 minutes
    lack. (Scripts not in the tree.)
-3. delta = policy.act_z(z_clipped)  (numpy copy of the weights, microseconds).
+3. delta = `mlp_forward`(z_clipped) on the policy's float64 copy of the weights (`Policy._wt`, `_bt`), in the
+   same compiled call (microseconds).
 4. Out of distribution (`llpl.policy.safety`: z beyond a feature's range by more than the margin, or
    farther than it from every sample the policy learned from) with a `fallback` controller (e.g. Stanley,
    MPC): the fallback's command is used instead, and stays in use until the input has been back in
@@ -196,13 +197,6 @@ def edge_fraction(g, window, mean, inv_std, z_lo, z_hi):
 
 
 @numba.njit(cache=True)
-def flatten_into_range(g, window, mean, inv_std, z_lo, z_hi):
-    """The arc target g flattened, in the same direction, to the sharpest arc whose d_lat and d_yaw lie in the
-    training range (step 2c); g itself when even straight on does not, or standing still."""
-    return _arc_at(g, edge_fraction(g, window, mean, inv_std, z_lo, z_hi), window)
-
-
-@numba.njit(cache=True)
 def _arc_at(g, frac, window):
     """The arc target g with `frac` of its curvature (`edge_fraction`); g itself when frac < 0."""
     if frac < 0.0:
@@ -211,20 +205,10 @@ def _arc_at(g, frac, window):
 
 
 @numba.njit(cache=True)
-def along_arc(g, window, mean, inv_std, z_lo, z_hi, ws, bs, steer_max, extrapolate):
-    """Step 2b: the command for an arc target g beyond the training range, extrapolated along its arc from
-    the policy's commands for straight on and for the sharpest arc within the range (linear in the
-    curvature), up to (1 + extrapolate) times that arc's curvature. (command [rad], whether g was beyond
-    the range with straight on within it: otherwise the command is meaningless)."""
-    frac = edge_fraction(g, window, mean, inv_std, z_lo, z_hi)
-    if not 0.0 < frac < 1.0:
-        return 0.0, False
-    return _extrapolated(g, frac, window, mean, inv_std, z_lo, z_hi, ws, bs, steer_max, extrapolate), True
-
-
-@numba.njit(cache=True)
 def _extrapolated(g, frac, window, mean, inv_std, z_lo, z_hi, ws, bs, steer_max, extrapolate):
-    """`along_arc`'s command, for the edge fraction 0 < frac < 1 of g's curvature."""
+    """Step 2b: the command for an arc target g beyond the training range, extrapolated along its arc from
+    the policy's commands for straight on and for the sharpest arc within the range, `frac` of g's curvature
+    (`edge_fraction`, 0 < frac < 1; linear in the curvature), up to (1 + extrapolate) times that arc's."""
     kappa = g[3] / (g[0] * window)
     edge = (arc_features(g[0], g[1], frac * kappa, window) - mean) * inv_std
     flat = (arc_features(g[0], g[1], 0.0, window) - mean) * inv_std
@@ -287,11 +271,11 @@ def policy_step(xs, ys, psis, x, y, yaw, s, speed, yaw_rate, state, settings, wi
             explore = extrapolate > 0.0 and near > 0.0
             far = _beyond(g, mean, inv_std, z_lo, z_hi, flatten)
             frac = edge_fraction(g, window, mean, inv_std, z_lo, z_hi) if explore or far else 1.0  # once
-            if explore and 0.0 < frac < 1.0:  # step 2b (`along_arc`)
+            if explore and 0.0 < frac < 1.0:  # step 2b
                 beyond = _extrapolated(g, frac, window, mean, inv_std, z_lo, z_hi, ws, bs, steer_max,
                                        extrapolate)  # fmt: skip
                 weight = near
-            if far:  # step 2c (`flatten_into_range`)
+            if far:  # step 2c: flattened, in the same direction, to the sharpest arc within the range
                 g = _arc_at(g, frac, window)
             zc = (g - mean) * inv_std
         zc = np.minimum(np.maximum(zc, z_lo), z_hi)
@@ -407,7 +391,7 @@ class PolicyController:
         if obs.path is None:
             raise ValueError("PolicyController needs a reference path (obs.path is None)")
         p, cover = self._active  # read the reference once: the whole step uses one policy
-        if not math.isfinite(obs.x + obs.y + obs.yaw + obs.speed + obs.yaw_rate):
+        if not math.isfinite(obs.x + obs.y + obs.yaw + obs.s + obs.speed + obs.yaw_rate):
             # a sensor value is NaN or Inf: the safety filter holds the last command (and counts it); the
             # fallback is not asked (its command from such an input is no better), the slip restarts
             self._state[:3] = np.nan

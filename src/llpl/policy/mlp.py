@@ -7,17 +7,23 @@ Three pieces:
   self-contained), plus what the policy learned from: the training range [lo, hi] of each feature, used to
   limit targets far off the path, and the cells of a grid over the standardised inputs that hold training
   samples (`cells`), with the range what the out-of-distribution flag looks at (`llpl.policy.safety`).
-- `Policy`: net + normaliser + settings. `predict` (batches, torch) and `act` (one sample, numpy copy of the
-  weights: a control step must cost microseconds; a torch call costs ~90 us, see docs/architecture.md).
+- `Policy`: net + normaliser + settings. `predict` (batches, torch) and `act` (one sample, compiled float64
+  copy of the weights: a control step must cost microseconds; on one sample `predict` took 99 us and `act`
+  4.9 us, one torch thread, hand-run).
 
 Files are safetensors (never pickle): the tensors, and in the header metadata the settings, the free-form
-meta and a sha256 of the tensors, checked on load. `save` writes a temp file and renames it (atomic).
+meta and a sha256, checked on load. Format 2 (written now): the sha256 covers the tensors and every other
+header field (settings, meta, format), so a damaged steer_max or window is refused like a damaged weight;
+format 1 files (the sha256 of the tensors only) still load. Either way the header's structure and types
+and the values are checked (steer_max and window finite > 0, std finite > 0, every tensor finite): a bad
+file raises `PolicyFileError` naming the field. `save` writes a temp file and renames it (atomic).
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import math
 import struct
 from dataclasses import dataclass, replace
 from pathlib import Path as FsPath
@@ -32,7 +38,7 @@ from llpl.data.features import DEFAULT_WINDOW, FEATURES
 from llpl.files import atomic_write
 
 FORMAT = "llpl-policy"
-FORMAT_VERSION = "1"
+FORMAT_VERSION = "2"  # 1: the sha256 covers the tensors only (still read); 2: and the header
 MAX_HEADER_BYTES = 1 << 20  # a 2x64 policy's header is ~2 kB; anything near this is not a policy file
 HIDDEN = (64, 64)  # the paper's network: two hidden layers of 64 units
 CELL = 0.25  # edge of the coverage grid's cells over the standardised inputs [std]
@@ -81,8 +87,13 @@ class Normaliser:
         if not np.isfinite(s).all():
             row = int(np.argwhere(~np.isfinite(s))[0, 0])
             raise ValueError(f"non-finite feature value in row {row}")
-        # a constant feature (e.g. one speed only) gets a unit-ish scale instead of a division by zero
+        # a constant feature (e.g. one speed only) gets std `min_std` (1e-6) instead of a division by zero,
+        # not a unit-ish scale: the OOD margin of 1 std is then 1e-6 raw units of it, so every request off
+        # that one value is flagged out of distribution (and the clip holds the network's input at the value)
         std = np.maximum(s.std(axis=0), min_std)
+        if not np.isfinite(std).all():
+            col = int(np.flatnonzero(~np.isfinite(std))[0])
+            raise ValueError(f"feature '{FEATURES[col]}' is too large to standardise (its std overflows)")
         mean = s.mean(axis=0)
         return Normaliser(mean, std, s.min(axis=0), s.max(axis=0), coverage_cells((s - mean) / std))
 
@@ -162,10 +173,6 @@ class Policy:
             (np.asarray(s, float) - self._mean) * self._inv_std, self._wt, self._bt, self.steer_max
         )
 
-    def act_z(self, z: np.ndarray) -> float:
-        """Like `act`, for an input already standardised (the controller clips in standardised units)."""
-        return mlp_forward(np.asarray(z, float), self._wt, self._bt, self.steer_max)
-
     def copy(self) -> Policy:
         return Policy.from_bytes(self.to_bytes())
 
@@ -196,8 +203,8 @@ class Policy:
             "format_version": FORMAT_VERSION,
             "settings": json.dumps(self.settings()),
             "meta": json.dumps(self.meta, default=str),
-            "sha256": tensors_sha256(tensors),
         }
+        metadata["sha256"] = tensors_sha256(tensors, metadata)
         return _sorted_header(st_save(tensors, metadata))
 
     @staticmethod
@@ -207,23 +214,18 @@ class Policy:
             tensors = st_load(bytes(data))
         except Exception as exc:  # safetensors raises its own error types
             raise PolicyFileError(f"{source}: unreadable safetensors data ({exc})") from exc
-        if tensors_sha256(tensors) != metadata.get("sha256"):
-            raise PolicyFileError(f"{source}: sha256 of the tensors does not match the header (corrupted?)")
-        try:
-            settings = json.loads(metadata["settings"])
-            meta = json.loads(metadata.get("meta", "{}"))
-        except (KeyError, json.JSONDecodeError) as exc:
-            raise PolicyFileError(f"{source}: header field 'settings'/'meta' is not valid JSON") from exc
-        if list(settings.get("features", [])) != list(FEATURES):
-            raise PolicyFileError(
-                f"{source}: field 'features' is {settings.get('features')}, expected {list(FEATURES)}"
-            )
-        net = PolicyNet(float(settings["steer_max"]), hidden=tuple(settings["hidden"]))
-        state = {k[4:]: torch.from_numpy(v.copy()) for k, v in tensors.items() if k.startswith("net.")}
-        try:
-            net.load_state_dict(state)
-        except RuntimeError as exc:
-            raise PolicyFileError(f"{source}: weights do not fit the network in 'settings' ({exc})") from exc
+        header = None if metadata["format_version"] == "1" else metadata  # format 1: the tensors only
+        if tensors_sha256(tensors, header) != metadata.get("sha256"):
+            covered = "tensors" if header is None else "tensors and header"
+            raise PolicyFileError(f"{source}: sha256 of the {covered} does not match the header (corrupted?)")
+        settings = _checked_settings(metadata, source)
+        meta = _json_object(metadata, "meta", source, "{}")
+        hidden = tuple(settings["hidden"])
+        _check_tensors(tensors, hidden, source)
+        net = PolicyNet(float(settings["steer_max"]), hidden=hidden)
+        net.load_state_dict(
+            {k[4:]: torch.from_numpy(v.copy()) for k, v in tensors.items() if k.startswith("net.")}
+        )
         norm = Normaliser(*(tensors[f"norm.{k}"].astype(float) for k in ("mean", "std", "lo", "hi")))
         cells = tensors.get("norm.cells")
         if cells is not None:
@@ -273,19 +275,25 @@ def _sorted_header(data: bytes) -> bytes:
     return struct.pack("<Q", len(h)) + h + data[8 + n :]
 
 
-def tensors_sha256(tensors: dict[str, np.ndarray]) -> str:
-    """sha256 over name, dtype, shape and bytes of every tensor, in sorted name order."""
+def tensors_sha256(tensors: dict[str, np.ndarray], header: dict[str, str] | None = None) -> str:
+    """sha256 over name, dtype, shape and bytes of every tensor, in sorted name order; with `header` (format
+    2), then over every header field but "sha256" itself, in sorted key order (key, length, value)."""
     h = hashlib.sha256()
     for name in sorted(tensors):
         a = np.ascontiguousarray(tensors[name])
         h.update(f"{name}|{a.dtype.str}|{a.shape}|".encode())
         h.update(a.tobytes())
+    for key in sorted(header or {}):
+        if key != "sha256":
+            value = header[key].encode()
+            h.update(f"{key}|{len(value)}|".encode() + value)
     return h.hexdigest()
 
 
 def _checked_metadata(data: bytes, source: str) -> dict:
-    """Parse the safetensors header ourselves first: refuse truncated data and oversized headers before
-    handing anything to the parser. Layout: u64 little-endian header length, JSON header, tensor bytes."""
+    """Parse the safetensors header ourselves first: refuse truncated data, oversized headers and a header of
+    the wrong shape before handing anything to the parser. Layout: u64 little-endian header length, JSON
+    header {tensor name: {dtype, shape, data_offsets}, "__metadata__": {str: str}}, tensor bytes."""
     if len(data) < 8:
         raise PolicyFileError(f"{source}: {len(data)} bytes, too short for a safetensors file (truncated?)")
     (n,) = struct.unpack("<Q", data[:8])
@@ -297,12 +305,103 @@ def _checked_metadata(data: bytes, source: str) -> dict:
         header = json.loads(data[8 : 8 + n])
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise PolicyFileError(f"{source}: header is not valid JSON ({exc})") from exc
-    ends = [int(v["data_offsets"][1]) for k, v in header.items() if k != "__metadata__"]
-    need = 8 + n + (max(ends) if ends else 0)
+    if not isinstance(header, dict):
+        raise PolicyFileError(f"{source}: header is a JSON {type(header).__name__}, expected an object")
+    ends = []
+    for name, entry in header.items():
+        if name == "__metadata__":
+            continue
+        offsets = entry.get("data_offsets") if isinstance(entry, dict) else None
+        if not (
+            isinstance(offsets, list)
+            and len(offsets) == 2
+            and all(type(o) is int and o >= 0 for o in offsets)
+        ):
+            raise PolicyFileError(f"{source}: tensor '{name}': field 'data_offsets' is {repr(offsets)[:40]}, "
+                                  "expected two byte offsets")  # fmt: skip
+        ends.append(offsets[1])
+    need = 8 + n + max(ends, default=0)
     if len(data) != need:
         kind = "truncated" if len(data) < need else "has trailing bytes"
         raise PolicyFileError(f"{source}: {len(data)} bytes, expected {need}: file {kind}")
     metadata = header.get("__metadata__") or {}
+    if not isinstance(metadata, dict):
+        raise PolicyFileError(
+            f"{source}: field '__metadata__' is a JSON {type(metadata).__name__}, expected an object"
+        )
+    for key, value in metadata.items():
+        if not isinstance(value, str):
+            raise PolicyFileError(f"{source}: field '{key}' is {repr(value)[:40]}, expected a string")
     if metadata.get("format") != FORMAT:
         raise PolicyFileError(f"{source}: field 'format' is {metadata.get('format')!r}, not {FORMAT!r}")
+    version = metadata.get("format_version")
+    if version not in ("1", FORMAT_VERSION):
+        newer = version is not None and version.isdigit() and int(version) > int(FORMAT_VERSION)
+        why = (
+            f"newer than this llpl reads ({FORMAT_VERSION}): update llpl" if newer else "expected '1' or '2'"
+        )
+        raise PolicyFileError(f"{source}: field 'format_version' is {version!r}, {why}")
     return metadata
+
+
+def _json_object(metadata: dict, key: str, source: str, default: str | None = None) -> dict:
+    """The header field `key` parsed as a JSON object."""
+    text = metadata.get(key, default)
+    if text is None:
+        raise PolicyFileError(f"{source}: field '{key}' is missing")
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise PolicyFileError(f"{source}: field '{key}' is not valid JSON ({exc})") from exc
+    if not isinstance(value, dict):
+        raise PolicyFileError(f"{source}: field '{key}' is a JSON {type(value).__name__}, expected an object")
+    return value
+
+
+def _checked_settings(metadata: dict, source: str) -> dict:
+    """The settings: the network `settings()` describes, a steer_max and window finite and > 0."""
+    settings = _json_object(metadata, "settings", source)
+    for key, want in (("features", list(FEATURES)), ("activation", "tanh"), ("output", "steer_max * tanh")):
+        if settings.get(key) != want:
+            raise PolicyFileError(
+                f"{source}: field 'settings.{key}' is {settings.get(key)!r}, expected {want!r}"
+            )
+    hidden = settings.get("hidden")
+    if not (isinstance(hidden, list) and hidden and all(type(h) is int and h >= 1 for h in hidden)):
+        raise PolicyFileError(f"{source}: field 'settings.hidden' is {repr(hidden)[:40]}, "
+                              "expected a list of layer widths >= 1")  # fmt: skip
+    for key in ("steer_max", "window"):
+        v = settings.get(key)
+        if not (type(v) in (int, float) and math.isfinite(v) and v > 0):
+            raise PolicyFileError(f"{source}: field 'settings.{key}' is {v!r}, expected a finite number > 0")
+    return settings
+
+
+def _check_tensors(tensors: dict[str, np.ndarray], hidden: tuple[int, ...], source: str) -> None:
+    """Every tensor the network of `hidden` and the normaliser need, of its shape, floating point and finite,
+    std > 0; no other net.* tensor."""
+    d = len(FEATURES)
+    want, width = {}, d
+    for i, h in enumerate((*hidden, 1)):  # the body's Linear layers sit at 0, 2, 4, ... (Tanh between)
+        want[f"net.body.{2 * i}.weight"], want[f"net.body.{2 * i}.bias"] = (h, width), (h,)
+        width = h
+    want.update({f"norm.{k}": (d,) for k in ("mean", "std", "lo", "hi")})
+    extra = sorted(k for k in tensors if k.startswith("net.") and k not in want)
+    if extra:
+        raise PolicyFileError(f"{source}: tensor '{extra[0]}' does not fit the network of 'settings.hidden' "
+                              f"{list(hidden)}")  # fmt: skip
+    for name, shape in want.items():
+        a = tensors.get(name)
+        if a is None:
+            raise PolicyFileError(f"{source}: tensor '{name}' is missing")
+        if a.shape != shape or a.dtype.kind != "f":
+            of = f" (the network of 'settings.hidden' {list(hidden)})" if name.startswith("net.") else ""
+            raise PolicyFileError(
+                f"{source}: tensor '{name}' is {a.dtype} {a.shape}, expected floating point {shape}{of}"
+            )
+        if not np.isfinite(a).all():
+            raise PolicyFileError(f"{source}: tensor '{name}' holds a non-finite value (NaN or Inf)")
+    if not (tensors["norm.std"] > 0).all():
+        raise PolicyFileError(
+            f"{source}: tensor 'norm.std' holds a value <= 0 ({tensors['norm.std'].tolist()})"
+        )

@@ -31,6 +31,12 @@ import numpy as np
 
 from llpl.policy.mlp import CELL
 
+# the largest out-of-distribution margin [std]. The coverage table's cost grows with margin^4 (its dilation
+# visits every learned cell times every cell within the margin): for a 10-minute demonstration's 1241 cells
+# 0.01 s at the default 1 std, 0.55 s at 3, 1.8-3.8 s at 4, 16 s at 6 (hand-run); inf overflowed, 1e3 ran
+# out of memory. At 4 std the covered cells already fill over half of the table (9.4 of 16.8 M).
+MAX_OOD_MARGIN = 4.0
+
 
 @dataclass(frozen=True)
 class SafetyConfig:
@@ -47,8 +53,10 @@ class SafetyConfig:
     max_offset: float = 8.0
 
     def __post_init__(self):
-        if not (self.steer_max > 0 and self.rate_max > 0 and self.dt > 0 and self.ood_margin >= 0):
-            raise ValueError("safety limits steer_max, rate_max, dt must be > 0 and ood_margin >= 0")
+        if not (self.steer_max > 0 and self.rate_max > 0 and self.dt > 0):
+            raise ValueError("safety limits steer_max, rate_max, dt must be > 0")
+        if not 0 <= self.ood_margin <= MAX_OOD_MARGIN:
+            raise ValueError(f"ood_margin must be in [0, {MAX_OOD_MARGIN}] std, not {self.ood_margin}")
         if not self.max_offset > 0:
             raise ValueError(f"max_offset must be > 0 [m], not {self.max_offset}")
         if not (self.fallback_hold >= 0 and math.isfinite(self.fallback_hold)):
@@ -102,7 +110,10 @@ class Coverage:
     def of(cells: np.ndarray | None, margin: float) -> Coverage:
         """From a normaliser's `cells` (None: `NONE`; on the grid of `CELL`) and the margin [std]. The table
         spans at most `TABLE_REACH` std on either side of the mean (a request beyond is out of distribution):
-        at most (2 TABLE_REACH / CELL)^4 bytes, 16.8 MB; a 10-minute demonstration's takes 0.9 MB."""
+        at most (2 TABLE_REACH / CELL)^4 bytes, 16.8 MB; a 10-minute demonstration's takes 0.9 MB. The margin
+        is at most `MAX_OOD_MARGIN` (its cost grows with margin^4)."""
+        if not 0 <= margin <= MAX_OOD_MARGIN:
+            raise ValueError(f"coverage margin must be in [0, {MAX_OOD_MARGIN}] std, not {margin}")
         if cells is None or len(cells) == 0:
             return NONE
         reach = int(math.floor(margin / CELL + 1e-9))  # whole cells within the margin
