@@ -46,7 +46,7 @@ def lineage(tmp_path, rng):
     store.commit_update(second.to_bytes(), meta, new, demo.subset(np.arange(2000) < 300),
                         {"screened": 400, "kept": 300, "update_time": 0.25})  # fmt: skip
     rejected = {"screened": 350, "kept": 200, "update_time": 0.31, "gate_reasons": [REASON, "more"]}
-    store.record_rejection(rejected, candidate_bytes=_policy(2, s).to_bytes(), meta={"update": "agem"})
+    store.record_rejection(rejected)
     store.close()
     return tmp_path / "store", s
 
@@ -59,7 +59,7 @@ def test_list_shows_versions_and_each_decision_with_its_reason(lineage):
             if ln.count("│") == 9}  # fmt: skip
     assert [rows[i][1] for i in ("1", "2", "3")] == ["init", "accepted", "rejected"]
     assert rows["2"][3:7] == ["400", "300", "300", "0.25"]
-    assert rows["3"][2] == "3" and rows["3"][5] == "300"  # the rejected candidate; the memory stayed
+    assert rows["3"][2] == "–" and rows["3"][5] == "300"  # no version: the memory stayed
     assert rows["3"][7].startswith("closed-loop check failed") and rows["3"][7].endswith("(+1 more)")
     assert rows["1"][3] == "–" and "None" not in out
     assert "incumbent" in out and "rejected" in out and "imitation" in out
@@ -100,7 +100,7 @@ def test_rollback_and_export_round_trip(lineage, tmp_path):
     assert Policy.load(tmp_path / "v2.safetensors").meta["version"] == 2  # the file says which it is
     # refusals name what is wrong and change nothing
     code, out = _run("policy", "rollback", str(folder), "--version", "3")
-    assert code == 2 and "rejected by the gate" in out
+    assert code == 2 and "no policy version 3" in out
     code, out = _run("policy", "export", str(folder), "--out", str(tmp_path))
     assert code == 2 and "is a folder" in out
     code, out = _run("policy", "list", str(tmp_path / "nothing"))
@@ -141,6 +141,69 @@ def test_damaged_json_in_a_store_is_named_not_a_traceback(lineage):
     for argv in (("policy", "list", str(folder)), ("policy", "show", str(folder), "--version", "1")):
         code, out = _run(*argv)
         assert code == 2 and "versions row 1, column meta: not valid JSON" in " ".join(out.split()), out
+
+
+def test_a_damaged_update_record_or_memory_is_named_not_a_traceback(lineage, tmp_path):
+    """`llpl policy show --update N` on a record that is not JSON, and `llpl evolve --policy STORE` on a
+    memory blob cut short, had printed tracebacks."""
+    import sqlite3
+
+    folder, _ = lineage
+    with sqlite3.connect(folder / "store.db") as c:
+        c.execute("UPDATE updates SET record = '{broken' WHERE id = 2")
+        c.execute("UPDATE memory_added SET s = substr(s, 1, 81) WHERE version = 2")
+    code, out = _run("policy", "show", str(folder), "--update", "2")
+    flat = " ".join(out.split())
+    assert code == 2 and "updates row 2, column record: not valid JSON" in flat and "Traceback" not in out, (
+        out
+    )
+    argv = ("evolve", "--policy", folder, "--track", _straight_track(tmp_path), "--speed", "8", "--out",
+            tmp_path / "ev")  # fmt: skip
+    code, out = _run(*argv)
+    flat = " ".join(out.split())
+    assert code == 2 and "memory_added of version 2, column s is 81 bytes" in flat, out
+    assert "initial drive" not in out  # refused before any drive
+
+
+def test_the_road_s_verdict_that_failed_is_printed_as_such():
+    from llpl.cli.learn import road_text
+
+    failed = {"rolled_back": False, "error": "the road's verdict failed: StoreError('full')"}
+    assert road_text(failed) == "[red]the road's verdict failed: StoreError('full')[/]"
+
+
+@pytest.mark.parametrize(
+    ("flags", "want", "note"),
+    [
+        ((), {"use_gate": True, "select_epoch": True, "update": "rehearsal", "road_check": True}, True),
+        (("--no-gate",), {"use_gate": False, "select_epoch": False, "update": "agem", "road_check": False},
+         False),
+        (("--no-gate", "--update", "rehearsal"),
+         {"use_gate": False, "update": "rehearsal", "road_check": False}, False),
+    ],
+)  # fmt: skip
+def test_evolve_no_gate_runs_the_paper_s_algorithm_as_reproduce_does(tmp_path, rng, monkeypatch, flags, want,
+                                                                     note):  # fmt: skip
+    """--no-gate had only turned the gate off (rehearsal, epoch selection and the road's verdict stayed);
+    it is `as_in_the_paper`, a typed --update winning, as `llpl reproduce --no-gate`. The sensor-noise note
+    on the road's verdict comes exactly when the verdict runs."""
+    import llpl.learn.lifelong as lifelong
+
+    seen = []
+
+    def record(policy, path, vehicle, settings, *args, **kwargs):
+        seen.append(settings)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(lifelong, "evolve", record)
+    s = rng.normal([8.0, 0.0, 0.0, 0.0], [2.0, 0.2, 0.3, 0.1], size=(500, 4))
+    demo = Samples(s, 0.05 * rng.normal(size=500), np.arange(500) / 100.0, {"window": 0.3})
+    new_lineage(_policy(0, s), demo, tmp_path / "store").close()
+    code, text = _run("evolve", "--policy", tmp_path / "store", "--track", _straight_track(tmp_path),
+                      "--speed", "8", "--sensor-noise", "1", "--out", tmp_path / "o", *flags)  # fmt: skip
+    assert code == 130, text
+    assert {k: getattr(seen[0], k) for k in want} == want
+    assert ("--sensor-noise the road's verdict" in " ".join(text.split())) is note, text
 
 
 def test_an_interrupted_evolve_writes_the_drives_before_it_and_exits_130(lineage, tmp_path, monkeypatch):

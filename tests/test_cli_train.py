@@ -55,6 +55,34 @@ def test_train_onto_an_existing_store_fails_before_training(tmp_path):
     assert "imitation on" not in r.output and not out.exists()  # nothing trained, nothing written
 
 
+def test_train_onto_a_store_whose_start_was_cut_short_starts_it(tmp_path):
+    """A store with its schema but no version (a crash before the first one was committed) is no lineage:
+    `llpl train --store` had refused it as one, while everything else found "no policy yet"."""
+    from llpl.learn.store import KnowledgeStore
+
+    KnowledgeStore(tmp_path / "st", create=True).close()
+    mine = _log(tmp_path, "mine.parquet", "my_car", 0.6)
+    r, _ = _train(tmp_path, "--logs", str(mine), "--store", str(tmp_path / "st"))
+    assert r.exit_code == 0 and "started knowledge store" in r.output, r.output
+
+
+def test_train_checks_the_memory_fraction_before_training(tmp_path):
+    mine = _log(tmp_path, "mine.parquet", "my_car", 0.6)
+    r, out = _train(tmp_path, "--logs", str(mine), "--store", str(tmp_path / "st"), "--memory-fraction", "2")
+    assert r.exit_code == 2 and "--memory-fraction must be in (0, 1]" in r.output, r.output
+    assert "imitation on" not in r.output and not out.exists() and not (tmp_path / "st").exists()
+
+
+def test_train_names_a_log_of_another_vehicle_with_the_same_steering_limit(tmp_path):
+    """The note compared only steer_max: a log of another vehicle with the preset's limit went unnamed."""
+    vanagon = _log(tmp_path, "van.parquet", "vw_vanagon", load_vehicle("bmw_320i").steer_max)
+    r, _ = _train(tmp_path, "--logs", str(vanagon), "--vehicle", "bmw_320i")
+    assert r.exit_code == 0 and "was recorded on vw_vanagon" in " ".join(r.output.split()), r.output
+    mine = _log(tmp_path, "bmw.parquet", "bmw_320i", load_vehicle("bmw_320i").steer_max)
+    r, _ = _train(tmp_path, "--logs", str(mine), "--vehicle", "bmw_320i")
+    assert r.exit_code == 0 and "was recorded on" not in r.output, r.output
+
+
 def test_import_refuses_a_preset_with_explicit_vehicle_values(tmp_path):
     csv, mapping = tmp_path / "d.csv", tmp_path / "m.json"
     csv.write_text("t,yaw_rate\n0,0\n")

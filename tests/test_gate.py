@@ -215,3 +215,13 @@ def test_slices_are_speed_by_curvature_bins():
         "speed [17.5, inf) m/s x curvature [-0.005, 0.005) 1/m",
         "speed [0, 7.5) m/s x curvature [0.005, 0.02) 1/m",  # 0.01 / max(0.5, 1 m/s floor) = 0.01
     ]
+
+
+def test_an_incumbent_with_no_error_is_no_division_by_zero(data):
+    """The reason's percentage divided by the incumbent's MSE: exactly 0 raised ZeroDivisionError, overall
+    and per slice."""
+    heldout, memory = data
+    d = evaluate_gate(_candidate(1.0), _truth, heldout, memory, STEER_MAX)
+    assert not d.accepted and d.rejected_by == "offline"
+    assert any(r.startswith("held-out: MSE") and "the incumbent's is 0" in r for r in d.reasons), d.reasons
+    assert any(", slice speed" in r and "the incumbent's is 0" in r for r in d.reasons), d.reasons

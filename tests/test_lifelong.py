@@ -61,6 +61,13 @@ def test_an_update_on_consistent_data_is_accepted_and_committed_as_the_new_incum
     assert vid == res.version == 2 and up.policy is res.policy
     assert len(store.memory()) == rec["memory_size"] >= m0
     assert [u["decision"] for u in store.updates()] == ["init", "accepted"]
+    # each version's metrics: the imitation's validation for the first, its gate's MSEs for the update
+    first, second = (v["metrics"] for v in store.versions())
+    assert first["val_mse"] == pol.meta["il"]["val_mse"] and first["train_samples"] > 0
+    held, mem = rec["gate"]["held-out"], rec["gate"]["memory"]
+    assert second == {"heldout_mse": held["mse_candidate"], "heldout_mse_parent": held["mse_incumbent"],
+                      "memory_mse": mem["mse_candidate"],
+                      "memory_mse_parent": mem["mse_incumbent"]}  # fmt: skip
     # what the policy learned from grew by the kept data: the coverage cells of the out-of-distribution flag
     old, new = pol.normaliser.cells, res.policy.normaliser.cells
     assert len(new) > len(old) and {tuple(c) for c in old} <= {tuple(c) for c in new}
@@ -252,7 +259,8 @@ class _Ctrl:
 
 
 class _CountingUpdater:
-    config = LifelongConfig(t_update=2.0, min_samples=10, update_at_sections=True)
+    # only when updates fire matters here (no gate: so few samples could not be split for one)
+    config = LifelongConfig(t_update=2.0, min_samples=10, update_at_sections=True, use_gate=False)
     policy = _Ctrl.policy
 
     def __init__(self):
@@ -421,13 +429,13 @@ def test_the_closed_loop_check_simulates_a_model_of_the_vehicle_not_the_plant(mo
         return Result()
 
     monkeypatch.setattr(sim_rollout, "rollout", fake_rollout)
-    plant = SimConfig(model="mb", dt=0.02, sensors=SensorConfig.field_grade())
+    plant = SimConfig(model="mb", dt=0.01, sensors=SensorConfig.field_grade())
     pol, _ = rough_policy
     assert GATE_MODEL == "st" and EvolveConfig().gate_model == GATE_MODEL
     closed_loop_check("path", bmw, plant, 0)(pol.copy(), pol)
     closed_loop_check("path", bmw, plant, 0, model="std")(pol.copy(), pol)
     assert [c.model for c in seen] == ["st", "st", "std", "std"]
-    assert all(c.dt == 0.02 and c.sensors == plant.sensors and c.actuator == plant.actuator for c in seen)
+    assert all(c.dt == 0.01 and c.sensors == plant.sensors and c.actuator == plant.actuator for c in seen)
     with pytest.raises(ValueError, match="unknown vehicle model 'xx'"):
         EvolveConfig(gate_model="xx")
 
@@ -594,6 +602,8 @@ def test_the_road_rolls_back_a_version_that_drove_its_stretch_worse_and_widens_t
     assert len(up.memory) == memory_1 == res.record["memory_size"]
     assert [u["decision"] for u in store.updates()] == ["init", "accepted", "rollback", "rejected"]
     assert [v["status"] for v in store.versions()] == ["incumbent", "rolled-back"]
+    metrics = store.versions()[1]["metrics"]  # with its gate's re-drive, the model's 0.8 against 1.0 cm
+    assert metrics["closed_loop_lateral"] == 0.008 and metrics["closed_loop_lateral_parent"] == 0.010
     store.close()
 
 
@@ -613,6 +623,16 @@ def test_the_last_drive_of_a_run_is_judged_by_the_road_too(rough_policy, tmp_pat
     assert store.incumbent()[0] == up.policy.meta["version"] == (1 if rolled_back else 2)
     assert up.judge(last) is None
     store.close()
+    # after a restart it is not judged again either: a kept verdict is in the version's metrics (it had
+    # re-armed the check on a version the road had already kept)
+    from llpl.learn.lifelong import open_lineage
+
+    st, policy = open_lineage(tmp_path / "ks")
+    again = Updater(policy, st.memory(), up.config, torch.Generator().manual_seed(0), st, demo)
+    assert again._accepted is None and again.judge(last) is None
+    kept = st.versions()[1]["metrics"].get("road")
+    assert (kept is None) if rolled_back else kept["change"] == pytest.approx(0.0, abs=1e-9)
+    st.close()
 
 
 class _JudgingUpdater(_CountingUpdater):
@@ -640,6 +660,26 @@ def test_the_lifelong_loop_ends_with_the_road_s_verdict_on_what_it_drove_not_an_
     assert lc.judge() == {"rolled_back": True} and up.calls == []  # a verdict, no update
     assert up.judged[0]["lateral_mean_abs"] == pytest.approx(0.02) and len(lc.recorder) == 0
     assert steered == [parent]  # the parent steers from the next step on
+
+
+def test_a_verdict_at_the_end_that_fails_is_recorded_and_warned_about_not_raised():
+    """The store's rollback on a full disk raised out of `llpl evolve`'s last drive as a traceback, and
+    results.json was not written; it is handled as a failed update is."""
+    from llpl.learn.store import StoreError
+
+    class Full(_JudgingUpdater):
+        def judge(self, drive):
+            raise StoreError("store.db: database or disk is full")
+
+    path = type("Path", (), {"name": "wave"})()
+    ctrl = _Ctrl()
+    ctrl.set_policy = lambda policy: None
+    lc = LifelongController(ctrl, Full(_Ctrl.policy))
+    for k in range(100):
+        lc(_obs(k * 0.01, 0.0)._replace(path=path, s=k * 0.1, e_lat=0.01))
+    with pytest.warns(RuntimeWarning, match="road's verdict failed.*disk is full"):
+        road = lc.judge()
+    assert road["rolled_back"] is False and "the road's verdict failed: StoreError" in road["error"]
 
 
 def test_the_verdict_at_the_end_waits_for_an_update_still_running_in_the_background():
@@ -797,3 +837,119 @@ def test_after_a_rollback_the_next_version_is_judged_against_the_parent_s_drive(
     assert road["rolled_back"] and road["before"] == 0.010 and road["change"] == pytest.approx(5.0)
     assert road["to"] == 1 and store.incumbent()[0] == up.policy.meta["version"]
     store.close()
+
+
+def test_a_stretch_too_short_for_the_held_out_split_is_a_recorded_rejection(rough_policy, tmp_path):
+    """block_split's ValueError had failed the update ("update failed", a RuntimeWarning, nothing in the
+    store's history); it is a rejection, "skipped", its samples counted. A configuration whose shortest
+    stretch cannot be split is refused where it is made."""
+    with pytest.raises(ValueError, match="holdout_block 2 s is longer than the shortest stretch.*0.1 s"):
+        LifelongConfig(min_samples=10)
+    with pytest.raises(ValueError, match="holdout_block must be > 0"):
+        LifelongConfig(holdout_block=0.0)
+    LifelongConfig(min_samples=10, use_gate=False)  # nothing is held out without the gate
+    pol, demo = rough_policy
+    up, store = _updater(pol, demo, tmp_path / "ks", min_samples=150, holdout_block=1.5)
+    before = up.policy
+    res = up.update(_arcs(120, np.random.default_rng(1), t0=100.0))  # 1.2 s: one block (gaps, a direct call)
+    rec = res.record
+    assert not res.accepted and res.policy is before and rec["rejected_by"] == "skipped"
+    assert rec["samples"] == 120 and rec["kept"] == 0 and rec["memory_size"] == len(up.memory)
+    assert "update skipped: 120 samples, need at least two 1.5 s blocks" in rec["gate_reasons"][0]
+    last = store.updates()[-1]
+    assert last["decision"] == "rejected" and last["record"]["samples"] == 120
+    store.close()
+
+
+def test_the_thresholds_fixed_for_the_lineage_are_read_back_after_a_restart(rough_policy, tmp_path):
+    """eta_D and eta_M are computed from the memory at the lineage's first update and then fixed; a new
+    Updater on the store had computed them again from the memory it found (34 % apart here)."""
+    from llpl.learn.lifelong import open_lineage
+
+    pol, demo = rough_policy
+    up, store = _updater(pol, demo, tmp_path / "ks")
+    rec = up.update(_arcs(1600, np.random.default_rng(1), t0=100.0)).record
+    assert rec["accepted"], rec["gate_reasons"]
+    store.close()
+    st, policy = open_lineage(tmp_path / "ks")
+    again = Updater(policy, st.memory(), up.config, torch.Generator().manual_seed(0), st, demo)
+    assert again.thresholds() == (rec["eta_D"], rec["eta_M"]) == up.thresholds()
+    st.close()
+
+
+def test_il_after_a_restart_retrains_from_the_initial_policy_on_everything_driven(rough_policy, tmp_path):
+    """After a restart the incumbent had become the "initial" policy and nothing had been driven: the
+    lineage's first version and the stored data of its updates are read back."""
+    from llpl.learn.lifelong import open_lineage
+
+    pol, demo = rough_policy
+    up, store = _updater(pol, demo, tmp_path / "ks", method="il", use_gate=False, il=ILConfig(max_epochs=2))
+    assert up.update(_arcs(800, np.random.default_rng(4), t0=50.0)).version == 2
+    store.close()
+    st, policy = open_lineage(tmp_path / "ks")
+    assert policy.meta["version"] == 2
+    again = Updater(policy, st.memory(), up.config, torch.Generator().manual_seed(0), st, demo)
+    probe = demo.s[:50]
+    np.testing.assert_allclose(again.initial.predict(probe), pol.predict(probe), rtol=1e-6, atol=1e-9)
+    assert sum(len(d) for d in again.driven) == 800
+    res = again.update(_arcs(800, np.random.default_rng(5), t0=70.0))
+    assert res.record["fit"]["samples"] == len(demo) + 800 + 800
+    st.close()
+
+
+def test_each_update_s_closed_loop_check_is_built_for_the_stretch_it_was_driven_on(rough_policy):
+    """`closed_loop_for(drive)` builds the check of an update from its data's stretch, once for every
+    candidate of the update; the re-drive's bounds snap to the path's ends within STRETCH_TOL."""
+    from dataclasses import replace
+
+    from llpl.learn.knowledge import initial_memory
+    from llpl.learn.lifelong import redrive_stretch
+
+    path = type("Path", (), {"length": 300.0})()
+    assert redrive_stretch(path, None) == (0.0, None)
+    assert redrive_stretch(path, {"s": [0.3, 296.0]}) == (0.0, None)  # a whole drive: the whole path
+    assert redrive_stretch(path, {"s": [120.0, 180.0]}) == (120.0, 180.0)
+    pol, demo = rough_policy
+    built = []
+
+    def closed_loop_for(drive):
+        built.append(drive["s"])
+        return _model_says
+
+    cfg = LifelongConfig(update="best", agem=AgemConfig(epochs=2),
+                         rehearsal=ILConfig(max_epochs=2, patience=2, block=2.0))  # fmt: skip
+    up = Updater(pol.copy(), initial_memory(demo, fraction=0.1), cfg, torch.Generator().manual_seed(0),
+                 closed_loop_for=closed_loop_for)  # fmt: skip
+    up.config = replace(up.config, road_check=False)
+    up.update(_driven(_arcs(1600, np.random.default_rng(1), t0=100.0), 0.01, s=(120.0, 180.0)))
+    assert built == [[120.0, 180.0]]
+
+
+def test_evolve_re_drives_each_section_s_stretch_not_the_whole_track(
+    rough_policy, bmw, tmp_path, monkeypatch
+):
+    """With updates at every section the check had re-driven the whole track for each one."""
+    import llpl.learn.lifelong as lifelong
+    from llpl.learn.knowledge import initial_memory
+    from llpl.track import load_track
+
+    spans = []
+
+    def spy(path, vehicle, sim_config, seed, tol, abs_tol, s_start=0.0, s_end=None, *args, **kwargs):
+        spans.append((s_start, s_end))
+        return lambda candidate, incumbent: (False, {"reason": "spy"})
+
+    monkeypatch.setattr(lifelong, "closed_loop_check", spy)
+    track = tmp_path / "two.csv"
+    track.write_text("x,y,section\n" + "".join(f"{x},0,{'A' if x < 60 else 'B'}\n" for x in range(0, 125, 5)))
+    path = load_track(str(track), 8.0)
+    pol, demo = rough_policy
+    cfg = LifelongConfig(rehearsal=ILConfig(max_epochs=1, patience=1, block=2.0), road_check=False)
+    sections = lifelong.EvolveConfig(iterations=1, update_every="section")
+    summary, _ = lifelong.evolve(
+        pol.copy(), path, bmw, cfg, sections, memory=initial_memory(demo, fraction=0.1)
+    )
+    records = summary["iterations"][0]["updates"]
+    assert len(spans) == len(records) == 2, records
+    (a0, a1), (b0, b1) = spans
+    assert a0 == 0.0 and 50.0 < a1 < 62.0 and 55.0 < b0 < 62.0 and b1 is None

@@ -1,6 +1,7 @@
 """The knowledge store: one update is one transaction; crashes, rollbacks, corruption and full disks."""
 
 import os
+import shutil
 import signal
 import sqlite3
 import subprocess
@@ -13,7 +14,7 @@ import pytest
 
 from llpl.data.features import Samples
 from llpl.learn.knowledge import Memory, update_memory
-from llpl.learn.store import DB_NAME, KnowledgeStore, StoreError
+from llpl.learn.store import DB_NAME, KnowledgeStore, StoreError, holds_lineage
 
 Z4, O4 = np.zeros(4), np.ones(4)
 
@@ -232,11 +233,52 @@ def test_tampered_weights_fail_their_checksum(tmp_path, rng):
         store.incumbent()
 
 
-def test_truncated_memory_blob_is_reported_as_corrupt(tmp_path, rng):
+NAN = {"?": np.full(500, np.nan).tobytes(), "?f": np.full(2000, np.inf, dtype=np.float32).tobytes()}
+
+
+@pytest.mark.parametrize(
+    ("table", "column", "value", "read", "says"),
+    [
+        ("memory_added", "delta", "substr(delta, 1, 80)", "memory", "holds 10 values, expected (500,)"),
+        ("memory_added", "delta", "substr(delta, 1, 81)", "memory", "is 81 bytes, not whole 8-byte values"),
+        ("memory_added", "s", "x'00'", "memory", "is 1 bytes, not whole 8-byte values"),
+        ("memory_added", "score", "?", "memory", "holds 500 non-finite values"),
+        ("memory_added", "s", "'text'", "memory", "is a str, not a blob"),
+        ("data", "s", "substr(s, 1, 81)", "data", "is 81 bytes, not whole 4-byte values"),
+        ("data", "delta", "substr(delta, 1, 40)", "data", "holds 10 values, expected (2000,)"),
+        ("data", "t", "?", "data", "holds 500 values"),
+        ("data", "delta", "?f", "data", "holds 2000 non-finite values"),
+        ("data", "delta", "zeroblob(8000)", "data", ""),  # zeros are finite: it reads
+    ],
+)
+def test_a_damaged_memory_or_data_blob_is_a_store_error_naming_version_and_column(
+    tmp_path, rng, table, column, value, read, says
+):
+    """A blob whose length is no whole number of values, whose count is not its row's, or that holds a
+    non-finite value (which no write stores) is a StoreError naming store, table, version and column: it had
+    been numpy's bare ValueError, or NaN labels taken into training."""
     store, v1, _ = _new_store(tmp_path, rng)
-    store._conn.execute("UPDATE memory_added SET delta = substr(delta, 1, 80) WHERE version = ?", (v1,))
-    with pytest.raises(StoreError, match=f"memory_added of version {v1} holds 10 values.*corrupt"):
-        store.memory()
+    args = (NAN[value],) if value in NAN else ()
+    store._conn.execute(f"UPDATE {table} SET {column} = {'?' if args else value}", args)
+    if not says:
+        assert len(store.data()) == 2000
+        return
+    where = f"memory_added of version {v1}, column {column}" if table == "memory_added" else (
+        f"data row 1 (demo of version {v1}), column {column}")  # fmt: skip
+    with pytest.raises(StoreError) as err:
+        store.memory() if read == "memory" else store.data()
+    msg = str(err.value)
+    assert str(store.path) in msg and where in msg and says in msg and "corrupt" in msg, msg
+
+
+def test_non_finite_data_is_refused_on_write_as_on_read(tmp_path, rng):
+    store, _, _ = _new_store(tmp_path, rng)
+    before = _snapshot(store)
+    new, data, rec = _update(store, rng)
+    data.delta[7] = np.inf
+    with pytest.raises(StoreError, match="data sample 7 is not finite; nothing written"):
+        store.commit_update(b"policy-1", {}, new, data, rec)
+    assert _snapshot(store) == before
 
 
 def test_store_file_symlinked_outside_the_folder_is_refused(tmp_path, rng):
@@ -250,6 +292,18 @@ def test_store_file_symlinked_outside_the_folder_is_refused(tmp_path, rng):
     os.symlink(elsewhere / DB_NAME, folder / DB_NAME)
     with pytest.raises(StoreError, match="outside the knowledge store folder"):
         KnowledgeStore(folder)
+
+
+def test_rollback_refuses_a_version_whose_weights_fail_their_checksum(tmp_path, rng):
+    """It had made the damaged version incumbent, which then would not load: now nothing changes."""
+    store, v1, _ = _new_store(tmp_path, rng)
+    new, data, rec = _update(store, rng)
+    v2 = store.commit_update(b"policy-1", {}, new, data, rec)
+    before = _snapshot(store)
+    store._conn.execute("UPDATE versions SET weights = x'00' WHERE id = ?", (v1,))
+    with pytest.raises(StoreError, match=f"version {v1} do not match their sha256.*cannot roll back to it"):
+        store.rollback(v1, "ops")
+    assert _snapshot(store) == before and store.incumbent()[0] == v2
 
 
 def test_rollback_restores_policy_and_memory(tmp_path, rng):
@@ -283,21 +337,87 @@ def test_rollback_restores_policy_and_memory(tmp_path, rng):
 def test_rejection_keeps_incumbent_and_memory(tmp_path, rng):
     store, v1, _ = _new_store(tmp_path, rng)
     before = _snapshot(store)
-    data = _samples(rng, 100)
-    uid = store.record_rejection(
-        {"reasons": ["worse on held-out data"], "screened": 100}, b"bad", {"x": 1}, data_samples=data
-    )
+    uid = store.record_rejection({"reasons": ["worse on held-out data"], "screened": 100})
     vid, b, meta, *rest = _snapshot(store)
-    assert (vid, b, meta) == before[:3] and rest[:3] == list(before[3:6])
+    assert (vid, b, meta) == before[:3] and rest[:4] == list(before[3:7])  # no version added
     last = store.updates()[-1]
     assert (
         last["id"] == uid and last["decision"] == "rejected" and last["reasons"] == ["worse on held-out data"]
     )
-    rejected = store.versions()[-1]
-    assert rejected["status"] == "rejected"
-    with pytest.raises(StoreError, match="rejected"):
-        store.rollback(rejected["id"])
-    assert len(store.data(("rejected",))) == 100
+    assert last["version"] is None and last["parent"] == v1 and last["memory_size"] == 500
+
+
+def test_a_version_s_metrics_are_kept_and_added_to(tmp_path, rng):
+    store, v1, _ = _new_store(tmp_path, rng)
+    new, data, rec = _update(store, rng)
+    v2 = store.commit_update(b"policy-1", {}, new, data, rec, metrics={"heldout_mse": 1e-6})
+    store.add_metrics(v2, {"road": {"change": -1.5}})
+    assert store.versions()[1]["metrics"] == {"heldout_mse": 1e-6, "road": {"change": -1.5}}
+    with pytest.raises(StoreError, match="no policy version 9"):
+        store.add_metrics(9, {})
+
+
+def test_a_read_only_store_shows_the_updates_still_in_its_write_ahead_log(tmp_path, rng):
+    """A store copied (or mounted read-only) while its writer still held it: its last updates are in
+    store.db-wal only. Opened immutable, SQLite ignored that log, and `llpl policy export` exported a stale
+    version; the database and its log are now read from a private copy, removed on close."""
+    store, _, _ = _new_store(tmp_path, rng)
+    store._conn.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+    store._conn.execute("PRAGMA wal_autocheckpoint = 0")  # the updates stay in the log
+    for i in range(2):
+        new, data, rec = _update(store, rng)
+        store.commit_update(b"policy-%d" % (i + 1), {}, new, data, rec)
+    latest = _snapshot(store)
+    shipped = tmp_path / "shipped"
+    shipped.mkdir()
+    for name in (DB_NAME, DB_NAME + "-wal"):
+        shutil.copyfile(tmp_path / "lineage" / name, shipped / name)
+    assert (shipped / (DB_NAME + "-wal")).stat().st_size > 0
+    for p in (*shipped.iterdir(), shipped):
+        os.chmod(p, 0o555 if p.is_dir() else 0o444)
+    try:
+        ro = KnowledgeStore(shipped, readonly=True)
+        copy = ro._copy
+        assert _snapshot(ro) == latest and ro.incumbent()[:2] == (3, b"policy-2")
+        new, data, rec = _update(ro, rng)
+        with pytest.raises(StoreError, match="read-only"):
+            ro.commit_update(b"policy-3", {}, new, data, rec)
+        ro.close()
+        assert not copy.exists()
+        assert sorted(q.name for q in shipped.iterdir()) == [DB_NAME, DB_NAME + "-wal"]  # untouched
+    finally:
+        for p in (shipped, *shipped.iterdir()):
+            os.chmod(p, 0o755 if p.is_dir() else 0o644)
+    store.close()
+
+
+def test_a_store_whose_start_was_cut_short_is_started_afresh(tmp_path, rng):
+    """A crash between creating store.db and committing its schema, or between the schema and the first
+    version, had left a store nothing could fix ("not a knowledge store", or "already holds a lineage" to
+    `llpl train --store` against "no policy yet" to everything else)."""
+    header_only = tmp_path / "header"
+    header_only.mkdir()
+    conn = sqlite3.connect(header_only / DB_NAME)
+    conn.execute("PRAGMA journal_mode=WAL")  # the database header is written, no table yet
+    conn.close()
+    assert (header_only / DB_NAME).stat().st_size > 0
+    with pytest.raises(StoreError, match="holds no knowledge store yet.*start was cut short"):
+        KnowledgeStore(header_only)
+    assert not holds_lineage(header_only)  # completed to an empty store, which init_lineage takes
+    schema_only = tmp_path / "schema"
+    KnowledgeStore(schema_only, create=True).close()
+    assert not holds_lineage(schema_only) and not holds_lineage(tmp_path / "nothing")
+    for folder in (header_only, schema_only):
+        store = KnowledgeStore(folder, create=True)
+        demo = _samples(rng, 200)
+        store.init_lineage(b"policy-0", {}, Memory.from_samples(demo.s[:50], demo.delta[:50]), demo)
+        store.close()
+        assert holds_lineage(folder) and KnowledgeStore(folder, readonly=True).incumbent()[1] == b"policy-0"
+    other = tmp_path / "other"
+    other.mkdir()
+    sqlite3.connect(other / DB_NAME).execute("CREATE TABLE x (a)").connection.commit()
+    with pytest.raises(StoreError, match="not a knowledge store"):
+        holds_lineage(other)
 
 
 def test_init_twice_is_refused(tmp_path, rng):

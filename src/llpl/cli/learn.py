@@ -36,13 +36,14 @@ def _demo_samples(logs: list[FsPath], window: float):
 
 def _steering_limit(preset: str | None, vehicles: dict) -> tuple[str, float]:
     """(vehicle name, the policy's output limit [rad]): --vehicle's preset when typed (a log made on
-    another vehicle is named), else the one vehicle the logs were recorded on."""
+    another vehicle, by its name or its steering limit, is named), else the one vehicle the logs were
+    recorded on."""
     from llpl.vehicle import load_vehicle
 
     if preset is not None:
         veh = load_vehicle(preset)
         for fn, (name, steer_max) in vehicles.items():
-            if abs(steer_max - veh.steer_max) > 1e-6:
+            if name != veh.name or abs(steer_max - veh.steer_max) > 1e-6:
                 console.print(f"[yellow]note:[/] {fn} was recorded on {name} (steer_max "
                               f"{steer_max:.3f} rad); the policy gets --vehicle {preset}'s "
                               f"{veh.steer_max:.3f} rad")  # fmt: skip
@@ -52,6 +53,16 @@ def _steering_limit(preset: str | None, vehicles: dict) -> tuple[str, float]:
         listed = "; ".join(f"{fn}: {n}, steer_max {m:.3f} rad" for fn, (n, m) in vehicles.items())
         raise ValueError(f"the logs come from different vehicles ({listed}): give --vehicle")
     return found.pop()
+
+
+def _fresh_store(folder: FsPath, then: str) -> None:
+    """A ValueError for a folder whose store already holds a lineage (`then`: what to do instead); a store
+    whose start was cut short holds none and is started afresh (`learn.store.holds_lineage`; its
+    StoreError: not a knowledge store, or a folder that cannot be written)."""
+    from llpl.learn.store import holds_lineage
+
+    if holds_lineage(folder):
+        raise ValueError(f"{folder / 'store.db'} already holds a lineage: {then}")
 
 
 def _settings(file: FsPath | None) -> dict:
@@ -116,6 +127,8 @@ def road_text(road: dict | None) -> str:
     "" when there was nothing to judge."""
     if not road:
         return ""
+    if road.get("error"):  # the verdict failed (`LifelongController.judge`): the version in force stays
+        return f"[red]{road['error']}[/]"
     if road.get("rolled_back"):
         return f"[yellow]rolled back to version {road.get('to')}: {road['reason']}[/]"
     return f"the road kept version {road.get('version')} ({road['change']:+.2f} % mean |e_lat|)"
@@ -146,8 +159,14 @@ def train(
     from llpl.learn.imitation import train_il
 
     window = DEFAULT_WINDOW if window is None else window
-    if store is not None and (store / "store.db").exists():  # before minutes of training, not after
-        _fail(f"{store / 'store.db'} already holds a lineage: choose another --store, or evolve it")
+    # the options checked before minutes of training, not after
+    if not 0 < memory_fraction <= 1:
+        _fail(f"--memory-fraction must be in (0, 1] (a share of the demonstration), got {memory_fraction:g}")
+    try:
+        if store is not None:
+            _fresh_store(store, "choose another --store, or evolve it")
+    except Exception as exc:  # StoreError included
+        _fail(str(exc))
     try:
         samples, vehicles = _demo_samples(logs, window)
         vehicle_name, steer_max = _steering_limit(None if vehicle is None else vehicle.value, vehicles)
@@ -205,9 +224,14 @@ def evolve(
     speed: float = typer.Option(None, help="constant speed [m/s] instead of the track's profile"),
     sensor_noise: float = typer.Option(0.0, help=cli.SENSOR_NOISE_HELP),
     gate: bool = typer.Option(
-        True, help="gate every update (off: every update taken, as in the paper's Algorithm 1)"
+        True,
+        help="gate every update (off: every update taken, as in the paper's Algorithm 1: A-GEM without epoch "
+        "selection, no gate, no road's verdict; with --update: that update, ungated)",
     ),
-    closed_loop: bool = typer.Option(True, help="the gate re-drives the track with the candidate"),
+    closed_loop: bool = typer.Option(
+        True,
+        help="the gate re-drives the stretch just driven (a section, or the whole track) with the candidate",
+    ),
     road_check: bool = typer.Option(
         True,
         help="the road's verdict: a version that drives the track worse than the version it replaced is "
@@ -229,7 +253,8 @@ def evolve(
     import numpy as np
     import torch
 
-    from llpl.learn.lifelong import evolve, new_lineage, open_lineage
+    from llpl.learn.lifelong import as_in_the_paper, evolve, new_lineage, open_lineage
+    from llpl.learn.store import StoreError
     from llpl.policy.mlp import Policy
     from llpl.track import load_track
 
@@ -248,6 +273,9 @@ def evolve(
                 "road_check": ("road_check", road_check),
             },
         )
+        # --no-gate: the paper's Algorithm 1 as written (as `llpl reproduce --no-gate`); a typed --update wins
+        if not gate:
+            lifelong = _given(ctx, as_in_the_paper(lifelong), {"update": ("update", update)})
         config = _given(
             ctx,
             settings["evolve"],
@@ -258,7 +286,7 @@ def evolve(
             },
         )
         method = lifelong.method
-        if sensor_noise > 0 and lifelong.road_check and lifelong.use_gate:
+        if sensor_noise > 0 and lifelong.road_check:  # the verdict runs whenever road_check is on
             console.print(
                 "[yellow]note:[/] with --sensor-noise the road's verdict judges each version by "
                 'one noisy drive (docs/results.md, "The road\'s verdict on noisy sensors": 5 '
@@ -268,6 +296,8 @@ def evolve(
             raise ValueError(f"{policy}: no such policy file or lineage folder")
         if not policy.is_dir() and not logs:
             raise ValueError("a policy file needs --logs (the demonstration) to initialise the memory")
+        if not policy.is_dir():
+            _fresh_store(out / "store", "choose another --out, or pass that store as --policy")
         out.mkdir(parents=True, exist_ok=True)
         if policy.is_dir():
             store, pol = open_lineage(policy)
@@ -275,12 +305,8 @@ def evolve(
         else:
             pol = Policy.load(policy)
             demo, _ = _demo_samples(logs, pol.window)
-            store_dir = out / "store"
-            if (store_dir / "store.db").exists():
-                raise ValueError(
-                    f"{store_dir} already holds a lineage; choose another --out or pass it as --policy"
-                )
-            store = new_lineage(pol, demo, store_dir, 0.1, np.random.default_rng(seed))
+            store = new_lineage(pol, demo, out / "store", 0.1, np.random.default_rng(seed))
+        memory = store.memory()  # its blobs checked: a damaged store fails here, before any drive
         veh, note = cli.driven_vehicle(vehicle and vehicle.value, pol.meta.get("vehicle"), scale)
     except Exception as exc:
         _fail(str(exc))
@@ -309,8 +335,12 @@ def evolve(
 
         gen = torch.Generator().manual_seed(seed)
         try:
-            evolve(pol, path, veh, lifelong, config, sim, store=store, demo=demo, seed=seed, generator=gen,
-                   progress=progress, on_drive=on_drive)  # fmt: skip
+            evolve(pol, path, veh, lifelong, config, sim, store=store, memory=memory, demo=demo, seed=seed,
+                   generator=gen, progress=progress, on_drive=on_drive)  # fmt: skip
+        except StoreError as exc:  # what the loop reads back from the store before the first drive
+            bar.stop()
+            store.close()
+            _fail(str(exc))
         except KeyboardInterrupt:
             bar.stop()
             n = len(done[0]["iterations"])
@@ -429,15 +459,20 @@ def policy_show(
     version: int = typer.Option(None, help="version id (default: the incumbent)"),
     update: int = typer.Option(None, help="an update id of `llpl policy list`: its whole record instead"),
 ):
-    """Settings, normaliser, metadata and memory size of one version, or one update's whole record."""
+    """Settings, normaliser, metadata, metrics (what its gate or training measured, and the road's verdict)
+    and memory size of one version, or one update's whole record."""
     from llpl.policy.mlp import Policy
 
     if update is not None and version is not None:
         _fail("give --version (a policy version) or --update (an update's record), not both")
     st = _open(store, readonly=True)
     if update is not None:
-        rows = [u for u in st.updates() if u["id"] == update]
-        st.close()
+        try:
+            rows = [u for u in st.updates() if u["id"] == update]
+        except Exception as exc:  # StoreError: a damaged record, named
+            _fail(str(exc))
+        finally:
+            st.close()
         if not rows:
             _fail(f"{store}: no update {update} (llpl policy list shows the ids)")
         row = rows[0]

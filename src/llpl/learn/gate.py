@@ -1,7 +1,11 @@
 """The update gate: a candidate policy replaces the incumbent only if it is demonstrably no worse.
 
 A-GEM (eq. 9-11) keeps the loss on a memory *batch* from rising within a step; it does not promise that the
-finished update is better where it matters. The gate checks that, on data the candidate did not train on:
+finished update is better where it matters. The gate checks that on two sets, which are not alike: the
+held-out blocks of the incremental data, which the candidate never trained on (a test of what it learned),
+and the memory, whose loss only constrains A-GEM's step but which rehearsal trains on, and "il" retraining
+too (its samples come from the demonstration and the drives): a forgetting check (did the update lose what
+the lineage knew?), not a test on unseen data:
 
 1. outputs are finite and within +-steer_max on every evaluation input;
 2. overall: MSE against delta (eq. 15) on the held-out incremental data and, separately, on the memory is
@@ -13,9 +17,9 @@ finished update is better where it matters. The gate checks that, on data the ca
    passes; a failure's reason is `details["reason"]` (or the details themselves). It runs only after the
    offline checks pass, since it is the expensive one.
 
-Which memory: pass the memory the candidate was constrained by (M_{i-1}), not the one updated with the new
-data. Its labels, demonstration ones included, are true inverse-dynamics examples (eq. 5-6), so a better
-inverse model fits them too. Any failure rejects with the reasons; the incumbent stays.
+Which memory: pass the memory the candidate was constrained by or trained on (M_{i-1}), not the one
+updated with the new data. Its labels, demonstration ones included, are true inverse-dynamics examples
+(eq. 5-6), so a better inverse model fits them too. Any failure rejects with the reasons; the incumbent stays.
 """
 
 from __future__ import annotations
@@ -109,6 +113,11 @@ def _mse(pred: np.ndarray, delta: np.ndarray) -> float:
     return float(np.mean((pred - delta) ** 2)) if len(delta) else math.nan
 
 
+def _change(cand: float, inc: float) -> str:
+    """The candidate's MSE against the incumbent's, in per cent; an incumbent with none has no ratio."""
+    return f"{100 * (cand / inc - 1):+.1f} %" if inc != 0 else "the incumbent's is 0"
+
+
 def _worse(cand: float, inc: float, rel: float, abs_: float) -> bool:
     if not math.isfinite(inc):
         return not math.isfinite(cand)  # anything finite beats a broken incumbent
@@ -121,7 +130,7 @@ def _check_set(name, s, delta, cand, inc, config: GateConfig, reasons: list, sta
     rel, abs_ = config.tolerance(name)
     if _worse(mc, mi, rel, abs_):
         reasons.append(
-            f"{name}: MSE {mc:.4g} rad^2 vs incumbent {mi:.4g} rad^2 ({100 * (mc / mi - 1):+.1f} %, "
+            f"{name}: MSE {mc:.4g} rad^2 vs incumbent {mi:.4g} rad^2 ({_change(mc, mi)}, "
             f"tolerance {100 * rel:.1f} %)"
         )
     ids = slice_ids(s, config)
@@ -135,7 +144,7 @@ def _check_set(name, s, delta, cand, inc, config: GateConfig, reasons: list, sta
         if _worse(sc, si, config.slice_rel_tol, config.slice_abs_tol):
             reasons.append(
                 f"{name}, slice {slice_name(i, config)} ({n} samples): MSE {sc:.4g} vs incumbent {si:.4g} "
-                f"rad^2 ({100 * (sc / si - 1):+.1f} %, tolerance {100 * config.slice_rel_tol:.0f} %)"
+                f"rad^2 ({_change(sc, si)}, tolerance {100 * config.slice_rel_tol:.0f} %)"
             )
 
 
@@ -151,7 +160,8 @@ def evaluate_gate(
     """Accept the candidate only if every check in the module doc passes; otherwise reject with reasons.
 
     candidate_predict / incumbent_predict: raw features s (N, 4) -> delta (N,) [rad] (Policy.predict).
-    heldout: incremental samples the candidate did not train on; memory: M_{i-1}; steer_max [rad].
+    heldout: incremental samples the candidate did not train on; memory: M_{i-1} (the forgetting check:
+    the candidate may have trained on it); steer_max [rad].
     """
     sets = [(name, np.asarray(s, float), np.asarray(d, float).reshape(-1))
             for name, s, d in (("held-out", heldout.s, heldout.delta), ("memory", memory.s, memory.delta))

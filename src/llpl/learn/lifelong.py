@@ -67,7 +67,10 @@ class LifelongConfig:
     update_at_sections: bool = True  # also update when the vehicle enters a new path section
     min_samples: int = 200  # fewer new samples than this: wait for more data
     holdout_fraction: float = 0.2  # share of D_i held out for the gate (time blocks)
-    holdout_block: float = 2.0  # holdout block length [s]
+    # holdout block length [s]; with the gate at most the time min_samples span at 100 Hz. A stretch that
+    # holds fewer than two blocks (one of hardly more than min_samples, or with sensor gaps) is a
+    # rejection, "skipped"
+    holdout_block: float = 2.0
     memory_fraction: float = 0.1  # "lll": share of each execution added to the memory at random
     eta_D: float | None = None  # eq. (13) screening threshold (None: knowledge.default_thresholds)
     eta_M: float | None = None  # eq. (18) memory threshold
@@ -130,6 +133,15 @@ class LifelongConfig:
             raise ValueError("update 'best' needs the gate (use_gate=True): the gate chooses the candidate")
         if not 0.0 <= self.holdout_fraction < 1.0:
             raise ValueError(f"holdout_fraction must be in [0, 1), got {self.holdout_fraction}")
+        if not self.holdout_block > 0:
+            raise ValueError(f"holdout_block must be > 0 s, got {self.holdout_block}")
+        shortest = self.min_samples / DEFAULT_RATE  # [s]: the least driving an update runs on
+        if self.use_gate and self.holdout_fraction > 0 and self.holdout_block > shortest:
+            raise ValueError(
+                f"holdout_block {self.holdout_block:g} s is longer than the shortest stretch an update runs "
+                f"on (min_samples {self.min_samples} at {DEFAULT_RATE:g} Hz: {shortest:g} s), which then "
+                "holds no two blocks for the gate's held-out split: lower holdout_block or raise min_samples"
+            )
         from llpl.learn.knowledge import EVALUATORS
 
         if self.evaluate not in EVALUATORS:
@@ -159,7 +171,12 @@ def _memory_cls():
 
 
 class Updater:
-    """Lines 9-12 of Algorithm 1 for one lineage: the incumbent policy, the memory M, the store."""
+    """Lines 9-12 of Algorithm 1 for one lineage: the incumbent policy, the memory M, the store.
+
+    With a store, what the lineage fixed or gathered before is read back from it, so a restarted loop goes
+    on as the first one would have (`_from_store`): eta_D and eta_M, the road's verdicts, and for "il" the
+    initial policy (the lineage's first version) and what was driven (the stored data of every accepted
+    update; a rejected update's data are not stored, so a restart retrains without them)."""
 
     def __init__(
         self,
@@ -170,6 +187,7 @@ class Updater:
         store=None,
         demo: Samples | None = None,
         closed_loop=None,
+        closed_loop_for=None,
     ):
         self.config = config
         self.policy = policy
@@ -180,9 +198,11 @@ class Updater:
         self.demo = demo  # needed by "il" (retraining on all data)
         self.initial = policy.copy()  # "il" retrains from its weights
         self.driven: list[Samples] = []  # everything driven so far ("il")
-        # optional closed-loop check for the gate: closed_loop(candidate, incumbent) -> (ok, details)
+        # optional closed-loop check for the gate: closed_loop(candidate, incumbent) -> (ok, details); or
+        # closed_loop_for(drive) -> such a check of the stretch an update's data were driven on (its
+        # `data.meta["drive"]`, None when they carry none), built once per update (`evolve`)
         self.closed_loop = closed_loop
-        self.history: list[dict] = []
+        self.closed_loop_for = closed_loop_for
         self._lock = threading.Lock()  # one update at a time
         self._thresholds: tuple[float, float] | None = None  # fixed for the lineage once computed
         # the road's verdict (`_road`): the last accepted update's stretch, drive and parent, and the model's
@@ -190,7 +210,23 @@ class Updater:
         self._accepted: dict | None = None
         self._optimism: list[tuple[dict, float]] = []
         if store is not None:
-            self._road_history()
+            self._from_store()
+
+    def _from_store(self) -> None:
+        """What the store's history fixes for this loop: the thresholds of the lineage's first update that
+        computed them (its record's eta_D and eta_M: computed again from today's memory they differ), the
+        road's verdicts (`_road_history`) and, for "il", its starting point and the data driven so far."""
+        rows = self.store.updates()
+        first = next((u["record"] for u in rows if {"eta_D", "eta_M"} <= set(u["record"] or {})), None)
+        if first is not None:
+            self._thresholds = float(first["eta_D"]), float(first["eta_M"])
+        self._road_history(rows)
+        versions = self.store.versions() if self.config.method == "il" else []
+        if versions:
+            root = versions[0]["id"]  # the lineage's first version, the initial policy
+            data, _ = self.store.load_version(root)
+            self.initial = Policy.from_bytes(data, f"{self.store.path} (version {root})")
+            self.driven = [self.store.data(("update",))]
 
     def _scored(self, memory):
         """The memory with EVAL (`config.evaluate`) of every sample: what a store holds is each sample's
@@ -255,13 +291,18 @@ class Updater:
         norm = incumbent.normaliser
         if "nonfinite" in data.meta:  # steps the lifelong loop left out for a non-finite sensor value
             record["nonfinite"] = int(data.meta["nonfinite"])
+        memory = self.memory
         # held-out blocks for the gate; the candidate trains on the rest
         if c.holdout_fraction > 0 and c.use_gate:
-            tr, ho = self._blocks(data.t)
+            try:
+                tr, ho = self._blocks(data.t)
+            except ValueError as e:  # too short a stretch to hold some of it out: nothing to judge it on
+                record.update({"screened": 0, "kept": 0, "heldout": 0})
+                reason = f"update skipped: {len(data)} samples, {e} (holdout_block)"
+                return self._refused(record, memory, t0, reason, "skipped")
         else:
             tr, ho = np.arange(len(data)), np.zeros(0, dtype=int)
         train, heldout = data.subset(tr), data.subset(ho)
-        memory = self.memory
         if c.method == "llpl":
             eta_d, eta_m = self.thresholds()
             evaluate = knowledge.EVALUATORS[c.evaluate]
@@ -274,7 +315,7 @@ class Updater:
             record.update({"eta_D": eta_d, "eta_M": eta_m, "memory_update": _jsonable(mem_stats)})
         elif c.method == "lll":
             kept = train
-            extra = knowledge.random_memory(train, c.memory_fraction, self.rng)
+            extra = knowledge.initial_memory(train, fraction=c.memory_fraction, rng=self.rng)
             new_memory = _memory_cls().concat([memory, extra])
         else:  # "il": offline retraining on the demonstration plus all data driven so far
             kept = train
@@ -292,20 +333,17 @@ class Updater:
                 "candidate_memory_size": len(new_memory.delta),  # M_i if the gate accepts
             }
         )
-        screening = time.perf_counter() - t0
         if not len(kept):  # a familiar stretch: the knowledge evaluation kept none of it, nothing to train on
             reason = (f"the knowledge evaluation kept none of the {len(train)} samples: the memory holds "
                       "them, or better ones (eq. 13)")  # fmt: skip
-            record.update({"train_seconds": screening, "accepted": False, "memory_size": len(memory.delta),
-                           "gate_reasons": [reason], "rejected_by": "nothing_kept", "gate": {}})  # fmt: skip
-            if self.store is not None:
-                self.store.record_rejection(record)
-            record["seconds"], record["version"] = time.perf_counter() - t0, None
-            self.history.append(record)
-            return UpdateResult(False, None, self.policy, record)
-        # one candidate per update ("best": A-GEM's and rehearsal's), each trained and judged on its own
+            return self._refused(record, memory, t0, reason, "nothing_kept")
+        screening = time.perf_counter() - t0
+        # one candidate per update ("best": A-GEM's and rehearsal's), each trained and judged on its own,
+        # the closed-loop check built once for both (each policy drives it once)
         margin = self.road_margin(drive)
-        tried = [self._candidate(how, incumbent, kept, memory, heldout, margin) for how in self._updates()]
+        check = self.closed_loop_for(drive) if self.closed_loop_for is not None else self.closed_loop
+        tried = [self._candidate(how, incumbent, kept, memory, heldout, margin, check)
+                 for how in self._updates()]  # fmt: skip
         passed = [t for t in tried if t["accepted"]]
         chosen = min(passed, key=_merit) if passed else tried[0]
         candidate, fit, accepted = chosen["policy"], chosen["fit"], chosen["accepted"]
@@ -335,7 +373,7 @@ class Updater:
             try:
                 version = self.store.commit_update(
                     candidate.to_bytes(), candidate.meta, new_memory, kept, record,
-                    parent=incumbent.meta.get("version"),
+                    metrics=_version_metrics(chosen["gate"]), parent=incumbent.meta.get("version"),
                 )  # fmt: skip
                 candidate.meta["version"] = version
             except IncumbentChanged as e:  # the operator's choice wins: continue from the store's incumbent
@@ -355,8 +393,18 @@ class Updater:
             self.store.record_rejection(record)
         record["seconds"] = time.perf_counter() - t0
         record["version"] = version
-        self.history.append(record)
         return UpdateResult(accepted, version, self.policy, record)
+
+    def _refused(self, record: dict, memory, t0: float, reason: str, rejected_by: str) -> UpdateResult:
+        """An update refused before any candidate was trained (nothing kept, or too short to judge): a
+        rejection like the gate's, with the record's fields every update has, in the store's history too."""
+        record.update({"train_seconds": time.perf_counter() - t0, "accepted": False,
+                       "memory_size": len(memory.delta), "gate_reasons": [reason], "rejected_by": rejected_by,
+                       "gate": {}})  # fmt: skip
+        if self.store is not None:
+            self.store.record_rejection(record)
+        record["seconds"], record["version"] = time.perf_counter() - t0, None
+        return UpdateResult(False, None, self.policy, record)
 
     def _road(self, drive: dict | None) -> dict | None:
         """The road's verdict on the version in force, from the drive that just ended (`drive`, as
@@ -367,7 +415,8 @@ class Updater:
         too, unless an operator has chosen another incumbent meanwhile), and the ratio of the road's change
         to the gate's re-drive's (the model's optimism on the stretch) is kept for `road_margin`. The drive's
         data are still learned from: they are the vehicle's true inverse dynamics, whichever policy steered.
-        None when there was nothing to judge.
+        A version the road keeps has the verdict added to its metrics in the store ("road"), so that it is
+        judged once, after a restart too. None when there was nothing to judge.
 
         Only the direct case is judged: a version whose next drive is of another stretch (a road's next
         section) is not compared later, since a rollback then would undo the updates of the stretches between.
@@ -382,6 +431,10 @@ class Updater:
                "change": 100.0 * (ratio - 1.0), "model_change": None if last["model"] is None
                else 100.0 * (last["model"] - 1.0), "rolled_back": False}  # fmt: skip
         if not ratio > 1.0 + self.config.road_tol:
+            # kept: in its metrics, so that a restarted loop does not judge it again (`_road_history`)
+            if self.store is not None and out["version"] is not None:
+                verdict = {k: out[k] for k in ("before", "after", "change", "model_change")}
+                self.store.add_metrics(out["version"], {"road": verdict})
             return out
         stretch = {"path": drive["path"], "s": list(drive["s"])}
         factor = ratio / last["model"] if last["model"] is not None else None
@@ -402,11 +455,11 @@ class Updater:
         return out | {"rolled_back": True, "reason": reason, "to": parent.meta.get("version"),
                       "baseline": last["baseline"]}  # fmt: skip
 
-    def _road_history(self) -> None:
-        """What the road's verdict knows, from the store's history: the factors of its rollbacks and, when
-        the last row is the accepted update that made the incumbent, its baseline (so the loop's next drive
-        is judged after a restart too)."""
-        rows = self.store.updates()
+    def _road_history(self, rows: list[dict]) -> None:
+        """What the road's verdict knows, from the store's history (`rows`, `KnowledgeStore.updates`): the
+        factors of its rollbacks and, when the last row is the accepted update that made the incumbent and
+        the road has not judged that version yet (its metrics have no "road"), its baseline (so the loop's
+        next drive is judged after a restart too, and a version the road kept is not judged again)."""
         for u in rows:
             rec = u["record"] or {}
             if u["kind"] == "rollback" and rec.get("factor") is not None and rec.get("stretch"):
@@ -414,10 +467,14 @@ class Updater:
         last = rows[-1] if rows else None
         rec = (last or {}).get("record") or {}
         if (last and last["kind"] == "update" and last["decision"] == "accepted" and rec.get("baseline")
-                and last["version"] == self.policy.meta.get("version")):  # fmt: skip
+                and last["version"] == self.policy.meta.get("version")
+                and "road" not in self._stored_metrics(last["version"])):  # fmt: skip
             model = _loop_ratio(rec.get("gate") or {})
             self._accepted = {"baseline": rec["baseline"], "policy": self.policy, "parent": None,
                               "parent_version": last["parent"], "model": model}  # fmt: skip
+
+    def _stored_metrics(self, version: int) -> dict:
+        return next((v["metrics"] for v in self.store.versions() if v["id"] == version), {})
 
     def road_margin(self, drive: dict | None) -> float:
         """The model's optimism the road has shown on the stretch of `drive` (1: none seen): the largest
@@ -441,10 +498,11 @@ class Updater:
         return ("agem", "rehearsal") if self.config.update == "best" else (self.config.update,)
 
     def _candidate(
-        self, how: str, incumbent: Policy, kept: Samples, memory, heldout: Samples, margin: float = 1.0
-    ) -> dict:
+        self, how: str, incumbent: Policy, kept: Samples, memory, heldout: Samples, margin: float = 1.0,
+        check=None,
+    ) -> dict:  # fmt: skip
         """Train one candidate from the incumbent (`how`: agem | rehearsal | il) and put it to the gate
-        (`margin`: the road's, `road_margin`)."""
+        (`margin`: the road's, `road_margin`; `check`: the update's closed-loop check, or None)."""
         c, t0 = self.config, time.perf_counter()
         if how == "il":  # offline retraining from the initial policy's weights on all data
             everything = Samples.concat(([self.demo] if self.demo is not None else []) + self.driven)
@@ -470,7 +528,7 @@ class Updater:
             reasons = [f"no A-GEM epoch improved the validation blocks of the new data (MSE "
                        f"{fit['val_mse'][0]:.4g} rad^2 unchanged) within the memory bound"]  # fmt: skip
         else:  # the gate judges on the memory the candidate was constrained by, M_{i-1} (see learn.gate)
-            d = self._gate(candidate, incumbent, heldout, memory, margin)
+            d = self._gate(candidate, incumbent, heldout, memory, margin, check)
             accepted, reasons, gate, rejected_by = d.accepted, list(d.reasons), d.stats, d.rejected_by
         return {"update": how, "policy": candidate, "fit": fit, "train_seconds": seconds, "gate": gate,
                 "accepted": accepted, "reasons": reasons, "rejected_by": rejected_by}  # fmt: skip
@@ -516,15 +574,16 @@ class Updater:
             t, ILConfig(val_fraction=c.holdout_fraction, block=c.holdout_block), self.generator
         )
 
-    def _gate(self, candidate: Policy, incumbent: Policy, heldout: Samples, memory, margin: float = 1.0):
+    def _gate(self, candidate: Policy, incumbent: Policy, heldout: Samples, memory, margin: float = 1.0,
+              check=None):  # fmt: skip
         if not self.config.use_gate:
             return GateDecision(True, ())
 
         closed = None
-        if self.closed_loop is not None:  # run lazily: the gate calls it only after the offline checks pass
+        if check is not None:  # run lazily: the gate calls it only after the offline checks pass
 
             def closed():
-                return _with_margin(*self.closed_loop(candidate, incumbent), margin)
+                return _with_margin(*check(candidate, incumbent), margin)
 
         return evaluate_gate(
             candidate.predict, incumbent.predict, heldout, memory, incumbent.steer_max,
@@ -575,6 +634,21 @@ def _loop_ratio(gate: dict) -> float | None:
     c = _loop_lateral(gate)
     i = gate["closed_loop"]["incumbent"]["lateral_mean_abs"] if c is not None else 0.0
     return c / i if c and i > 0 else None
+
+
+def _version_metrics(gate: dict) -> dict:
+    """What the store keeps with an accepted version (`KnowledgeStore.commit_update`), from its gate's
+    stats: the MSE [rad^2] on the held-out data and on the memory of it and of its parent, and mean |e_lat|
+    [m] of both in the closed-loop re-drive; only what the gate measured ({} without the gate)."""
+    out = {}
+    for name, key in (("held-out", "heldout_mse"), ("memory", "memory_mse")):
+        if name in gate:
+            out[key], out[key + "_parent"] = gate[name]["mse_candidate"], gate[name]["mse_incumbent"]
+    loop = gate.get("closed_loop")
+    if isinstance(loop, dict) and "candidate" in loop:
+        out["closed_loop_lateral"] = loop["candidate"]["lateral_mean_abs"]
+        out["closed_loop_lateral_parent"] = loop["incumbent"]["lateral_mean_abs"]
+    return out
 
 
 def _merit(tried: dict) -> float:
@@ -766,11 +840,18 @@ class LifelongController:
 
     def judge(self) -> dict | None:
         """The road's verdict (`Updater.judge`) on the drive collected since the last update, instead of an
-        update on it: how a run ends. The buffer is dropped; after a rollback the parent steers."""
+        update on it: how a run ends. The buffer is dropped; after a rollback the parent steers. A verdict
+        that fails (the store's rollback on a full disk) is handled as `_run` handles a failed update: it
+        is warned about and returned with its error ({"rolled_back": False, "error": ...}), the version in
+        force steering on."""
         self.join()
         drive = self.recorder.drive()
         self.recorder.clear()
-        road = self.updater.judge(drive)
+        try:
+            road = self.updater.judge(drive)
+        except Exception as e:
+            warnings.warn(f"the road's verdict failed, the policy in force stays: {e!r}", RuntimeWarning, 2)
+            road = {"rolled_back": False, "error": f"the road's verdict failed: {e!r}"}
         if self.updater.policy is not self.controller.policy:
             self.controller.set_policy(self.updater.policy)
         return road
@@ -840,8 +921,9 @@ def new_lineage(
     memory_fraction: float = 0.1,
     rng: np.random.Generator | None = None,
 ):
-    """Algorithm 1 lines 1-2 on disk: a knowledge store in `folder` whose first version is `policy`, with M
-    initialised by a random `memory_fraction` of the demonstration. Returns the open store."""
+    """Algorithm 1 lines 1-2 on disk: a knowledge store in `folder` whose first version is `policy` (with
+    its imitation's validation as its metrics), with M initialised by a random `memory_fraction` of the
+    demonstration. Returns the open store."""
     from llpl.learn.knowledge import initial_memory
     from llpl.learn.store import KnowledgeStore
 
@@ -849,7 +931,14 @@ def new_lineage(
     memory = initial_memory(demo, fraction=memory_fraction, rng=rng)
     store = KnowledgeStore(folder, create=True)
     meta = {**policy.meta, "settings": policy.settings(), "version": None}
-    version = store.init_lineage(policy.to_bytes(), meta, memory, demo)
+    il = policy.meta.get("il") or {}  # what `train_il` measured, as the first version's metrics
+    metrics = {k: il[k] for k in ("val_mse", "val_rmse", "train_mse", "train_samples", "val_samples",
+                                  "epochs", "best_epoch") if k in il}  # fmt: skip
+    try:
+        version = store.init_lineage(policy.to_bytes(), meta, memory, demo, metrics)
+    except BaseException:
+        store.close()
+        raise
     policy.meta["version"] = version
     return store
 
@@ -900,9 +989,9 @@ def closed_loop_check(
     s_start=0.0, s_end=None, target: TargetConfig = TargetConfig(), model: str = GATE_MODEL,
 ):  # fmt: skip
     """A gate check: candidate and incumbent drive `path` from s_start to s_end (short: the stretch just
-    driven); the candidate passes if it does not lose the path or leave the lane where the incumbent did
-    not, and its mean |e_lat| is at most (1 + tol) * incumbent's + abs_tol [m]. A policy's drive is
-    computed once (the simulation is deterministic).
+    driven; `evolve` builds one per stretch, `redrive_stretch`); the candidate passes if it does not lose the
+    path or leave the lane where the incumbent did not, and its mean |e_lat| is at most (1 + tol) *
+    incumbent's + abs_tol [m]. A policy's drive is computed once (the simulation is deterministic).
 
     The drives simulate `model` (default GATE_MODEL, the single-track model), with `sim_config`'s actuator,
     sensors and step otherwise: a model of the vehicle, as a real vehicle's gate has, not the plant. With
@@ -959,6 +1048,17 @@ def closed_loop_check(
     return check
 
 
+def redrive_stretch(path, drive: dict | None) -> tuple[float, float | None]:
+    """(s_start, s_end) [m] of the closed-loop re-drive of an update's data: the stretch they were driven on
+    (`ObservationRecorder.drive`), from the path's start when it began within STRETCH_TOL of it and to its
+    end when it ended within STRETCH_TOL of that (so a whole drive is re-driven as the drive itself was:
+    the recorder's first and last positions lie a step inside it); the whole path without a drive."""
+    if not drive:
+        return 0.0, None
+    s0, s1 = drive["s"]
+    return (0.0 if s0 <= STRETCH_TOL else s0), (None if s1 >= path.length - STRETCH_TOL else s1)
+
+
 def evolve(
     policy: Policy,
     path,
@@ -988,12 +1088,19 @@ def evolve(
     if memory is None:
         raise ValueError("evolve needs an episodic memory: a knowledge store or an explicit Memory")
     lifelong = replace(lifelong, update_at_sections=config.update_every == "section")
-    check = None
-    if config.closed_loop:
-        tol, abs_tol = config.closed_loop_tol, config.closed_loop_abs
-        check = closed_loop_check(path, vehicle, sim_config, seed, tol, abs_tol, target=config.target,
-                                  model=config.gate_model)  # fmt: skip
-    updater = Updater(policy, memory, lifelong, generator, store, demo, check)
+    checks = None
+    if config.closed_loop:  # each update's check re-drives the stretch its data were driven on
+        built: dict[tuple, object] = {}  # one check per stretch: a policy drives a stretch once
+
+        def checks(drive):
+            span = redrive_stretch(path, drive)
+            if span not in built:
+                tol, abs_tol = config.closed_loop_tol, config.closed_loop_abs
+                built[span] = closed_loop_check(path, vehicle, sim_config, seed, tol, abs_tol, *span,
+                                                config.target, config.gate_model)  # fmt: skip
+            return built[span]
+
+    updater = Updater(policy, memory, lifelong, generator, store, demo, closed_loop_for=checks)
     ctrl = LifelongController(PolicyController(policy, vehicle, target=config.target), updater)
     results, logs = [], []
     summary = {

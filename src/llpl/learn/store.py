@@ -2,9 +2,13 @@
 
 It holds everything a lineage has learned, so that a vehicle can be trusted with updates:
 - every policy version: weights (safetensors bytes, opaque here), their sha256, the normaliser and settings
-  (JSON), parent, time, metrics, status (incumbent / accepted / rejected / rolled-back);
+  (JSON), parent, time, metrics (what its update's gate measured, or its training's; the road's verdict on
+  it once it has driven: `add_metrics`), status (incumbent / accepted / rolled-back; the schema also
+  admits 'rejected', which this code no longer writes: a rejection is a history row, its candidate is not
+  kept);
 - the episodic memory M (eq. 16-20): every sample with its row id and the version that added it;
-- the data each version learned from (float32 blobs, one row per update; the demonstration at init);
+- the data each version learned from (float32 blobs, one row per accepted update; the demonstration at
+  init);
 - the update history: screened, kept, memory size, update time, gate decision and reasons.
 
 Durability: WAL journal, synchronous=FULL, and one update is ONE transaction (`commit_update`): the new
@@ -20,6 +24,9 @@ version v is what v and its ancestors added minus what they removed, so `rollbac
 one SQL row per sample: Python's sqlite3 needs ~0.5 s to fetch 50k rows, the blobs take milliseconds
 (measured), and an update must stay well under 1 s.
 
+Every blob read back is checked as it was on write (length, and finite values): a damaged one is a
+StoreError that names the store, the table, the version and the column, never a numpy error.
+
 Memory.ids link a Memory to rows of this store: `memory()` returns them, the knowledge functions keep them
 for surviving samples and give -1 to new ones, and `commit_update` writes only the difference. A Memory built
 by hand (ids -1) replaces the whole memory.
@@ -30,7 +37,9 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shutil
 import sqlite3
+import tempfile
 import threading
 import time
 from contextlib import contextmanager
@@ -145,10 +154,19 @@ class KnowledgeStore:
 
     def __init__(self, folder, create: bool = False, readonly: bool = False):
         """`readonly`: to inspect, load or export (`llpl policy list|show|export`, a store as a controller);
-        any write is refused. It also opens a store on a read-only file system, as it was last closed."""
+        any write is refused. It also opens a store on a read-only file system, with every committed update:
+        one still in the write-ahead log (a writer that stopped before SQLite's checkpoint) is read from a
+        private copy of the database and its log (`_copy`), since SQLite can read that log only where it
+        can write next to it.
+
+        `create`: a store with no tables yet (a start cut short before its schema was committed) is
+        started afresh; one with a schema but no version takes `init_lineage` (`holds_lineage` says no)."""
         self.folder = FsPath(folder)
         self.path = self.folder / DB_NAME
         self._lock = threading.RLock()
+        self._conn = None
+        # the private copy a read-only store with a write-ahead log is read from (`_private_copy`)
+        self._copy: FsPath | None = None
         if create and readonly:
             raise ValueError("a store cannot be created read-only")
         if create:
@@ -175,10 +193,15 @@ class KnowledgeStore:
                 f"knowledge store folder {self.folder} is read-only: a store needs write access to the "
                 f"folder (SQLite keeps its write-ahead log {DB_NAME}-wal next to the database)"
             )
-        fresh = create and (not self.path.exists() or self.path.stat().st_size == 0)
+        source = self.path
+        wal = self.folder / (DB_NAME + "-wal")
+        if readonly and not writable and wal.exists() and wal.stat().st_size > 0:
+            source = self._private_copy(wal)
         # read-only: mode=ro, and where nobody can write also immutable (SQLite's WAL readers would otherwise
-        # need to create the -shm file next to the database)
-        target = f"{self.path.resolve().as_uri()}?mode=ro" + ("" if writable else "&immutable=1")
+        # need to create the -shm file next to the database; immutable ignores the -wal file, which is why
+        # a non-empty one is read from a copy instead)
+        immutable = not writable and self._copy is None
+        target = f"{source.resolve().as_uri()}?mode=ro" + ("&immutable=1" if immutable else "")
         mode = "wal"
         try:
             self._conn = sqlite3.connect(target if readonly else self.path, uri=readonly, timeout=30.0,
@@ -187,7 +210,8 @@ class KnowledgeStore:
                 mode = self._conn.execute("PRAGMA journal_mode=WAL").fetchone()[0]
                 self._conn.execute("PRAGMA synchronous=FULL")
                 self._conn.execute("PRAGMA foreign_keys=ON")
-            if fresh:
+            # no table at all: nothing was committed to it (a start cut short), so it is started afresh
+            if create and not self._conn.execute("SELECT COUNT(*) FROM sqlite_master").fetchone()[0]:
                 self._create_schema()
             self._check_format()
         except sqlite3.DatabaseError as e:
@@ -195,6 +219,9 @@ class KnowledgeStore:
             raise StoreError(
                 f"{self.path} is not a readable knowledge store (corrupt or not a database): {e}"
             ) from e
+        except BaseException:
+            self._close_quietly()
+            raise
         if mode.lower() != "wal":
             self._close_quietly()
             raise StoreError(f"{self.path}: the file system does not support SQLite's WAL mode (got {mode})")
@@ -207,6 +234,22 @@ class KnowledgeStore:
         if target != root and root not in target.parents:
             raise StoreError(f"{p} resolves to {target}, outside the knowledge store folder {root}")
 
+    def _private_copy(self, wal: FsPath) -> FsPath:
+        """The database and its write-ahead log copied into a temporary folder (removed on close), where
+        SQLite can read the log: the store's folder cannot be written, and opened `immutable` SQLite would
+        ignore the log and with it every update committed since the last checkpoint."""
+        self._copy = FsPath(tempfile.mkdtemp(prefix="llpl-store-"))
+        try:
+            shutil.copyfile(self.path, self._copy / DB_NAME)
+            shutil.copyfile(wal, self._copy / wal.name)
+        except OSError as e:
+            self._close_quietly()
+            raise StoreError(
+                f"{self.path} is read-only and its write-ahead log {wal.name} holds committed updates; "
+                f"copying both to read them failed ({e.strerror}): nothing was opened"
+            ) from e
+        return self._copy / DB_NAME
+
     def _close_quietly(self) -> None:
         conn = getattr(self, "_conn", None)
         if conn is not None:
@@ -215,6 +258,9 @@ class KnowledgeStore:
             except sqlite3.Error:
                 pass
             self._conn = None
+        if getattr(self, "_copy", None) is not None:
+            shutil.rmtree(self._copy, ignore_errors=True)
+            self._copy = None
 
     def close(self) -> None:
         with self._lock:
@@ -237,6 +283,11 @@ class KnowledgeStore:
             )
 
     def _check_format(self) -> None:
+        if not self._conn.execute("SELECT COUNT(*) FROM sqlite_master").fetchone()[0]:
+            raise StoreError(
+                f"{self.path} holds no knowledge store yet (an empty database: its start was cut short); "
+                "`llpl train --store` or KnowledgeStore(folder, create=True) starts one in it"
+            )
         try:
             rows = dict(self._conn.execute("SELECT key, value FROM meta").fetchall())
         except sqlite3.OperationalError as e:
@@ -349,7 +400,9 @@ class KnowledgeStore:
             f"SELECT {cols} FROM memory_added WHERE version IN ({q}) ORDER BY version", anc
         ).fetchall()
         rem = c.execute(f"SELECT version, n, ids FROM memory_removed WHERE version IN ({q})", anc).fetchall()
-        removed = [self._blob(b, np.int64, (n,), f"memory_removed of version {v}") for v, n, b in rem]
+        removed = [
+            self._blob(b, np.int64, (n,), f"memory_removed of version {v}, column ids") for v, n, b in rem
+        ]
         ids = np.concatenate(
             [np.arange(r[1], r[1] + r[2], dtype=np.int64) for r in segs] or [np.zeros(0, np.int64)]
         )
@@ -357,21 +410,35 @@ class KnowledgeStore:
         keep = ~_member(np.sort(np.concatenate(removed)), ids) if removed else np.ones(len(ids), dtype=bool)
         if not values:
             return ids[keep], ver[keep]
-        what = "memory_added of version {}"
-        s = [self._blob(r[4], np.float64, (r[2], r[3]), what.format(r[0])) for r in segs]
-        d = [self._blob(r[5], np.float64, (r[2],), what.format(r[0])) for r in segs]
-        sc = [self._blob(r[6], np.float64, (r[2],), what.format(r[0])) for r in segs]
+        what = "memory_added of version {}, column {}"
+        s = [self._blob(r[4], np.float64, (r[2], r[3]), what.format(r[0], "s")) for r in segs]
+        d = [self._blob(r[5], np.float64, (r[2],), what.format(r[0], "delta")) for r in segs]
+        sc = [self._blob(r[6], np.float64, (r[2],), what.format(r[0], "score")) for r in segs]
         dim = segs[0][3] if segs else len(FEATURES)
         s = np.concatenate(s) if s else np.zeros((0, dim))
         d = np.concatenate(d) if d else np.zeros(0)
         sc = np.concatenate(sc) if sc else np.zeros(0)
         return ids[keep], ver[keep], s[keep], d[keep], sc[keep]
 
-    def _blob(self, b: bytes, dtype, shape: tuple, what: str) -> np.ndarray:
+    def _blob(self, b, dtype, shape: tuple, what: str) -> np.ndarray:
+        """A stored array, checked as it was on write: whole values, the shape its row names and (floats)
+        every value finite; else a StoreError naming `what` (table, version, column)."""
+        size = np.dtype(dtype).itemsize
+        if not isinstance(b, bytes) or len(b) % size:
+            got = f"{len(b)} bytes" if isinstance(b, bytes) else f"a {type(b).__name__}, not a blob"
+            raise StoreError(
+                f"{self.path}: {what} is {got}, not whole {size}-byte values: the store is corrupt"
+            )
         a = np.frombuffer(b, dtype=dtype)
         if a.size != int(np.prod(shape)):
             raise StoreError(
                 f"{self.path}: {what} holds {a.size} values, expected {shape}: the store is corrupt"
+            )
+        bad = ~np.isfinite(a) if a.dtype.kind == "f" else None
+        if bad is not None and bad.any():
+            raise StoreError(
+                f"{self.path}: {what} holds {int(bad.sum())} non-finite values (the first at value "
+                f"{int(np.argmax(bad))}), which no write stores: the store is corrupt"
             )
         return a.reshape(shape)
 
@@ -431,6 +498,9 @@ class KnowledgeStore:
         t = np.ascontiguousarray(np.asarray(samples.t, dtype=np.float64).reshape(-1))
         if s.ndim != 2 or not (len(s) == len(d) == len(t)):
             raise StoreError(f"data samples: s {s.shape}, delta {d.shape} and t {t.shape} do not match")
+        bad = ~(np.isfinite(s).all(axis=1) & np.isfinite(d) & np.isfinite(t))
+        if bad.any():  # as the memory's (`_insert_memory`): a reader refuses what is not finite
+            raise StoreError(f"data sample {int(np.flatnonzero(bad)[0])} is not finite; nothing written")
         c.execute(
             "INSERT INTO data (update_id, version, kind, n, dim, s, delta, t, meta) "
             "VALUES (?,?,?,?,?,?,?,?,?)",
@@ -473,7 +543,8 @@ class KnowledgeStore:
     def init_lineage(
         self, policy_bytes: bytes, meta: dict, memory: Memory, demo_samples: Samples | None, metrics=None
     ) -> int:
-        """The lineage's first version (incumbent), its initial memory and its demonstration data."""
+        """The lineage's first version (incumbent), its initial memory and its demonstration data; `metrics`:
+        what its training measured (`new_lineage`: the imitation's validation)."""
         with self._lock, self._txn() as c:
             if c.execute("SELECT COUNT(*) FROM versions").fetchone()[0]:
                 raise StoreError(f"{self.path} already holds a lineage; open it instead of initialising it")
@@ -496,7 +567,8 @@ class KnowledgeStore:
         parent: int | None = None,
     ) -> int:
         """One accepted update, ONE transaction: the candidate becomes incumbent (the old one 'accepted'),
-        the memory becomes `new_memory`, the data it learned from and the history row are written. On success
+        the memory becomes `new_memory`, the data it learned from and the history row are written, the
+        version with `metrics` (what its gate measured, `Updater`). On success
         new_memory.ids / .version of the new rows are filled in. `parent`: the version the candidate was
         trained from; when the incumbent is another by now, `IncumbentChanged` and nothing is written (the
         candidate and its memory belong to a lineage the operator has left)."""
@@ -509,45 +581,36 @@ class KnowledgeStore:
                 )
             parent = incumbent
             c.execute("UPDATE versions SET status = 'accepted' WHERE id = ?", (parent,))
-            vid = self._insert_version(
-                c, parent, "incumbent", candidate_bytes, meta, metrics or record.get("metrics")
-            )
+            vid = self._insert_version(c, parent, "incumbent", candidate_bytes, meta, metrics)
             pos, row_ids = self._write_memory(c, vid, parent, new_memory)
             uid = self._write_history(c, "update", vid, parent, "accepted", record, len(new_memory))
             self._write_data(c, uid, vid, "update", data_samples)
         self._adopt(new_memory, pos, row_ids, vid)
         return vid
 
-    def record_rejection(
-        self,
-        record: dict,
-        candidate_bytes: bytes | None = None,
-        meta: dict | None = None,
-        data_samples: Samples | None = None,
-    ) -> int:
-        """A rejected update: the incumbent and the memory stay; the history row (with record["reasons"]),
-        and optionally the rejected candidate (status 'rejected') and the data, are kept. Returns its id."""
+    def record_rejection(self, record: dict) -> int:
+        """A rejected update: the incumbent and the memory stay; only its history row (with its reasons,
+        record["gate_reasons"] or ["reasons"]) is written. Returns its id."""
         with self._lock, self._txn() as c:
             parent = self._incumbent_id(c)
-            vid = None
-            if candidate_bytes is not None:
-                vid = self._insert_version(
-                    c, parent, "rejected", candidate_bytes, meta or {}, record.get("metrics")
-                )
             size = len(self._live(c, parent, values=False)[0])
-            uid = self._write_history(c, "rejection", vid, parent, "rejected", record, size)
-            self._write_data(c, uid, vid, "rejected", data_samples)
+            uid = self._write_history(c, "rejection", None, parent, "rejected", record, size)
         return uid
 
     def rollback(self, version_id: int, reason: str = "", details: dict | None = None) -> int:
         """Make an earlier version incumbent again, with the memory it had; the current incumbent becomes
-        'rolled-back'. Recorded in the history (with `details` in its record). Returns version_id."""
+        'rolled-back'. Recorded in the history (with `details` in its record). Returns version_id. Its
+        weights are checked against their sha256 in the same transaction: a version that would not load is
+        refused, and nothing changes."""
         with self._lock, self._txn() as c:
-            row = c.execute("SELECT status FROM versions WHERE id = ?", (int(version_id),)).fetchone()
+            row = c.execute(
+                "SELECT status, weights, sha256 FROM versions WHERE id = ?", (int(version_id),)
+            ).fetchone()
             if row is None:
                 raise StoreError(f"{self.path}: no policy version {version_id}")
-            if row[0] == "rejected":
+            if row[0] == "rejected":  # a status only older stores hold (the schema admits it)
                 raise StoreError(f"version {version_id} was rejected by the gate and cannot become incumbent")
+            self._checked(version_id, row[1], row[2], "cannot roll back to it; nothing was changed")
             current = self._incumbent_id(c)
             if current == version_id:
                 return version_id
@@ -566,14 +629,18 @@ class KnowledgeStore:
         if not rows:
             raise StoreError(f"{self.path}: no policy version {version_id}")
         weights, sha, meta = rows[0]
-        weights = bytes(weights)
+        weights = self._checked(version_id, weights, sha, "roll back to another version")
+        return weights, self._loads(meta, "versions", version_id, "meta")
+
+    def _checked(self, version_id: int, weights, sha: str, then: str) -> bytes:
+        """A version's weights, checked against their sha256 (a StoreError ending with `then`)."""
+        weights = bytes(weights) if isinstance(weights, bytes | bytearray | memoryview) else b""
         if _sha256(weights) != sha:
             raise StoreError(
-                f"{self.path}: the weights of version {version_id} do not match their sha256 "
-                f"(stored {sha[:12]}..., actual {_sha256(weights)[:12]}...): "
-                "the store is corrupt; roll back to another version"
+                f"{self.path}: the weights of version {version_id} do not match their sha256 (stored "
+                f"{str(sha)[:12]}..., actual {_sha256(weights)[:12]}...): the store is corrupt; {then}"
             )
-        return weights, self._loads(meta, "versions", version_id, "meta")
+        return weights
 
     def _loads(self, text, table: str, row, column: str):
         """A JSON column, or a StoreError that says where it is damaged."""
@@ -633,20 +700,41 @@ class KnowledgeStore:
         return out
 
     def data(self, kinds: tuple[str, ...] = ("demo", "update")) -> Samples:
-        """All learned-from samples of the given kinds, in the order they were stored (e.g. for the offline
-        IL comparison scheme, which retrains on everything)."""
+        """All learned-from samples of the given kinds (demo: the demonstration, update: each accepted
+        update's), in the order they were stored (e.g. for the offline IL comparison scheme, which retrains
+        on everything); each blob checked (`_blob`)."""
         with self._lock:
             rows = self._read(
-                f"SELECT n, dim, s, delta, t FROM data WHERE kind IN ({','.join('?' * len(kinds))}) "
-                "ORDER BY id",
+                f"SELECT id, version, kind, n, dim, s, delta, t FROM data "
+                f"WHERE kind IN ({','.join('?' * len(kinds))}) ORDER BY id",
                 tuple(kinds),
             )
-        parts = [
-            Samples(
-                np.frombuffer(s, dtype=np.float32).reshape(n, dim).astype(float),
-                np.frombuffer(d, dtype=np.float32).astype(float),
-                np.frombuffer(t, dtype=np.float64).copy(),
-            )
-            for n, dim, s, d, t in rows
-        ]
+        parts = []
+        for row, version, kind, n, dim, s, d, t in rows:
+            what = f"data row {row} ({kind} of version {version}), column {{}}"
+            parts.append(Samples(self._blob(s, np.float32, (n, dim), what.format("s")).astype(float),
+                                 self._blob(d, np.float32, (n,), what.format("delta")).astype(float),
+                                 self._blob(t, np.float64, (n,), what.format("t")).copy()))  # fmt: skip
         return Samples.concat(parts)
+
+    def add_metrics(self, version_id: int, metrics: dict) -> None:
+        """Add to a version's metrics what is known only later (the road's verdict once it has driven,
+        `Updater._road`); one transaction, the keys it had stay unless given again."""
+        with self._lock, self._txn() as c:
+            row = c.execute("SELECT metrics FROM versions WHERE id = ?", (int(version_id),)).fetchone()
+            if row is None:
+                raise StoreError(f"{self.path}: no policy version {version_id}")
+            merged = {**self._loads(row[0], "versions", version_id, "metrics"), **metrics}
+            c.execute("UPDATE versions SET metrics = ? WHERE id = ?", (_json(merged), int(version_id)))
+
+
+def holds_lineage(folder) -> bool:
+    """Whether `folder` holds a lineage (a knowledge store with a policy version), to refuse before
+    minutes of training rather than after. A store whose start was cut short (no schema yet, or no version)
+    holds none: it is opened as `create=True` opens it, and `init_lineage` starts it. StoreError: a file
+    that is not a knowledge store, or a folder that cannot be written."""
+    path = FsPath(folder) / DB_NAME
+    if not path.exists() or path.stat().st_size == 0:
+        return False
+    with KnowledgeStore(folder, create=True) as store:
+        return bool(store._read("SELECT COUNT(*) FROM versions")[0][0])
