@@ -127,3 +127,23 @@ def test_demonstration_covers_every_cruise_speed_with_both_curvature_signs(demo)
     # steering angles spread, not concentrated: 5 % of the time beyond 0.1 rad, 10 % near straight
     delta = np.abs(tr["delta"])
     assert np.mean(delta > 0.1) > 0.05 and np.mean(delta < 0.02) > 0.1
+
+
+@pytest.mark.parametrize("dt", [0.01, 0.02, 0.05])
+def test_the_reaction_delay_is_sized_from_the_control_period(bmw, dt):
+    """The FIFO counts calls: built for the period it is called at, the first decision (a ramp starts at
+    zero, so the second call's) reaches the hands reaction_delay later at any period."""
+    c = DemonstratorConfig(reaction_delay=0.3, mode_weights=(0, 1, 0, 0, 0))  # only ramps
+    driver = HumanDemonstrator(bmw, np.random.default_rng(0), c, dt=dt)
+    n = round(0.3 / dt)
+    out = [driver(_obs(dt * k)) for k in range(n + 5)]
+    assert out[: n + 1] == [0.0] * (n + 1) and out[n + 1] != 0.0
+
+
+def test_a_demonstrator_called_at_another_period_than_its_own_raises(bmw):
+    driver = HumanDemonstrator(bmw, np.random.default_rng(0), dt=0.01)
+    driver(_obs(0.0))
+    with pytest.raises(ValueError, match=r"built for a control period of 0.01 s .* called 0.02 s apart"):
+        driver(_obs(0.02))
+    with pytest.raises(ValueError, match="control period dt must be in"):
+        HumanDemonstrator(bmw, np.random.default_rng(0), dt=0.0)

@@ -34,3 +34,36 @@ def test_a_non_finite_action_raises_and_does_not_advance_the_simulation():
     np.testing.assert_array_equal(env._sim.out, s)
     obs, r, term, trunc, info = env.step(np.zeros(1, dtype=np.float32))  # the episode goes on
     assert np.isfinite(r) and not term and not info["lost"]
+
+
+def test_env_reward_is_eq21_on_the_command_sent_the_actor_critics_function():
+    import pytest
+
+    from llpl.baselines import actor_critic
+    from llpl.sim.env import PathTrackingEnv, reward
+
+    assert actor_critic.reward is reward
+    env = PathTrackingEnv(track="dlc", max_steps=200)
+    env.reset(seed=0)
+    for a in (0.5, 2.0, -0.25):  # 2.0 is clipped to the steering limit
+        _, r, *_ = env.step(np.array([a], dtype=np.float32))
+        command, o = min(max(a, -1.0), 1.0) * env.limit, env._sim._obs
+        assert r == pytest.approx(-(o.e_lat**2) - o.e_psi**2 - command**2, rel=1e-12)
+        assert abs(env._sim.out[8]) < abs(command)  # the wheels lag the command: it is not their angle
+
+
+def test_env_takes_a_sim_config_and_noise_in_it_makes_episodes_differ():
+    from dataclasses import replace
+
+    from llpl.sim.env import PathTrackingEnv
+    from llpl.sim.rollout import SimConfig
+    from llpl.sim.sensors import SensorConfig
+
+    noisy = SimConfig(model="st", sensors=SensorConfig.field_grade())
+    env = PathTrackingEnv(track="dlc", config=noisy)
+    assert env.config is noisy
+    assert not np.array_equal(env.reset(seed=1)[0], env.reset(seed=2)[0])
+    quiet = PathTrackingEnv(track="dlc", model="st")
+    assert quiet.config == SimConfig(model="st")
+    np.testing.assert_array_equal(quiet.reset(seed=1)[0], quiet.reset(seed=2)[0])
+    assert PathTrackingEnv(track="dlc", model="ks", config=noisy).config == replace(noisy, model="ks")

@@ -90,3 +90,13 @@ def test_evolve_on_noisy_sensors_says_what_the_road_s_verdict_then_judges(tmp_pa
     assert r.exit_code == 2 and "judges each version by one noisy drive" in " ".join(r.output.split())
     r = CliRunner().invoke(app, [*args, "--no-road-check"])
     assert r.exit_code == 2 and "noisy drive" not in r.output
+
+
+def test_a_sensor_faster_than_the_control_rate_is_refused():
+    """A stream samples at most once a control step: faster, it was recorded at the control rate and its
+    clock fell behind."""
+    with pytest.raises(ValueError, match=r"sensor 'imu' at 400 Hz is faster than the control rate 100 Hz"):
+        SimConfig(sensors=SensorConfig(imu=SensorSpec(400.0)))
+    with pytest.raises(ValueError, match=r"sensor 'imu' at 100 Hz is faster than the control rate 50 Hz"):
+        SimConfig(dt=0.02)
+    SimConfig(dt=0.02, sensors=SensorConfig(imu=SensorSpec(50.0), speed=SensorSpec(50.0)))  # at it: fine

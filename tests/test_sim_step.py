@@ -156,3 +156,70 @@ def test_a_rollover_ends_the_run_before_the_model_reports_impossible_acceleratio
         )  # it was on its way out, not stopped early
         ends.append(r.steps)
     assert abs(ends[0] - ends[1]) <= 1  # the model's end, not the integrator's
+
+
+def test_a_disturbance_shows_in_the_step_it_perturbs(bmw):
+    """The outputs, sensors and observation of a step are those of the state it ends in, the perturbed one:
+    the kick is seen at once (not a step late), and the next truth row is that state's."""
+
+    def kick(t, x, rng):
+        x[5] += 0.1  # yaw rate [rad/s]
+        x[1] += 1.0  # y [m]
+        return x
+
+    sim = Simulation(None, bmw, SimConfig(model="st"), duration=1.0, speed_profile=lambda t: 10.0,
+                     disturbance=kick)  # fmt: skip
+    sim.reset()
+    obs = sim.step(0.0)
+    assert obs.yaw_rate == sim.out[5] == sim.x[5] > 0.09  # noise-free IMU: the kicked yaw rate
+    assert obs.y == sim.out[1] == sim.x[1] > 0.99
+    out = sim.out.copy()
+    sim.step(0.0)
+    truth = sim.log()["truth"]
+    np.testing.assert_array_equal([truth[c][1] for c in TRUTH], out)
+
+
+def test_the_domain_check_sees_the_disturbed_state(bmw):
+    """A kick to 3 rad/s of yaw rate at 12 m/s means about 36 m/s^2 lateral: beyond 2 g, so the run ends in
+    the kick's own step and no observation or truth row reports it."""
+    kicked = []
+
+    def kick(t, x, rng):
+        if t > 0.3 and not kicked:
+            kicked.append(t)
+            x[5] += 3.0
+        return x
+
+    sim = Simulation(double_lane_change(12.0, bmw.width), bmw, disturbance=kick)
+    obs = sim.reset()
+    while not sim.done:
+        obs = sim.step(0.0)
+    assert sim.diverged and sim.t == kicked[0]
+    truth = sim.log()["truth"]
+    assert np.hypot(truth["a_x"], truth["a_y"]).max() < 2.0 * 9.81 and abs(obs.accel_y) < 2.0 * 9.81
+
+
+@pytest.mark.parametrize("speed", [-1.0, float("nan"), float("inf")])
+def test_a_negative_or_non_finite_initial_speed_is_refused(bmw, speed):
+    path = double_lane_change(12.0, bmw.width)
+    with pytest.raises(ValueError, match="initial speed must be finite and >= 0 m/s"):
+        Simulation(path, bmw, initial_speed=speed).reset()
+    with pytest.raises(ValueError, match="initial speed must be finite and >= 0 m/s"):
+        Simulation(None, bmw, duration=1.0, speed_profile=lambda t: speed).reset()
+
+
+def test_a_non_finite_command_raises_naming_the_time_and_does_not_advance(bmw):
+    sim = Simulation(double_lane_change(12.0, bmw.width), bmw)
+    sim.reset()
+    for _ in range(50):
+        sim.step(0.0)
+    x = sim.x.copy()
+    for bad in (float("nan"), float("inf"), -float("inf")):
+        with pytest.raises(
+            ValueError, match=r"steering command must be finite, got -?(nan|inf) at t = 0\.500 s"
+        ):
+            sim.step(bad)
+    np.testing.assert_array_equal(sim.x, x)
+    assert sim.t == pytest.approx(0.5) and len(sim.log()["control"]["t"]) == 50
+    sim.step(0.0)  # the run goes on
+    assert not sim.done and len(sim.log()["control"]["t"]) == 51

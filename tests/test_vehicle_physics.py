@@ -91,3 +91,29 @@ def test_steering_angle_limit_holds(bmw):
     for _ in range(400):
         sim.step(5.0)
     assert sim.out[8] == pytest.approx(bmw.steer_max, abs=1e-3)
+
+
+@pytest.mark.parametrize("model", ["ks", "st", "std", "mb"])
+def test_outputs_are_the_centre_of_gravitys_position_velocity_and_acceleration(bmw, model):
+    """One reference point for every model: the reported body-frame velocity and acceleration are the
+    derivatives of the reported position (KS's state is the rear axle; its CoG moves at (v, b r))."""
+    from llpl.sim.rollout import rollout
+
+    steer = lambda obs: 0.05 * np.sin(np.pi * obs.t)  # noqa: E731
+    log = rollout(
+        None, bmw, steer, SimConfig(model=model), duration=6.0, speed_profile=lambda t: 10.0 + t
+    ).log
+    tr, dt = log["truth"], 0.01
+    v_world = np.gradient(tr["x"], dt), np.gradient(tr["y"], dt)
+    a_world = np.gradient(v_world[0], dt), np.gradient(v_world[1], dt)
+    c, s, k = np.cos(tr["yaw"]), np.sin(tr["yaw"]), slice(100, -2)  # after the speed controller's start
+
+    def body(w):
+        return (c * w[0] + s * w[1])[k], (-s * w[0] + c * w[1])[k]
+
+    (vx, vy), (ax, ay) = body(v_world), body(a_world)
+    assert np.abs(tr["v_y"][k]).max() > 0.15  # a sideways velocity to get right
+    np.testing.assert_allclose(tr["v_x"][k], vx, atol=1e-3)
+    np.testing.assert_allclose(tr["v_y"][k], vy, atol=1e-3)
+    np.testing.assert_allclose(tr["a_x"][k], ax, atol=0.01)
+    np.testing.assert_allclose(tr["a_y"][k], ay, atol=0.05)  # the mean slope lags half a step

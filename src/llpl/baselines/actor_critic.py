@@ -33,8 +33,9 @@ such steps are kept as they are, the applied command in the state the network sa
 safety filter or the noise changed; so the critic values the command actually sent, and the BC term pulls
 the network's output at the range's edge towards the extrapolated steering there.
 
-Reward r_k = -e_y,k^2 - e_psi,k^2 - delta_k^2 (eq. 21) [m^2, rad^2 as numbers]; delta_k is the command
-(exploration noise included), e_y and e_psi the path errors in the log's control stream.
+Reward r_k = -e_y,k^2 - e_psi,k^2 - delta_k^2 (eq. 21) [m^2, rad^2 as numbers], `llpl.sim.env.reward`
+(the Gymnasium environment's too): delta_k is the command sent (exploration noise included), not the wheel
+angle the servo reached; e_y and e_psi the path errors in the log's control stream.
 
 The demonstration's reward (the paper leaves it open). The demonstration was driven in an open area with
 no reference path. We use the inverse-dynamics relabelling of eq. (7): the demonstration's own future
@@ -79,6 +80,7 @@ from llpl.data.features import Samples
 from llpl.files import atomic_write
 from llpl.policy.controller import PolicyController, TargetConfig
 from llpl.policy.mlp import Normaliser, Policy, PolicyNet
+from llpl.sim.env import reward  # eq. (21), the same function as the Gymnasium environment's
 from llpl.types import Log, Observation
 from llpl.vehicle.params import Vehicle
 
@@ -127,11 +129,6 @@ class Transitions(NamedTuple):
 
 # ---------------------------------------------------------------------------------------------------------
 # data (pure functions)
-def reward(e_y, e_psi, delta):
-    """r = -e_y^2 - e_psi^2 - delta^2 (eq. 21); works on arrays."""
-    return -np.square(e_y) - np.square(e_psi) - np.square(delta)
-
-
 def _pairs(t: np.ndarray, period: float, tolerance: float) -> tuple[np.ndarray, np.ndarray]:
     """(k, k') index pairs with k' the first sample at or after t[k] + period, kept if t[k'] - t[k] is
     within tolerance * period of `period`: pairs across gaps are dropped, and so are pairs across the

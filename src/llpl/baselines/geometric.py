@@ -54,7 +54,8 @@ class Stanley:
         # damp the yaw rate towards the path's (v * kappa)
         delta -= k_yaw_rate * (yaw_rate - v * kappa)
         limit = self.limit
-        if not -math.inf < delta < math.inf:  # from a NaN or Inf input: no command (a filter holds the last)
+        # from a NaN or Inf input: no command (a policy's safety filter holds the last; Simulation raises)
+        if not -math.inf < delta < math.inf:
             return math.nan
         delta = delta if delta < limit else limit  # min(limit, delta)
         return delta if delta > -limit else -limit  # max(-limit, .)
@@ -85,6 +86,7 @@ class PurePursuit:
         alpha = math.atan2(dy, dx) - obs.yaw
         dist = math.hypot(dx, dy)
         delta = math.atan2(2.0 * self.wheelbase * math.sin(alpha), max(dist, 1e-3))
-        if not math.isfinite(delta):  # from a NaN or Inf input: no command (a filter holds the last)
+        # from a NaN or Inf input: no command (a policy's safety filter holds the last; Simulation raises)
+        if not math.isfinite(delta):
             return math.nan
         return max(-self.limit, min(self.limit, delta))

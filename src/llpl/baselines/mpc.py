@@ -42,7 +42,6 @@ own servo model run on its past commands (the 10 Hz steering sensor is up to 0.1
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -264,7 +263,6 @@ class MPC:
         self.qp = _SparseQP(
             self.nx, config.horizon, Q, config.r, _nominal_model(vehicle, config), rows, config.eps
         )
-        self.solve_times: list[float] = []  # wall time of each QP solve [s]
         # QP outcomes (`_SparseQP.solve`): solved, max_iter, or the status of a solve with no solution
         self.outcomes: dict[str, int] = {}
         self.reset()
@@ -289,7 +287,11 @@ class MPC:
         return np.array(xi + [self._delta] if self.c.servo else xi)
 
     def _advance_servo(self, t: float) -> None:
-        """Run the servo model from the previous call to t with the command held (as the plant does)."""
+        """Run the servo model from the previous call to t with the command held: one explicit Euler step of
+        the first-order lag (rate (command - angle) / max(servo_tau, h), within the rate limit) over the
+        whole interval h, where the plant's servo takes the exact exponential step at every RK4 sub-step
+        (`llpl.vehicle.integrate.servo_rate`): at h = 10 ms and servo_tau = 0.1 s this step closes 10 % of
+        the gap to the command, the plant's 9.5 %."""
         if self._t is None:
             self._delta = 0.0
             return
@@ -328,9 +330,7 @@ class MPC:
             step = self.rate * (dt_call if dt_call is not None else c.ts)
             rate_lo[0], rate_hi[0] = self._cmd - step, self._cmd + step
         self.qp.update(Ad, Bd, Ed, z0, d, u_lo, u_hi, rate_lo, rate_hi)
-        t0 = time.perf_counter()
         x, outcome = self.qp.solve()
-        self.solve_times.append(time.perf_counter() - t0)
         self.outcomes[outcome] = self.outcomes.get(outcome, 0) + 1
         if x is None:  # no solution this step (infeasible, non-finite): hold the last command
             return self._cmd

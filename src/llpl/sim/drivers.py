@@ -78,12 +78,22 @@ def steering_for(a_lat: float, speed: float, wheelbase: float, steer_max: float)
 
 
 class HumanDemonstrator:
-    """A `Controller` that steers like a person exploring the car (see the module docstring)."""
+    """A `Controller` that steers like a person exploring the car (see the module docstring).
+
+    `dt` is the control period it is called at [s]: it sizes the reaction-delay FIFO (in calls) and the
+    first call's step; a call at another period raises ValueError."""
 
     def __init__(
-        self, vehicle: Vehicle, rng: np.random.Generator, config: DemonstratorConfig = DemonstratorConfig()
+        self,
+        vehicle: Vehicle,
+        rng: np.random.Generator,
+        config: DemonstratorConfig = DemonstratorConfig(),
+        dt: float = 0.01,
     ):
+        if not 0.0 < dt <= 0.1:
+            raise ValueError(f"control period dt must be in (0, 0.1] s, got {dt}")
         self.c = config
+        self.dt = dt
         self.rng = rng
         self.wheelbase = vehicle.wheelbase
         self.steer_max = vehicle.steer_max
@@ -100,7 +110,6 @@ class HumanDemonstrator:
         self._scale = 1.0  # backoff factor after too much lateral acceleration
         self._delay: deque | None = None
         self.delta = 0.0  # hand position [rad]
-        self.history: list[str] = []  # manoeuvres chosen, in order
 
     # --------------------------------------------------------------------------------- manoeuvres
     def _target_fraction(self) -> float:
@@ -118,7 +127,6 @@ class HumanDemonstrator:
     def _next_manoeuvre(self, t: float) -> None:
         r, c = self.rng, self.c
         self.mode = MODES[int(r.choice(len(MODES), p=self._weights))]
-        self.history.append(self.mode)
         duration = r.uniform(c.min_manoeuvre, c.max_manoeuvre)
         self._start, self._u0 = t, self.u
         if self.mode == "hold":
@@ -155,14 +163,17 @@ class HumanDemonstrator:
     # --------------------------------------------------------------------------------- the controller
     def __call__(self, obs: Observation) -> float:
         c = self.c
-        dt = 0.01 if self._delay is None else self._dt
         if self._delay is None:  # first call: size the reaction-delay FIFO from the control period
-            self._t_prev = obs.t
-            self._dt = dt
+            dt = self.dt
             self._delay = deque([0.0] * max(1, int(round(c.reaction_delay / dt))))
         else:
-            dt = self._dt = max(obs.t - self._t_prev, 1e-4)
-            self._t_prev = obs.t
+            dt = max(obs.t - self._t_prev, 1e-4)
+            if abs(dt - self.dt) > 1e-6 * self.dt + 1e-9:
+                raise ValueError(
+                    f"the demonstrator was built for a control period of {self.dt:g} s (its reaction-delay "
+                    f"FIFO counts calls) but is called {dt:g} s apart at t = {obs.t:.3f} s: pass dt"
+                )
+        self._t_prev = obs.t
         a_comf = comfort_bound(obs.t, c)
         self._u_mean += (self.u - self._u_mean) * min(1.0, dt / c.balance_time)
         # feeling too much lateral acceleration, ease off (and regain the full range slowly)
@@ -252,12 +263,13 @@ def record_demonstration(
     duration = 60.0 * minutes
     rng_speed, rng_steer = np.random.default_rng(seed).spawn(2)
     tg, vg = speed_schedule(duration, tuple(speeds), rng_speed, speed_plan)
-    driver = HumanDemonstrator(vehicle, rng_steer, config)
+    sim_config = SimConfig(model=model, sensors=sensors)
+    driver = HumanDemonstrator(vehicle, rng_steer, config, dt=sim_config.dt)
     result = rollout(
         None,
         vehicle,
         driver,
-        SimConfig(model=model, sensors=sensors),
+        sim_config,
         seed=seed,
         duration=duration,
         speed_profile=lambda t: float(np.interp(t, tg, vg)),

@@ -2,16 +2,22 @@
 
 Observation (float32, 8): [e_lat [m], e_psi [rad], speed [m/s], yaw_rate [rad/s], accel_y [m/s^2],
 steer [rad], kappa now [1/m], kappa at the pose 1 s ahead [1/m]]. Action: normalised steering command in
-[-1, 1] (times the vehicle's steering limit). Reward, as the paper's actor-critic (eq. 21):
-r = -e_lat^2 - e_psi^2 - delta^2. Terminates when the path ends, the vehicle is lost (more than 8 m off
-the path) or the plant leaves its domain; truncates after `max_steps`. Control period 10 ms. Actions beyond
-[-1, 1] are clipped to it; a non-finite action raises ValueError and does not advance the simulation (an
-agent's NaN is a bug to see, not a crash to learn from: no safety filter stands between an agent and the
-plant here). The sensors are noise-free and the start is on the path unless `options={"lateral_offset":
-...}`: `reset(seed=...)` seeds the simulation, but episodes differ only with noise in `SimConfig`.
+[-1, 1] (times the vehicle's steering limit). Reward: the paper's eq. (21), `reward`, as the actor-critic
+baseline computes it (`llpl.baselines.actor_critic`): r = -e_lat^2 - e_psi^2 - delta^2 with delta the
+steering command sent (the clipped action times the limit, not the wheel angle the servo reached) and the
+path errors after the step. Terminates when the path ends, the vehicle is lost (more than 8 m off the
+path) or the plant leaves its domain; truncates after `max_steps`. Control period `config.dt` (10 ms by
+default). Actions beyond [-1, 1] are clipped to it; a non-finite action raises ValueError and does not
+advance the simulation (an agent's NaN is a bug to see, not a crash to learn from: no safety filter stands
+between an agent and the plant here). The plant, sensors and actuator are `config` (`model` overrides its
+model; by default the MB model with noise-free sensors); the start is on the path unless
+`options={"lateral_offset": ...}`. `reset(seed=...)` seeds the simulation, so episodes differ only where
+`config.sensors` has noise or jitter.
 """
 
 from __future__ import annotations
+
+from dataclasses import replace
 
 import gymnasium as gym
 import numpy as np
@@ -22,6 +28,12 @@ from llpl.track import load_track
 from llpl.vehicle import load_vehicle
 
 
+def reward(e_lat, e_psi, delta):
+    """r = -e_lat^2 - e_psi^2 - delta^2, the paper's eq. (21) [m^2 and rad^2 as numbers], delta the steering
+    command [rad]; works on arrays. The one reward of the environment and the actor-critic baseline."""
+    return -np.square(e_lat) - np.square(e_psi) - np.square(delta)
+
+
 class PathTrackingEnv(gym.Env):
     metadata = {"render_modes": []}
 
@@ -30,12 +42,14 @@ class PathTrackingEnv(gym.Env):
         track: str = "dlc",
         vehicle: str = "bmw_320i",
         speed: float | None = None,
-        model: str = "mb",
+        model: str | None = None,
         max_steps: int = 20_000,
+        config: SimConfig | None = None,
     ):
         self.path = load_track(track, speed)
         self.vehicle = load_vehicle(vehicle)
-        self.config = SimConfig(model=model)
+        config = config if config is not None else SimConfig()
+        self.config = replace(config, model=model) if model is not None else config
         self.max_steps = max_steps
         self.limit = self.vehicle.steer_max
         high = np.array([10.0, np.pi, 60.0, 3.0, 30.0, self.limit, 1.0, 1.0], dtype=np.float32)
@@ -71,15 +85,14 @@ class PathTrackingEnv(gym.Env):
         a = float(np.asarray(action, dtype=np.float64).reshape(-1)[0])
         if not np.isfinite(a):
             raise ValueError(f"action must be finite, got {a} (the simulation did not advance)")
-        a = min(max(a, -1.0), 1.0)
-        obs = self._sim.step(a * self.limit)
+        command = min(max(a, -1.0), 1.0) * self.limit
+        obs = self._sim.step(command)
         self._steps += 1
-        delta = float(self._sim.out[8])
-        reward = -(obs.e_lat**2) - obs.e_psi**2 - delta**2
+        r = reward(obs.e_lat, obs.e_psi, command)
         terminated = bool(self._sim.done)
         truncated = (not terminated) and self._steps >= self.max_steps
         info = {"s": obs.s, "lost": self._sim.lost}
-        return self._vector(obs), float(reward), terminated, truncated, info
+        return self._vector(obs), float(r), terminated, truncated, info
 
 
 def register() -> None:

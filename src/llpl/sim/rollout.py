@@ -10,6 +10,7 @@ The Python side of a step is the controller, that call and building the `Observa
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -45,6 +46,13 @@ class SimConfig:
         get_model(self.model)
         if not 0.0 < self.dt <= 0.1:
             raise ValueError(f"control period dt must be in (0, 0.1] s, got {self.dt}")
+        for name in CHANNELS:  # a stream samples at most once a control step (llpl.sim.sensors.sample)
+            rate = getattr(self.sensors, name).rate
+            if rate * self.dt > 1.0 + 1e-9:
+                raise ValueError(
+                    f"sensor {name!r} at {rate:g} Hz is faster than the control rate {1.0 / self.dt:g} Hz "
+                    f"(dt = {self.dt:g} s): the simulation samples a stream at most once a control step"
+                )
 
 
 class Simulation:
@@ -53,7 +61,11 @@ class Simulation:
     With `path=None` the vehicle drives in an open area (the demonstrator's case): path-relative fields of
     the observation are zero, the speed reference comes from `speed_profile(t)`, and the run ends after
     `duration` seconds. `disturbance(t, x, rng) -> x` may perturb the plant state after each step (rough
-    terrain); `lost` is the lateral error [m] at which a run is abandoned (None: never).
+    terrain): the step's outputs, sensors, observation and checks are those of the perturbed state (the
+    accelerations keep the plant's mean derivative over the step; the kick itself is not a force the IMU
+    integrates). `lost` is the lateral error [m] at which a run is abandoned (None: never). The initial
+    speed (`initial_speed`, else `speed_profile(0)`, else the path's reference speed at s_start) must be
+    finite and >= 0; so must every steering command (ValueError).
 
     Each step is one compiled call (`llpl.sim.step`): the state lives in its arrays; `x` (plant state) and
     `out` (outputs, see `models.outputs`) are views into them. The two callables cost a Python call each
@@ -114,6 +126,8 @@ class Simulation:
             v0 = float(self.speed_profile(0.0))
         else:
             v0 = float(path.speed[path.index_at(self.s_start)])
+        if not (np.isfinite(v0) and v0 >= 0.0):
+            raise ValueError(f"initial speed must be finite and >= 0 m/s, got {v0}")
         # (x0, y0) is the centre of gravity; the kinematic model's state is the rear axle
         ref = p.b if self.model.name == "ks" else 0.0
         state = self.model.initial_state(
@@ -156,11 +170,14 @@ class Simulation:
     def step(self, command: float) -> Observation:
         if self.done:
             raise RuntimeError("step() called on a finished simulation; call reset()")
+        command = float(command)
+        if not math.isfinite(command):  # a bug upstream, not a plant failure (policies: the safety filter)
+            raise ValueError(f"steering command must be finite, got {command} at t = {self.t:.3f} s")
         v_ext = 0.0
         if self.speed_profile is not None:
             v_ext = float(self.speed_profile(self.t + self.config.dt))
         try:
-            r = self._step(float(command), v_ext, self._fs, self._ints, self._path, self._log)
+            r = self._step(command, v_ext, self._fs, self._ints, self._path, self._log)
         except ZeroDivisionError:  # CommonRoad's tyre slip divides by wheel speeds: a spinning car
             self._fs[S.T] += self.config.dt
             r = (S.DONE | S.LOST | S.DIVERGED,)
@@ -173,13 +190,16 @@ class Simulation:
 
     # ------------------------------------------------------------------ internals
     def _disturb(self, v_ext: float) -> tuple:
+        """Perturb the state the step stopped at (the pending block) and finish the step from it: outputs,
+        domain check, sensors, projection (llpl.sim.step.control_step)."""
         ints = self._ints
         pending = self._fs[ints[S.PEND_AT] : ints[S.PEND_AT] + ints[S.N_X]]
-        x = self.disturbance(self.t, pending.copy(), self.rng)
-        if not np.isfinite(x).all():
+        pending[:] = self.disturbance(self.t, pending.copy(), self.rng)
+        ints[S.RESUME] = 1
+        try:
+            return self._step(0.0, v_ext, self._fs, ints, self._path, self._log)
+        except ZeroDivisionError:  # as in step(); the clock has moved already
             return (S.DONE | S.LOST | S.DIVERGED,)
-        self.x[:] = x
-        return S.observe(v_ext, self._fs, ints, self._path, self._log)
 
     def _finish(self, r: tuple) -> Observation:
         """The slow part of a step: end of the run, a full log, used-up normals."""

@@ -2,18 +2,20 @@
 
 One call does, in this order: record the control row (previous observation and the command) and the true
 outputs, the dead time (a ring buffer of whole steps), the PI speed controller, the plant (servo + RK4,
-`llpl.vehicle.integrate.advance`), the finite check, the sensors at their rates (`llpl.sim.sensors.sample`,
-consuming standard normals drawn from Python in blocks), the path projection (incremental, with a hint),
-the lost/done checks and the next observation's fields. Python keeps: the controller, this call, building
-the `Observation`, and the slow paths (a `disturbance` callable, a `speed_profile` callable, growing the
-log, refilling the normals).
+`llpl.vehicle.integrate.integrate`), the outputs (`llpl.vehicle.models.outputs`), the domain check, the
+sensors at their rates (`llpl.sim.sensors.sample`, consuming standard normals drawn from Python in blocks),
+the path projection (incremental, with a hint), the lost/done checks and the next observation's fields.
+Python keeps: the controller, this call, building the `Observation`, and the slow paths (a `disturbance`
+callable, which splits the step in two calls after the plant, a `speed_profile` callable, growing the log,
+refilling the normals).
 
 All state lives in two arrays laid out by the constants below (`layout` builds them): `fs` (float64:
 settings, time, the speed controller's integral, sensor clocks and readings, the observation, then the
-plant state, outputs, a pending state, the dead-time buffer and the normals) and `ints` (int64: ids,
-sizes, offsets, counters), next to the path (a (7, N) array) and the log (one row per control step:
-control, truth and each sensor stream's records side by side, each with its own counter). Four arrays
-instead of dozens of values keep numba's per-call argument handling to about a microsecond.
+plant state, outputs, a pending state, the step's mean derivative, the dead-time buffer and the normals)
+and `ints` (int64: ids, sizes, offsets, counters), next to the path (a (7, N) array) and the log (one row
+per control step: control, truth and each sensor stream's records side by side, each with its own
+counter). Four arrays instead of dozens of values keep numba's per-call argument handling to about a
+microsecond.
 """
 
 from __future__ import annotations
@@ -25,8 +27,8 @@ import numpy as np
 
 from llpl.sim.sensors import sample
 from llpl.track.path import _project_pose
-from llpl.vehicle.integrate import advance
-from llpl.vehicle.models import A_DOMAIN
+from llpl.vehicle.integrate import integrate
+from llpl.vehicle.models import A_DOMAIN, outputs
 from llpl.vehicle.params import ParamsNT
 
 # ---- fs: float64 ---------------------------------------------------------------------------------
@@ -42,7 +44,8 @@ N_FS = 54  # then the blocks at the offsets in ints
 MODEL, N_SUB, N_X, DEAD, HAS_PATH, V_EXT, DISTURB = range(7)  # settings
 X_AT, OUT_AT, PEND_AT, FIFO_AT, Z_AT, Z_LEN = range(7, 13)  # blocks of fs
 FIFO_POS, HINT, N_ROWS, N_REC, Z_POS = 13, 14, 15, 16, 19  # counters (N_REC: per sensor stream, 3)
-N_INTS = 20
+XDOT_AT, RESUME = 20, 21  # block of the step's mean derivative; 1: finish the step a disturbance split
+N_INTS = 22
 
 # ---- log columns -------------------------------------------------------------------------------------
 CONTROL = ("t", "command", "s", "e_lat", "e_psi", "kappa", "v_ref", "section")  # 0-7
@@ -66,13 +69,14 @@ def layout(n_x: int, dead: int, z_len: int) -> tuple[np.ndarray, np.ndarray]:
     ints[X_AT] = N_FS
     ints[OUT_AT] = ints[X_AT] + n_x
     ints[PEND_AT] = ints[OUT_AT] + 9
-    ints[FIFO_AT] = ints[PEND_AT] + n_x
+    ints[XDOT_AT] = ints[PEND_AT] + n_x
+    ints[FIFO_AT] = ints[XDOT_AT] + n_x
     ints[Z_AT] = ints[FIFO_AT] + dead
     return np.zeros(ints[Z_AT] + z_len), ints
 
 
 def block(fs: np.ndarray, ints: np.ndarray, at: int, size: int) -> np.ndarray:
-    """A view of one block of fs (X_AT / N_X, OUT_AT / 9, PEND_AT / N_X, Z_AT / Z_LEN)."""
+    """A view of one block of fs (X_AT / N_X, OUT_AT / 9, PEND_AT / N_X, XDOT_AT / N_X, Z_AT / Z_LEN)."""
     return fs[ints[at] : ints[at] + size]
 
 
@@ -156,25 +160,37 @@ def control_step(p: ParamsNT):
     integrate.plant_step; cached on disk, keyed by them): step(command, v_ext, fs, ints, path, log) ->
     (status, fields).
 
-    With ints[DISTURB] (a disturbance callable follows in Python) it stops after the plant, leaving the
-    new state in the pending block, and returns the status (DIVERGED or 0) with the old fields."""
+    With ints[DISTURB] (a disturbance callable follows in Python) it stops after the plant, leaving the new
+    state in the pending block and the step's mean derivative in the XDOT block, and returns the status
+    (DIVERGED or 0) with the old fields; Python perturbs the pending state and calls it again with
+    ints[RESUME] set (`command` unused), which finishes the step from the perturbed state: outputs, domain
+    check, sensors, projection. One path for both: the outputs and the checks always see the state the
+    step ends in."""
 
     @numba.njit(cache=True)
     def step(command, v_ext, fs, ints, path, log):
-        applied, accel = before_plant(command, fs, ints, log)
-        x = fs[ints[X_AT] : ints[X_AT] + ints[N_X]]
-        fs_out = fs[ints[OUT_AT] : ints[OUT_AT] + 9]
-        out = np.empty(9)  # contiguous copies: advance is compiled (and cached) for plain arrays
-        new = advance(
-            ints[MODEL], np.ascontiguousarray(x), applied, accel, p, fs[DT], ints[N_SUB], fs[TAU], out
-        )
-        fs_out[:] = out
-        fs[T] += fs[DT]
+        n_x = ints[N_X]
+        x = fs[ints[X_AT] : ints[X_AT] + n_x]
+        if ints[RESUME]:  # the pending block holds the disturbed state, the XDOT block the step's derivative
+            ints[RESUME] = 0
+            new = fs[ints[PEND_AT] : ints[PEND_AT] + n_x].copy()
+            xdot = fs[ints[XDOT_AT] : ints[XDOT_AT] + n_x].copy()
+        else:
+            applied, accel = before_plant(command, fs, ints, log)
+            xdot = np.zeros(n_x)  # plain arrays, as in advance: integrate is compiled (and cached) for those
+            new = integrate(
+                ints[MODEL], np.ascontiguousarray(x), applied, accel, p, fs[DT], ints[N_SUB], fs[TAU], xdot
+            )
+            fs[T] += fs[DT]
+            if ints[DISTURB]:
+                fs[ints[PEND_AT] : ints[PEND_AT] + n_x] = new
+                fs[ints[XDOT_AT] : ints[XDOT_AT] + n_x] = xdot
+                return previous(fs, 0 if np.isfinite(new).all() else DONE | LOST | DIVERGED)
+        out = np.empty(9)
+        outputs(ints[MODEL], new, xdot, p, out)
+        fs[ints[OUT_AT] : ints[OUT_AT] + 9] = out
         if not (np.isfinite(new).all() and np.isfinite(out).all()) or out[6] ** 2 + out[7] ** 2 > A_DOMAIN**2:
             return previous(fs, DONE | LOST | DIVERGED)  # the plant left its domain: non-finite or beyond 2 g
-        if ints[DISTURB]:
-            fs[ints[PEND_AT] : ints[PEND_AT] + ints[N_X]] = new
-            return previous(fs, 0)
         x[:] = new
         return observe(v_ext, fs, ints, path, log)
 

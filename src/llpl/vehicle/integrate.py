@@ -1,8 +1,8 @@
 """Fixed-step RK4 integration of the compiled models, with the steering servo inside the step.
 
-`advance` is the only place where vehicle state moves forward in time. The steering servo (see
-`llpl.vehicle.actuator`) is evaluated at every RK4 sub-step, because it is part of the continuous plant:
-its output, the steering velocity, is the model's first input.
+`integrate` is the only place where vehicle state moves forward in time (`advance` is it plus the
+outputs). The steering servo (see `llpl.vehicle.actuator`) is evaluated at every RK4 sub-step, because it
+is part of the continuous plant: its output, the steering velocity, is the model's first input.
 """
 
 from __future__ import annotations
@@ -60,16 +60,13 @@ def servo_rate(delta_cmd: float, delta: float, tau: float, h: float, p) -> float
 
 
 @numba.njit(cache=True)
-def advance(model: int, x, delta_cmd: float, accel: float, p, dt: float, n_sub: int, tau: float, out):
-    """Advance the state by dt [s] in n_sub RK4 steps; write the outputs (see models.outputs) into `out`.
-
-    The accelerations in `out` use the mean derivative over the step (the RK4 slopes, free of extra cost):
-    the IMU reports the mean specific force over its sample interval, as a delta-velocity MEMS IMU does.
-    """
+def integrate(model: int, x, delta_cmd: float, accel: float, p, dt: float, n_sub: int, tau: float, mean_xdot):
+    """Advance the state by dt [s] in n_sub RK4 steps; returns the new state and writes the mean derivative
+    over the step (the mean of the RK4 slopes) into `mean_xdot` (n_x,)."""
     h = dt / n_sub
     u = np.empty(2)
     u[1] = accel
-    mean_xdot = np.zeros_like(x)
+    mean_xdot[:] = 0.0
     x = x.copy()
     for _ in range(n_sub):
         u[0] = servo_rate(delta_cmd, x[2], tau, h, p)
@@ -77,6 +74,18 @@ def advance(model: int, x, delta_cmd: float, accel: float, p, dt: float, n_sub: 
         for i in range(x.shape[0]):  # x = x + h * slope; mean_xdot += slope / n_sub
             x[i] = x[i] + h * slope[i]
             mean_xdot[i] += slope[i] / n_sub
+    return x
+
+
+@numba.njit(cache=True)
+def advance(model: int, x, delta_cmd: float, accel: float, p, dt: float, n_sub: int, tau: float, out):
+    """Advance the state by dt [s] in n_sub RK4 steps; write the outputs (see models.outputs) into `out`.
+
+    The accelerations in `out` use the mean derivative over the step (the RK4 slopes, free of extra cost):
+    the IMU reports the mean specific force over its sample interval, as a delta-velocity MEMS IMU does.
+    """
+    mean_xdot = np.zeros_like(x)
+    x = integrate(model, x, delta_cmd, accel, p, dt, n_sub, tau, mean_xdot)
     outputs(model, x, mean_xdot, p, out)
     return x
 

@@ -356,15 +356,18 @@ def outputs(model: int, x, xdot, p, out):
     out[2] = x[4]
     out[8] = x[2]
     if model == KS:  # KS's reference point is the rear axle: report the centre of gravity like the others
+        # (a rigid body without slip: the CoG, b ahead of the rear axle, moves at (v, b r) in the body frame)
         out[0] = x[0] + p.b * np.cos(x[4])
         out[1] = x[1] + p.b * np.sin(x[4])
         l_wb = p.a + p.b
-        r = x[3] * np.tan(x[2]) / l_wb
+        tan_delta = np.tan(x[2])
+        r = x[3] * tan_delta / l_wb
+        r_dot = (xdot[3] * tan_delta + x[3] * xdot[2] * (1.0 + tan_delta * tan_delta)) / l_wb
         out[3] = x[3]
-        out[4] = 0.0
+        out[4] = p.b * r
         out[5] = r
-        out[6] = xdot[3]
-        out[7] = x[3] * r
+        out[6] = xdot[3] - r * out[4]
+        out[7] = p.b * r_dot + r * x[3]
     elif model == MB:  # states 3 and 10 are body-frame velocities
         out[3] = x[3]
         out[4] = x[10]
