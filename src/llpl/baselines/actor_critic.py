@@ -13,10 +13,10 @@ Driving (`ActorCriticController`): the actor drives exactly as the LLPL and IL p
 `llpl.policy.controller.PolicyController` on the actor's `Policy` (its target construction: the arc target,
 the course frame, delay compensation, the handling of requests outside the training range, and its safety
 filter; steps 1-5 of that module), plus the exploration noise: command = the PolicyController's command +
-N(0, sigma^2), clipped to the vehicle's steering limit. (With the plain `target_from_path` target every IL
-policy leaves the lane, so a baseline driving with it would measure its wrapper, not RL.) The noise is added
-after the safety filter, which does not see it: its rate limit acts on the policy's commands. After an
-update the controller drives with the new weights: it holds the agent's policy object, whose numpy weights
+N(0, sigma^2), clipped to the vehicle's steering limit. (With a plain target, the reference pose Δt ahead,
+every IL policy leaves the lane, so a baseline driving with it would measure its wrapper, not RL.) The noise
+is added after the safety filter, which does not see it: its rate limit acts on the policy's commands. After
+an update the controller drives with the new weights: it holds the agent's policy object, whose numpy weights
 `Policy.refresh` replaces after the update, and reads them through that object at every step.
 
 Transitions. A transition is (s_k, delta_k, r_k, s_k') with s_k' the input `transition_period` (0.1 s)
