@@ -101,3 +101,27 @@ def test_every_command_runs_blas_on_one_thread():
     CliRunner().invoke(app, ["policy", "list", "no-such-store"])
     blas = [lib["num_threads"] for lib in threadpool_info() if lib["user_api"] == "blas"]
     assert blas and all(n == 1 for n in blas)
+
+
+def test_bench_times_its_pairs_in_turns_and_the_whole_job_into_a_fresh_folder(tmp_path, monkeypatch):
+    import subprocess
+    from pathlib import Path
+
+    from llpl import bench
+
+    assert bench.BenchConfig.make(True, True).full_job and not bench.BenchConfig.make(True).full_job
+    calls = []
+    timed = bench._median_times({"a": (lambda: calls.append("a"), 3), "b": (lambda: calls.append("b"), 2)})
+    assert calls == ["a", "b", "a", "b", "a", "b", "a"] and set(timed) == {"a", "b"}  # warm-ups, then turns
+    outs = []
+
+    def run(cmd, **kw):
+        outs.append(cmd[cmd.index("--out") + 1])
+        return subprocess.CompletedProcess(cmd, 0, "", "")
+
+    monkeypatch.setattr(bench.subprocess, "run", run)
+    first = bench.bench_whole_job(bench.BenchConfig.make(True, True), tmp_path)
+    second = bench.bench_whole_job(bench.BenchConfig.make(True), tmp_path)
+    assert set(first) == {"reproduce_quick", "reproduce_default"} and set(second) == {"reproduce_quick"}
+    assert len(set(outs)) == 3 and all(Path(o).parent == tmp_path for o in outs)  # never a cached folder
+    assert first["reproduce_quick"]["out"] == outs[0]

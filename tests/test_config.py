@@ -6,7 +6,7 @@ from dataclasses import replace
 
 import pytest
 
-from llpl.config import ConfigError, config_from_dict, learn_schema, load_config, safe_path
+from llpl.config import RANGES, ConfigError, learn_schema, load_config, safe_path
 from llpl.learn.agem import AgemConfig
 from llpl.learn.gate import GateConfig
 from llpl.learn.lifelong import LifelongConfig
@@ -17,6 +17,13 @@ def _write(tmp_path, name, text):
     fn = tmp_path / name
     fn.write_text(text)
     return fn
+
+
+def _load(tmp_path, cls, data: dict):
+    """One dataclass from a mapping, through a JSON config file of one section (what load_config reads)."""
+    import json
+
+    return load_config(_write(tmp_path, "one.json", json.dumps({"x": data})), {"x": cls})["x"]
 
 
 def test_toml_loads_into_frozen_nested_dataclasses(tmp_path):
@@ -93,12 +100,28 @@ def test_bad_configs_are_refused_with_the_key_path(tmp_path, text, message):
     assert message in str(e.value) and str(fn) in str(e.value)
 
 
-def test_safety_limits_out_of_range_are_refused():
-    assert config_from_dict(SafetyConfig, {"steer_max": 0.5, "rate_max": 0.4}) == SafetyConfig(0.5, 0.4)
-    with pytest.raises(ConfigError, match="'steer_max' = 57.3 is outside"):  # degrees for radians
-        config_from_dict(SafetyConfig, {"steer_max": 57.3, "rate_max": 0.4})
-    with pytest.raises(ConfigError, match="'dt' = 1.0 is outside"):
-        config_from_dict(SafetyConfig, {"steer_max": 0.5, "rate_max": 0.4, "dt": 1.0})
+def test_safety_limits_out_of_range_are_refused(tmp_path):
+    assert _load(tmp_path, SafetyConfig, {"steer_max": 0.5, "rate_max": 0.4}) == SafetyConfig(0.5, 0.4)
+    with pytest.raises(ConfigError, match="'x.steer_max' = 57.3 is outside"):  # degrees for radians
+        _load(tmp_path, SafetyConfig, {"steer_max": 57.3, "rate_max": 0.4})
+    with pytest.raises(ConfigError, match="'x.dt' = 1.0 is outside"):
+        _load(tmp_path, SafetyConfig, {"steer_max": 0.5, "rate_max": 0.4, "dt": 1.0})
+    # the out-of-distribution margin [std] has an upper bound too
+    assert RANGES["SafetyConfig.ood_margin"][1] == 4.0
+    with pytest.raises(ConfigError, match=r"'x.ood_margin' = 50.0 is outside \[0, 4\]"):
+        _load(tmp_path, SafetyConfig, {"steer_max": 0.5, "rate_max": 0.4, "ood_margin": 50.0})
+
+
+def test_a_null_is_refused_where_the_default_is_a_value(tmp_path):
+    """JSON's null where the setting's default is not None would be written back unset and read back as the
+    default: refused with the key path. Where the default is None, null is that default."""
+    null = '{"lifelong": {"gate": {"memory_rel_tol": null}}}'
+    with pytest.raises(
+        ConfigError, match="key 'lifelong.gate.memory_rel_tol' is null, but its default is 0.25"
+    ):
+        load_config(_write(tmp_path, "n.json", null), learn_schema())
+    cfg = load_config(_write(tmp_path, "ok.json", '{"lifelong": {"eta_D": null}}'), learn_schema())
+    assert cfg["lifelong"].eta_D is None
 
 
 def test_nan_and_non_data_formats_are_refused(tmp_path):
@@ -155,7 +178,7 @@ def test_llpl_evolve_and_train_refuse_a_bad_config_with_the_key_path(tmp_path):
     assert r.exit_code == 2 and "il.max_epochs" in r.output
 
 
-def test_a_nested_table_overrides_its_fields_default_not_the_nested_class_defaults():
+def test_a_nested_table_overrides_its_fields_default_not_the_nested_class_defaults(tmp_path):
     from dataclasses import dataclass, field
 
     @dataclass(frozen=True)
@@ -168,13 +191,13 @@ def test_a_nested_table_overrides_its_fields_default_not_the_nested_class_defaul
         inner: Inner = field(default_factory=lambda: Inner(a=2))
         other: Inner = Inner(b=7)
 
-    assert config_from_dict(Outer, {"inner": {"b": 3}}).inner == Inner(a=2, b=3)
-    assert config_from_dict(Outer, {"other": {"a": 5}}).other == Inner(a=5, b=7)
-    assert config_from_dict(Outer, {}) == Outer()
+    assert _load(tmp_path, Outer, {"inner": {"b": 3}}).inner == Inner(a=2, b=3)
+    assert _load(tmp_path, Outer, {"other": {"a": 5}}).other == Inner(a=5, b=7)
+    assert _load(tmp_path, Outer, {}) == Outer()
     with pytest.raises(ConfigError, match="inner.c"):
-        config_from_dict(Outer, {"inner": {"c": 1}})
+        _load(tmp_path, Outer, {"inner": {"c": 1}})
     # the lineage's A-GEM settings: one key changed, the others are the lineage's
-    agem = config_from_dict(LifelongConfig, {"agem": {"epochs": 5}}).agem
+    agem = _load(tmp_path, LifelongConfig, {"agem": {"epochs": 5}}).agem
     assert agem == replace(LifelongConfig().agem, epochs=5)
 
 
@@ -216,6 +239,10 @@ def test_rendered_keys_carry_their_meaning_and_range():
     assert "batch = 256  # minibatch size [samples]; in [1, 1048576]" in lines
     assert any(line.startswith("# eta_D = ...  # unset; eq. (13) screening threshold") for line in lines)
     assert "speed_edges = [0.0, 7.5, 12.5, 17.5, inf]  # [m/s]" in lines
+    # the lineage's gate differs from GateConfig's own defaults: a note about those says so
+    assert ("slice_abs_tol = 1e-05  # ... and more than (1 mrad)^2 [rad^2] (GateConfig's note, on its own "
+            "default 1e-06); in [0, 1]") in lines  # fmt: skip
+    assert 'slice_rel_tol = 0.25  # "markedly worse" on one slice: more than 25 % ...; in [0, 10]' in lines
 
 
 def test_cli_config_prints_the_defaults_or_a_checked_file(tmp_path):

@@ -119,7 +119,7 @@ def test_reproduce_resume_takes_only_what_an_earlier_run_finished_the_same_way(t
 
     cfg_class, _ = experiments.EXPERIMENTS["robustness"]
     monkeypatch.setitem(experiments.EXPERIMENTS, "robustness", (cfg_class, robustness_run))
-    monkeypatch.setattr(experiments.paper, "compare", lambda results: [])
+    monkeypatch.setattr(experiments.paper, "compare", lambda results, machine=None: [])
     monkeypatch.setattr(html, "build_report", lambda out, doc: None)
 
     def go(seeds=(0,), resume=True, **kw):
@@ -226,18 +226,25 @@ def test_bag_written_by_the_experiment_imports_to_the_same_values(tmp_path, monk
 
 
 def test_a_plant_breakdown_ends_the_run_as_lost_instead_of_raising(bmw):
+    """A plant that leaves its domain (here a kick to 3 rad/s of yaw rate, beyond 2 g) ends the drive as lost
+    with `plant_failure` in the log: what the experiments count as a drive that did not complete. (A
+    non-finite command is another matter: a bug upstream, refused by the simulation.)"""
     from llpl.sim.rollout import SimConfig
     from llpl.track import double_lane_change
 
-    calls = []
+    kicked = []
 
-    def bad(obs):
-        calls.append(obs.t)
-        return float("nan") if len(calls) > 50 else 0.0
+    def kick(t, x, rng):
+        if len(kicked) == 50:
+            x[5] += 3.0
+        kicked.append(t)
+        return x
 
-    r = rollout(double_lane_change(12.0), bmw, bad, SimConfig(model="ks"))
+    r = rollout(double_lane_change(12.0), bmw, lambda obs: 0.0, SimConfig(model="st"), disturbance=kick)
     assert not r.completed and r.log.meta["plant_failure"]
-    assert r.steps == 51  # the 51st command (NaN) broke the plant; the log ends there
+    assert r.steps == 51  # the 51st step's kick broke the plant; the log ends there
+    with pytest.raises(ValueError, match="steering command must be finite"):
+        rollout(double_lane_change(12.0), bmw, lambda obs: float("nan"), SimConfig(model="ks"))
 
 
 def test_verdict_matches_or_names_the_cause_from_the_numbers():
@@ -467,6 +474,8 @@ def test_six_epochs_miniature(cache, tmp_path):
         assert [x["iteration"] for x in rows] == [1, 2]
         assert rows[0]["update_seconds"] > 0 and "stored_increment" in rows[0]
         assert len(r["summary"][m]["lateral_rmse"]) == 2
+    il = r["per_seed"][0]["methods"]["il"][0]  # its training as the paper's timing claims name it
+    assert il["epochs_run"] >= 1 and il["train_samples"] > 0
     lll = r["per_seed"][0]["methods"]["lll"][0]
     # direct LLL adds a random 10 % of what it trained on to the memory
     assert lll["stored_increment"] == round(0.1 * lll["screened"])
@@ -481,7 +490,8 @@ def test_six_epochs_miniature(cache, tmp_path):
     from llpl.report.html import build_report
 
     _, md_fn = build_report(tmp_path, {"meta": {"seeds": [0]}, "results": {"six_gap": r}})
-    assert "2b. Six iterations, from a demonstration at 15 and 20 m/s only" in md_fn.read_text()
+    # the heading says how many iterations ran (two here, the paper's six)
+    assert "2b. Two iterations, from a demonstration at 15 and 20 m/s only" in md_fn.read_text()
     assert (tmp_path / "figures" / "six_gap.png").stat().st_size > 1000
 
 
@@ -669,3 +679,127 @@ def test_reproduce_without_the_gate_runs_every_lineage_as_the_paper_s_algorithm_
         configs(update="best", gate=False)
     r = CliRunner().invoke(app, ["reproduce", "--only", "dlc_revisits", "--update", "best", "--no-gate"])
     assert r.exit_code == 2 and "needs the gate" in r.output
+
+
+# ------------------------------------------------------------------------------------------ audit fixes
+def _road_csv(folder):
+    fn = folder / "road.csv"
+    fn.write_text("x,y,section\n" + "".join(f"{x},0,{'A' if x < 200 else 'B'}\n" for x in range(0, 400, 10)))
+    return fn
+
+
+def test_a_road_s_first_section_is_the_fixed_scenario_at_every_scale(tmp_path):
+    from llpl.experiments import SCALES, configs
+
+    road = _road_csv(tmp_path)
+    assert {configs(scale, road=str(road))["fixed_scenario"].section for scale in SCALES} == {"A"}
+    assert {configs(scale)["fixed_scenario"].section for scale in SCALES} == {"S4"}  # the curved road's
+
+
+def test_demo_minutes_given_is_the_length_at_every_scale_and_bad_values_are_refused():
+    from typer.testing import CliRunner
+
+    from llpl.cli import app
+    from llpl.experiments import configs
+
+    assert configs("quick")["dlc_revisits"].setup.demo_minutes == 3.0  # the quick scale's, not asked for
+    assert configs("quick", demo_minutes=10.0)["dlc_revisits"].setup.demo_minutes == 10.0  # asked for: kept
+    assert configs("default", demo_minutes=0.5)["six_gap"].setup.demo_minutes == 0.5
+    with pytest.raises(ValueError, match="demo_minutes must be finite and > 0"):
+        configs(demo_minutes=0.0)
+    for bad in ("0", "-1", "nan", "inf"):
+        r = CliRunner().invoke(app, ["reproduce", "--only", "dlc_revisits", "--demo-minutes", bad])
+        assert r.exit_code == 2 and "--demo-minutes must be finite and > 0" in r.output, (bad, r.output)
+    for bad in ("nan", "10,inf"):
+        r = CliRunner().invoke(app, ["reproduce", "--only", "dlc_revisits", "--demo-speeds", bad])
+        assert r.exit_code == 2 and "--demo-speeds must be finite and > 0" in r.output, (bad, r.output)
+
+
+def test_resume_runs_again_when_the_track_file_changed_or_its_record_lacks_a_field(tmp_path, monkeypatch):
+    """The config holds the track file's name only: an edited file at the same path is another input."""
+    import llpl.experiments as experiments
+    import llpl.report.html as html
+
+    runs = []
+
+    def robustness_run(config, seeds, cache, progress):
+        runs.append(tuple(seeds))
+        return {"seeds": list(seeds), "value": len(runs)}
+
+    cfg_class, _ = experiments.EXPERIMENTS["robustness"]
+    monkeypatch.setitem(experiments.EXPERIMENTS, "robustness", (cfg_class, robustness_run))
+    monkeypatch.setattr(experiments.paper, "compare", lambda results, machine=None: [])
+    monkeypatch.setattr(html, "build_report", lambda out, doc: None)
+    track = _csv_track(tmp_path)
+
+    def go():
+        return experiments.reproduce(tmp_path, "quick", (0,), ("robustness",), resume=True, track=str(track))
+
+    go()
+    assert list(go()["meta"]["resumed"]) == ["robustness"] and len(runs) == 1
+    track.write_text(track.read_text() + "200,0\n")  # the same path, another track
+    assert go()["meta"]["resumed"] == {} and len(runs) == 2
+    assert list(go()["meta"]["resumed"]) == ["robustness"] and len(runs) == 2
+    run = json.loads((tmp_path / "robustness" / "run.json").read_text())
+    for field in ("seconds", "finished"):  # a record without it is not a finished run: run again
+        (tmp_path / "robustness" / "run.json").write_text(
+            json.dumps({k: v for k, v in run.items() if k != field})
+        )
+        assert go()["meta"]["resumed"] == {}
+    assert len(runs) == 4
+    with pytest.raises(ValueError, match="run.json: field 'seconds' missing or not a number"):
+        experiments._check_run({**run, "seconds": "1 s"}, tmp_path / "run.json")
+
+
+def test_a_prepare_cache_is_read_only_whole_and_keyed_by_the_module_that_prepares(tmp_path, monkeypatch):
+    first = common.prepare(TINY, 0, tmp_path)
+    folder = next(tmp_path.glob("initial-*/seed-0"))
+    assert sorted(p.name for p in folder.iterdir()) == sorted(common.PREPARED_FILES)  # no temporary left
+    assert common.prepare(TINY, 0, tmp_path).cached
+    # an incomplete folder (a run killed while writing it): a miss, trained and written again
+    (folder / "il.json").unlink()
+    again = common.prepare(TINY, 0, tmp_path)
+    assert not again.cached and (folder / "il.json").exists()
+    assert again.il_stats["val_mse"] == first.il_stats["val_mse"]  # the same training, not another
+    (folder / "demo.npz").write_bytes(b"not a zip")  # unreadable: a miss too, not an error
+    assert not common.prepare(TINY, 0, tmp_path).cached and common.prepare(TINY, 0, tmp_path).cached
+    key = TINY.key()
+    monkeypatch.setattr(common, "_own_source_hash", lambda: "another prepare()")
+    assert TINY.key() != key
+
+
+def test_the_sweep_runs_the_paper_s_baselines_ungated_as_the_experiments_do(monkeypatch):
+    from llpl.experiments import sweep
+
+    seen = {}
+
+    class Stop(Exception):
+        pass
+
+    def updater(prepared, setup, method, lifelong, seed):
+        seen[method] = lifelong
+        raise Stop
+
+    monkeypatch.setattr(sweep, "prepare", lambda setup, seed, cache: None)
+    monkeypatch.setattr(sweep, "lifelong_updater", updater)
+    plain = common.to_jsonable(sweep.SweepConfig(setup=TINY))
+    for method in ("llpl", "lll", "il"):
+        with pytest.raises(Stop):
+            sweep.cell(plain, method, 0, "bmw_320i", "dlc", None)
+    assert seen["llpl"] is None  # the gated default, LifelongConfig()
+    for method in ("lll", "il"):
+        assert not seen[method].use_gate and seen[method].update == "agem" and not seen[method].road_check
+    with pytest.raises(ValueError, match="iterations must be an integer >= 0"):
+        sweep.SweepConfig(iterations=-1)
+    with pytest.raises(ValueError, match="at least one seed"):
+        sweep.SweepConfig(seeds=())
+
+
+def test_llpl_sweep_refuses_negative_iterations_and_no_seeds():
+    from typer.testing import CliRunner
+
+    from llpl.cli import app
+
+    for argv in (["--iterations", "-1"], ["--seeds", "0"]):
+        r = CliRunner().invoke(app, ["sweep", "--local", *argv])
+        assert r.exit_code == 2 and "--seeds must be >= 1 and --iterations >= 0" in r.output, r.output

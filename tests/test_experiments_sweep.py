@@ -30,7 +30,7 @@ def test_local_sweep_returns_one_row_per_cell(tmp_path):
 
 def test_unknown_executor_is_rejected():
     with pytest.raises(ValueError, match="executor"):
-        sweep.run(sweep.SweepConfig(setup=TINY, seeds=()), executor="dask")
+        sweep.run(sweep.SweepConfig(setup=TINY, seeds=(0,)), executor="dask")
 
 
 @pytest.mark.slow

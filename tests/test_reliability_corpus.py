@@ -61,5 +61,9 @@ def test_classify_requires_file_field_and_row():
         == "rejected"
     )
     assert classify(case, ("error", "LogValidationError", True, "/d/x.parquet: imu.t: back"))[0] == "unclear"
+    # another row whose number begins with the same digits is not the row asked for
+    assert classify(case, ("error", "LogValidationError", True, "/d/x.parquet: imu.t, row 30: back"))[0] == (
+        "unclear"
+    )
     assert classify(case, ("error", "KeyError", False, "'t'"))[0] == "crash"
     assert classify(case, ("ok", {"repairs": [], "warnings": [], "import_warnings": []}))[0] == "silent"

@@ -143,16 +143,107 @@ def test_llpl_report_recomputes_the_verdicts_with_the_current_code(tmp_path):
     from llpl.cli import app
 
     doc = _sweep_doc()
-    doc["comparison"] = [{**row, "note": "a stale sentence"} for row in doc["comparison"]]
+    # the verdicts as an older version wrote them: another status and sentence than today's code gives
+    doc["comparison"] = [
+        {**row, "status": "stale", "sentence": "a stale sentence"} for row in doc["comparison"]
+    ]
     record = json.dumps(doc)
     (tmp_path / "results.json").write_text(record)
     r = CliRunner().invoke(app, ["report", str(tmp_path)])
     assert r.exit_code == 0, r.output
     md = (tmp_path / "report.md").read_text()
-    assert "a stale sentence" not in md and "not measured in this run" in md
+    assert "a stale sentence" not in md and "| stale |" not in md
+    assert md.count("not measured in this run") == len(paper.CLAIMS)
     assert (tmp_path / "results.json").read_text() == record  # the run's record stays as it was
     r = CliRunner().invoke(app, ["report", str(tmp_path / "missing")])
     assert r.exit_code != 0 and "no results to build a report from" in r.output
+
+
+def test_llpl_report_on_a_sweep_adds_no_paper_table(tmp_path):
+    """A sweep's results.json has an empty comparison: there are no verdicts to recompute."""
+    from typer.testing import CliRunner
+
+    from llpl.cli import app
+
+    (tmp_path / "results.json").write_text(json.dumps({**_sweep_doc(), "comparison": []}))
+    r = CliRunner().invoke(app, ["report", str(tmp_path)])
+    assert r.exit_code == 0, r.output
+    md = (tmp_path / "report.md").read_text()
+    assert "Paper versus us" not in md and "## Sweep" in md
+
+
+@pytest.mark.parametrize(
+    "edit, field",
+    [
+        (lambda d: d.update(meta=[]), "'meta' must be an object"),
+        (lambda d: d.update(results=[]), "'results' must be an object"),
+        (lambda d: d.update(configs=[]), "'configs' must be an object"),
+        (lambda d: d.update(comparison={}), "'comparison' must be an array"),
+        (lambda d: d["comparison"].__setitem__(0, {"what": "x"}), "'comparison[0]' must be an object with"),
+        (lambda d: d["meta"].update(experiment_seconds=[]), "'meta.experiment_seconds' must be an object"),
+        (lambda d: d["meta"].update(experiment_seconds={"sweep": "1 s"}), "'meta.experiment_seconds.sweep'"),
+        (lambda d: d["meta"].update(resumed=3), "'meta.resumed' must be an object"),
+        (lambda d: d["meta"].update(wall_seconds="3"), "'meta.wall_seconds' must be a number"),
+        (lambda d: d["meta"].update(versions=[]), "'meta.versions' must be an object"),
+    ],
+)
+def test_a_malformed_results_json_is_refused_naming_the_field(tmp_path, edit, field):
+    from typer.testing import CliRunner
+
+    from llpl.cli import app
+
+    doc = _sweep_doc()
+    edit(doc)
+    (tmp_path / "results.json").write_text(json.dumps(doc))
+    with pytest.raises(ValueError, match=field.replace("[", r"\[").replace("]", r"\]")):
+        build_report(tmp_path)
+    r = CliRunner().invoke(app, ["report", str(tmp_path)], terminal_width=300)
+    flat = " ".join(r.output.split())  # the console wraps a long path
+    if field.startswith("'comparison["):  # `llpl report` recomputes the rows: the stale ones are not read
+        assert r.exit_code == 0, r.output
+    else:
+        assert r.exit_code == 2 and "results.json: field" in flat and "Traceback" not in flat
+    (tmp_path / "results.json").write_text("[]")
+    with pytest.raises(ValueError, match="top level"):
+        build_report(tmp_path)
+
+
+def test_headings_and_titles_say_what_the_run_drove():
+    """A --quick run's three iterations, a --road's sections, a --track's name: not the paper's words."""
+    from llpl.report.html import heading
+
+    one = {"lateral_rmse": [spread([0.1])] * 3, "mean_update_seconds": spread([1.0]),
+           "stored_increment": [spread([5.0])] * 2}  # fmt: skip
+    six = {"name": "six_epochs", "track": "dlc", "methods": ["il", "lll", "llpl"], "seeds": [0],
+           "summary": dict.fromkeys(("il", "lll", "llpl"), one)}  # fmt: skip
+    assert heading("six_epochs", six) == "2. Three iterations: IL, direct LLL and LLPL (paper Fig. 6-8)"
+    assert tables.six_epochs(six)["title"].startswith("Three-iteration comparison on the double lane change")
+    wave = {**six, "track": "wave"}
+    assert heading("six_gap", wave) == (
+        "2b. Three iterations on wave (not the paper's double lane change), from a demonstration at 15 and "
+        "20 m/s only"
+    )
+    assert tables.six_epochs(wave)["title"].startswith("Three-iteration comparison on wave (lateral")
+    road = {"name": "curved_road", "track": "hills", "summary": {"sections": ["A", "B"]}}
+    assert (
+        heading("curved_road", road)
+        == "3. hills (not the paper's curved road), two sections (paper Fig. 9-11)"
+    )
+    paper_road = {
+        "name": "curved_road",
+        "track": "curved-road",
+        "summary": {"sections": [f"S{i}" for i in range(7)]},
+    }
+    assert heading("curved_road", paper_road) == "3. Curved road, seven sections (paper Fig. 9-11)"
+    dlc = {"name": "dlc_revisits", "track": "dlc", "labels": ["initial", "revisit 1", "revisit 2"]}
+    assert (
+        heading("dlc_revisits", dlc)
+        == "1. Double lane change: initial policy and two revisits (paper Fig. 4-5)"
+    )
+    fixed = {"name": "fixed_scenario", "track": "hills", "section": "A"}
+    assert heading("fixed_scenario", fixed).startswith(
+        "4. Fixed scenario, A of hills (not the paper's curved road)"
+    )
 
 
 def test_evolve_figure_draws_every_drive_and_update_with_the_gate_decision():
@@ -246,10 +337,25 @@ def test_a_matches_llpl_claim_counts_the_other_method_s_iterations_more_is_llpl_
     result = {"name": "fixed_scenario", "per_seed": [seed]}
     rows = {r["key"]: r for r in paper.compare({"fixed_scenario": result})}
     sentence = rows["fixed_ac_matches"]["sentence"]
-    # never matching LLPL in the iterations run is LLPL's advantage, the paper's point, not a shortfall
-    assert rows["fixed_ac_matches"]["status"] == "matches" and "updates were rejected" not in sentence
+    # never matching LLPL in 2 iterations, where the paper's needs about 100: a lower bound, no match
+    assert rows["fixed_ac_matches"]["status"] == "not reached" and "updates were rejected" not in sentence
     assert "never came within the tolerance of LLPL's level in the 2 iterations run" in sentence
+    assert "only a lower bound (a median of at least 3 iterations)" in sentence and "not a match" in sentence
     assert "it ends at 0.9 m RMSE against LLPL's 0.0034 m" in sentence
+    assert rows["fixed_ac_matches"]["ours"]["never"] == 1
+    assert (
+        "lower bound: 1 of 1 seeds never matched"
+        in tables.headline(paper.compare({"fixed_scenario": result}))["rows"][
+            [c.key for c in paper.CLAIMS].index("fixed_ac_matches")
+        ][2]
+    )
+    # never matching in as many iterations as the paper's count: at least the paper's, a match
+    seed["methods"]["actor-critic"]["rmse"] = [2.0] * 99 + [0.9]
+    row = {r["key"]: r for r in paper.compare({"fixed_scenario": result})}["fixed_ac_matches"]
+    assert (
+        row["status"] == "matches" and "at least 101 iterations, the paper's count or more" in row["sentence"]
+    )
+    seed["methods"]["actor-critic"]["rmse"] = [2.0, 0.9]
     # a baseline that matches LLPL sooner than the paper's ~10 iterations shrinks LLPL's advantage: short
     seed["methods"]["lll"] = {"rmse": [0.006, 0.0035], "matches_llpl_at": 2}
     rows = {r["key"]: r for r in paper.compare({"fixed_scenario": result})}
@@ -258,6 +364,17 @@ def test_a_matches_llpl_claim_counts_the_other_method_s_iterations_more_is_llpl_
     seed["methods"]["lll"]["matches_llpl_at"] = 12
     rows = {r["key"]: r for r in paper.compare({"fixed_scenario": result})}
     assert rows["fixed_lll_matches"]["status"] == "matches"
+    # a seed that never matched counts as more than the iterations it ran, not as no value: two seeds that
+    # never matched in 8 iterations and one at 3 give a median of at least 9, not 3 over one seed
+    never = {"rmse": [0.006] * 8, "matches_llpl_at": None}
+    three = [
+        {"methods": {**seed["methods"], "lll": m}} for m in (never, never, {**never, "matches_llpl_at": 3})
+    ]
+    row = {r["key"]: r for r in paper.compare({"fixed_scenario": {**result, "per_seed": three}})}[
+        "fixed_lll_matches"
+    ]
+    assert (row["ours"]["median"], row["ours"]["n"], row["ours"]["never"]) == (9.0, 3, 2)
+    assert row["status"] == "not reached" and "in 2 of 3 seeds in the 8 iterations run" in row["sentence"]
     # LLPL reaching its own level later than the paper's 2nd iteration because it kept improving: said so,
     # not blamed on the rejected updates
     seed["methods"]["llpl"]["matches_llpl_at"] = 3
@@ -276,3 +393,33 @@ def test_reports_and_results_are_readable_as_a_plain_write_would_leave_them(tmp_
     fn = llpl.files.atomic_write(tmp_path / "sub" / "a.json", "{}")
     assert fn.read_text() == "{}" and (fn.stat().st_mode & 0o777) == 0o666 & ~llpl.files._UMASK
     assert not list(fn.parent.glob(".*.tmp"))
+
+
+def test_the_timing_claims_name_what_was_measured_and_the_machine_recorded():
+    """The sentences on update times are filled from the run (seconds, epochs, samples, the recorded cores),
+    not fixed words about the machine or the network."""
+
+    def rows(seconds, epochs, samples):
+        update = {"update_seconds": seconds, "epochs_run": epochs, "train_samples": samples, "accepted": True,
+                  "completed": True, "lateral_rmse": 0.1}  # fmt: skip
+        return [update, update, {"completed": True, "lateral_rmse": 0.1}]
+
+    seed = {"methods": {"il": rows(9.0, 30, 24000), "llpl": rows(6.0, 30, 3000)}}
+    result = {"name": "six_epochs", "per_seed": [seed]}
+    machine = {"cores": "2", "cpu": "Some CPU"}
+    got = {r["key"]: r for r in paper.compare({"six_epochs": result}, machine)}
+    ratio, time_ = got["il_over_llpl_time"], got["llpl_update_seconds"]
+    assert ratio["status"] == "short" and time_["status"] == "short"
+    assert (
+        "IL retraining took 9 s per update (30 epochs on 24000 training samples) and LLPL's update 6 s (30 "
+        "epochs on 3000 training samples) (medians over seeds, on 2 CPU cores (Some CPU))"
+        in ratio["sentence"]
+    )
+    assert "took 6 s (median over seeds, on 2 CPU cores (Some CPU))" in time_["sentence"]
+    for row in (ratio, time_):
+        assert "2x64" not in row["sentence"] and "shared 2-core" not in row["sentence"]
+    # without the machine recorded (an older results.json): the measured numbers alone
+    assert (
+        "CPU cores"
+        not in {r["key"]: r for r in paper.compare({"six_epochs": result})}["llpl_update_seconds"]["sentence"]
+    )

@@ -1,17 +1,20 @@
 """`llpl bench`: the performance figures, each pair measured side by side in the same run.
 
-Every figure is a median over repeats after a warm-up; every comparison is a ratio of two timings taken
-in the same process, interleaved, so machine load cancels out as far as it can. Nothing here asserts a
-time: the numbers are printed, written as JSON and plotted.
+A timed figure is a median over repeats after a warm-up, and the timings a ratio compares are taken in the
+same process with their repeats interleaved (one repeat of each in turn, `_median_times`), so a change of
+machine load falls on both as far as it can. Two figures are single runs, not medians: the IL retraining
+(one training run: its mean epoch time times the epochs it took to reach the LLPL candidate's validation
+loss) and the whole job. Nothing here asserts a time: the numbers are printed, written as JSON and plotted.
 
 1. control step: the LLPL policy's full step (features from the path, inference, safety filter) against
    MPC (OSQP) and Stanley, replayed on the same recorded observations;
-2. update: an LLPL update on 16 s of driving against IL retraining on all data (demonstration plus the
-   same 16 s) to the same validation loss;
+2. update: an LLPL update on 16 s of driving (and the same by A-GEM, by rehearsal on a larger memory, by
+   both) against IL retraining on all data (demonstration plus the same 16 s) to the same validation loss;
 3. plant: the MB model's real-time factor, our compiled step against CommonRoad's Python functions, and
    the whole rollout loop with Stanley;
 4. knowledge evaluation: screening time against memory/incremental size, k-d tree against brute force;
-5. whole job: wall time of `llpl reproduce --quick` (and of the default with `--full`).
+5. whole job: wall time of `llpl reproduce --quick` (and of the default with `--full-job`), each into a
+   fresh folder, so that no cached initial policy of an earlier bench is timed instead of the training.
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
@@ -46,20 +50,25 @@ class BenchConfig:
     def make(quick: bool, full_job: bool = False) -> BenchConfig:
         if quick:
             sizes = (1_000, 3_000, 10_000)
-            return BenchConfig(True, 3, demo_minutes=3.0, scaling_sizes=sizes, brute_max=10_000)
+            return BenchConfig(True, 3, demo_minutes=3.0, scaling_sizes=sizes, brute_max=10_000,
+                               full_job=full_job)  # fmt: skip
         return BenchConfig(full_job=full_job)
 
 
-def _median_time(fn: Callable[[], object], repeats: int, number: int = 1) -> float:
-    """Median over `repeats` of the time of `number` calls, per call [s]."""
-    fn()  # warm-up (compilation, caches)
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        for _ in range(number):
-            fn()
-        times.append((time.perf_counter() - t0) / number)
-    return float(np.median(times))
+def _median_times(fns: dict[str, tuple[Callable[[], object], int]]) -> dict[str, float]:
+    """{name: median time of one call [s]} of `fns` ({name: (fn, repeats)}): each warmed up once
+    (compilation, caches), then timed in turns, one repeat of each after the other, until each has had its
+    repeats, so that the timings a ratio compares see the same machine load."""
+    for fn, _ in fns.values():
+        fn()  # warm-up
+    times: dict[str, list[float]] = {name: [] for name in fns}
+    for k in range(max(repeats for _, repeats in fns.values())):
+        for name, (fn, repeats) in fns.items():
+            if k < repeats:
+                t0 = time.perf_counter()
+                fn()
+                times[name].append(time.perf_counter() - t0)
+    return {name: float(np.median(t)) for name, t in times.items()}
 
 
 # ------------------------------------------------------------------------------------------- control step
@@ -88,16 +97,15 @@ def bench_control_step(config: BenchConfig) -> dict:
         "mpc": MPC(vehicle),
         "stanley": Stanley(vehicle),
     }
-    per_step = {}
-    for name, ctrl in controllers.items():
 
-        def replay(ctrl=ctrl):
-            if hasattr(ctrl, "reset"):
-                ctrl.reset()
-            for obs in observations:
-                ctrl(obs)
+    def replay(ctrl):
+        if hasattr(ctrl, "reset"):
+            ctrl.reset()
+        for obs in observations:
+            ctrl(obs)
 
-        per_step[name] = _median_time(replay, config.repeats) / len(observations)
+    timed = _median_times({name: (lambda c=c: replay(c), config.repeats) for name, c in controllers.items()})
+    per_step = {name: t / len(observations) for name, t in timed.items()}
     return {
         "steps_replayed": len(observations),
         "us_per_step": {k: v * 1e6 for k, v in per_step.items()},
@@ -148,8 +156,8 @@ def bench_plant(config: BenchConfig) -> dict:
     def python():
         _python_rk4_step(model.reference, list(x0), [0.05, 0.0], p_py, dt / n_sub, n_sub * n_py)
 
-    t_ours = _median_time(ours, config.repeats) / n_ours
-    t_py = _median_time(python, max(3, config.repeats // 2)) / n_py
+    timed = _median_times({"ours": (ours, config.repeats), "python": (python, max(3, config.repeats // 2))})
+    t_ours, t_py = timed["ours"] / n_ours, timed["python"] / n_py
     # the whole loop: Stanley on the first kilometre of the curved road
     road = curved_road().sub_path(0.0, 600.0 if config.quick else 1500.0)
     loop = [rollout(road, vehicle, Stanley(vehicle)) for _ in range(max(2, config.repeats // 3))]
@@ -199,10 +207,12 @@ def bench_knowledge_scaling(config: BenchConfig) -> dict:
         eta_d, _ = default_thresholds((mem_s - mean) / std, fraction=1.0)
         tree = lambda: screen(new_s, new_d, memory, mean, std, eta_d)  # noqa: E731
         brute = lambda: _screen_brute(new_s, new_d, mem_s, memory.score, mean, std, eta_d)  # noqa: E731
-        t_tree = _median_time(tree, max(3, config.repeats // 2))
-        row = {"n": n, "tree_s": t_tree, "brute_s": None, "agree": None}
-        if n <= config.brute_max:
-            row["brute_s"] = _median_time(brute, 3 if n < 10_000 else 1)
+        fns = {"tree": (tree, max(3, config.repeats // 2))}
+        if n <= config.brute_max:  # brute force only up to brute_max (quadratic)
+            fns["brute"] = (brute, 3 if n < 10_000 else 1)
+        timed = _median_times(fns)
+        row = {"n": n, "tree_s": timed["tree"], "brute_s": timed.get("brute"), "agree": None}
+        if "brute" in timed:
             row["agree"] = float(np.mean(tree() == brute()))  # the same samples kept, both ways
         return row
 
@@ -248,21 +258,28 @@ def bench_update(config: BenchConfig) -> dict:
     # like every figure here, after a warm-up: the first update of a process took 1.05-1.25 s where the
     # same update repeated took 0.73-0.92 s (torch's first calls)
     results = []  # every repeat's (all the same: same state and seed); the IL retraining needs its policy
-    t_llpl = _median_time(lambda: results.append(update(lifelong)), repeats)
-    result = results[-1]
-    candidate = result.policy
+    fns = {"llpl": (lambda: results.append(update(lifelong)), repeats)}
     # the paper's update, A-GEM (eq. 9-11): the memory only constrains the step
-    t_agem = _median_time(lambda: update(replace(lifelong, update="agem")), repeats)
+    fns["agem"] = (lambda: update(replace(lifelong, update="agem")), repeats)
     # rehearsal passes over all of M each epoch, so it is timed on a memory four times larger too
     rehearsal = replace(lifelong, update="rehearsal")
-    t_rehearsal = {len(memory): t_llpl} if lifelong.update == "rehearsal" else {}
-    for size in sorted({len(memory), min(4 * len(memory), len(demo))} - set(t_rehearsal)):
+    own = {len(memory)} if lifelong.update == "rehearsal" else set()  # the LLPL update's own: timed above
+    sizes = sorted({len(memory), min(4 * len(memory), len(demo))} - own)
+    for size in sizes:
         m = memory if size == len(memory) else initial_memory(demo, size, np.random.default_rng(config.seed))
-        t_rehearsal[size] = _median_time(lambda m=m: update(rehearsal, m), repeats)
+        fns[f"rehearsal {size}"] = (lambda m=m: update(rehearsal, m), repeats)
     # both candidates, the gate keeping the better (update "best"; gate on, without its closed-loop drives)
-    t_best = _median_time(lambda: update(replace(lifelong, update="best", use_gate=True)), repeats)
+    fns["best"] = (lambda: update(replace(lifelong, update="best", use_gate=True)), repeats)
+    timed = _median_times(fns)
+    t_llpl, t_agem, t_best = timed["llpl"], timed["agem"], timed["best"]
+    t_rehearsal = {len(memory): t_llpl} if lifelong.update == "rehearsal" else {}
+    t_rehearsal |= {size: timed[f"rehearsal {size}"] for size in sizes}
+    t_rehearsal = dict(sorted(t_rehearsal.items()))
+    result = results[-1]
+    candidate = result.policy
     # IL retraining on all data, timed until its validation loss reaches the LLPL candidate's loss on the
-    # very same validation blocks (the split is reproduced from the same generator seed)
+    # very same validation blocks (the split is reproduced from the same generator seed): one training run,
+    # its mean epoch time times the epochs it took (not a median over repeats)
     everything = Samples.concat([demo, Samples(data.s, data.delta, data.t + demo.t[-1] + 1.0, data.meta)])
     _, va = block_split(everything.t, il_config, torch.Generator().manual_seed(7))
     z_va = torch.as_tensor(candidate.normaliser(everything.s[va]), dtype=torch.float32)
@@ -283,7 +300,7 @@ def bench_update(config: BenchConfig) -> dict:
         "rehearsal_update_s": t_rehearsal[len(memory)],
         "rehearsal_update_s_by_memory": t_rehearsal,
         "best_update_s": t_best,
-        "il_retrain_s": t_il,
+        "il_retrain_s": t_il,  # one run: mean epoch time x epochs to reach the LLPL candidate's loss
         "il_reached_llpl_loss": reached is not None,
         "il_full_training_s": stats["seconds"],
         "validation_mse": {"llpl_candidate": target, "il_best": stats["val_mse"]},
@@ -295,13 +312,18 @@ def bench_update(config: BenchConfig) -> dict:
 
 # ------------------------------------------------------------------------------------------- whole job
 def bench_whole_job(config: BenchConfig, out: FsPath) -> dict:
+    """Wall time of `llpl reproduce --quick` (with `full_job`, of the default too), each into a fresh folder
+    under `out` (named in the result), so that its initial policies are trained, not taken from the cache
+    of an earlier bench."""
     result = {}
     runs = [("reproduce_quick", ["--quick"])] + ([("reproduce_default", [])] if config.full_job else [])
+    out.mkdir(parents=True, exist_ok=True)
     for name, extra in runs:
+        folder = FsPath(tempfile.mkdtemp(prefix=f"{name}-", dir=out))
         t0 = time.perf_counter()
-        cmd = [sys.executable, "-m", "llpl.cli", "reproduce", "--out", str(out / name), *extra]
+        cmd = [sys.executable, "-m", "llpl.cli", "reproduce", "--out", str(folder), *extra]
         proc = subprocess.run(cmd, capture_output=True, text=True)
-        result[name] = {"wall_s": time.perf_counter() - t0, "exit_code": proc.returncode}
+        result[name] = {"wall_s": time.perf_counter() - t0, "exit_code": proc.returncode, "out": str(folder)}
         if proc.returncode:
             result[name]["stderr_tail"] = proc.stderr[-2000:]
     return result

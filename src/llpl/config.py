@@ -7,10 +7,14 @@ schema is the dataclass itself plus `RANGES` (limits per `Class.field`):
 - an unknown key is an error naming its key path (`lifelong.agem.lrr`), with the known keys listed;
 - a value of the wrong type (a string for a float, a float for an int, a bool for a number) is an error;
 - a value outside its range is an error naming the key path and the range;
+- null (JSON's; TOML has none) is an error where the setting's default is not None: `render_toml` could
+  not write it back, and it would read back as the default;
 - whatever the dataclass's own `__post_init__` refuses is re-raised with the key path in front.
 
-Paths in a config (or in a store) are resolved with `safe_path(base, value)`: relative to `base`, and
-never outside it (no `..` escape, no absolute path, no symlink that points out of the folder).
+No setting of a config is a path. `safe_path(base, value)` resolves a path relative to `base` and never
+outside it (no `..` escape, no absolute path, no symlink that points out of the folder), for a path read
+from a file given by a stranger; today only `llpl check`'s config checks call it
+(`llpl.reliability.checkpoints.run_config_checks`).
 
 `ConfigError` is a ValueError, so the CLI reports it like any other bad input.
 """
@@ -85,7 +89,7 @@ RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "SafetyConfig.steer_max": (0.0, 1.5, True, False),  # [rad]
     "SafetyConfig.rate_max": (0.0, 10.0, True, False),  # [rad/s]
     "SafetyConfig.dt": (0.0, 0.1, True, False),  # [s]
-    "SafetyConfig.ood_margin": (0.0, 100.0, False, False),
+    "SafetyConfig.ood_margin": (0.0, 4.0, False, False),  # [std]; policy.safety.MAX_OOD_MARGIN
     "SafetyConfig.max_offset": (0.0, 1000.0, True, False),  # [m]
 }
 
@@ -185,6 +189,11 @@ def _build(cls, data, file, path: str = "", base=None):
     for name, value in data.items():
         key = f"{path}.{name}" if path else name
         default = getattr(base, name) if base is not None else _field_default(fields[name])
+        if value is None and default is not None:
+            raise ConfigError(
+                f"{file}: key '{key}' is null, but its default is {default!r}, not unset: give a value, or "
+                "leave the key out for the default"
+            )
         if isinstance(value, dict) and dataclasses.is_dataclass(default) and not isinstance(default, type):
             v = _build(type(default), value, file, key, base=default)
         else:
@@ -238,11 +247,6 @@ def load_config(file: str | os.PathLike, schema: dict[str, type]) -> dict:
 
 def _field_names(cls) -> set[str]:
     return {f.name for f in dataclasses.fields(cls)}
-
-
-def config_from_dict(cls, data: dict, source: str = "<config>"):
-    """One dataclass from a mapping with the same checks (for configs embedded in other files)."""
-    return _build(cls, data, source)
 
 
 def learn_schema() -> dict[str, type]:
@@ -323,8 +327,11 @@ def _toml_value(v) -> str | None:
 def render_toml(sections: dict[str, object], header: str = "") -> str:
     """Settings as a TOML file that `load_config` reads back to the same values: `sections` maps a
     top-level key to a dataclass instance; a nested dataclass is a subtable ([lifelong.agem]); every key
-    has its field's note and allowed range as a comment. A setting that is None is written commented out
-    (TOML has no null), so it reads back as its field's default."""
+    has its field's note and allowed range as a comment. A field's note is its class's source comment, which
+    may describe that class's own default: where the value written is another (a lineage's gate settings),
+    the comment says whose note it is and on which default. A setting that is None is written commented out
+    (TOML has no null), so it reads back as its field's default (`_build` refuses a null whose default is
+    not None, so that is the value it had)."""
     out: list[str] = [f"# {line}".rstrip() for line in header.splitlines()] + ([""] if header else [])
 
     def table(name: str, obj, note: str = "") -> None:
@@ -343,7 +350,10 @@ def render_toml(sections: dict[str, object], header: str = "") -> str:
                 continue
             text = _toml_value(v)
             spec = RANGES.get(f"{cls.__name__}.{f.name}")
-            comment = "; ".join(x for x in (notes.get(f.name, ""), spec and f"in {_range_text(spec)}") if x)
+            note, own = notes.get(f.name, ""), _field_default(f)
+            if note and v != own:  # the note may be about the class's own default, not this value
+                note += f" ({cls.__name__}'s note, on its own default {_toml_value(own) or 'unset'})"
+            comment = "; ".join(x for x in (note, spec and f"in {_range_text(spec)}") if x)
             if text is None:  # None, or a value no config file holds (a callable): not a key to write
                 if v is None:
                     out.append(f"# {f.name} = ...  # unset" + (f"; {comment}" if comment else ""))

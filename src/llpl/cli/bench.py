@@ -1,4 +1,4 @@
-"""`llpl bench`: performance figures as ratios measured side by side in one run."""
+"""`llpl bench`: performance figures as ratios measured side by side in one run (`llpl.bench`)."""
 
 from __future__ import annotations
 
@@ -39,7 +39,7 @@ def bench(
 
 
 def bench_table(r: dict) -> Table:
-    t = Table(title="llpl bench (medians; ratios from the same run)")
+    t = Table(title="llpl bench (medians of interleaved repeats; IL retraining and whole job: one run each)")
     for col in ("figure", "value", "target"):
         t.add_column(col, justify="right" if col != "figure" else "left")
 
@@ -66,7 +66,7 @@ def bench_table(r: dict) -> Table:
         if "best_update_s" in u:
             row("  both, the gate keeping one (--update best)", f"{u['best_update_s']:.2f} s")
         reached = "" if u["il_reached_llpl_loss"] else " (never reached the LLPL loss)"
-        row("IL retraining to the same loss" + reached, f"{u['il_retrain_s']:.1f} s")
+        row("IL retraining to the same loss (one run)" + reached, f"{u['il_retrain_s']:.1f} s")
         row("IL / LLPL", f"{u['ratio_il_over_llpl']:.0f}x", ">= 100x")
     if "plant" in r:
         p = r["plant"]

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import math
 import sys
 import time
 from pathlib import Path as FsPath
@@ -15,23 +16,31 @@ from llpl.cli import ModelName, VehicleName, _csv_list, _fail, app, console, pro
 
 
 def _speeds(text: str, what: str) -> tuple[float, ...]:
-    """Comma-separated positive speeds [m/s] of the option --`what`."""
+    """Comma-separated speeds [m/s] of the option --`what`, each finite and > 0."""
     try:
         speeds = tuple(float(v) for v in _csv_list(text, what))
     except ValueError:
         _fail(f"--{what} must be comma-separated speeds in m/s, got {text!r}")
-    if min(speeds) <= 0:
-        _fail(f"--{what} must be positive [m/s], got {text!r}")
+    if not all(math.isfinite(v) and v > 0 for v in speeds):
+        _fail(f"--{what} must be finite and > 0 [m/s], got {text!r}")
     return speeds
 
 
+def _minutes(demo_minutes: float | None) -> float | None:
+    """--demo-minutes as given (None: not given), refused unless finite and > 0."""
+    if demo_minutes is not None and not (math.isfinite(demo_minutes) and demo_minutes > 0):
+        _fail(f"--demo-minutes must be finite and > 0 [min], got {demo_minutes}")
+    return demo_minutes
+
+
 def _setup(vehicle: str, model: str, demo_minutes: float | None, demo_speeds: str | None = None):
+    """The experiments' `Setup` from the options; `demo_minutes` None keeps its default."""
     from dataclasses import replace
 
     from llpl.experiments.common import Setup
 
     setup = Setup(vehicle=vehicle, model=model)
-    if demo_minutes:
+    if _minutes(demo_minutes) is not None:
         setup = replace(setup, demo_minutes=demo_minutes)
     if demo_speeds:
         setup = replace(setup, demo_speeds=_speeds(demo_speeds, "demo-speeds"))
@@ -43,7 +52,9 @@ def reproduce(
     out: FsPath = typer.Option(
         FsPath("results"), help="output folder (results.json, report.html, report.md)"
     ),
-    quick: bool = typer.Option(False, help="one seed, short demonstration, shortened sections (< 3 min)"),
+    quick: bool = typer.Option(
+        False, help="one seed, a 3-minute demonstration, shortened sections (a few minutes)"
+    ),
     full: bool = typer.Option(
         False,
         help="the paper's scale where the default is cut (36 min field logs, "
@@ -63,7 +74,9 @@ def reproduce(
     road: str = typer.Option(
         None, help="CSV track with sections for experiments 3-4 instead of the curved road"
     ),
-    demo_minutes: float = typer.Option(None, help="length of the synthetic demonstration [min]"),
+    demo_minutes: float = typer.Option(
+        None, help="length of the synthetic demonstration [min] (default 10, quick 3), at every scale"
+    ),
     demo_speeds: str = typer.Option(
         None,
         help="cruise speeds of the synthetic demonstration, comma-separated [m/s] (default 5,10,15,20; "
@@ -132,6 +145,7 @@ def reproduce(
     for f in (track, road):
         if f and not FsPath(f).exists():
             _fail(f"no such track file: {f}")
+    setup, minutes = _setup(vehicle.value, model.value, None, demo_speeds), _minutes(demo_minutes)
     t0 = time.perf_counter()
     with progress_bar() as bar:
         tasks = {}
@@ -146,7 +160,7 @@ def reproduce(
                 scale,
                 tuple(range(n)),
                 names,
-                _setup(vehicle.value, model.value, demo_minutes, demo_speeds),
+                setup,
                 track,
                 road,
                 progress,
@@ -158,6 +172,7 @@ def reproduce(
                 resume=resume,
                 drive_vehicle=drive_vehicle and drive_vehicle.value,
                 drive_scale=cli.factor_pairs(drive_scale, "drive-scale"),
+                demo_minutes=minutes,
             )
         except (ValueError, FileNotFoundError) as exc:
             _fail(str(exc))
@@ -205,9 +220,14 @@ def report(folder: FsPath = typer.Argument(..., help="a results folder written b
                 f"{folder / 'results.json'}: no results to build a report from (run `llpl reproduce` first)"
             )
         doc = load_json(folder / "results.json")
-        if isinstance(doc, dict) and "comparison" in doc and isinstance(doc.get("results"), dict):
+        # a reproduce run's verdicts (a sweep's document has none to recompute: its comparison is empty);
+        # fields of another type are build_report's to refuse (`check_doc`)
+        d = doc if isinstance(doc, dict) else {}
+        claims, meta = d.get("comparison"), d.get("meta") if isinstance(d.get("meta"), dict) else {}
+        if isinstance(claims, list) and claims and isinstance(d.get("results"), dict):
+            machine = meta.get("versions") if isinstance(meta.get("versions"), dict) else None
             try:
-                doc["comparison"] = paper.compare(doc["results"])
+                doc["comparison"] = paper.compare(doc["results"], machine)
             except (KeyError, IndexError, TypeError, AttributeError) as exc:
                 raise ValueError(
                     f"{folder / 'results.json'}: cannot judge the paper's claims from it "
@@ -229,7 +249,7 @@ def sweep(
     seeds: int = typer.Option(3, help="number of seeds"),
     vehicles: str = typer.Option("bmw_320i", help="comma-separated CommonRoad parameter sets"),
     tracks: str = typer.Option("dlc", help="comma-separated: dlc, curved-road or CSV files"),
-    iterations: int = typer.Option(2, help="updates (revisits) after the first drive"),
+    iterations: int = typer.Option(2, help="updates (revisits) after the first drive (0: the first alone)"),
     speed: float = typer.Option(None, help="constant speed [m/s]"),
     model: ModelName = typer.Option(ModelName.mb),
     demo_minutes: float = typer.Option(None, help="length of the synthetic demonstration [min]"),
@@ -251,15 +271,20 @@ def sweep(
     bad += [t for t in ts if t not in ("dlc", "curved-road") and not FsPath(t).exists()]
     if bad:
         _fail(f"unknown method, vehicle or track file: {', '.join(bad)}")
-    config = sw.SweepConfig(
-        setup=_setup(vs[0], model.value, demo_minutes),
-        methods=ms,
-        seeds=tuple(range(seeds)),
-        vehicles=vs,
-        tracks=ts,
-        iterations=iterations,
-        speed=speed,
-    )
+    if seeds < 1 or iterations < 0:
+        _fail(f"--seeds must be >= 1 and --iterations >= 0, got {seeds} and {iterations}")
+    try:
+        config = sw.SweepConfig(
+            setup=_setup(vs[0], model.value, demo_minutes),
+            methods=ms,
+            seeds=tuple(range(seeds)),
+            vehicles=vs,
+            tracks=ts,
+            iterations=iterations,
+            speed=speed,
+        )
+    except ValueError as exc:
+        _fail(str(exc))
     if not local:
         try:
             sw.ray_module()

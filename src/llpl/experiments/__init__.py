@@ -10,7 +10,9 @@ Scales (measured wall times are in the report and the README):
 
 from __future__ import annotations
 
+import hashlib
 import json
+import math
 import time
 from collections.abc import Callable
 from dataclasses import replace
@@ -64,6 +66,7 @@ def configs(
     road_check: bool | None = None,
     drive_vehicle: str | None = None,
     drive_scale: tuple[tuple[str, float], ...] = (),
+    demo_minutes: float | None = None,
 ) -> dict:
     """The frozen config of every experiment at a scale. `setup` changes the vehicle/plant/demonstration,
     `track` the double-lane-change experiments' track (a CSV), `road` the sectioned road of experiments
@@ -73,12 +76,19 @@ def configs(
     `update` given, if one is; `other_speeds` the speeds the DLC experiments drive away from the learned one
     (`RevisitConfig.other_speeds`; () none); `road_check` whether the gated lineages take the road's verdict
     on each version (`LifelongConfig.road_check`; None: its default); `drive_vehicle` and `drive_scale` the
-    vehicle the DLC revisits drive instead of the demonstration's (`RevisitConfig`)."""
+    vehicle the DLC revisits drive instead of the demonstration's (`RevisitConfig`); `demo_minutes` the
+    demonstration's length at every scale (None: the setup's, at most 3 min at the quick scale). With a
+    `road`, the fixed scenario is the road's first section at every scale (on the curved road: S4), so it
+    is always one the road has; the road is read here, before anything runs."""
     if scale not in SCALES:
         raise ValueError(f"scale must be one of {SCALES}, got {scale!r}")
+    if demo_minutes is not None and not (math.isfinite(demo_minutes) and demo_minutes > 0):
+        raise ValueError(f"demo_minutes must be finite and > 0 [min], got {demo_minutes}")
     base = setup or Setup()
     if scale == "quick":
         base = replace(base, demo_minutes=min(base.demo_minutes, 3.0), il=replace(base.il, max_epochs=40))
+    if demo_minutes is not None:  # given: the length asked for, at every scale
+        base = replace(base, demo_minutes=float(demo_minutes))
     dlc = {"track": track, "speed": None, "section": "all"} if track else {}
     rd = {"track": road} if road else {}
     out = {
@@ -95,8 +105,6 @@ def configs(
             setup=replace(base, il=replace(base.il, stride=4)), initial_minutes=8.0, updates=6
         ),
     }
-    if road and scale != "full":
-        out["fixed_scenario"] = replace(out["fixed_scenario"], section=_first_section(road))
     if scale == "quick":
         out["six_epochs"] = replace(
             out["six_epochs"], iterations=3, il_retrain=ILConfig(stride=8, max_epochs=10, patience=5)
@@ -122,6 +130,8 @@ def configs(
             out["fixed_scenario"], section_fraction=1.0, iterations=20, ac_iterations=100
         )
         out["field_logs"] = replace(out["field_logs"], initial_minutes=36.0, updates=10)
+    if road:  # one rule at every scale: the road's first section is the fixed scenario
+        out["fixed_scenario"] = replace(out["fixed_scenario"], section=_first_section(road))
     if not gate:
         if update == "best":
             raise ValueError("update 'best' needs the gate: the gate chooses the candidate")
@@ -150,12 +160,16 @@ def configs(
 
 def finished(out: FsPath, name: str, config, seeds, code: str) -> tuple[dict, dict] | None:
     """(result, run record) of experiment `name` as an earlier run into `out` finished it, if that run had the
-    same config, seeds and code (`code_fingerprint`); None otherwise, or where its files are missing or
-    unreadable (then it is run again)."""
+    same config, seeds, code (`code_fingerprint`) and track files (`input_digests`: the contents of a CSV
+    given with --track or --road, not only its name); None otherwise, or where its files are missing,
+    unreadable or lack a field (`_check_run`; then it is run again)."""
     folder = FsPath(out) / name
     try:
         run, saved = load_json(folder / "run.json"), load_json(folder / "config.json")
-        if run.get("seeds") != list(seeds) or run.get("code") != code:
+        _check_run(run, folder / "run.json")
+        if run["seeds"] != list(seeds) or run["code"] != code:
+            return None
+        if run.get("inputs", {}) != input_digests(config):
             return None
         if json.dumps(saved, sort_keys=True) != json.dumps(to_jsonable(config), sort_keys=True):
             return None
@@ -164,7 +178,33 @@ def finished(out: FsPath, name: str, config, seeds, code: str) -> tuple[dict, di
         return None
 
 
+# what a finished experiment's run.json holds, and of which type
+RUN_FIELDS = {"seeds": list, "code": str, "seconds": (int, float), "finished": str}
+
+
+def _check_run(run, fn: FsPath) -> None:
+    """ValueError naming the field where the run record `run` (from `fn`) lacks one or has another type."""
+    if not isinstance(run, dict):
+        raise ValueError(f"{fn}: expected a JSON object, got {type(run).__name__}")
+    for key, kind in RUN_FIELDS.items():
+        if not isinstance(run.get(key), kind) or isinstance(run.get(key), bool):
+            raise ValueError(f"{fn}: field {key!r} missing or not a {getattr(kind, '__name__', 'number')}")
+
+
+def input_digests(config) -> dict[str, str]:
+    """The sha256 of the track file an experiment's config names (`track`: a CSV, not 'dlc' or
+    'curved-road'), by field: what `finished` compares besides the config, which holds the file's name."""
+    track = getattr(config, "track", None)
+    if not isinstance(track, str) or track in BUILT_IN_TRACKS:
+        return {}
+    return {"track": hashlib.sha256(FsPath(track).read_bytes()).hexdigest()}
+
+
+BUILT_IN_TRACKS = ("dlc", "curved-road")  # the tracks `load_track` builds (anything else is a CSV)
+
+
 def _first_section(road: str) -> str:
+    """The first section of the road CSV `road` (read here: a bad file is refused before anything runs)."""
     from llpl.track import load_track
 
     return load_track(road).sections[0]
@@ -187,18 +227,21 @@ def reproduce(
     resume: bool = False,
     drive_vehicle: str | None = None,
     drive_scale: tuple[tuple[str, float], ...] = (),
+    demo_minutes: float | None = None,
 ) -> dict:
     """Run the experiments, write out/<name>/{config,result,run}.json, out/results.json and the report.
     `progress(name)` returns the callback for that experiment's fraction done. With `resume`, an experiment
-    that an earlier run into `out` finished with the same config, seeds and code (`finished`) is taken from
-    there instead of run again (after an interruption); meta["resumed"] names them."""
+    that an earlier run into `out` finished with the same config, seeds, code and track files (`finished`)
+    is taken from there instead of run again (after an interruption); meta["resumed"] names them. The other
+    arguments are `configs()`'s."""
     from llpl.report.html import build_report
 
     out = FsPath(out)
     out.mkdir(parents=True, exist_ok=True)
     cfgs = configs(
-        scale, setup, track, road, update, gate, other_speeds, road_check, drive_vehicle, drive_scale
-    )
+        scale, setup, track, road, update, gate, other_speeds, road_check, drive_vehicle, drive_scale,
+        demo_minutes,
+    )  # fmt: skip
     names = [n for n in EXPERIMENTS if only is None or n in only]
     unknown = [n for n in (only or ()) if n not in EXPERIMENTS]
     if unknown:
@@ -222,9 +265,11 @@ def reproduce(
         results[name] = fn(cfgs[name], seeds=tuple(seeds), cache=cache, progress=tick)
         seconds[name] = time.perf_counter() - t
         run = {"seeds": list(seeds), "code": code, "seconds": seconds[name],
-               "finished": time.strftime("%Y-%m-%dT%H:%M:%S")}  # fmt: skip
+               "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
+               "inputs": input_digests(cfgs[name])}  # fmt: skip
         save_result(name, cfgs[name], results[name], out, run)
-    comparison = paper.compare(results)
+    machine = versions()
+    comparison = paper.compare(results, machine)
     doc = {
         "meta": {
             "title": "llpl: the paper's experiments, measured",
@@ -237,7 +282,7 @@ def reproduce(
             "wall_seconds": time.perf_counter() - t0,
             "experiment_seconds": seconds,
             "resumed": resumed,
-            "versions": versions(),
+            "versions": machine,
         },
         "configs": {n: to_jsonable(cfgs[n]) for n in names},
         "results": results,

@@ -11,13 +11,14 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import io
 import json
 import math
 import os
 import platform
-import time
+import zipfile
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field, fields, is_dataclass, replace
+from dataclasses import dataclass, field, fields, is_dataclass, replace
 from pathlib import Path as FsPath
 
 import numpy as np
@@ -34,7 +35,7 @@ from llpl.vehicle.params import Vehicle
 
 Progress = Callable[[float], None] | None
 # the modules `prepare` records a demonstration and trains the initial policy with (their llpl imports are
-# followed by `code_fingerprint`)
+# followed by `code_fingerprint`); `Setup.key` adds this module's own source, where `prepare` is
 INITIAL_POLICY_CODE = ("llpl.sim.drivers", "llpl.data.features", "llpl.learn.imitation")
 # the libraries whose versions can change a result (`versions`)
 NUMERIC_LIBRARIES = ("numpy", "scipy", "torch", "numba", "osqp", "commonroad-vehicle-models")
@@ -60,10 +61,12 @@ class Setup:
 
     def key(self) -> str:
         """A short hash of everything that determines the initial policy (the cache key): these settings, the
-        code that records the demonstration and trains on it (`INITIAL_POLICY_CODE`), and the numerical
-        libraries' versions. A cache written by other code is not read."""
+        code that records the demonstration and trains on it (`INITIAL_POLICY_CODE`), the source of this
+        module (`prepare` itself; not the modules it imports, which would bring in the updates), and the
+        numerical libraries' versions. A cache written by other code is not read."""
         d = {k: v for k, v in to_jsonable(self).items() if k != "memory_fraction"}
         d["code"] = code_fingerprint(*INITIAL_POLICY_CODE)
+        d["prepare"] = _own_source_hash()
         return short_hash(d)
 
 
@@ -84,15 +87,17 @@ class Prepared:
 
 
 def prepare(setup: Setup, seed: int, cache: FsPath | None = None, progress: Progress = None) -> Prepared:
-    """Record the demonstration and train the initial policy for `seed`, or load both from `cache`."""
+    """Record the demonstration and train the initial policy for `seed`, or load both from `cache`. A cache
+    folder is read only when it holds all three files (policy, demonstration, training statistics) and
+    they load; anything less is a miss, trained again and written over. Each file is written atomically
+    (a unique temporary name, then a rename), so runs sharing the cache (sweep cells) never read half a
+    file or write into each other's."""
     torch.set_num_threads(1)  # 2 shared cores: one thread is faster than two fighting
     folder = FsPath(cache) / f"initial-{setup.key()}" / f"seed-{seed}" if cache is not None else None
-    if folder is not None and (folder / "policy.safetensors").exists() and (folder / "demo.npz").exists():
-        policy = Policy.load(folder / "policy.safetensors")
-        with np.load(folder / "demo.npz") as z:
-            demo = Samples(z["s"], z["delta"], z["t"], {"window": float(z["window"])})
-        stats = json.loads((folder / "il.json").read_text())
-        return Prepared(seed, policy, demo, stats, True)
+    if folder is not None:
+        hit = _load_prepared(folder, seed)
+        if hit is not None:
+            return hit
     from llpl.sim.drivers import record_demonstration
 
     vehicle = setup.load_vehicle()
@@ -104,13 +109,29 @@ def prepare(setup: Setup, seed: int, cache: FsPath | None = None, progress: Prog
     policy.meta.update({"seed": seed, "vehicle": vehicle.name, "setup": setup.key()})
     stats = to_jsonable(stats)
     if folder is not None:
-        folder.mkdir(parents=True, exist_ok=True)
-        policy.save(folder / "policy.safetensors")
-        tmp = folder / ".demo.tmp.npz"
-        np.savez(tmp, s=demo.s, delta=demo.delta, t=demo.t, window=setup.window)
-        os.replace(tmp, folder / "demo.npz")
+        buf = io.BytesIO()
+        np.savez(buf, s=demo.s, delta=demo.delta, t=demo.t, window=setup.window)
+        atomic_write(folder / "demo.npz", buf.getvalue())
         save_json(stats, folder / "il.json")
+        policy.save(folder / "policy.safetensors")
     return Prepared(seed, policy, demo, stats, False)
+
+
+PREPARED_FILES = ("policy.safetensors", "demo.npz", "il.json")  # a cache folder of `prepare`, whole
+
+
+def _load_prepared(folder: FsPath, seed: int) -> Prepared | None:
+    """The cached initial policy of `folder`, or None where a file is missing or does not load."""
+    if not all((folder / name).is_file() for name in PREPARED_FILES):
+        return None
+    try:
+        policy = Policy.load(folder / "policy.safetensors")
+        with np.load(folder / "demo.npz") as z:
+            demo = Samples(z["s"], z["delta"], z["t"], {"window": float(z["window"])})
+        stats = load_json(folder / "il.json")
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile):
+        return None
+    return Prepared(seed, policy, demo, stats, True)
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -377,6 +398,12 @@ def code_fingerprint(*modules: str) -> str:
     return h.hexdigest()[:16]
 
 
+@functools.cache
+def _own_source_hash() -> str:
+    """The sha256 of this module's source (where `prepare` is)."""
+    return hashlib.sha256(FsPath(__file__).read_bytes()).hexdigest()[:16]
+
+
 def _llpl_sources(*modules: str) -> dict[str, bytes]:
     """The source of `modules` and of every llpl module they import, by module name: the import graph
     followed statically, imports inside functions included, so that it errs on the side of more."""
@@ -435,25 +462,10 @@ def _commit() -> str:
         return "unknown"
 
 
-class Timer:
-    """Wall time of a block [s]: `with Timer() as t: ...; t.seconds`."""
-
-    def __enter__(self):
-        self.t0 = time.perf_counter()
-        self.seconds = 0.0
-        return self
-
-    def __exit__(self, *exc):
-        self.seconds = time.perf_counter() - self.t0
-        return False
-
-
 __all__ = [
     "Drive",
     "Prepared",
     "Setup",
-    "Timer",
-    "asdict",
     "drive_and_update",
     "lifelong_updater",
     "load_json",

@@ -25,10 +25,13 @@ class Claim:
     what: str  # description, with the paper's figure
     paper: float  # the paper's number
     unit: str
-    # "reduction" (negative % is better), "at_most" (ours should be <=), "count" (the iterations a baseline
-    # needs to match LLPL: more is LLPL's advantage, so ours should be >=; never is the most)
+    # "reduction" (negative % is better), "at_most" (ours should be <=), "at_least" (>=), "count" (the
+    # iterations a baseline needs to match LLPL: more is LLPL's advantage, so ours should be >=; a seed that
+    # never matched counts as more than the iterations it ran, a lower bound: `count_spread`, `_never`)
     kind: str
-    values: Callable[[dict], list[float]]  # per-seed values of ours from the experiment's result
+    # per-seed values of ours from the experiment's result; a "count" claim's are (value or None: never,
+    # iterations run) pairs
+    values: Callable[[dict], list]
 
 
 def _seeds(key):
@@ -61,6 +64,27 @@ def _match(method):
 
 def _nan_none(v):
     return [float("nan") if x is None else float(x) for x in v]
+
+
+def _match_count(method):
+    """Per seed that ran `method`: (the iteration it matched LLPL at, or None: never; the iterations run)."""
+    return lambda r: [
+        (s["methods"][method].get("matches_llpl_at"), len(s["methods"][method]["rmse"]))
+        for s in r["per_seed"]
+        if s["methods"].get(method)
+    ]
+
+
+def count_spread(pairs) -> dict:
+    """`spread` of a count claim's (value or None, iterations run) per seed: a seed that never matched
+    counts as one more than the iterations it ran (a lower bound on when it would), and "never" says how
+    many did; "upper" is the median with those seeds at infinity (an upper bound on the median)."""
+    pairs = [(v, n) for v, n in pairs if v is None or math.isfinite(v)]
+    out = spread(float(n + 1) if v is None else float(v) for v, n in pairs)
+    out["never"] = sum(v is None for v, _ in pairs)
+    upper = [math.inf if v is None else float(v) for v, _ in pairs]
+    out["upper"] = float(np.median(upper)) if upper else math.nan
+    return out
 
 
 CLAIMS: tuple[Claim, ...] = (
@@ -161,7 +185,7 @@ CLAIMS: tuple[Claim, ...] = (
         10.0,
         "iterations",
         "count",
-        lambda r: _nan_none(_match("lll")(r)),
+        _match_count("lll"),
     ),
     Claim(
         "fixed_ac_matches",
@@ -170,7 +194,7 @@ CLAIMS: tuple[Claim, ...] = (
         100.0,
         "iterations",
         "count",
-        lambda r: _nan_none(_match("actor-critic")(r)),
+        _match_count("actor-critic"),
     ),
     Claim(
         "field_lateral",
@@ -269,6 +293,8 @@ def diagnostics(result: dict) -> dict:
         )["median"]
         d["llpl_improved"] = bool(math.isfinite(ratio) and ratio < 0.95)
         d["llpl_ratio"] = ratio
+    if name == "six_epochs" and result.get("per_seed"):
+        d["update_cost"] = {m: update_cost(result, m) for m in ("il", "llpl")}
     if name == "dlc_revisits" and result.get("per_seed"):
         d["initial_error"] = spread(
             s["drives"][0]["metrics"]["lateral_mean_abs"] for s in result["per_seed"]
@@ -302,7 +328,9 @@ REJECTIONS = {
 
 
 def verdict(claim: Claim, ours: dict, diag: dict) -> tuple[str, str]:
-    """(status, sentence): status is "matches", "short" or "n/a"; the sentence is generated."""
+    """(status, sentence): status is "matches", "short", "not reached" (a count claim whose baseline never
+    matched LLPL in fewer iterations than the paper's count: ours is a lower bound, consistent with the
+    paper's but no match) or "n/a"; the sentence is generated."""
     med = ours["median"]
     p = claim.paper
     if claim.unit != "%":
@@ -311,18 +339,10 @@ def verdict(claim: Claim, ours: dict, diag: dict) -> tuple[str, str]:
         fmt = f"{med:+.1f} %"
     else:  # ... or two significant digits below 0.1 % (-0.015 %, not -0.0 %)
         fmt = f"{med:+.2g} %"
-    if claim.kind == "count" and claim.key in MATCHING and (ours["n"] == 0 or not math.isfinite(med)):
-        method, words = MATCHING[claim.key]
-        runs = diag.get("iterations_run", {}).get(method)
-        if runs:  # the baseline never reached LLPL's level: LLPL's advantage held in every iteration run
-            theirs, llpl = (diag.get("last_rmse", {}).get(m, math.nan) for m in (method, "llpl"))
-            return "matches", (
-                f"ours: {words} never came within the tolerance of LLPL's level in the {runs} iterations run "
-                f"(paper: about {p:g}); it ends at {theirs:.3g} m RMSE against LLPL's {llpl:.3g} m (medians "
-                "over seeds)."
-            )
     if ours["n"] == 0 or not math.isfinite(med):
         return "n/a", "not measured in this run (experiment skipped or no finite value)"
+    if claim.kind == "count" and ours.get("never"):
+        return _never(claim, ours, diag)
     if claim.kind == "reduction":
         ok = med <= p
     elif claim.kind == "at_most":
@@ -343,6 +363,35 @@ def verdict(claim: Claim, ours: dict, diag: dict) -> tuple[str, str]:
 MATCHING = {"fixed_lll_matches": ("lll", "LLL"), "fixed_ac_matches": ("actor-critic", "the actor-critic")}
 
 
+def _never(claim: Claim, ours: dict, diag: dict) -> tuple[str, str]:
+    """The verdict on a count claim where some seeds' baseline never matched LLPL (`count_spread`): the
+    median is known to lie between ours["median"] (those seeds one iteration past the last run) and
+    ours["upper"] (those seeds never): a match when even the lower bound reaches the paper's count, short
+    when even the upper bound falls below it, else not reached."""
+    method, words = MATCHING.get(claim.key, ("", "the baseline"))
+    p, lower, upper, k, n = claim.paper, ours["median"], ours["upper"], ours["never"], ours["n"]
+    runs = diag.get("iterations_run", {}).get(method)
+    seeds = "" if k == n else f" in {k} of {n} seeds"
+    ran = f" in the {runs} iterations run" if runs else " in the iterations run"
+    never = f"{words} never came within the tolerance of LLPL's level{seeds}{ran} (paper: about {p:g})"
+    theirs, llpl = (diag.get("last_rmse", {}).get(m, math.nan) for m in (method, "llpl"))
+    ends = (f"; it ends at {theirs:.3g} m RMSE against LLPL's {llpl:.3g} m (medians over seeds)"
+            if math.isfinite(theirs) and math.isfinite(llpl) else "")  # fmt: skip
+    if lower >= p:
+        return "matches", (
+            f"ours: {never}, so the median is at least {lower:g} iterations, the paper's count or more{ends}."
+        )
+    if upper < p:
+        return "short", (
+            f"ours: at most {upper:.3g} iterations (the median with the {k} seeds that never matched counted "
+            f"as never; paper {p:g}); falls short because " + _cause(diag, claim)
+        )
+    return "not reached", (
+        f"ours: {never}: fewer iterations than the paper's count, so ours is only a lower bound (a median of "
+        f"at least {lower:g} iterations), consistent with the paper's but not a match{ends}."
+    )
+
+
 def _cause(d: dict, claim: Claim) -> str:
     """The likely cause, picked by the run's own numbers (first that applies)."""
     if claim.key in MATCHING and "last_rmse" in d:  # about the other method, not LLPL's updates
@@ -361,13 +410,17 @@ def _cause(d: dict, claim: Claim) -> str:
             "tolerance of that last level."
         )
     if claim.key == "il_over_llpl_time":
+        il, ll = (d.get("update_cost", {}).get(m, {}) for m in ("il", "llpl"))
         return (
-            "our IL retraining uses a cut-down schedule to fit the time budget (six_epochs config "
-            "il_retrain), and a 2x64 network on tens of thousands of samples retrains in seconds on a CPU."
+            f"IL retraining took {il.get('seconds', math.nan):.3g} s per update{_training(il)} and LLPL's "
+            f"update {ll.get('seconds', math.nan):.3g} s{_training(ll)} (medians over seeds{_machine(d)}); "
+            "the six_epochs config's il_retrain sets IL's schedule."
         )
     if claim.kind == "at_most" and claim.unit == "s":
+        ll = d.get("update_cost", {}).get("llpl", {})
         return (
-            "the machine is a shared 2-core CPU; the A-GEM epochs and the gate's checks cost seconds there."
+            f"each LLPL update, the knowledge evaluation and the candidate's training{_training(ll)} (not "
+            f"the gate's checks), took {ll.get('seconds', math.nan):.3g} s (median over seeds{_machine(d)})."
         )
     if claim.kind == "reduction" and math.isfinite(d.get("ceiling_vs_initial", math.nan)):
         if d["ceiling_vs_initial"] > claim.paper:
@@ -409,6 +462,35 @@ def _cause(d: dict, claim: Claim) -> str:
     )
 
 
+def _training(cost: dict) -> str:
+    """' (30 epochs on 2100 training samples)' from an `update_cost` entry; '' where the result lacks them."""
+    epochs, n = cost.get("epochs", math.nan), cost.get("samples", math.nan)
+    if not (math.isfinite(epochs) and math.isfinite(n)):
+        return ""
+    return f" ({epochs:.0f} epochs on {n:.0f} training samples)"
+
+
+def _machine(d: dict) -> str:
+    """', on 2 CPU cores (model)' from the machine `compare` was given (`common.versions`); '' without."""
+    m = d.get("machine") or {}
+    if not m.get("cores"):
+        return ""
+    return f", on {m['cores']} CPU cores" + (f" ({m['cpu']})" if m.get("cpu") else "")
+
+
+def update_cost(result: dict, method: str) -> dict:
+    """A six-iteration result's cost of `method`'s updates: "seconds" (the median over seeds of each seed's
+    mean, as the claims read it), "epochs" and "samples" trained on (medians over every update)."""
+    rows = [
+        row for s in result["per_seed"] for row in s["methods"].get(method, []) if "update_seconds" in row
+    ]
+    return {
+        "seconds": spread(_update_time(method)(result))["median"],
+        "epochs": spread(row.get("epochs_run") for row in rows)["median"],
+        "samples": spread(row.get("train_samples") for row in rows)["median"],
+    }
+
+
 # the scenario each claim's words begin with, and the track name its experiment records when it drove it
 SCENARIOS = {"DLC": "dlc", "Curved road": "curved-road", "S4 repeated": "curved-road"}
 
@@ -423,8 +505,10 @@ def _what(claim: Claim, result: dict | None) -> str:
     return claim.what
 
 
-def compare(results: dict[str, dict]) -> list[dict]:
-    """One row per paper claim: the paper's number, ours (median and spread over seeds), status, sentence."""
+def compare(results: dict[str, dict], machine: dict | None = None) -> list[dict]:
+    """One row per paper claim: the paper's number, ours (median and spread over seeds; a count claim's as
+    `count_spread`), status, sentence. `machine`: the run's `common.versions()`, which the sentences on
+    timings name (its CPU and core count)."""
     rows = []
     for c in CLAIMS:
         r = results.get(c.experiment)
@@ -432,8 +516,8 @@ def compare(results: dict[str, dict]) -> list[dict]:
             ours, diag = spread([]), {}
             status, text = "n/a", "not measured in this run (experiment skipped)"
         else:
-            ours = spread(c.values(r))
-            diag = diagnostics(r)
+            ours = count_spread(c.values(r)) if c.kind == "count" else spread(c.values(r))
+            diag = {**diagnostics(r), "machine": machine or {}}
             status, text = verdict(c, ours, diag)
         rows.append(
             {

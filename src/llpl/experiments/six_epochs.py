@@ -90,6 +90,7 @@ def run(config: SixEpochConfig = SixEpochConfig(), seeds=(0,), cache=None, progr
                 u = d.update
                 if u is not None:
                     memory_after = len(updater.memory)
+                    fit = u.get("fit") or {}
                     # what this update adds to what must be kept: il keeps every sample it ever drove
                     stored = u["kept"] if method == "il" else memory_after - memory_before
                     stored_total += max(stored, 0) if u.get("accepted", True) else 0
@@ -105,6 +106,9 @@ def run(config: SixEpochConfig = SixEpochConfig(), seeds=(0,), cache=None, progr
                             "gate_reasons": u["gate_reasons"],
                             "rejected_by": u["rejected_by"],
                             "update": u.get("update"),  # how the kept candidate was trained
+                            # its training: epochs run and the samples trained on (None: not recorded)
+                            "epochs_run": fit.get("epochs"),
+                            "train_samples": fit.get("train_samples"),
                             "gate_drive": gate_drive(u),
                             "road": u.get("road"),  # the road's verdict (LifelongConfig.road_check)
                         }

@@ -26,9 +26,18 @@ class SweepConfig:
     seeds: tuple[int, ...] = (0, 1, 2)
     vehicles: tuple[str, ...] = ("bmw_320i",)
     tracks: tuple[str, ...] = ("dlc",)  # dlc, curved-road or CSV files
-    iterations: int = 2  # updates (revisits) after the first drive
+    iterations: int = 2  # updates (revisits) after the first drive (0: the first drive alone)
     speed: float | None = None  # constant speed [m/s] instead of the track's profile
-    closed_loop: bool = True
+    closed_loop: bool = True  # the gate's closed-loop check (gated methods only)
+    # methods whose updates pass the update gate; the paper's baselines have none (`as_in_the_paper`), the
+    # rule of every experiment (`llpl.experiments.configs`)
+    gated: tuple[str, ...] = ("llpl",)
+
+    def __post_init__(self):
+        if isinstance(self.iterations, bool) or not isinstance(self.iterations, int) or self.iterations < 0:
+            raise ValueError(f"iterations must be an integer >= 0, got {self.iterations!r}")
+        if not self.seeds:
+            raise ValueError("seeds: a sweep needs at least one seed")
 
     def cells(self) -> list[tuple[str, int, str, str]]:
         return list(itertools.product(self.methods, self.seeds, self.vehicles, self.tracks))
@@ -46,9 +55,12 @@ def ray_module():
 
 
 def cell(config: dict, method: str, seed: int, vehicle: str, track: str, cache: str | None) -> dict:
-    """One grid cell; arguments and result are plain data (they cross process boundaries)."""
+    """One grid cell; arguments and result are plain data (they cross process boundaries). A method outside
+    `gated` (the paper's baselines, lll and il) runs as the paper's Algorithm 1 (`as_in_the_paper`: A-GEM,
+    no gate), as in every experiment of `llpl reproduce`."""
     from llpl.experiments.common import Setup
     from llpl.learn.imitation import ILConfig
+    from llpl.learn.lifelong import LifelongConfig, as_in_the_paper
     from llpl.sim.rollout import SimConfig
     from llpl.track import load_track
 
@@ -67,12 +79,14 @@ def cell(config: dict, method: str, seed: int, vehicle: str, track: str, cache: 
     path = load_track(track, config["speed"])
     sim = SimConfig(model=setup.model)
     prepared = prepare(setup, seed, cache)
-    updater = lifelong_updater(prepared, setup, method, None, seed)
+    gated = method in config["gated"]
+    updater = lifelong_updater(
+        prepared, setup, method, None if gated else as_in_the_paper(LifelongConfig()), seed
+    )
     drives = []
     for it in range(config["iterations"] + 1):
-        d = drive_and_update(
-            updater, path, veh, sim, seed, update=it < config["iterations"], closed_loop=config["closed_loop"]
-        )
+        d = drive_and_update(updater, path, veh, sim, seed, update=it < config["iterations"],
+                             closed_loop=config["closed_loop"] and gated)  # fmt: skip
         m = d.metrics["all"]
         drives.append(
             {

@@ -20,6 +20,7 @@ import json
 import math
 import multiprocessing as mp
 import os
+import re
 import time
 from collections import Counter
 from dataclasses import asdict, dataclass
@@ -548,7 +549,7 @@ def classify(case: Case, reply) -> tuple[str, str | None, str]:
     if case.field is not None:
         ok = ok and case.field in msg
     if case.row is not None:
-        ok = ok and f"row {case.row}" in msg
+        ok = ok and re.search(rf"\brow {case.row}\b", msg) is not None  # row 5, not row 50
     return ("rejected" if ok else "unclear"), etype, msg[:500]
 
 

@@ -351,6 +351,28 @@ def _enospc(*args, **kwargs):
     raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
 
 
+class _HalfFull:
+    """A file that writes half of what it is given and then raises ENOSPC: a disk that fills mid-write."""
+
+    def __init__(self, f):
+        self.f = f
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.f.close()
+        return False
+
+    def write(self, data):
+        self.f.write(data[: len(data) // 2])
+        self.f.flush()
+        _enospc()
+
+    def __getattr__(self, name):  # flush, fileno: the real file's
+        return getattr(self.f, name)
+
+
 def fault_cases(base: FsPath) -> list[dict]:
     """Full disk and read-only: each row says whether the error was clear and the incumbent intact."""
     from llpl import files
@@ -407,19 +429,15 @@ def fault_cases(base: FsPath) -> list[dict]:
     left = [p.name for p in base.iterdir() if p.name.startswith(".policy")]
     row("policy file save, disk full", "os.fsync raises ENOSPC", err, err and "No space" in err,
         fn.read_bytes() == old and not left, f"temp files left: {left}")  # fmt: skip
-    import pyarrow.parquet as pq
-
-    from llpl.data import logs as logs_mod
-
     lf = base / "log.parquet"
     write_log(good_log(), lf)
     old = lf.read_bytes()
+    fdopen = files.os.fdopen
 
-    def half_then_enospc(table, where, **kw):
-        FsPath(where).write_bytes(b"PAR1 half a file")
-        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+    def half_then_enospc(fd, mode):  # the log's temporary file takes half of the bytes, then the disk is full
+        return _HalfFull(fdopen(fd, mode))
 
-    with _patched(logs_mod.pq, "write_table", half_then_enospc):
+    with _patched(files.os, "fdopen", half_then_enospc):
         err = None
         try:
             write_log(good_log(), lf)
@@ -427,9 +445,8 @@ def fault_cases(base: FsPath) -> list[dict]:
             err = f"{type(e).__name__}: {e}"
     left = [p.name for p in base.iterdir() if p.name.startswith("log.parquet.") or p.name.startswith(".log")]
     read_log(lf)
-    row("log write, disk full", "pyarrow write raises ENOSPC", err, err and "No space" in err,
+    row("log write, disk full", "the file write raises ENOSPC halfway", err, err and "No space" in err,
         lf.read_bytes() == old and not left, f"temp files left: {left}")  # fmt: skip
-    del pq
     # 3. read-only store: no write bits on the folder and database (refused at open, also for root)
     folder = base / "ro"
     store = new_store(folder, 1)

@@ -1,6 +1,7 @@
 """The report: `report.md` (figures as PNG files next to it) and `report.html` (one self-contained file,
 figures embedded as base64 PNG), assembled from results.json. Nothing in it is written by hand except the
-fixed headings and the templates of `llpl.experiments.paper`, which are filled with measured numbers.
+headings' templates (`heading`: filled with each result's iterations, sections and track) and the templates
+of `llpl.experiments.paper`, which are filled with measured numbers.
 """
 
 from __future__ import annotations
@@ -13,17 +14,97 @@ from pathlib import Path as FsPath
 from llpl.files import atomic_write
 from llpl.report import tables as T
 
+# each section's heading: a template `heading` fills from the result ({track}, {revisits}, {iterations},
+# {methods}, {sections}, {section}; capitalised: the same with a capital first letter), in the report's order
 SECTIONS = (
-    ("dlc_revisits", "1. Double lane change: initial policy and two revisits (paper Fig. 4-5)"),
-    ("dlc_gap", "1b. Double lane change, from a demonstration at 15 and 20 m/s only"),
+    ("dlc_revisits", "1. {Track}: initial policy and {revisits} (paper Fig. 4-5)"),
+    ("dlc_gap", "1b. {Track}, from a demonstration at 15 and 20 m/s only"),
     ("robustness", "1c. Initial policies from an offset and on other plants (paper Fig. 5, extended)"),
-    ("six_epochs", "2. Six iterations: IL, direct LLL and LLPL (paper Fig. 6-8)"),
-    ("six_gap", "2b. Six iterations, from a demonstration at 15 and 20 m/s only"),
-    ("curved_road", "3. Curved road, seven sections (paper Fig. 9-11)"),
-    ("fixed_scenario", "4. Fixed scenario, repeated (paper Fig. 12)"),
+    ("six_epochs", "2. {Iterations}{on}: {methods} (paper Fig. 6-8)"),
+    ("six_gap", "2b. {Iterations}{on}, from a demonstration at 15 and 20 m/s only"),
+    ("curved_road", "3. {Track}, {sections} (paper Fig. 9-11)"),
+    ("fixed_scenario", "4. Fixed scenario, {section} of {track}, repeated (paper Fig. 12)"),
     ("field_logs", "5. Synthetic field logs (paper Fig. 13-14; simulated logs, not real ones)"),
     ("sweep", "Sweep"),
 )
+# the paper's track of each experiment's heading (`tables.track_words`)
+PAPER_TRACKS = {"dlc_revisits": "dlc", "six_epochs": "dlc", "curved_road": "curved-road",
+                "fixed_scenario": "curved-road"}  # fmt: skip
+METHOD_WORDS = {"il": "IL", "lll": "direct LLL", "llpl": "LLPL"}
+
+
+def heading(name: str, result: dict) -> str:
+    """The report's heading of experiment `name`, filled from its result: the track it drove (named where
+    it is not the paper's), its revisits, iterations or sections as run (a --quick run's fewer iterations, a
+    --road's sections). KeyError, TypeError ... where the result lacks a field the heading needs."""
+    kind = result.get("name", name)
+    track = T.track_words(result, PAPER_TRACKS.get(kind, ""))
+    words = {"on": "" if result.get("track") == "dlc" else f" on {track}"}
+    if kind == "dlc_revisits":
+        words["revisits"] = _plural(len(result["labels"]) - 1, "revisit")
+    elif kind == "six_epochs":
+        first = result["summary"][result["methods"][0]]
+        words["iterations"] = _plural(len(first["lateral_rmse"]), "iteration")
+        methods = [METHOD_WORDS.get(m, m) for m in result["methods"]]
+        words["methods"] = ", ".join(methods[:-1]) + " and " + methods[-1] if len(methods) > 1 else methods[0]
+    elif kind == "curved_road":
+        words["sections"] = _plural(len(result["summary"]["sections"]), "section")
+    elif kind == "fixed_scenario":
+        words["section"] = str(result["section"])
+    words |= {k.capitalize(): v[:1].upper() + v[1:] for k, v in words.items()}
+    # the track, in a heading's first words a built-in one as "Double lane change", a CSV's name as it is
+    builtin = result.get("track") in T.TRACK_WORDS
+    words |= {"track": track, "Track": track.removeprefix("the ").capitalize() if builtin else track}
+    return dict(SECTIONS).get(name, name).format(**words)
+
+
+def _plural(n: int, what: str) -> str:
+    return f"{T.count_words(n)} {what}{'s' * (n != 1)}"
+
+
+# the fields of results.json the report reads, and what each must be (a number: int or float)
+DOC_FIELDS = {
+    "meta": dict,
+    "results": dict,
+    "configs": dict,
+    "comparison": list,
+    "meta.wall_seconds": (int, float),
+    "meta.experiment_seconds": dict,
+    "meta.resumed": dict,
+    "meta.versions": dict,
+}
+CLAIM_FIELDS = ("what", "paper", "unit", "ours", "status", "sentence")  # a row of "comparison"
+
+
+def check_doc(doc, fn: FsPath) -> None:
+    """ValueError naming `fn` and the field where results.json's `doc` lacks "meta" or "results" or holds
+    a field of another type than the report reads (`DOC_FIELDS`; a hand-edited file, another program's)."""
+
+    def fail(field: str, want: str, got) -> None:
+        raise ValueError(f"{fn}: field {field!r} must be {want}, got {json.dumps(got)[:80]}")
+
+    if not isinstance(doc, dict):
+        fail("(top level)", "an object", doc)
+    for key in ("meta", "results"):
+        if key not in doc:
+            raise ValueError(f"{fn}: field {key!r} missing")
+    for field, kind in DOC_FIELDS.items():
+        parent, _, key = field.rpartition(".")
+        holder = doc[parent] if parent else doc
+        if key in holder and (not isinstance(holder[key], kind) or isinstance(holder[key], bool)):
+            fail(field, "a number" if kind == (int, float) else f"an {'object' if kind is dict else 'array'}",
+                 holder[key])  # fmt: skip
+    for name, secs in doc["meta"].get("experiment_seconds", {}).items():
+        if not isinstance(secs, int | float) or isinstance(secs, bool):
+            fail(f"meta.experiment_seconds.{name}", "a number", secs)
+    for name, when in doc["meta"].get("resumed", {}).items():
+        if not isinstance(when, str):
+            fail(f"meta.resumed.{name}", "a time (a string)", when)
+    for i, row in enumerate(doc.get("comparison", [])):
+        if not isinstance(row, dict) or any(k not in row for k in CLAIM_FIELDS):
+            fail(f"comparison[{i}]", f"an object with {', '.join(CLAIM_FIELDS)}", row)
+        if not isinstance(row["ours"], dict) or "n" not in row["ours"]:
+            fail(f"comparison[{i}].ours", "a spread object (median, min, max, n)", row["ours"])
 
 
 def _figures(name: str, result: dict) -> list[tuple[str, object]]:
@@ -103,9 +184,7 @@ def build_report(
             doc = json.loads(fn.read_text())
         except ValueError as exc:
             raise ValueError(f"{fn}: not valid JSON: {exc}") from exc
-    for key in ("meta", "results"):
-        if key not in doc:
-            raise ValueError(f"{out / 'results.json'}: field {key!r} missing")
+    check_doc(doc, out / "results.json")
     meta, results = doc["meta"], doc["results"]
     comparison = doc.get("comparison") or []
     figdir = out / "figures"
@@ -124,12 +203,16 @@ def build_report(
         t = T.headline(comparison)
         md += ["## Paper versus us", "", T.markdown(t)]
         ht += ["<h2>Paper versus us</h2>", T.html(t)]
-    for name, heading in SECTIONS:
+    for name, _ in SECTIONS:
         if name not in results:
             continue
         result = results[name]
-        md += [f"## {heading}", ""]
-        ht.append(f"<h2>{_html.escape(heading)}</h2>")
+        try:
+            title = heading(name, result)
+        except (KeyError, IndexError, TypeError, AttributeError, ValueError):  # its gap below says why
+            title = name
+        md += [f"## {title}", ""]
+        ht.append(f"<h2>{_html.escape(title)}</h2>")
         secs = meta.get("experiment_seconds", {}).get(name)
         if secs is not None:
             when = meta.get("resumed", {}).get(name)

@@ -83,14 +83,19 @@ def html(t: dict) -> str:
 
 # ---------------------------------------------------------------------------------------------------------
 def headline(comparison: list[dict]) -> dict:
-    """Paper versus us: every number the paper reports, ours as median [min, max] over seeds."""
+    """Paper versus us: every number the paper reports, ours as median [min, max] over seeds (a count with
+    seeds that never matched: a lower bound, `paper.count_spread`, and says so)."""
     rows = []
     for c in comparison:
+        ours = med(c["ours"], 3, unit=c["unit"])
+        never = c["ours"].get("never")
+        if never:
+            ours += f" (lower bound: {never} of {c['ours']['n']} seeds never matched)"
         rows.append(
             [
                 c["what"],
                 f"{num(c['paper'], 4)} {c['unit']}",
-                med(c["ours"], 3, unit=c["unit"]),
+                ours,
                 str(c["ours"]["n"]),
                 c["status"],
                 c["sentence"],
@@ -227,6 +232,8 @@ def robustness(result: dict) -> dict:
 
 
 def six_epochs(result: dict) -> dict:
+    """Lateral RMSE per iteration, update time and samples stored, per method; the title names the count of
+    iterations and the track the result has."""
     rows = []
     for m in result["methods"]:
         s = result["summary"][m]
@@ -241,11 +248,34 @@ def six_epochs(result: dict) -> dict:
     n = len(result["summary"][result["methods"][0]]["lateral_rmse"])
     cols = ["method", *(f"RMSE {i + 1} [m]" for i in range(n)), "update time [s]", "samples stored (sum)"]
     return table(
-        "Six-iteration comparison on the double lane change (lateral RMSE per iteration; "
-        f"{over_seeds(result)})",
+        f"{count_words(n).capitalize()}-iteration comparison on {track_words(result)} (lateral RMSE per "
+        f"iteration; {over_seeds(result)})",
         cols,
         rows,
     )
+
+
+# the built-in tracks in words (`llpl.track.load_track`)
+TRACK_WORDS = {"dlc": "the double lane change", "curved-road": "the curved road"}
+NUMBER_WORDS = ("no", "one", "two", "three", "four", "five", "six", "seven", "eight", "nine", "ten")
+
+
+def count_words(n: int) -> str:
+    """A count as a word up to ten ('six'), else in digits."""
+    return NUMBER_WORDS[n] if 0 <= n < len(NUMBER_WORDS) else str(n)
+
+
+def track_words(result: dict, paper: str = "") -> str:
+    """The track a result drove in words: 'the double lane change', or a CSV's name, with "(not the paper's
+    ...)" where `paper` (a key of TRACK_WORDS) names the one the paper drove and the result drove another."""
+    track = str(result.get("track") or "")
+    if track in TRACK_WORDS:
+        words = TRACK_WORDS[track]
+    else:
+        words = track.rsplit("/", 1)[-1].removesuffix(".csv") or "an unnamed track"
+    if paper and track != paper:
+        words += f" (not the paper's {TRACK_WORDS[paper].removeprefix('the ')})"
+    return words
 
 
 def per_update(result: dict, method: str, key: str) -> list[dict]:
