@@ -1,12 +1,11 @@
 """Safe config loading (llpl.config): TOML/JSON into the frozen config dataclasses, schema-checked, with
-key paths in every error; paths cannot leave their folder."""
+key paths in every error."""
 
-import os
 from dataclasses import replace
 
 import pytest
 
-from llpl.config import RANGES, ConfigError, learn_schema, load_config, safe_path
+from llpl.config import RANGES, ConfigError, learn_schema, load_config
 from llpl.learn.agem import AgemConfig
 from llpl.learn.gate import GateConfig
 from llpl.learn.lifelong import LifelongConfig
@@ -136,23 +135,6 @@ def test_nan_and_non_data_formats_are_refused(tmp_path):
         load_config(_write(tmp_path, "c.toml", "[lifelong\n"), learn_schema())
     with pytest.raises(ConfigError, match="no such config file"):
         load_config(tmp_path / "missing.toml", learn_schema())
-
-
-def test_paths_cannot_escape_their_folder(tmp_path):
-    base = tmp_path / "store"
-    (base / "logs").mkdir(parents=True)
-    outside = tmp_path / "outside"
-    outside.mkdir()
-    assert safe_path(base, "logs/a.parquet") == (base / "logs" / "a.parquet").resolve()
-    for bad, why in (("../outside/x", "contains '..'"), (str(outside / "x"), "is absolute"), ("", "empty"),
-                     ("logs/\x00x", "NUL")):  # fmt: skip
-        with pytest.raises(ConfigError, match=why):
-            safe_path(base, bad)
-    os.symlink(outside, base / "link")
-    with pytest.raises(ConfigError, match="outside"):
-        safe_path(base, "link/secret")
-    os.symlink(base / "logs", base / "inner")  # a symlink that stays inside is fine
-    assert safe_path(base, "inner/a") == (base / "logs" / "a").resolve()
 
 
 def test_llpl_evolve_and_train_refuse_a_bad_config_with_the_key_path(tmp_path):

@@ -573,25 +573,24 @@ def test_controllers_by_name_take_a_fallback_for_a_policy_only(bmw, tmp_path):
     from llpl.baselines.geometric import Stanley
     from llpl.controllers import make_controller
 
-    path = _straight()
     _spy().save(tmp_path / "p.safetensors")
-    ctrl = make_controller(str(tmp_path / "p.safetensors"), bmw, path, fallback="stanley")
+    ctrl = make_controller(str(tmp_path / "p.safetensors"), bmw, fallback="stanley")
     assert isinstance(ctrl, PolicyController) and isinstance(ctrl.fallback, Stanley)
     assert ctrl.handover.hold_steps == 20  # SafetyConfig's default hold, 0.2 s of 10 ms steps
-    held = make_controller(str(tmp_path / "p.safetensors"), bmw, path, fallback="stanley", fallback_hold=0.5)
+    held = make_controller(str(tmp_path / "p.safetensors"), bmw, fallback="stanley", fallback_hold=0.5)
     assert held.handover.hold_steps == 50
-    assert make_controller(str(tmp_path / "p.safetensors"), bmw, path).fallback is None
+    assert make_controller(str(tmp_path / "p.safetensors"), bmw).fallback is None
     with pytest.raises(ValueError, match="a fallback hold needs a fallback controller"):
-        make_controller(str(tmp_path / "p.safetensors"), bmw, path, fallback_hold=0.5)
+        make_controller(str(tmp_path / "p.safetensors"), bmw, fallback_hold=0.5)
     with pytest.raises(ValueError, match="unknown fallback controller 'nosuch'"):
-        make_controller(str(tmp_path / "p.safetensors"), bmw, path, fallback="nosuch")
+        make_controller(str(tmp_path / "p.safetensors"), bmw, fallback="nosuch")
     with pytest.raises(ValueError, match="hands over from a learned policy"):
-        make_controller("mpc", bmw, path, fallback="stanley")
+        make_controller("mpc", bmw, fallback="stanley")
     # a misspelt name gets the choices, a path that is not there is named as missing
     with pytest.raises(ValueError, match="unknown controller 'stanly'; choose one of stanley"):
-        make_controller("stanly", bmw, path)
+        make_controller("stanly", bmw)
     with pytest.raises(ValueError, match="gone.safetensors: no such policy file or knowledge store"):
-        make_controller(str(tmp_path / "gone.safetensors"), bmw, path)
+        make_controller(str(tmp_path / "gone.safetensors"), bmw)
 
 
 def test_simulate_with_a_fallback_logs_and_counts_where_it_drove(tmp_path):

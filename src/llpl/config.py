@@ -11,10 +11,7 @@ schema is the dataclass itself plus `RANGES` (limits per `Class.field`):
   not write it back, and it would read back as the default;
 - whatever the dataclass's own `__post_init__` refuses is re-raised with the key path in front.
 
-No setting of a config is a path. `safe_path(base, value)` resolves a path relative to `base` and never
-outside it (no `..` escape, no absolute path, no symlink that points out of the folder), for a path read
-from a file given by a stranger; today only `llpl check`'s config checks call it
-(`llpl.reliability.checkpoints.run_config_checks`).
+No setting of a config is a path (the knowledge store refuses its own files resolving outside its folder).
 
 `ConfigError` is a ValueError, so the CLI reports it like any other bad input.
 """
@@ -256,26 +253,6 @@ def learn_schema() -> dict[str, type]:
     from llpl.learn.lifelong import EvolveConfig, LifelongConfig
 
     return {"il": ILConfig, "lifelong": LifelongConfig, "evolve": EvolveConfig}
-
-
-# ------------------------------------------------------------------------------------------------- paths
-def safe_path(base: str | os.PathLike, value: str | os.PathLike, what: str = "path") -> FsPath:
-    """`value` resolved inside the folder `base`. Refuses absolute paths, `..` components and anything
-    (symlinks included, at any level) that resolves outside `base`: a config or a store from a stranger
-    must not make us read or overwrite files elsewhere."""
-    root = FsPath(base).resolve()
-    raw = os.fspath(value)
-    if not raw or "\x00" in raw:
-        raise ConfigError(f"{what} {raw!r}: empty or contains a NUL byte")
-    p = FsPath(raw)
-    if p.is_absolute() or p.drive:
-        raise ConfigError(f"{what} {raw!r} is absolute; give a path relative to {root}")
-    if ".." in p.parts:
-        raise ConfigError(f"{what} {raw!r} contains '..'; it must stay inside {root}")
-    target = (root / p).resolve()  # follows every symlink on the way
-    if target != root and root not in target.parents:
-        raise ConfigError(f"{what} {raw!r} resolves to {target}, outside {root} (a symlink?)")
-    return target
 
 
 # ------------------------------------------------------------------------------------------------ writing

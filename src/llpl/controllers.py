@@ -5,30 +5,29 @@ from __future__ import annotations
 from collections.abc import Callable
 from pathlib import Path as FsPath
 
-from llpl.track.path import Path
 from llpl.types import Controller
 from llpl.vehicle.params import Vehicle
 
 
-def _stanley(vehicle: Vehicle, path: Path) -> Controller:
+def _stanley(vehicle: Vehicle) -> Controller:
     from llpl.baselines.geometric import Stanley
 
     return Stanley(vehicle)
 
 
-def _pure_pursuit(vehicle: Vehicle, path: Path) -> Controller:
+def _pure_pursuit(vehicle: Vehicle) -> Controller:
     from llpl.baselines.geometric import PurePursuit
 
     return PurePursuit(vehicle)
 
 
-def _mpc(vehicle: Vehicle, path: Path) -> Controller:
+def _mpc(vehicle: Vehicle) -> Controller:
     from llpl.baselines.mpc import MPC
 
     return MPC(vehicle)
 
 
-REGISTRY: dict[str, Callable[[Vehicle, Path], Controller]] = {
+REGISTRY: dict[str, Callable[[Vehicle], Controller]] = {
     "stanley": _stanley,
     "pure-pursuit": _pure_pursuit,
     "mpc": _mpc,
@@ -36,7 +35,7 @@ REGISTRY: dict[str, Callable[[Vehicle, Path], Controller]] = {
 
 
 def make_controller(
-    name: str, vehicle: Vehicle, path: Path, fallback: str | None = None, fallback_hold: float | None = None
+    name: str, vehicle: Vehicle, fallback: str | None = None, fallback_hold: float | None = None
 ) -> Controller:
     """A controller by registry name (stanley, pure-pursuit, mpc), or a learned policy given as the path of
     a policy file or knowledge store; `fallback` (a registry name) takes over from a policy wherever its
@@ -49,12 +48,12 @@ def make_controller(
     if name in REGISTRY:
         if fallback is not None:
             raise ValueError(f"a fallback hands over from a learned policy; {name!r} is not one")
-        return REGISTRY[name](vehicle, path)
+        return REGISTRY[name](vehicle)
     if FsPath(name).exists():
         from llpl.policy.controller import load_policy_controller
         from llpl.policy.safety import SafetyConfig
 
-        backup = REGISTRY[fallback](vehicle, path) if fallback is not None else None
+        backup = REGISTRY[fallback](vehicle) if fallback is not None else None
         hold = {} if fallback_hold is None else {"fallback_hold": fallback_hold}
         safety = SafetyConfig.for_vehicle(vehicle, **hold)
         return load_policy_controller(name, vehicle, safety=safety, fallback=backup)

@@ -52,7 +52,7 @@ def simulate(
             learned_on = load_policy(controller).meta.get("vehicle")
         scale = cli.factor_pairs(vehicle_scale, "vehicle-scale")
         veh, note = cli.driven_vehicle(vehicle and vehicle.value, learned_on, scale)
-        ctrl = make_controller(controller, veh, path, fallback, fallback_hold)
+        ctrl = make_controller(controller, veh, fallback, fallback_hold)
     except (ValueError, OSError, StoreError) as exc:  # a bad policy file: PolicyFileError, a ValueError
         _fail(str(exc))
     if note:

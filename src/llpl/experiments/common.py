@@ -185,29 +185,10 @@ def drive_and_update(
             if closed_loop
             else None
         )
-        n = len(ctrl.recorder)
-        try:
-            res = ctrl.flush()
-            record = res.record if res is not None else None
-        except ValueError as exc:  # too little data for the held-out split (a drive lost within seconds)
-            record = skipped_update(updater, n, str(exc))
+        # a failed update comes back as a record (rejected_by "error"), a too-short one as "skipped"
+        res = ctrl.flush()
+        record = res.record if res is not None else None
     return Drive(r.metrics, r.completed, r.log, record, policy)
-
-
-def skipped_update(updater, samples: int, reason: str) -> dict:
-    """The record of an update that could not run: nothing kept, the memory unchanged, not accepted."""
-    return {
-        "method": updater.config.method,
-        "samples": samples,
-        "screened": 0,
-        "kept": 0,
-        "memory_size": len(updater.memory),
-        "train_seconds": 0.0,
-        "seconds": 0.0,
-        "accepted": False,
-        "gate_reasons": [f"update skipped: {reason}"],
-        "rejected_by": "skipped",
-    }
 
 
 def gate_drive(record: dict | None) -> dict | None:
@@ -220,7 +201,7 @@ def gate_drive(record: dict | None) -> dict | None:
 
 
 def update_summary(record: dict | None) -> dict | None:
-    """What the results keep of an update record (`Updater.update`, `skipped_update`)."""
+    """What the results keep of an update record (`Updater.update`)."""
     if record is None:
         return None
     keep = (

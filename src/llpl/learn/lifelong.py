@@ -898,7 +898,7 @@ class LifelongController:
             policy = self.updater.policy
             record = {"method": self.config.method, "samples": len(recorded), "t_start": t_start,
                       "screened": 0, "kept": 0, "memory_size": len(self.updater.memory.delta),
-                      "seconds": 0.0, "accepted": False, "rejected_by": "error",
+                      "train_seconds": 0.0, "seconds": 0.0, "accepted": False, "rejected_by": "error",
                       "gate_reasons": [f"update failed: {e!r}"], "version": None}  # fmt: skip
             warnings.warn(f"lifelong update failed, the policy in force stays: {e!r}", RuntimeWarning, 2)
             result = UpdateResult(False, None, policy, record)

@@ -85,7 +85,7 @@ def _loaders(file: FsPath, folder: FsPath):
         ("Policy.load", lambda: Policy.load(file)),
         ("Policy.from_bytes", lambda: Policy.from_bytes(file.read_bytes(), str(file))),
         ("load_policy", lambda: load_policy(file)),
-        ("make_controller", lambda: make_controller(str(file), load_vehicle("bmw_320i"), None)),
+        ("make_controller", lambda: make_controller(str(file), load_vehicle("bmw_320i"))),
         ("store version", via_store),
     ]
 
@@ -204,20 +204,12 @@ def pickle_loaders_in_source(root: FsPath | None = None) -> list[str]:
 
 # ------------------------------------------------------------------------------------------- configs
 def run_config_checks(folder: FsPath) -> list[dict]:
-    """Hostile and broken configs through llpl.config: each must be refused with the key path (or the
-    offending path) in the message; a good one must load into the frozen dataclasses."""
-    import os
-
-    from llpl.config import ConfigError, learn_schema, load_config, safe_path
+    """Hostile and broken configs through llpl.config: each must be refused with the key path in the
+    message; a good one must load into the frozen dataclasses."""
+    from llpl.config import ConfigError, learn_schema, load_config
 
     folder = FsPath(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    outside = folder.parent / f"{folder.name}-outside"
-    outside.mkdir(exist_ok=True)
-    (outside / "secret.txt").write_text("not yours")
-    link = folder / "escape"
-    if not link.exists():
-        os.symlink(outside, link)
     cases = [  # (case, file name, content, text that must appear in the error; None: must load)
         ("good TOML", "good.toml",
          '[lifelong]\nmethod = "lll"\nt_update = 50.0\n[lifelong.agem]\nepochs = 5\n'
@@ -250,18 +242,4 @@ def run_config_checks(folder: FsPath) -> list[dict]:
         except ConfigError as e:
             ok, msg = must is not None and must in str(e) and fn.name in str(e), str(e)
         rows.append({"case": case, "ok": bool(ok), "message": msg[:200]})
-    for case, value in (("path with ..", "../outside/secret.txt"),
-                        ("absolute path", str(outside / "secret.txt")),
-                        ("symlink out of the folder", "escape/secret.txt")):  # fmt: skip
-        try:
-            safe_path(folder, value)
-            ok, msg = False, "ACCEPTED"
-        except ConfigError as e:
-            ok, msg = True, str(e)
-        rows.append({"case": case, "ok": ok, "message": msg[:200]})
-    try:
-        safe_path(folder, "logs/run1.parquet")
-        rows.append({"case": "path inside the folder", "ok": True, "message": "accepted"})
-    except ConfigError as e:
-        rows.append({"case": "path inside the folder", "ok": False, "message": str(e)})
     return rows

@@ -56,7 +56,7 @@ def rollout_case(folder: FsPath, seed: int = 0, other: int = 1, s_end: float | N
     cfg = SimConfig(model="mb", sensors=SensorConfig.field_grade())
     runs = []
     for k, sd in enumerate((seed, seed, other)):
-        r = rollout(path, veh, make_controller("stanley", veh, path), cfg, seed=sd, s_end=s_end)
+        r = rollout(path, veh, make_controller("stanley", veh), cfg, seed=sd, s_end=s_end)
         runs.append((_log_bytes(r.log, folder, f"rollout-{k}"), json.dumps(r.metrics, sort_keys=True), r.log))
     (b1, m1, l1), (b2, m2, _), (b3, _, l3) = runs
     n = min(len(l1["imu"]["yaw_rate"]), len(l3["imu"]["yaw_rate"]))
