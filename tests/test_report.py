@@ -198,11 +198,11 @@ def test_a_malformed_results_json_is_refused_naming_the_field(tmp_path, edit, fi
     with pytest.raises(ValueError, match=field.replace("[", r"\[").replace("]", r"\]")):
         build_report(tmp_path)
     r = CliRunner().invoke(app, ["report", str(tmp_path)], terminal_width=300)
-    flat = " ".join(r.output.split())  # the console wraps a long path
+    flat = "".join(r.output.split())  # the console wraps a long path, also within a name
     if field.startswith("'comparison["):  # `llpl report` recomputes the rows: the stale ones are not read
         assert r.exit_code == 0, r.output
     else:
-        assert r.exit_code == 2 and "results.json: field" in flat and "Traceback" not in flat
+        assert r.exit_code == 2 and "results.json:field" in flat and "Traceback" not in flat
     (tmp_path / "results.json").write_text("[]")
     with pytest.raises(ValueError, match="top level"):
         build_report(tmp_path)
