@@ -107,7 +107,9 @@ def test_caches_and_finished_experiments_are_keyed_by_their_code(monkeypatch):
     assert TINY.key() != setup_key and field_logs.bags_key(bags) != bags_key
 
 
-def test_reproduce_resume_takes_only_what_an_earlier_run_finished_the_same_way(tmp_path, monkeypatch):
+def _counted_robustness(monkeypatch) -> list:
+    """`reproduce`'s robustness experiment replaced by one that records the seeds of each run (the list
+    returned), with no comparison and no report: what `--resume` runs again, cheaply."""
     import llpl.experiments as experiments
     import llpl.report.html as html
 
@@ -121,6 +123,13 @@ def test_reproduce_resume_takes_only_what_an_earlier_run_finished_the_same_way(t
     monkeypatch.setitem(experiments.EXPERIMENTS, "robustness", (cfg_class, robustness_run))
     monkeypatch.setattr(experiments.paper, "compare", lambda results, machine=None: [])
     monkeypatch.setattr(html, "build_report", lambda out, doc: None)
+    return runs
+
+
+def test_reproduce_resume_takes_only_what_an_earlier_run_finished_the_same_way(tmp_path, monkeypatch):
+    import llpl.experiments as experiments
+
+    runs = _counted_robustness(monkeypatch)
 
     def go(seeds=(0,), resume=True, **kw):
         return experiments.reproduce(tmp_path, "quick", seeds, ("robustness",), resume=resume, **kw)
@@ -718,18 +727,8 @@ def test_demo_minutes_given_is_the_length_at_every_scale_and_bad_values_are_refu
 def test_resume_runs_again_when_the_track_file_changed_or_its_record_lacks_a_field(tmp_path, monkeypatch):
     """The config holds the track file's name only: an edited file at the same path is another input."""
     import llpl.experiments as experiments
-    import llpl.report.html as html
 
-    runs = []
-
-    def robustness_run(config, seeds, cache, progress):
-        runs.append(tuple(seeds))
-        return {"seeds": list(seeds), "value": len(runs)}
-
-    cfg_class, _ = experiments.EXPERIMENTS["robustness"]
-    monkeypatch.setitem(experiments.EXPERIMENTS, "robustness", (cfg_class, robustness_run))
-    monkeypatch.setattr(experiments.paper, "compare", lambda results, machine=None: [])
-    monkeypatch.setattr(html, "build_report", lambda out, doc: None)
+    runs = _counted_robustness(monkeypatch)
     track = _csv_track(tmp_path)
 
     def go():

@@ -91,15 +91,7 @@ def _write_bag(path, kind, header_offset=-0.02, steering="float64", speed="twist
         conns = {n: writer.add_connection(f"/{n}", types[n], typestore=ts) for n in types}
         msgs = []
         for i, (t, r, ax, ay) in enumerate(zip(*sig["imu"], strict=True)):
-            m = T["sensor_msgs/msg/Imu"](
-                header=header(T0 + t, i),
-                orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0),
-                orientation_covariance=np.zeros(9),
-                angular_velocity=V3(x=0.0, y=0.0, z=r),
-                angular_velocity_covariance=np.zeros(9),
-                linear_acceleration=V3(x=ax, y=ay, z=9.81),
-                linear_acceleration_covariance=np.zeros(9),
-            )
+            m = _imu(T, header(T0 + t, i), r, ax, ay)
             msgs.append((t, "imu", m))
         for i, (t, a) in enumerate(zip(*sig["steering"], strict=True)):
             m = T["std_msgs/msg/Float64"](data=a) if steering == "float64" else ack(T0 + t, i, angle=a)
@@ -199,6 +191,20 @@ def test_wrong_field_names_the_fields_there_are(tmp_path):
         )
 
 
+def _imu(T, header, yaw_rate, ax, ay):
+    """A sensor_msgs/Imu message of the typestore's types `T`: yaw rate and planar accelerations."""
+    V3 = T["geometry_msgs/msg/Vector3"]
+    return T["sensor_msgs/msg/Imu"](
+        header=header,
+        orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0),
+        orientation_covariance=np.zeros(9),
+        angular_velocity=V3(x=0.0, y=0.0, z=yaw_rate),
+        angular_velocity_covariance=np.zeros(9),
+        linear_acceleration=V3(x=ax, y=ay, z=9.81),
+        linear_acceleration_covariance=np.zeros(9),
+    )
+
+
 def _write_ros1(path, connections):
     """A ROS 1 bag of the weaving signals with connections of our choice: (topic, msgtype, callerid, which)
     where `which` picks the IMU messages a connection carries (i -> bool) or is "ack" (AckermannDriveStamped
@@ -206,7 +212,6 @@ def _write_ros1(path, connections):
     ts = get_typestore(Stores.ROS1_NOETIC)
     ts.register(get_types_from_msg(ACKERMANN_MSG, "ackermann_msgs/msg/AckermannDriveStamped"))
     T = ts.types
-    V3 = T["geometry_msgs/msg/Vector3"]
 
     def header(t, i):
         stamp = T["builtin_interfaces/msg/Time"](sec=int(t), nanosec=int(round((t - int(t)) * 1e9)))
@@ -235,15 +240,7 @@ def _write_ros1(path, connections):
             for i, (t, r, ax, ay) in enumerate(zip(*sig["imu"], strict=True)):
                 if not which(i):
                     continue
-                m = T["sensor_msgs/msg/Imu"](
-                    header=header(T0 + t, i),
-                    orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0),
-                    orientation_covariance=np.zeros(9),
-                    angular_velocity=V3(x=0.0, y=0.0, z=r),
-                    angular_velocity_covariance=np.zeros(9),
-                    linear_acceleration=V3(x=ax, y=ay, z=9.81),
-                    linear_acceleration_covariance=np.zeros(9),
-                )
+                m = _imu(T, header(T0 + t, i), r, ax, ay)
                 msgs.append((t, conn, ts.serialize_ros1(m, "sensor_msgs/msg/Imu")))
         for t, conn, raw in sorted(msgs, key=lambda x: x[0]):
             writer.write(conn, int(round((T0 + t) * 1e9)), raw)
