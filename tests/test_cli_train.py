@@ -83,6 +83,22 @@ def test_train_names_a_log_of_another_vehicle_with_the_same_steering_limit(tmp_p
     assert r.exit_code == 0 and "was recorded on" not in r.output, r.output
 
 
+def test_train_repairs_exactly_duplicated_rows_only_when_asked(tmp_path):
+    import numpy as np
+
+    log = record_demonstration(0.5, load_vehicle("bmw_320i"), seed=0)
+    imu = log.streams["imu"]
+    log.streams["imu"] = {k: np.insert(v, 100, v[99]) for k, v in imu.items()}  # row 99 twice
+    fn = tmp_path / "dup.parquet"
+    write_log(log, fn)
+    r, out = _train(tmp_path, "--logs", str(fn))
+    flat = " ".join(r.output.split())
+    assert r.exit_code == 2 and "imu.t, row 100" in flat and "exact duplicate" in flat and not out.exists()
+    r, out = _train(tmp_path, "--logs", str(fn), "--repair")
+    flat = " ".join(r.output.split())
+    assert r.exit_code == 0 and "note:" in flat and "dup.parquet" in flat and out.exists(), r.output
+
+
 def test_import_refuses_a_preset_with_explicit_vehicle_values(tmp_path):
     csv, mapping = tmp_path / "d.csv", tmp_path / "m.json"
     csv.write_text("t,yaw_rate\n0,0\n")

@@ -412,7 +412,9 @@ def test_the_repair_hint_names_the_commands_that_exist(tmp_path):
     with pytest.raises(LogValidationError) as err:
         read_log(fn)
     assert "imu.t, row 101 (file row 101): duplicated timestamp 1.000000 s: exact duplicate" in str(err.value)
-    assert "(2 such rows; read with repair=True, `llpl import csv|rosbag --repair`" in str(err.value)
+    assert "(2 such rows; read with repair=True, or --repair of `llpl import csv|rosbag`, `train` or" in str(
+        err.value
+    )
     assert len(read_log(fn, repair=True)["imu"]["t"]) == len(good_log()["imu"]["t"])
 
 

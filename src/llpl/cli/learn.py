@@ -18,14 +18,20 @@ policy_app = typer.Typer(no_args_is_help=True, help="Inspect, roll back and expo
 app.add_typer(policy_app, name="policy")
 
 
-def _demo_samples(logs: list[FsPath], window: float):
-    """(the logs' samples, {log: (vehicle, steer_max [rad])} from each log's metadata)."""
+REPAIR_HELP = "drop the logs' exactly duplicated rows (each repair is printed)"
+
+
+def _demo_samples(logs: list[FsPath], window: float, repair: bool = False):
+    """(the logs' samples, {log: (vehicle, steer_max [rad])} from each log's metadata); with `repair`,
+    exactly duplicated rows are dropped and each repair printed."""
     from llpl.data.features import Samples, samples_from_log
     from llpl.data.logs import read_log
 
     parts, vehicles = [], {}
     for fn in logs:
-        log = read_log(fn)  # validated: errors name file, field and row
+        log = read_log(fn, repair=repair)  # validated: errors name file, field and row
+        for r in log.meta["validation"]["repairs"]:
+            console.print(f"[yellow]note:[/yellow] {fn}: {r}")
         s = samples_from_log(log, window=window)
         if len(s) == 0:
             raise ValueError(f"{fn}: no usable samples (the IMU, speed and steering streams do not overlap)")
@@ -147,6 +153,7 @@ def train(
     store: FsPath = typer.Option(None, help="also start a knowledge store (lineage) in this folder"),
     memory_fraction: float = typer.Option(0.1, help="share of the demonstration in the initial memory"),
     max_epochs: int = typer.Option(200, help="at most this many epochs (early stopping ends most sooner)"),
+    repair: bool = typer.Option(False, help=REPAIR_HELP),
     config_file: FsPath = typer.Option(
         None, "--config", help="TOML/JSON settings (`llpl config`): its [il]; a flag given wins over it"
     ),
@@ -168,7 +175,7 @@ def train(
     except Exception as exc:  # StoreError included
         _fail(str(exc))
     try:
-        samples, vehicles = _demo_samples(logs, window)
+        samples, vehicles = _demo_samples(logs, window, repair)
         vehicle_name, steer_max = _steering_limit(None if vehicle is None else vehicle.value, vehicles)
         config = _given(ctx, _settings(config_file)["il"], {"max_epochs": ("max_epochs", max_epochs)})
         console.print(f"imitation on {len(samples)} samples ({np.ptp(samples.t) / 60:.1f} min of driving)")
@@ -218,6 +225,7 @@ def evolve(
     iterations: int = typer.Option(2, help="revisits after the initial drive"),
     update_every: str = typer.Option("revisit", help="revisit | section"),
     logs: list[FsPath] = typer.Option(None, "--logs", help="demonstration log(s) for the initial memory"),
+    repair: bool = typer.Option(False, help=REPAIR_HELP),
     vehicle: VehicleName = typer.Option(None, help=cli.VEHICLE_HELP),
     vehicle_scale: str = typer.Option(None, help=cli.VEHICLE_SCALE_HELP),
     model: ModelName = typer.Option(ModelName.mb),
@@ -304,7 +312,7 @@ def evolve(
             demo = store.data(("demo",)) if method == "il" else None
         else:
             pol = Policy.load(policy)
-            demo, _ = _demo_samples(logs, pol.window)
+            demo, _ = _demo_samples(logs, pol.window, repair)
             store = new_lineage(pol, demo, out / "store", 0.1, np.random.default_rng(seed))
         memory = store.memory()  # its blobs checked: a damaged store fails here, before any drive
         veh, note = cli.driven_vehicle(vehicle and vehicle.value, pol.meta.get("vehicle"), scale)

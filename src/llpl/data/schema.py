@@ -207,7 +207,8 @@ def _check_clock(name: str, t: np.ndarray, rows, repair: bool, stream: dict, rep
             i = int(dup[0])
             message = (
                 f"duplicated timestamp {t[i]:.6f} s: exact duplicate of the previous row ({len(dup)} such "
-                "rows; read with repair=True, `llpl import csv|rosbag --repair`, to drop exact duplicates)"
+                "rows; read with repair=True, or --repair of `llpl import csv|rosbag`, `train` or `evolve`, "
+                "to drop exact duplicates)"
             )
             return stream, rows, [Issue(name, "t", i, message, _row(rows, i))]
         keep = np.ones(len(t), dtype=bool)
