@@ -92,11 +92,11 @@ def test_train_repairs_exactly_duplicated_rows_only_when_asked(tmp_path):
     fn = tmp_path / "dup.parquet"
     write_log(log, fn)
     r, out = _train(tmp_path, "--logs", str(fn))
-    flat = " ".join(r.output.split())
-    assert r.exit_code == 2 and "imu.t, row 100" in flat and "exact duplicate" in flat and not out.exists()
+    flat = "".join(r.output.split())  # the console wraps long paths, also within a name
+    assert r.exit_code == 2 and "imu.t,row100" in flat and "exactduplicate" in flat and not out.exists()
     r, out = _train(tmp_path, "--logs", str(fn), "--repair")
-    flat = " ".join(r.output.split())
-    assert r.exit_code == 0 and "note:" in flat and "dup.parquet" in flat and out.exists(), r.output
+    flat = "".join(r.output.split())
+    assert r.exit_code == 0 and "dup.parquet:imu:dropped1" in flat and out.exists(), r.output
 
 
 def test_import_refuses_a_preset_with_explicit_vehicle_values(tmp_path):
