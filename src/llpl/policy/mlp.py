@@ -90,7 +90,8 @@ class Normaliser:
         # a constant feature (e.g. one speed only) gets std `min_std` (1e-6) instead of a division by zero,
         # not a unit-ish scale: the OOD margin of 1 std is then 1e-6 raw units of it, so every request off
         # that one value is flagged out of distribution (and the clip holds the network's input at the value)
-        std = np.maximum(s.std(axis=0), min_std)
+        with np.errstate(over="ignore"):  # an overflow is what the check below reports
+            std = np.maximum(s.std(axis=0), min_std)
         if not np.isfinite(std).all():
             col = int(np.flatnonzero(~np.isfinite(std))[0])
             raise ValueError(f"feature '{FEATURES[col]}' is too large to standardise (its std overflows)")
