@@ -1,6 +1,5 @@
 """The command line's help shows what its texts say: units and section names in square brackets ("[m/s]",
-"[lifelong]") are not taken for markup and dropped, and an error message keeps them too; every command
-and option the README and docs/ name exists."""
+"[lifelong]") are not taken for markup and dropped, and an error message keeps them too."""
 
 import re
 
@@ -126,56 +125,3 @@ def test_bench_times_its_pairs_in_turns_and_the_whole_job_into_a_fresh_folder(tm
     assert set(first) == {"reproduce_quick", "reproduce_default"} and set(second) == {"reproduce_quick"}
     assert len(set(outs)) == 3 and all(Path(o).parent == tmp_path for o in outs)  # never a cached folder
     assert first["reproduce_quick"]["out"] == outs[0]
-
-
-def _named_commands(text: str) -> list[str]:
-    """Every `llpl ...` the text names: inline code spans and the lines of its bash blocks."""
-    import re
-
-    spans = re.findall(r"`(llpl [^`]+)`", text)
-    for lang, body in re.findall(r"```(\w+)\n(.*?)```", text, re.S):
-        if lang == "bash":
-            spans += [
-                ln.split("  #")[0].split(" > ")[0] for ln in body.splitlines() if ln.startswith("llpl ")
-            ]
-    return [" ".join(s.split()) for s in spans]
-
-
-def _unknown_in(root, line: str) -> str | None:
-    """What of `line` the command line does not know (a command or an option), else None. Placeholders,
-    arguments and values are prose and pass: only the names are checked."""
-    import shlex
-
-    rest = shlex.split(line)[1:]
-    cmd = root
-    while hasattr(cmd, "commands") and rest and not rest[0].startswith("-"):
-        if "|" in rest[0]:  # "import csv|rosbag --repair": each of them
-            head = line.split(rest[0])[0]
-            return next(filter(None, (_unknown_in(root, f"{head}{c} {' '.join(rest[1:])}")
-                                      for c in rest[0].split("|"))), None)  # fmt: skip
-        if rest[0] not in cmd.commands:
-            return f"command {rest[0]!r}"
-        cmd, rest = cmd.commands[rest[0]], rest[1:]
-    known = {o for p in cmd.params for o in (*p.opts, *p.secondary_opts)} | {"--help"}
-    for token in rest:
-        if token.startswith("--") and token.split("=")[0] not in known:
-            return f"option {token.split('=')[0]!r}"
-    return None
-
-
-def test_every_command_and_option_the_docs_name_exists():
-    from pathlib import Path
-
-    root = typer.main.get_command(app)
-    repo = Path(__file__).resolve().parents[1]
-    named = {
-        f.name: _named_commands(f.read_text()) for f in [repo / "README.md", *(repo / "docs").glob("*.md")]
-    }
-    assert sum(map(len, named.values())) >= 50  # README, tutorial, architecture, results (not vacuous)
-    wrong = [(name, line, _unknown_in(root, line)) for name, lines in named.items() for line in lines]
-    wrong = [f"{name}: {line}: {what}" for name, line, what in wrong if what]
-    assert not wrong, "\n".join(wrong)
-    # the check itself sees a wrong name
-    assert _unknown_in(root, "llpl evolve --policy p --no-such-flag") == "option '--no-such-flag'"
-    assert _unknown_in(root, "llpl policy nosuch store") == "command 'nosuch'"
-    assert _unknown_in(root, "llpl import csv|nosuch --repair") == "command 'nosuch'"

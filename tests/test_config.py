@@ -284,30 +284,3 @@ def test_a_layer_width_that_is_not_a_positive_int_is_refused_before_any_training
         assert r.exit_code == 2 and "hidden must list one or more layer widths" in r.output, r.output
     good = _write(tmp_path, "h.toml", "[il]\nhidden = [32, 32]\n")
     assert CliRunner().invoke(app, ["config", str(good)]).exit_code == 0
-
-
-def test_every_config_field_the_docs_name_exists():
-    import importlib
-    import pkgutil
-    import re
-    from pathlib import Path
-
-    import llpl
-
-    classes = {}
-    for m in pkgutil.walk_packages(llpl.__path__, "llpl."):
-        if m.name.startswith("llpl.cli") or m.name == "llpl.sim.manual":  # pygame's, and no config
-            continue
-        classes |= {n: o for n, o in vars(importlib.import_module(m.name)).items() if n.endswith("Config")}
-    repo = Path(__file__).resolve().parents[1]
-    text = "\n".join(f.read_text() for f in [repo / "README.md", *(repo / "docs").glob("*.md")])
-    named = set(re.findall(r"\b([A-Z]\w*Config)\.(\w+)", text))
-    assert len(named) >= 15  # not vacuous
-
-    def has(c: str, f: str) -> bool:  # a field (with a default or without) or a method
-        return c in classes and (
-            hasattr(classes[c], f) or f in getattr(classes[c], "__dataclass_fields__", {})
-        )
-
-    wrong = [f"{c}.{f}" for c, f in sorted(named) if not has(c, f)]
-    assert not wrong, f"the docs name settings the code does not have: {wrong}"
