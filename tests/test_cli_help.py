@@ -125,3 +125,34 @@ def test_bench_times_its_pairs_in_turns_and_the_whole_job_into_a_fresh_folder(tm
     assert set(first) == {"reproduce_quick", "reproduce_default"} and set(second) == {"reproduce_quick"}
     assert len(set(outs)) == 3 and all(Path(o).parent == tmp_path for o in outs)  # never a cached folder
     assert first["reproduce_quick"]["out"] == outs[0]
+
+
+def test_the_progress_bar_prints_lines_where_there_is_no_terminal_and_only_draws_where_there_is():
+    import io
+
+    from rich.console import Console
+    from rich.progress import TextColumn
+
+    from llpl.cli import LoggedProgress
+
+    def run(terminal: bool) -> list[str]:
+        buf = io.StringIO()
+        console = Console(file=buf, width=120, force_terminal=terminal)
+        with LoggedProgress(TextColumn("{task.description}"), console=console) as bar:
+            task = bar.add_task("dlc_revisits", total=1.0)
+            for i in range(11):
+                bar.update(task, completed=i / 10)
+            epochs = bar.add_task("epoch 0", total=200)
+            for e in range(1, 121):  # early stopping at 120 of 200, then the bar is filled
+                bar.update(epochs, completed=e, description=f"epoch {e}, val 0.1 [deg]")
+            bar.update(epochs, completed=200)
+        return [ln for ln in buf.getvalue().splitlines() if ": " in ln]
+
+    lines = run(terminal=False)
+    assert [ln.rsplit(" after ", 1)[0] for ln in lines] == [
+        "dlc_revisits: started", "dlc_revisits: 25 %", "dlc_revisits: 50 %", "dlc_revisits: 75 %",
+        "dlc_revisits: 100 %", "epoch 0: started", "epoch 50, val 0.1 [deg]: 25 %",
+        "epoch 100, val 0.1 [deg]: 50 %", "epoch 120, val 0.1 [deg]: 100 %",
+    ]  # fmt: skip
+    assert all(ln.endswith(" after 0:00:00") for ln in lines if "started" not in ln)
+    assert not any("started" in ln or " % after " in ln for ln in run(terminal=True))

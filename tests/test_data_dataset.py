@@ -62,6 +62,8 @@ def test_demo_data_and_inspect_commands_write_a_log_and_a_plot(tmp_path):
         app, ["demo-data", "--minutes", "0.5", "--model", "ks", "--seed", "2", "--out", str(out)]
     )
     assert r.exit_code == 0, r.output
+    # no terminal here (as in a CI log): the progress bar prints lines instead of drawing nothing
+    assert "demonstration (0.5 min, ks): started" in r.output and "ks): 100 % after 0:00:" in r.output
     log = read_log(out)
     assert log.meta["source"] == "demonstrator" and log.meta["model"] == "ks"
     assert len(samples_from_log(log)) > 2500

@@ -5,6 +5,7 @@ One module per command group; this one holds the app and the shared pieces (prog
 
 from __future__ import annotations
 
+import datetime
 from enum import StrEnum
 
 import typer
@@ -54,8 +55,41 @@ class ModelName(StrEnum):
     mb = "mb"
 
 
+class LoggedProgress(Progress):
+    """rich's progress bar, which where the console is no terminal (a CI log, `nohup ... > log`) shows nothing
+    until the job ends; there it prints a line instead as each task starts and passes each quarter, with
+    the time elapsed, so an hour-long `llpl reproduce` in a log says where it is."""
+
+    STEP = 0.25  # of a task's total between two lines
+
+    def __init__(self, *columns, **kwargs):
+        super().__init__(*columns, **kwargs)
+        self._logged: dict = {}  # task id -> quarters logged
+
+    def _line(self, text: str) -> None:
+        self.console.print(text, markup=False, highlight=False)
+
+    def add_task(self, description: str, *args, **kwargs):
+        task_id = super().add_task(description, *args, **kwargs)
+        if not self.console.is_terminal:
+            self._logged[task_id] = 0
+            self._line(f"{description}: started")
+        return task_id
+
+    def update(self, task_id, **kwargs) -> None:
+        super().update(task_id, **kwargs)
+        if task_id not in self._logged:
+            return
+        task = next(t for t in self.tasks if t.id == task_id)
+        quarters = int(task.percentage / 100 / self.STEP + 1e-9)
+        if quarters > self._logged[task_id]:
+            self._logged[task_id] = quarters
+            elapsed = datetime.timedelta(seconds=round(task.elapsed or 0.0))
+            self._line(f"{task.description}: {min(quarters * self.STEP, 1.0) * 100:.0f} % after {elapsed}")
+
+
 def progress_bar() -> Progress:
-    return Progress(
+    return LoggedProgress(
         TextColumn("[bold]{task.description}"),
         BarColumn(),
         TextColumn("{task.percentage:>3.0f}%"),
