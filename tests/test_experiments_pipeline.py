@@ -537,6 +537,19 @@ def test_fixed_scenario_miniature(cache):
     assert fixed_scenario.first_match([0.5, 0.3, 0.105, 0.09], 0.1, 0.1) == 3
     assert fixed_scenario.first_match([0.5, 0.3], 0.1, 0.1) is None
     assert s["actor-critic"]["running_mean"][0] == pytest.approx(s["actor-critic"]["rmse"][0])
+    # the actor-critic also drives each iteration without its noise: the first such drive is the initial
+    # policy's (the actor starts as its copy), so it is the first LLPL and LLL drive to the bit, and it
+    # does not add to what the actor learned from (one drive of transitions per update)
+    ac = s["actor-critic"]
+    assert len(ac["greedy_rmse"]) == 3 and ac["greedy_rmse"][0] == s["llpl"]["rmse"][0] == s["lll"]["rmse"][0]
+    assert ac["rmse"][0] != ac["greedy_rmse"][0]  # the online drive has the noise
+    per_drive = [row["transitions"] for row in ac["iterations"]]
+    assert per_drive[0] == 0 and per_drive[2] == pytest.approx(2 * per_drive[1], rel=0.01)
+    summary = r["summary"]["actor-critic"]
+    assert (
+        summary["greedy_rmse"][-1]["median"] == ac["greedy_rmse"][-1]
+        and "greedy_rmse" not in r["summary"]["lll"]
+    )
     # the gated lineage keeps the gate's re-drive whenever the gate got that far; the last drive updates none
     first, last = s["llpl"]["iterations"]
     if first["accepted"] is not None and first["rejected_by"] in ("", "closed_loop"):

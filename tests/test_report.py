@@ -341,7 +341,14 @@ def test_a_matches_llpl_claim_counts_the_other_method_s_iterations_more_is_llpl_
     assert rows["fixed_ac_matches"]["status"] == "not reached" and "updates were rejected" not in sentence
     assert "never came within the tolerance of LLPL's level in the 2 iterations run" in sentence
     assert "only a lower bound (a median of at least 3 iterations)" in sentence and "not a match" in sentence
-    assert "it ends at 0.9 m RMSE against LLPL's 0.0034 m" in sentence
+    assert "it ends at 0.9 m RMSE against LLPL's 0.0034 m (medians over seeds)." in sentence
+    # with its drives without the exploration noise, the sentence gives the last one's too
+    seed["methods"]["actor-critic"]["greedy_rmse"] = [0.5, 0.04]
+    sentence = {r["key"]: r for r in paper.compare({"fixed_scenario": result})}["fixed_ac_matches"][
+        "sentence"
+    ]
+    assert "(medians over seeds), 0.04 m in its drive without the exploration noise." in sentence
+    del seed["methods"]["actor-critic"]["greedy_rmse"]
     assert rows["fixed_ac_matches"]["ours"]["never"] == 1
     assert (
         "lower bound: 1 of 1 seeds never matched"

@@ -3,7 +3,11 @@ again; after every drive each method updates on that drive's data.
 
 Per iteration: lateral RMSE of the drive and its running mean (the paper's dashed and solid lines) for
 LLPL, direct LLL (A-GEM, 10 % random memory) and the actor-critic. The paper's actor-critic needs about 100
-iterations to match LLPL (about 100 times the data); `ac_iterations` sets how far ours is followed.
+iterations to match LLPL (about 100 times the data); `ac_iterations` sets how far ours is followed. The
+actor-critic's drive is its online one, with the exploration noise it learns from (the paper's curve: "due
+to random exploration ... more erratic"); each iteration it also drives the section once without the noise
+(`greedy_rmse`), which it does not learn from, so what its policy has learned is told apart from what the
+noise costs.
 """
 
 from __future__ import annotations
@@ -83,7 +87,7 @@ def run(
         for method in config.methods:
             rows = []
             if method == "actor-critic":
-                from llpl.baselines.actor_critic import ACConfig, ActorCriticAgent
+                from llpl.baselines.actor_critic import ACConfig, ActorCriticAgent, ActorCriticController
 
                 agent = ActorCriticAgent(
                     replace(ACConfig(), steps_per_update=config.ac_steps_per_update),
@@ -95,11 +99,17 @@ def run(
                     ctrl = agent.controller(vehicle, explore=True, rng=rng)
                     r = rollout(path, vehicle, ctrl, sim, seed=seed + it, s_start=s0, s_end=s1)
                     m = r.metrics.get(config.section, r.metrics["all"])
+                    # the same policy without the noise; built directly, not by agent.controller, so the
+                    # update below learns from the online drive as before
+                    greedy = ActorCriticController(agent, vehicle, False, rng)
+                    g = rollout(path, vehicle, greedy, sim, seed=seed + it, s_start=s0, s_end=s1)
                     rows.append(
                         {
                             "iteration": it + 1,
                             "lateral_rmse": m["lateral_rmse"],
                             "completed": r.completed,
+                            "greedy_rmse": g.metrics.get(config.section, g.metrics["all"])["lateral_rmse"],
+                            "greedy_completed": g.completed,
                             "transitions": sum(len(c) for c in agent.collected),
                         }
                     )
@@ -143,6 +153,8 @@ def run(
                         progress(done / total)
             rmse = [r["lateral_rmse"] for r in rows]
             methods[method] = {"iterations": rows, "rmse": rmse, "running_mean": running_mean(rmse)}
+            if rows and "greedy_rmse" in rows[0]:
+                methods[method]["greedy_rmse"] = [r["greedy_rmse"] for r in rows]
         if "llpl" in methods:
             target = methods["llpl"]["rmse"][-1]
             for m in methods.values():
@@ -160,6 +172,10 @@ def run(
             "matched": sum(s["methods"][method].get("matches_llpl_at") is not None for s in per_seed),
             "iterations": n,
         }
+        if all("greedy_rmse" in s["methods"][method] for s in per_seed):
+            summary[method]["greedy_rmse"] = [
+                spread(s["methods"][method]["greedy_rmse"][i] for s in per_seed) for i in range(n)
+            ]
     return {
         "name": NAME,
         "track": path.name,

@@ -286,6 +286,13 @@ def diagnostics(result: dict) -> dict:
             m: min(len(s["methods"][m]["rmse"]) for s in seeds if s["methods"].get(m))
             for m in {m for s in seeds for m in s["methods"]}
         }
+        # the actor-critic's last iteration driven without its exploration noise (what its policy learned)
+        d["last_greedy_rmse"] = {
+            m: spread(
+                s["methods"][m]["greedy_rmse"][-1] for s in seeds if "greedy_rmse" in s["methods"].get(m, {})
+            )["median"]
+            for m in {m for s in seeds for m in s["methods"] if "greedy_rmse" in s["methods"][m]}
+        }
         ratio = spread(
             s["methods"]["llpl"]["rmse"][-1] / s["methods"]["llpl"]["rmse"][0]
             for s in result["per_seed"]
@@ -375,8 +382,10 @@ def _never(claim: Claim, ours: dict, diag: dict) -> tuple[str, str]:
     ran = f" in the {runs} iterations run" if runs else " in the iterations run"
     never = f"{words} never came within the tolerance of LLPL's level{seeds}{ran} (paper: about {p:g})"
     theirs, llpl = (diag.get("last_rmse", {}).get(m, math.nan) for m in (method, "llpl"))
-    ends = (f"; it ends at {theirs:.3g} m RMSE against LLPL's {llpl:.3g} m (medians over seeds)"
-            if math.isfinite(theirs) and math.isfinite(llpl) else "")  # fmt: skip
+    ends = ""
+    if math.isfinite(theirs) and math.isfinite(llpl):
+        ends = f"; it ends at {theirs:.3g} m RMSE against LLPL's {llpl:.3g} m (medians over seeds)"
+        ends += _without_noise(diag, method)
     if lower >= p:
         return "matches", (
             f"ours: {never}, so the median is at least {lower:g} iterations, the paper's count or more{ends}."
@@ -392,12 +401,19 @@ def _never(claim: Claim, ours: dict, diag: dict) -> tuple[str, str]:
     )
 
 
+def _without_noise(diag: dict, method: str) -> str:
+    """The baseline's last iteration driven without its exploration noise, where it was (the actor-critic)."""
+    greedy = diag.get("last_greedy_rmse", {}).get(method, math.nan)
+    return f", {greedy:.3g} m in its drive without the exploration noise" if math.isfinite(greedy) else ""
+
+
 def _cause(d: dict, claim: Claim) -> str:
     """The likely cause, picked by the run's own numbers (first that applies)."""
     if claim.key in MATCHING and "last_rmse" in d:  # about the other method, not LLPL's updates
         method, words = MATCHING[claim.key]
         theirs, ours = d["last_rmse"].get(method, math.nan), d["last_rmse"].get("llpl", math.nan)
-        ends = f"{words} ends at {theirs:.3g} m RMSE against LLPL's {ours:.3g} m (medians over seeds)"
+        ends = (f"{words} ends at {theirs:.3g} m RMSE against LLPL's {ours:.3g} m (medians over seeds)"
+                f"{_without_noise(d, method)}")  # fmt: skip
         if claim.kind == "count":  # a short count: the baseline caught up sooner than in the paper
             sooner = f"{words} reaches LLPL's level sooner than in the paper (LLPL's advantage is smaller)"
             return f"{sooner}; {ends}."

@@ -294,7 +294,8 @@ def curved_road_sections_figure(result: dict):
 
 
 def fixed_scenario_figure(result: dict):
-    """Fig. 12: RMSE of each iteration (dashed) and its running mean (solid), median over seeds."""
+    """Fig. 12: RMSE of each iteration (dashed) and its running mean (solid), median over seeds; for the
+    actor-critic also its drive without the exploration noise (dotted)."""
     fig, ax = plt.subplots(figsize=(9, 4.5))
     for m in result["methods"]:
         s = result["summary"][m]
@@ -303,6 +304,9 @@ def fixed_scenario_figure(result: dict):
         ax.plot(
             x, [v["median"] for v in s["rmse"]], "--", color=line.get_color(), lw=1, label=f"{m} (iteration)"
         )
+        if "greedy_rmse" in s:
+            ax.plot(x, [v["median"] for v in s["greedy_rmse"]], ":", color=line.get_color(), lw=1.5,
+                    label=f"{m} (iteration, no exploration)")  # fmt: skip
     ax.set(
         xlabel="iteration",
         ylabel="lateral RMSE [m]",

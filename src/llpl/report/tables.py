@@ -363,6 +363,7 @@ def fixed_scenario(result: dict) -> dict:
                 med(s["rmse"][0]),
                 med(s["rmse"][-1]),
                 med(s["running_mean"][-1]),
+                med(s["greedy_rmse"][-1]) if "greedy_rmse" in s else "–",
                 med(s["matches_llpl_at"]),
                 f"{s['matched']} of {len(result['seeds'])}",
             ]
@@ -375,6 +376,7 @@ def fixed_scenario(result: dict) -> dict:
             "first RMSE [m]",
             "last RMSE [m]",
             "running mean [m]",
+            "last RMSE without exploration noise [m]",
             "matches LLPL at iteration",
             "seeds that matched",
         ],
