@@ -57,8 +57,8 @@ def reproduce(
     ),
     full: bool = typer.Option(
         False,
-        help="the paper's scale where the default is cut (36 min field logs, "
-        "100 actor-critic iterations); takes hours",
+        help="the paper's scale where the default is cut (36 min field logs and 10 updates, the whole of S4 "
+        "driven 20 times, 100 actor-critic iterations); about 40 min on 2 cores",
     ),
     seeds: int = typer.Option(None, help="number of seeds (default 3, quick 1)"),
     only: list[str] = typer.Option(
