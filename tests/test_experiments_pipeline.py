@@ -514,6 +514,14 @@ def test_curved_road_miniature(cache):
         assert [x["section"] for x in rows] == ["S1", "S2", "S3"]
     assert len(r["per_seed"][0]["methods"]["llpl"]["updates"]) == 2  # after S1 and S2
     assert len(r["per_seed"][0]["methods"]["actor-critic"]["updates"]) == 2
+    # the actor-critic's noise-free drives are a row of their own, right after it: S1 before any update is
+    # the initial policy's drive, the IL-only one to the bit; the online S1 has the noise
+    assert r["methods"] == ["il-only", "llpl", "actor-critic", curved_road.NO_NOISE, "mpc"]
+    by = r["per_seed"][0]["methods"]
+    ac, quiet, il = (by[m]["sections"] for m in ("actor-critic", curved_road.NO_NOISE, "il-only"))
+    assert [x["section"] for x in quiet] == ["S1", "S2", "S3"]
+    assert quiet[0]["lateral_mean_abs"] == il[0]["lateral_mean_abs"] != ac[0]["lateral_mean_abs"]
+    assert r["summary"]["methods"][curved_road.NO_NOISE]["completed"] in (0, 1)
     assert set(r["summary"]["reductions"]) >= {
         "overall_lateral",
         "overall_heading",

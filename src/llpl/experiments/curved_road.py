@@ -5,6 +5,9 @@ other. The learning methods are updated after each section with the data of that
 - "llpl": the same initial policy, an LLPL update (with the gate) after every section;
 - "actor-critic": the offline-to-online actor-critic (eq. 21-24) from the same initial policy, driving with
   exploration noise and updated after every section (`llpl.baselines.actor_critic`);
+- "actor-critic, no noise": the same policy, section by section, driving each section again without the
+  exploration noise (a drive it does not learn from): what its policy learned, apart from what the noise
+  costs;
 - "mpc": linear MPC (eq. 25) with the simulated vehicle's parameters.
 
 Per section: mean lateral and heading deviation and steering smoothness (steering-rate RMS); overall: the
@@ -36,6 +39,9 @@ from llpl.sim.rollout import rollout
 
 NAME = "curved_road"
 METHODS = ("il-only", "llpl", "actor-critic", "mpc")
+NO_NOISE = (
+    "actor-critic, no noise"  # the actor-critic's drives without its exploration noise, a row of its own
+)
 KEYS = (
     "lateral_mean_abs",
     "heading_mean_abs",
@@ -129,7 +135,7 @@ def run_method(
     else:  # actor-critic
         from dataclasses import replace as _replace
 
-        from llpl.baselines.actor_critic import ACConfig, ActorCriticAgent
+        from llpl.baselines.actor_critic import ACConfig, ActorCriticAgent, ActorCriticController
 
         agent = ActorCriticAgent(
             _replace(ACConfig(), steps_per_update=config.ac_steps_per_update),
@@ -137,16 +143,23 @@ def run_method(
         )
         agent.pretrain(prepared.demo, policy=prepared.policy)
         rng = np.random.default_rng(seed)
-        rows, traces = [], []
+        rows, traces, quiet = [], [], []
         for k, (label, s0, s1) in enumerate(spans):
             ctrl = agent.controller(vehicle, explore=True, rng=rng)
             r = rollout(path, vehicle, ctrl, sim, seed=seed + k, s_start=s0, s_end=s1)
             rows.append({"section": label, "completed": r.completed, **_section_row(r.metrics, label)})
+            # built directly, not by agent.controller: the update below learns from the online drive
+            g = rollout(path, vehicle, ActorCriticController(agent, vehicle, False, rng), sim, seed=seed + k,
+                        s_start=s0, s_end=s1)  # fmt: skip
+            quiet.append({"section": label, "completed": g.completed, **_section_row(g.metrics, label)})
             if keep_trace:
                 traces.append(trace(r.log, every))
             if k < len(spans) - 1:
                 u = agent.update(r.log)
                 updates.append({k2: u[k2] for k2 in ("critic_loss", "actor_loss", "lambda", "transitions")})
+        noise_free = {"sections": quiet, "traces": [], "updates": [], "overall": overall(quiet)}
+        return {"sections": rows, "traces": traces, "updates": updates, "overall": overall(rows),
+                NO_NOISE: noise_free}  # fmt: skip
     return {"sections": rows, "traces": traces, "updates": updates, "overall": overall(rows)}
 
 
@@ -194,6 +207,8 @@ def run(
                 methods[method] = run_method(
                     method, prepared, config, path, vehicle, sim, seed, i < config.trace_seeds
                 )
+                if NO_NOISE in methods[method]:
+                    methods[NO_NOISE] = methods[method].pop(NO_NOISE)
                 if method == "mpc":  # MPC has no randomness: noise-free sensors give the same drive
                     mpc_result = {k: v for k, v in methods[method].items() if k != "traces"}
             done += 1
@@ -212,7 +227,8 @@ def run(
                 red[f"{a['section']}_lateral"] = reduction(b["lateral_mean_abs"], a["lateral_mean_abs"])
         per_seed.append({"seed": seed, "methods": methods, "reductions": red})
     summary = {"sections": sections, "methods": {}}
-    for method in config.methods:
+    names = list(per_seed[0]["methods"])  # config.methods, with the actor-critic's no-noise row after it
+    for method in names:
         summary["methods"][method] = {
             "overall": {k: spread(s["methods"][method]["overall"][k] for s in per_seed) for k in KEYS},
             "sections": {
@@ -237,7 +253,7 @@ def run(
         "track": path.name,
         "vehicle": vehicle.name,
         "seeds": list(seeds),
-        "methods": list(config.methods),
+        "methods": names,
         "road": road,
         "per_seed": per_seed,
         "summary": summary,
