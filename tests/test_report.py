@@ -430,3 +430,23 @@ def test_the_timing_claims_name_what_was_measured_and_the_machine_recorded():
         "CPU cores"
         not in {r["key"]: r for r in paper.compare({"six_epochs": result})}["llpl_update_seconds"]["sentence"]
     )
+
+
+def test_the_road_traces_break_between_stretches_instead_of_a_line_across_what_was_not_driven():
+    import numpy as np
+
+    from llpl.report import figures
+
+    def stretch(s0):
+        return {"s": [s0, s0 + 1.0], "e_lat": [0.01, 0.02], "e_psi": [0.0, 0.0], "delta": [0.0, 0.01]}
+
+    result = {"per_seed": [{"seed": 0, "methods": {"il-only": {"traces": [stretch(0.0), stretch(100.0)]},
+                                                   "mpc": {"traces": []}}}],  # fmt: skip
+              "road": {"spans": [("S1", 0.0, 10.0), ("S2", 100.0, 110.0)]}}  # fmt: skip
+    fig = figures.curved_road_traces_figure(result)
+    (line,) = fig.axes[0].lines[:1]  # il-only's; mpc has no traces and no line
+    y = np.asarray(line.get_ydata(), dtype=float)
+    assert len(y) == 6 and np.isnan(y[2]) and np.isnan(y[5]) and np.nansum(y) == pytest.approx(0.06)
+    assert [ln.get_label() for ln in fig.axes[0].get_lines() if not ln.get_label().startswith("_")] == [
+        "il-only"
+    ]

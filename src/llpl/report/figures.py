@@ -245,13 +245,18 @@ def curved_road_traces_figure(result: dict):
     """Fig. 10: lateral deviation, heading deviation and steering over distance, every method (first seed)."""
     seed = result["per_seed"][0]
     fig, ax = plt.subplots(3, 1, figsize=(13, 8), sharex=True)
+
+    def joined(traces, key):  # the stretches one after the other, a gap (NaN) between them: where only a
+        # share of each section was driven (the quick run), no line is drawn across what was not
+        return np.concatenate([np.append(np.asarray(t[key], dtype=float), np.nan) for t in traces])
+
     for m, r in seed["methods"].items():
         if not r.get("traces"):
             continue
-        s = np.concatenate([t["s"] for t in r["traces"]])
-        ax[0].plot(s, np.concatenate([t["e_lat"] for t in r["traces"]]), lw=0.7, label=m)
-        ax[1].plot(s, np.degrees(np.concatenate([t["e_psi"] for t in r["traces"]])), lw=0.7, label=m)
-        ax[2].plot(s, np.degrees(np.concatenate([t["delta"] for t in r["traces"]])), lw=0.7, label=m)
+        s = joined(r["traces"], "s")
+        ax[0].plot(s, joined(r["traces"], "e_lat"), lw=0.7, label=m)
+        ax[1].plot(s, np.degrees(joined(r["traces"], "e_psi")), lw=0.7, label=m)
+        ax[2].plot(s, np.degrees(joined(r["traces"], "delta")), lw=0.7, label=m)
     for _, s0, _ in result["road"]["spans"][1:]:
         for a in ax:
             a.axvline(s0, color="grey", ls="--", lw=0.8)
