@@ -260,7 +260,8 @@ class ActorCriticController:
 
 class ActorCriticAgent:
     """Offline-to-online actor-critic: `pretrain(demo)`, `controller(...)` to drive, `update(log)` after
-    each section, `save_curves(folder)`."""
+    each section, `noise_free_controller(...)` to measure the policy without the noise,
+    `save_curves(folder)`."""
 
     def __init__(self, config: ACConfig = ACConfig(), generator: torch.Generator | None = None):
         self.config = config
@@ -312,6 +313,13 @@ class ActorCriticAgent:
         rng = rng if rng is not None else np.random.default_rng(0)
         self._driver = ActorCriticController(self, vehicle, explore, rng, target)
         return self._driver
+
+    def noise_free_controller(self, vehicle: Vehicle, target: TargetConfig = TargetConfig()):
+        """The actor as it stands, without the exploration noise, to measure what the policy has learned:
+        not the last controller handed out, so `update` still learns from the online drive."""
+        if self.policy is None:
+            raise RuntimeError("call pretrain(demo) before driving")
+        return ActorCriticController(self, vehicle, False, np.random.default_rng(0), target)
 
     # ------------------------------------------------------------------ online
     def update(self, section_log: Log) -> dict:

@@ -39,9 +39,8 @@ from llpl.sim.rollout import rollout
 
 NAME = "curved_road"
 METHODS = ("il-only", "llpl", "actor-critic", "mpc")
-NO_NOISE = (
-    "actor-critic, no noise"  # the actor-critic's drives without its exploration noise, a row of its own
-)
+# the actor-critic's drives without its exploration noise, a row of its own
+NO_NOISE = "actor-critic, no noise"
 KEYS = (
     "lateral_mean_abs",
     "heading_mean_abs",
@@ -135,7 +134,7 @@ def run_method(
     else:  # actor-critic
         from dataclasses import replace as _replace
 
-        from llpl.baselines.actor_critic import ACConfig, ActorCriticAgent, ActorCriticController
+        from llpl.baselines.actor_critic import ACConfig, ActorCriticAgent
 
         agent = ActorCriticAgent(
             _replace(ACConfig(), steps_per_update=config.ac_steps_per_update),
@@ -148,9 +147,8 @@ def run_method(
             ctrl = agent.controller(vehicle, explore=True, rng=rng)
             r = rollout(path, vehicle, ctrl, sim, seed=seed + k, s_start=s0, s_end=s1)
             rows.append({"section": label, "completed": r.completed, **_section_row(r.metrics, label)})
-            # built directly, not by agent.controller: the update below learns from the online drive
-            g = rollout(path, vehicle, ActorCriticController(agent, vehicle, False, rng), sim, seed=seed + k,
-                        s_start=s0, s_end=s1)  # fmt: skip
+            quiet_ctrl = agent.noise_free_controller(vehicle)  # the update learns from the online drive
+            g = rollout(path, vehicle, quiet_ctrl, sim, seed=seed + k, s_start=s0, s_end=s1)
             quiet.append({"section": label, "completed": g.completed, **_section_row(g.metrics, label)})
             if keep_trace:
                 traces.append(trace(r.log, every))

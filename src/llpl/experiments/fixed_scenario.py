@@ -87,7 +87,7 @@ def run(
         for method in config.methods:
             rows = []
             if method == "actor-critic":
-                from llpl.baselines.actor_critic import ACConfig, ActorCriticAgent, ActorCriticController
+                from llpl.baselines.actor_critic import ACConfig, ActorCriticAgent
 
                 agent = ActorCriticAgent(
                     replace(ACConfig(), steps_per_update=config.ac_steps_per_update),
@@ -99,9 +99,7 @@ def run(
                     ctrl = agent.controller(vehicle, explore=True, rng=rng)
                     r = rollout(path, vehicle, ctrl, sim, seed=seed + it, s_start=s0, s_end=s1)
                     m = r.metrics.get(config.section, r.metrics["all"])
-                    # the same policy without the noise; built directly, not by agent.controller, so the
-                    # update below learns from the online drive as before
-                    greedy = ActorCriticController(agent, vehicle, False, rng)
+                    greedy = agent.noise_free_controller(vehicle)  # the update learns from the online drive
                     g = rollout(path, vehicle, greedy, sim, seed=seed + it, s_start=s0, s_end=s1)
                     rows.append(
                         {
