@@ -710,6 +710,38 @@ def test_the_verdict_at_the_end_waits_for_an_update_still_running_in_the_backgro
     assert order == ["update", "judge"] and not lc._busy()
 
 
+def test_a_flush_while_an_update_runs_starts_none_and_keeps_the_data_for_the_next():
+    """`flush` is public: called again while the background update runs, it had started a second thread
+    (join() then waited for that one only, and the two could publish out of order)."""
+    import threading
+
+    release, started = threading.Event(), []
+
+    class Held(_CountingUpdater):
+        def update(self, data):
+            started.append(len(data))
+            release.wait(30)
+            return super().update(data)
+
+    ctrl = _Ctrl()
+    ctrl.set_policy = lambda policy: None
+    up = Held()
+    lc = LifelongController(ctrl, up, background=True)
+    for k in range(300):
+        lc.recorder.add(_obs(k * 0.01, 0.0))
+    assert lc.flush() is None and lc._busy()
+    first = lc._thread
+    for k in range(300, 600):
+        lc.recorder.add(_obs(k * 0.01, 0.0))
+    assert lc.flush() is None and lc._thread is first  # nothing started beside it
+    assert len(lc.recorder.t) == 300  # still collected, for the next update
+    release.set()
+    lc.join(30)
+    assert len(started) == 1 and not lc._busy()
+    lc.close()
+    assert len(up.calls) == 2 and up.calls[1] > 200  # close() learned the second stretch
+
+
 def test_the_road_s_verdict_survives_a_restart_of_the_loop(rough_policy, tmp_path):
     """The lineage is reopened between the drives (a restart): the next drive is still judged against the
     drive the incumbent learned from, and the model's optimism on the stretch is read back from the store."""
@@ -858,6 +890,21 @@ def test_a_stretch_too_short_for_the_held_out_split_is_a_recorded_rejection(roug
     assert "update skipped: 120 samples, need at least two 1.5 s blocks" in rec["gate_reasons"][0]
     last = store.updates()[-1]
     assert last["decision"] == "rejected" and last["record"]["samples"] == 120
+    store.close()
+
+
+def test_a_split_into_one_block_and_a_sliver_is_skipped_not_judged_on_one_sample(rough_policy, tmp_path):
+    """201 samples in 2 s blocks are one block and one sample: whichever is held out, the gate judged on one
+    sample or the candidate trained on one."""
+    pol, demo = rough_policy
+    up, store = _updater(pol, demo, tmp_path / "ks")  # the defaults: min_samples 200, holdout_block 2 s
+    before = up.policy
+    res = up.update(_arcs(201, np.random.default_rng(1), t0=100.0))
+    rec = res.record
+    assert not res.accepted and res.policy is before and rec["rejected_by"] == "skipped"
+    assert "each side needs at least half a block (100 samples)" in rec["gate_reasons"][0]
+    res = up.update(_arcs(400, np.random.default_rng(2), t0=200.0))  # two whole blocks: judged
+    assert res.record["rejected_by"] != "skipped" and res.record["heldout"] == 200
     store.close()
 
 

@@ -661,6 +661,16 @@ def test_a_non_finite_sensor_value_holds_the_last_command_with_a_fallback_too(bm
     assert math.isnan(Stanley(bmw)(_obs(path)._replace(speed=math.nan)))
 
 
+def test_a_non_finite_first_step_is_counted_and_holds_the_measured_wheel_angle(bmw):
+    """The rate limiter had started from the measured angle at the first finite step, wiping the count of a
+    non-finite first one."""
+    path = _straight()
+    ctrl = PolicyController(_spy(), bmw, target=PLAIN)
+    assert ctrl(_obs(path, y=0.1)._replace(yaw_rate=math.nan, steer=0.01)) == 0.01
+    ctrl(_obs(path, y=0.1))
+    assert ctrl.safety.counts["nan"] == 1 and ctrl.safety.counts["steps"] == 2
+
+
 def test_far_beside_the_path_is_out_of_distribution_whatever_the_request(bmw):
     """From hundreds of metres off, the arc back is nearly straight and passes as a demonstrated request:
     the request alone raised no flag there; the offset beyond SafetyConfig.max_offset does."""

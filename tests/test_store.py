@@ -334,6 +334,26 @@ def test_rollback_restores_policy_and_memory(tmp_path, rng):
         store.rollback(99)
 
 
+def test_a_rollback_from_a_version_no_longer_incumbent_changes_nothing(tmp_path, rng):
+    """The road's verdict rolls back the version it judged; checked inside the rollback's transaction, an
+    operator's rollback landing between its check and its write is not silently overridden."""
+    from llpl.learn.store import IncumbentChanged
+
+    store, v1, _ = _new_store(tmp_path, rng)
+    new, data, rec = _update(store, rng)
+    v2 = store.commit_update(b"policy-1", {}, new, data, rec)
+    new, data, rec = _update(store, rng)
+    v3 = store.commit_update(b"policy-2", {}, new, data, rec)
+    operator = KnowledgeStore(tmp_path / "lineage")
+    operator.rollback(v1, "ops")  # a second writer, meanwhile
+    operator.close()
+    before = _snapshot(store)
+    with pytest.raises(IncumbentChanged, match=f"rollback from version {v3}.*now version {v1}"):
+        store.rollback(v2, "the road", expected=v3)
+    assert _snapshot(store) == before and store.incumbent()[0] == v1
+    assert store.rollback(v2, "the road", expected=v1) == v2  # from the incumbent it names: done
+
+
 def test_rejection_keeps_incumbent_and_memory(tmp_path, rng):
     store, v1, _ = _new_store(tmp_path, rng)
     before = _snapshot(store)

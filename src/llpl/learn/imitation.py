@@ -77,13 +77,20 @@ def time_blocks(t: np.ndarray, block: float) -> np.ndarray:
     return run * (local.max(initial=0) + 1) + local
 
 
+class TooFewBlocks(ValueError):
+    """Data too short to split into whole time blocks (`block_split`)."""
+
+
 def block_split(t: np.ndarray, config: ILConfig, generator: torch.Generator) -> tuple[np.ndarray, np.ndarray]:
     """(train_idx, val_idx): whole time blocks, a random val_fraction of them held out (rounded, at least
-    one, and at most all blocks but one: something is left to train on)."""
+    one, and at most all blocks but one: something is left to train on). `TooFewBlocks` for fewer than two
+    blocks."""
     ids = time_blocks(t, config.block)
     uniq = np.unique(ids)
     if len(uniq) < 2:
-        raise ValueError(f"need at least two {config.block} s blocks of data for validation, got {len(uniq)}")
+        raise TooFewBlocks(
+            f"need at least two {config.block} s blocks of data for validation, got {len(uniq)}"
+        )
     n_val = min(max(1, int(round(config.val_fraction * len(uniq)))), len(uniq) - 1)
     perm = torch.randperm(len(uniq), generator=generator).numpy()
     val_blocks = uniq[perm[:n_val]]
@@ -138,7 +145,8 @@ def train_il(
 ) -> tuple[Policy, dict]:
     """Eq. (8) on `samples`; returns the policy and training statistics.
 
-    steer_max: output limit [rad] (default: the largest |delta| in the data, the demonstrator's range);
+    steer_max: output limit [rad] (default: 1.05 times the largest |delta| in the data, the demonstrator's
+    range with a margin);
     window: the features' dt [s] (default: samples.meta["window"]). `net` continues from existing weights
     (the `il` comparison scheme retrains from the initial policy) with `normaliser`, the standardisation
     those weights were trained with; otherwise weights start from `generator` and the normaliser is fitted.

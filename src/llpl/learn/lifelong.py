@@ -51,7 +51,7 @@ import torch
 from llpl.data.features import DEFAULT_RATE, Samples, samples_from_log
 from llpl.learn.agem import AgemConfig, agem_fit
 from llpl.learn.gate import GateConfig, GateDecision, evaluate_gate
-from llpl.learn.imitation import ILConfig, block_split, train_il
+from llpl.learn.imitation import ILConfig, TooFewBlocks, block_split, train_il
 from llpl.policy.controller import PolicyController, TargetConfig
 from llpl.policy.mlp import Policy
 from llpl.types import Log, Observation
@@ -68,8 +68,8 @@ class LifelongConfig:
     min_samples: int = 200  # fewer new samples than this: wait for more data
     holdout_fraction: float = 0.2  # share of D_i held out for the gate (time blocks)
     # holdout block length [s]; with the gate at most the time min_samples span at 100 Hz. A stretch that
-    # holds fewer than two blocks (one of hardly more than min_samples, or with sensor gaps) is a
-    # rejection, "skipped"
+    # holds fewer than two blocks (one of hardly more than min_samples, or with sensor gaps), or whose split
+    # leaves less than half a block to train on or to hold out, is a rejection, "skipped"
     holdout_block: float = 2.0
     memory_fraction: float = 0.1  # "lll": share of each execution added to the memory at random
     eta_D: float | None = None  # eq. (13) screening threshold (None: knowledge.default_thresholds)
@@ -295,8 +295,8 @@ class Updater:
         # held-out blocks for the gate; the candidate trains on the rest
         if c.holdout_fraction > 0 and c.use_gate:
             try:
-                tr, ho = self._blocks(data.t)
-            except ValueError as e:  # too short a stretch to hold some of it out: nothing to judge it on
+                tr, ho = self._heldout_split(data.t)
+            except TooFewBlocks as e:  # too short a stretch to hold some of it out: nothing to judge it on
                 record.update({"screened": 0, "kept": 0, "heldout": 0})
                 reason = f"update skipped: {len(data)} samples, {e} (holdout_block)"
                 return self._refused(record, memory, t0, reason, "skipped")
@@ -315,7 +315,9 @@ class Updater:
             record.update({"eta_D": eta_d, "eta_M": eta_m, "memory_update": _jsonable(mem_stats)})
         elif c.method == "lll":
             kept = train
-            extra = knowledge.initial_memory(train, fraction=c.memory_fraction, rng=self.rng)
+            extra = knowledge.initial_memory(
+                train, fraction=c.memory_fraction, rng=self.rng, evaluate=knowledge.EVALUATORS[c.evaluate]
+            )
             new_memory = _memory_cls().concat([memory, extra])
         else:  # "il": offline retraining on the demonstration plus all data driven so far
             kept = train
@@ -442,10 +444,15 @@ class Updater:
         reason = (f"the road: it drove {drive['path']} {out['change']:+.2f} % in mean |e_lat| against its "
                   f"parent's drive ({after:.4g} m against {before:.4g} m)")  # fmt: skip
         if self.store is not None:
-            if self.store.incumbent()[0] != self.policy.meta.get("version"):  # the operator's choice wins
+            # one transaction, with what the margin needs: a restarted loop reads it back (`_road_history`);
+            # it checks that the version judged is still the store's incumbent: the operator's choice wins
+            from llpl.learn.store import IncumbentChanged
+
+            try:
+                self.store.rollback(last["parent_version"], reason, {"stretch": stretch, "factor": factor},
+                                    expected=self.policy.meta.get("version"))  # fmt: skip
+            except IncumbentChanged:
                 return out | {"reason": "the store's incumbent changed meanwhile: no rollback"}
-            # one transaction, with what the margin needs: a restarted loop reads it back (`_road_history`)
-            self.store.rollback(last["parent_version"], reason, {"stretch": stretch, "factor": factor})
             parent, memory = self._store_incumbent()
         else:
             parent, memory = last["parent"]
@@ -541,10 +548,10 @@ class Updater:
         if how == "rehearsal":
             return self._rehearse(candidate, kept, memory)
         fit_part, validation, tolerance = kept, None, None
-        if c.select_epoch:
+        if c.select_epoch and c.holdout_fraction > 0:  # (a share of 0 holds nothing out to select by)
             try:
                 f, v = self._blocks(kept.t)
-            except ValueError:  # fewer than two blocks kept: nothing to validate on, fit everything
+            except TooFewBlocks:  # fewer than two blocks kept: nothing to validate on, fit everything
                 f, v = np.arange(len(kept)), np.zeros(0, dtype=int)
             if len(f) and len(v):
                 fit_part, val = kept.subset(f), kept.subset(v)
@@ -573,6 +580,18 @@ class Updater:
         return block_split(
             t, ILConfig(val_fraction=c.holdout_fraction, block=c.holdout_block), self.generator
         )
+
+    def _heldout_split(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """`_blocks` of a drive for the gate, each side at least half a block long: a stretch of one block and
+        a sliver had the gate judge on a single held-out sample, or the candidate train on one."""
+        tr, ho = self._blocks(t)
+        least = 0.5 * self.config.holdout_block * DEFAULT_RATE
+        if min(len(tr), len(ho)) < least:
+            raise TooFewBlocks(
+                f"the {self.config.holdout_block:g} s blocks split it {len(tr)} to train on and {len(ho)} "
+                f"held out: each side needs at least half a block ({least:.0f} samples)"
+            )
+        return tr, ho
 
     def _gate(self, candidate: Policy, incumbent: Policy, heldout: Samples, memory, margin: float = 1.0,
               check=None):  # fmt: skip
@@ -862,7 +881,10 @@ class LifelongController:
         Only the buffer hand-over happens here, on the control thread (the recorder is swapped for an empty
         one); turning it into a log and samples, and the update itself, run in `_run` (in the background
         thread when `background`), so the control step that starts an update stays short: building the log
-        of 100 s of driving on the control thread took 2-4 ms of that step."""
+        of 100 s of driving on the control thread took 2-4 ms of that step. While an update is still running
+        nothing starts (None): the loop keeps collecting, and the next flush takes it all."""
+        if self._busy():  # a second thread would publish out of order, and join() would wait for one only
+            return None
         window = self.controller.policy.window
         t = self.recorder.t  # one recorded observation per control step, at whatever rate the loop runs
         span = t[-1] - t[0] if len(t) > 1 else 0.0
@@ -948,8 +970,12 @@ def open_lineage(folder) -> tuple[object, Policy]:
     from llpl.learn.store import KnowledgeStore
 
     store = KnowledgeStore(folder)
-    version, data, _ = store.incumbent()
-    policy = Policy.from_bytes(data, f"{folder} (version {version})")
+    try:
+        version, data, _ = store.incumbent()
+        policy = Policy.from_bytes(data, f"{folder} (version {version})")
+    except BaseException:  # an incumbent that does not load: the store is closed, not left open
+        store.close()
+        raise
     policy.meta["version"] = version
     return store, policy
 
@@ -1084,7 +1110,7 @@ def evolve(
 
     sim_config = sim_config or SimConfig()
     if memory is None:
-        memory = store.memory() if store is not None else None
+        memory = store.memory(policy.meta.get("version")) if store is not None else None
     if memory is None:
         raise ValueError("evolve needs an episodic memory: a knowledge store or an explicit Memory")
     lifelong = replace(lifelong, update_at_sections=config.update_every == "section")

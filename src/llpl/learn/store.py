@@ -597,12 +597,21 @@ class KnowledgeStore:
             uid = self._write_history(c, "rejection", None, parent, "rejected", record, size)
         return uid
 
-    def rollback(self, version_id: int, reason: str = "", details: dict | None = None) -> int:
+    def rollback(
+        self, version_id: int, reason: str = "", details: dict | None = None, expected: int | None = None
+    ) -> int:
         """Make an earlier version incumbent again, with the memory it had; the current incumbent becomes
         'rolled-back'. Recorded in the history (with `details` in its record). Returns version_id. Its
         weights are checked against their sha256 in the same transaction: a version that would not load is
-        refused, and nothing changes."""
+        refused, and nothing changes. `expected`: the version the caller means to roll back from; when the
+        incumbent is another by now (an operator's rollback, a second writer), `IncumbentChanged` and
+        nothing changes (checked inside the transaction, so no other writer comes between)."""
         with self._lock, self._txn() as c:
+            if expected is not None and (current := self._incumbent_id(c)) != int(expected):
+                raise IncumbentChanged(
+                    f"{self.path}: a rollback from version {expected} was asked, but the incumbent is now "
+                    f"version {current}; nothing was changed"
+                )
             row = c.execute(
                 "SELECT status, weights, sha256 FROM versions WHERE id = ?", (int(version_id),)
             ).fetchone()

@@ -391,14 +391,15 @@ class PolicyController:
         if obs.path is None:
             raise ValueError("PolicyController needs a reference path (obs.path is None)")
         p, cover = self._active  # read the reference once: the whole step uses one policy
+        if self._first:  # start the rate limiter from the measured wheel angle, not from zero
+            # (before the check below: a reset at the second step had wiped a first step's NaN count)
+            self.safety.reset(obs.steer)
+            self._first = False
         if not math.isfinite(obs.x + obs.y + obs.yaw + obs.s + obs.speed + obs.yaw_rate):
             # a sensor value is NaN or Inf: the safety filter holds the last command (and counts it); the
             # fallback is not asked (its command from such an input is no better), the slip restarts
             self._state[:3] = np.nan
             return self.safety(math.nan).command
-        if self._first:  # start the rate limiter from the measured wheel angle, not from zero
-            self.safety.reset(obs.steer)
-            self._first = False
         path = obs.path
         raw, ood = policy_step(
             path.x, path.y, path.psi, obs.x, obs.y, obs.yaw, obs.s, obs.speed, obs.yaw_rate, self._state,
