@@ -29,6 +29,22 @@ def test_dlc_geometry_matches_iso_3888_1(bmw):
     assert np.max(np.abs(np.diff(path.kappa))) < 2e-3
 
 
+def test_the_dlc_s_cone_lanes_are_sized_for_the_vehicle_that_drives_it():
+    """load_track had always built the BMW's lanes: a wider van was judged against lanes 0.26-0.30 m too
+    narrow. The centre line is the same for every width."""
+    from llpl.sim.env import PathTrackingEnv
+    from llpl.vehicle.params import load_vehicle
+
+    van = load_vehicle("vw_vanagon")
+    path, bmw_path = load_track("dlc", None, van.width), load_track("dlc")
+    assert path.meta["vehicle_width"] == van.width and bmw_path.meta["vehicle_width"] == 1.61
+    assert 2 * path.half_width.max() == pytest.approx(dlc_lane_widths(van.width)[2])
+    np.testing.assert_array_equal(path.y, bmw_path.y)
+    env = PathTrackingEnv(track="dlc", vehicle="vw_vanagon")
+    assert env.path.meta["vehicle_width"] == van.width
+    assert load_track("curved-road", None, van.width).half_width.max() == curved_road().half_width.max()
+
+
 def test_curved_road_has_seven_sections_of_about_a_kilometre_at_the_papers_speeds():
     road = curved_road()
     assert road.sections == ("S1", "S2", "S3", "S4", "S5", "S6", "S7")
@@ -107,13 +123,14 @@ def test_projection_skips_segments_but_finds_the_nearest_exactly(rng):
                 assert (i, t, abs(e)) == (i_ref, t_ref, d_ref)
 
 
-def test_circle_curvature_and_pose_ahead():
+def test_circle_curvature_and_pose_at():
     th = np.linspace(0, np.pi, 200)
     path = Path.from_points(50 * np.sin(th), 50 * (1 - np.cos(th)))
     mid = slice(20, -20)
     assert np.allclose(path.kappa[mid], 1 / 50, rtol=1e-3)
-    x, y, psi = path.pose_ahead(10.0, speed=10.0, horizon=0.5)  # 5 m further
+    x, y, psi = path.pose_at(15.0)
     assert psi == pytest.approx(15.0 / 50, abs=2e-3)
+    assert (x, y) == pytest.approx((50 * np.sin(0.3), 50 * (1 - np.cos(0.3))), abs=0.01)
 
 
 def test_csv_track_roundtrip(tmp_path):
@@ -144,6 +161,13 @@ def test_csv_track_roundtrip(tmp_path):
         ("x,y,x\n0,0,5\n1,0,6\n", "column 'x' appears twice in the header"),
         ("x,y\n0,0\n1,0\n2,0\n1.5,0\n3,0\n", "row 5 turns back by 180 deg"),
         ("x,y\n0,0\n\n2,0\n1.5,0\n3,0\n", "row 5 turns back by 180 deg"),
+        ("x,y\n0,0\n  ,  \n1,zz\n2,0\n", "row 4, column 'y'"),  # a line of spaces is a blank line
+        # waypoints 5 cm apart that zig-zag by 2 mm: a radius of centimetres, not a road
+        (
+            "x,y\n"
+            + "\n".join(f"{0.05 * i:.2f},{0.002 * (-1) ** (i // 20) * (i >= 100):.3f}" for i in range(200)),
+            r"curves at .* 1/m \(a radius of .* m\) near row 1\d\d, more than 1 1/m.*zig-zag",
+        ),
         # latitude/longitude as x, y: a few millimetres of "track"
         (
             "x,y\n" + "\n".join(f"{11.5 + 1e-5 * i:.7f},{48.1 + 1e-5 * i:.7f}" for i in range(50)),

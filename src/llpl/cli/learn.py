@@ -269,7 +269,6 @@ def evolve(
     sim = cli.sim_config(model.value, sensor_noise)
     scale = cli.factor_pairs(vehicle_scale, "vehicle-scale")
     try:
-        path = load_track(track, speed)
         settings = _settings(config_file)
         lifelong = _given(
             ctx,
@@ -306,16 +305,18 @@ def evolve(
             raise ValueError("a policy file needs --logs (the demonstration) to initialise the memory")
         if not policy.is_dir():
             _fresh_store(out / "store", "choose another --out, or pass that store as --policy")
+        store, pol = open_lineage(policy) if policy.is_dir() else (None, Policy.load(policy))
+        veh, note = cli.driven_vehicle(vehicle and vehicle.value, pol.meta.get("vehicle"), scale)
+        path = load_track(track, speed, veh.width)  # before a new store is written: a bad track stops here
         out.mkdir(parents=True, exist_ok=True)
-        if policy.is_dir():
-            store, pol = open_lineage(policy)
-            demo = store.data(("demo",)) if method == "il" else None
-        else:
-            pol = Policy.load(policy)
+        if store is None:
             demo, _ = _demo_samples(logs, pol.window, repair)
             store = new_lineage(pol, demo, out / "store", 0.1, np.random.default_rng(seed))
-        memory = store.memory()  # its blobs checked: a damaged store fails here, before any drive
-        veh, note = cli.driven_vehicle(vehicle and vehicle.value, pol.meta.get("vehicle"), scale)
+        else:
+            demo = store.data(("demo",)) if method == "il" else None
+        # the loaded version's memory (not whatever is incumbent by now); its blobs checked: a damaged store
+        # fails here, before any drive
+        memory = store.memory(pol.meta["version"])
     except Exception as exc:
         _fail(str(exc))
     if note:

@@ -44,7 +44,6 @@ def simulate(
     from llpl.track import load_track
 
     try:
-        path = load_track(track, speed)
         learned_on = None
         if controller not in REGISTRY and FsPath(controller).exists():
             from llpl.policy.controller import load_policy
@@ -52,6 +51,7 @@ def simulate(
             learned_on = load_policy(controller).meta.get("vehicle")
         scale = cli.factor_pairs(vehicle_scale, "vehicle-scale")
         veh, note = cli.driven_vehicle(vehicle and vehicle.value, learned_on, scale)
+        path = load_track(track, speed, veh.width)
         ctrl = make_controller(controller, veh, fallback, fallback_hold)
     except (ValueError, OSError, StoreError) as exc:  # a bad policy file: PolicyFileError, a ValueError
         _fail(str(exc))

@@ -157,7 +157,7 @@ def away(initial, final, vehicle, sim_config, config: RevisitConfig, seed: int) 
 
     out = {}
     for v in config.other_speeds:
-        path = load_track(config.track, v)
+        path = load_track(config.track, v, vehicle.width)
         r = [rollout(path, vehicle, PolicyController(p, vehicle), sim_config, seed=seed)
              for p in (initial, final)]  # fmt: skip
         lat = [section_metrics(x.metrics, config.section)["lateral_mean_abs"] for x in r]
@@ -178,7 +178,7 @@ def run(config: RevisitConfig = RevisitConfig(), seeds=(0,), cache=None, progres
 
     setup = config.setup
     vehicle = config.driven()
-    path = load_track(config.track, config.speed)
+    path = load_track(config.track, config.speed, vehicle.width)
     sim = SimConfig(model=setup.model)
     per_seed = []
     far = bool(config.other_speeds) and config.speed is not None  # drive the scenario at other speeds too

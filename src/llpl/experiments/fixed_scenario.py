@@ -72,7 +72,7 @@ def run(
 
     setup = config.setup
     vehicle = setup.load_vehicle()
-    path = load_track(config.track)
+    path = load_track(config.track, vehicle_width=vehicle.width)
     if config.section not in path.sections:
         raise ValueError(f"track {path.name}: no section {config.section!r}; it has {list(path.sections)}")
     _, s0, s1 = stretches(path, [config.section], config.section_fraction)[0]

@@ -133,7 +133,7 @@ def run(
 
     setup = config.setup
     vehicle = setup.load_vehicle()
-    path = load_track(config.track, config.speed)
+    path = load_track(config.track, config.speed, vehicle.width)
     sim = SimConfig(model=setup.model)
     todo = cases(config)
     per_seed, done = [], 0

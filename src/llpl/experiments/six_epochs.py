@@ -51,7 +51,7 @@ def run(config: SixEpochConfig = SixEpochConfig(), seeds=(0,), cache=None, progr
 
     setup = config.setup
     vehicle = setup.load_vehicle()
-    path = load_track(config.track, config.speed)
+    path = load_track(config.track, config.speed, vehicle.width)
     sim = SimConfig(model=setup.model)
     total = len(seeds) * len(config.methods) * config.iterations
     done = 0

@@ -76,7 +76,7 @@ def cell(config: dict, method: str, seed: int, vehicle: str, track: str, cache: 
         }
     )
     veh = setup.load_vehicle()
-    path = load_track(track, config["speed"])
+    path = load_track(track, config["speed"], veh.width)
     sim = SimConfig(model=setup.model)
     prepared = prepare(setup, seed, cache)
     gated = method in config["gated"]

@@ -95,7 +95,7 @@ def run_soak(config: SoakConfig = SoakConfig(), cache: FsPath | None = None, pro
     t_wall = time.perf_counter()
     setup, prep = initial_policy(config, cache)
     vehicle = setup.load_vehicle()
-    path = load_track(config.track, None)
+    path = load_track(config.track, None, vehicle.width)
     sim_config = SimConfig(model=setup.model)
     rss0 = rss_kib()
     with tempfile.TemporaryDirectory(prefix="llpl-soak-") as tmp:

@@ -1,18 +1,19 @@
 """Gymnasium environment `llpl/PathTracking-v0`, a thin wrapper around `Simulation`.
 
-Observation (float32, 8): [e_lat [m], e_psi [rad], speed [m/s], yaw_rate [rad/s], accel_y [m/s^2],
-steer [rad], kappa now [1/m], kappa at the pose 1 s ahead [1/m]]. Action: normalised steering command in
-[-1, 1] (times the vehicle's steering limit). Reward: the paper's eq. (21), `reward`, as the actor-critic
-baseline computes it (`llpl.baselines.actor_critic`): r = -e_lat^2 - e_psi^2 - delta^2 with delta the
-steering command sent (the clipped action times the limit, not the wheel angle the servo reached) and the
-path errors after the step. Terminates when the path ends, the vehicle is lost (more than 8 m off the
-path) or the plant leaves its domain; truncates after `max_steps`. Control period `config.dt` (10 ms by
-default). Actions beyond [-1, 1] are clipped to it; a non-finite action raises ValueError and does not
-advance the simulation (an agent's NaN is a bug to see, not a crash to learn from: no safety filter stands
-between an agent and the plant here). The plant, sensors and actuator are `config` (`model` overrides its
-model; by default the MB model with noise-free sensors); the start is on the path unless
-`options={"lateral_offset": ...}`. `reset(seed=...)` seeds the simulation, so episodes differ only where
-`config.sensors` has noise or jitter.
+Observation (float32, 8): [e_lat [m], e_psi [rad], speed [m/s], yaw_rate [rad/s], accel_y [m/s^2], steer
+[rad], kappa now [1/m], kappa at the pose 1 s ahead [1/m]]. Action: normalised steering command in [-1, 1]
+(times the vehicle's steering limit). Reward: the paper's eq. (21), `reward`, the function the actor-critic
+baseline uses too (`llpl.baselines.actor_critic`): r = -e_lat^2 - e_psi^2 - delta^2 with delta the steering
+command sent (the clipped action times the limit, not the wheel angle the servo reached) and the path errors
+after the step, as Gymnasium's r(s, a, s') is read (the baseline's transitions take them from the state the
+command was chosen in; its next state is 0.1 s later). Terminates when the path ends, the vehicle is lost
+(more than 8 m off the path) or the plant leaves its domain; truncates after `max_steps`. Control period
+`config.dt` (10 ms by default). Actions beyond [-1, 1] are clipped to it; a non-finite action raises
+ValueError and does not advance the simulation (an agent's NaN is a bug to see, not a crash to learn from: no
+safety filter stands between an agent and the plant here). The plant, sensors and actuator are `config`
+(`model` overrides its model; by default the MB model with noise-free sensors); the start is on the path
+unless `options={"lateral_offset": ...}`. `reset(seed=...)` seeds the simulation, so episodes differ only
+where `config.sensors` has noise or jitter.
 """
 
 from __future__ import annotations
@@ -46,8 +47,8 @@ class PathTrackingEnv(gym.Env):
         max_steps: int = 20_000,
         config: SimConfig | None = None,
     ):
-        self.path = load_track(track, speed)
         self.vehicle = load_vehicle(vehicle)
+        self.path = load_track(track, speed, self.vehicle.width)
         config = config if config is not None else SimConfig()
         self.config = replace(config, model=model) if model is not None else config
         self.max_steps = max_steps

@@ -7,10 +7,13 @@ from llpl.track.path import Path, Projection
 __all__ = ["Path", "Projection", "curved_road", "double_lane_change", "read_track_csv", "load_track"]
 
 
-def load_track(name: str, speed: float | None = None) -> Path:
-    """A track by name (`dlc`, `curved-road`) or from a CSV file; `speed` overrides the speed profile."""
+def load_track(name: str, speed: float | None = None, vehicle_width: float | None = None) -> Path:
+    """A track by name (`dlc`, `curved-road`) or from a CSV file; `speed` overrides the speed profile;
+    `vehicle_width` [m]: the vehicle that drives it, which sizes the double lane change's cone lanes (ISO
+    3888-1; default the BMW 320i's 1.61 m). The other tracks' lanes do not depend on it."""
     if name == "dlc":
-        path = double_lane_change(speed=12.0 if speed is None else speed)
+        width = {} if vehicle_width is None else {"vehicle_width": vehicle_width}
+        path = double_lane_change(speed=12.0 if speed is None else speed, **width)
     elif name == "curved-road":
         path = curved_road()
     else:

@@ -11,6 +11,9 @@ import numpy as np
 from llpl.track.path import Path
 
 TURN_BACK = 170.0  # [deg] a turn this sharp between consecutive segments: waypoints out of order
+# [1/m] a path curvature beyond this (a radius under 1 m; a car's tightest is about 0.2-0.3 1/m) is not a
+# road but waypoints that zig-zag: noise, or points too close for their scatter
+KAPPA_MAX = 1.0
 
 
 class TrackFileError(ValueError):
@@ -27,9 +30,8 @@ def read_track_csv(filename: str | FsPath) -> Path:
         with open(fn, newline="", encoding="utf-8-sig") as fh:  # -sig: the BOM a spreadsheet writes
             reader = csv.reader(fh)
             cols = [c.strip() for c in next(reader, [])]
-            rows = [
-                (reader.line_num, cells) for cells in reader if cells
-            ]  # (line, cells); blank lines skipped
+            # (line, cells); blank lines skipped, also those of only spaces
+            rows = [(reader.line_num, cells) for cells in reader if any(c.strip() for c in cells)]
     except (UnicodeDecodeError, csv.Error) as exc:
         raise TrackFileError(f"{fn}: not a readable CSV file ({exc})") from None
     twice = [c for c in dict.fromkeys(cols) if c and cols.count(c) > 1]
@@ -91,7 +93,7 @@ def read_track_csv(filename: str | FsPath) -> Path:
             "out of order? a hairpin needs waypoints around it)"
         )
     try:
-        return Path.from_points(
+        path = Path.from_points(
             x,
             y,
             speed=np.array(data["speed"]) if data["speed"] else None,
@@ -101,6 +103,17 @@ def read_track_csv(filename: str | FsPath) -> Path:
         )
     except ValueError as exc:
         raise TrackFileError(f"{fn}: {exc}") from None
+    worst = int(np.argmax(np.abs(path.kappa)))
+    if abs(path.kappa[worst]) > KAPPA_MAX:  # the MPC's and Stanley's feed-forward would steer by it
+        k = abs(float(path.kappa[worst]))
+        near = lines[min(int(np.searchsorted(np.concatenate([[0.0], np.cumsum(step)]), path.s[worst])),
+                         len(lines) - 1)]  # fmt: skip
+        raise TrackFileError(
+            f"{fn}: the path through the waypoints curves at {k:.3g} 1/m (a radius of {1 / k:.2g} m) near "
+            f"row {near}, more than {KAPPA_MAX:g} 1/m: no car turns that tightly; the waypoints zig-zag "
+            "(noise?): smooth them, or leave out points closer together than their scatter"
+        )
+    return path
 
 
 def write_track_csv(path: Path, filename: str | FsPath, every: int = 10) -> None:

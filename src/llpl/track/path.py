@@ -240,10 +240,6 @@ class Path:
         """(x, y, psi) at arc length s (clamped to the path), linear interpolation."""
         return pose_at_arrays(self.x, self.y, self.psi, float(s))
 
-    def pose_ahead(self, s: float, speed: float, horizon: float) -> tuple[float, float, float]:
-        """The reference pose reached after `horizon` [s] at the current speed: pose_at(s + v * horizon)."""
-        return self.pose_at(s + max(speed, 0.0) * horizon)
-
     def observe(self, t, x, y, yaw, speed, yaw_rate, steer, accel_x=0.0, accel_y=0.0, hint: int = -1):
         """The `Observation` a controller takes, from a vehicle's own pose (centre of gravity, from its
         localisation) and sensors (wheel speed, IMU yaw rate and accelerations, steering angle): the pose
