@@ -46,6 +46,14 @@ def test_coverage_of_a_steady_circle_falls_in_one_bin():
     assert cov.occupied == pytest.approx(1.0 / cov.speed_curvature.size)
 
 
+def test_steering_beyond_the_histogram_s_edges_counts_in_its_outer_bins():
+    """Angles beyond +-0.6 rad (the BMW's limit is 1.07) had been left out of the steering histogram."""
+    log = _circle_log()
+    log.streams["steering"]["angle"][:] = -0.9
+    cov = coverage(log)
+    assert cov.steering[0] == pytest.approx(cov.steering.sum()) and cov.steering.sum() > 19.0
+
+
 def test_coverage_excludes_and_lists_gaps(tmp_path):
     write_log(_circle_log(gap=(5.0, 7.0)), tmp_path / "g.parquet")
     log = read_log(tmp_path / "g.parquet")

@@ -510,3 +510,10 @@ def test_bad_csv_cells_are_named_by_line(tmp_path, edit, message):
         import_csv(tmp_path / "drive.csv", MAPPING, VEH)
     assert str(tmp_path / "drive.csv") in str(err.value)
     assert message in str(err.value)
+
+
+@pytest.mark.parametrize("scale", [0.0, float("nan"), float("inf")])
+def test_a_rosbag_steering_scale_of_zero_or_not_finite_is_refused(tmp_path, scale):
+    """The CSV mapping refuses a 'scale' of 0; the bag importer had made every steering angle 0 (or NaN)."""
+    with pytest.raises(ValueError, match="steering_scale must be finite and not 0"):
+        import_rosbag(tmp_path / "bag", "/imu", "/steering", "/speed", steering_scale=scale)

@@ -100,3 +100,20 @@ def test_a_sensor_faster_than_the_control_rate_is_refused():
     with pytest.raises(ValueError, match=r"sensor 'imu' at 100 Hz is faster than the control rate 50 Hz"):
         SimConfig(dt=0.02)
     SimConfig(dt=0.02, sensors=SensorConfig(imu=SensorSpec(50.0), speed=SensorSpec(50.0)))  # at it: fine
+
+
+def test_a_noise_or_bias_tuple_of_another_length_than_the_stream_s_is_refused():
+    """(0.01, 0.15) for the IMU's three channels had been repeated to (0.01, 0.15, 0.01): accel_y got the
+    yaw rate's noise, silently."""
+    with pytest.raises(
+        ValueError, match=r"sensors.imu.noise has 2 values.*\(3: yaw_rate, accel_x, accel_y\)"
+    ):
+        SensorConfig(imu=SensorSpec(100.0, noise=(0.01, 0.15)))
+    with pytest.raises(ValueError, match="sensors.steering.bias has 3 values"):
+        SensorConfig(steering=SensorSpec(10.0, bias=(0.001, 0.5, 0.7)))
+    with pytest.raises(ValueError, match="sensors.speed.noise must be finite and >= 0"):
+        SensorConfig(speed=SensorSpec(100.0, noise=(-0.1,)))
+    SensorConfig(
+        imu=SensorSpec(100.0, noise=(0.01,)), steering=SensorSpec(10.0, bias=(0.001,))
+    )  # one for all
+    SensorConfig.field_grade()

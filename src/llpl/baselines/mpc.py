@@ -33,10 +33,11 @@ counts both (seen at 20 m/s on the DLC, once in 784 solves, 0.85 m off the path,
 Measured on this machine: sparse ~0.7 ms a solve and correct at moderate tolerances; the condensed form is
 faster but ill-conditioned (0.18 rad off at default tolerances with an active bound).
 
-State estimation: e_y, e_psi come from the observation (ground-truth pose, like the paper's MPC);
-de_psi/dt = r - v kappa; de_y/dt is the backward difference of e_y between calls (exact in simulation; the
-observation carries no lateral velocity), v sin(e_psi) on the first call; the steering angle is the MPC's
-own servo model run on its past commands (the 10 Hz steering sensor is up to 0.1 s stale).
+State estimation: e_y, e_psi come from the observation (ground-truth pose, like the paper's MPC); de_psi/dt =
+r - v kappa; de_y/dt is the backward difference of e_y between calls (noise-free in simulation, but the mean
+rate over the last step, half a step late; the observation carries no lateral velocity), v sin(e_psi) on the
+first call; the steering angle is the MPC's own servo model run on its past commands (the 10 Hz steering
+sensor is up to 0.1 s stale).
 """
 
 from __future__ import annotations

@@ -15,7 +15,7 @@ SPEED_EDGES = np.arange(0.0, 27.5, 2.5)  # [m/s]
 CURVATURE_EDGES = np.array(
     [-0.3, -0.1, -0.05, -0.02, -0.01, -0.004, 0.004, 0.01, 0.02, 0.05, 0.1, 0.3]
 )  # [1/m]
-STEERING_EDGES = np.linspace(-0.6, 0.6, 25)  # [rad]
+STEERING_EDGES = np.linspace(-0.6, 0.6, 25)  # [rad]; the two outer bins also hold the angles beyond them
 
 
 @dataclass
@@ -26,7 +26,7 @@ class Coverage:
     curvature_edges: np.ndarray  # (K+1,) [1/m]
     speed_curvature: np.ndarray  # (S, K) time [s]; curvature = yaw rate / speed
     steering_edges: np.ndarray  # (D+1,) [rad]
-    steering: np.ndarray  # (D,) time [s]
+    steering: np.ndarray  # (D,) time [s]; the outer bins count every angle beyond the edges too
     duration: float  # span of the log [s]
     usable: float  # time with every stream present (gaps excluded) [s]
     moving: float  # usable time above MIN_SPEED [s]
@@ -47,7 +47,9 @@ def coverage(log: Log, rate: float = DEFAULT_RATE) -> Coverage:
     moving = v > MIN_SPEED
     kappa = yr[moving] / v[moving]  # (M,) curvature [1/m]
     h, _, _ = np.histogram2d(v[moving], kappa, bins=[SPEED_EDGES, CURVATURE_EDGES])
-    hs, _ = np.histogram(delta, bins=STEERING_EDGES)
+    # clipped into the outer bins: angles beyond +-0.6 rad (the BMW's limit is 1.07) had been left out, and
+    # the shares `llpl inspect` prints were of the rest
+    hs, _ = np.histogram(np.clip(delta, STEERING_EDGES[0], STEERING_EDGES[-1]), bins=STEERING_EDGES)
     gaps = []
     validation = log.meta.get("validation", {})
     for g in validation.get("gaps", []):

@@ -352,6 +352,8 @@ def import_rosbag(
 
     path = FsPath(bag)
     src = str(path)
+    if not (math.isfinite(steering_scale) and steering_scale != 0.0):  # as the CSV mapping's 'scale'
+        raise ValueError(f"steering_scale must be finite and not 0, got {steering_scale}")
     if not path.exists():
         raise LogValidationError(src, [Issue(None, None, None, "no such bag")])
     topics = {"imu": imu_topic, "steering": steering_topic, "speed": speed_topic}

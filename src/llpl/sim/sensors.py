@@ -9,6 +9,7 @@ in rad/s. Sampling is compiled (`sample`) and runs inside the simulation's compi
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numba
@@ -42,6 +43,23 @@ class SensorConfig:
     imu: SensorSpec = field(default_factory=lambda: SensorSpec(100.0))
     speed: SensorSpec = field(default_factory=lambda: SensorSpec(100.0))
     steering: SensorSpec = field(default_factory=lambda: SensorSpec(10.0))
+
+    def __post_init__(self):
+        # a tuple of another length had been repeated or cut to the stream's channels: (0.01, 0.15) for the
+        # IMU gave accel_y the yaw rate's noise
+        for name, channels in CHANNELS.items():
+            spec = getattr(self, name)
+            for what in ("noise", "bias"):
+                values = tuple(getattr(spec, what))
+                if len(values) not in (0, 1, len(channels)):
+                    raise ValueError(
+                        f"sensors.{name}.{what} has {len(values)} values; give one for all channels or one "
+                        f"per channel ({len(channels)}: {', '.join(channels)})"
+                    )
+                if not all(math.isfinite(v) for v in values) or (
+                    what == "noise" and min(values, default=0) < 0
+                ):
+                    raise ValueError(f"sensors.{name}.{what} must be finite{' and >= 0' * (what == 'noise')}")
 
     @classmethod
     def field_grade(cls, scale: float = 1.0) -> SensorConfig:
