@@ -215,8 +215,10 @@ def test_an_interrupted_evolve_writes_the_drives_before_it_and_exits_130(lineage
         r = rollout(path, vehicle, Stanley(vehicle))
         safety = {"steps": len(r.log["control"]["t"]), "nan": 0, "ood": 0}
         drive = {"iteration": 0, "label": "initial", "policy_version": 1, "completed": r.completed,
-                 "metrics": r.metrics, "safety": safety, "updates": []}  # fmt: skip
-        on_drive({"method": "llpl", "iterations": [drive]}, [r.log])
+                 "metrics": r.metrics, "safety": safety}  # fmt: skip
+        on_drive({"method": "llpl", "iterations": [drive]}, [r.log])  # the drive
+        drive["updates"] = []
+        on_drive({"method": "llpl", "iterations": [drive]}, [r.log])  # and its update (none)
         raise KeyboardInterrupt  # the user's Ctrl-C during the first revisit
 
     monkeypatch.setattr(lifelong, "evolve", two_drives_then_ctrl_c)
@@ -234,6 +236,37 @@ def test_an_interrupted_evolve_writes_the_drives_before_it_and_exits_130(lineage
     store, incumbent = open_lineage(folder)  # the store is untouched
     assert incumbent.meta["version"] == 2
     store.close()
+
+
+def test_an_evolve_interrupted_in_the_update_keeps_the_drive_before_it(lineage, tmp_path, monkeypatch):
+    """The drive is handed over before its update: Ctrl-C during a long update had lost the finished drive
+    and named the next drive as the one interrupted."""
+    import llpl.learn.lifelong as lifelong
+    from llpl.baselines.geometric import Stanley
+    from llpl.sim.rollout import rollout
+
+    def drive_then_ctrl_c_in_its_update(policy, path, vehicle, *args, on_drive=None, **kwargs):
+        r = rollout(path, vehicle, Stanley(vehicle))
+        safety = {"steps": len(r.log["control"]["t"]), "nan": 0, "ood": 0}
+        drive = {"iteration": 0, "label": "initial", "policy_version": 1, "completed": r.completed,
+                 "metrics": r.metrics, "safety": safety}  # fmt: skip
+        on_drive({"method": "llpl", "iterations": [drive]}, [r.log])  # no "updates": the update runs
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(lifelong, "evolve", drive_then_ctrl_c_in_its_update)
+    folder, _ = lineage
+    out = tmp_path / "evolve"
+    code, text = _run("evolve", "--policy", folder, "--track", _straight_track(tmp_path), "--speed", "8",
+                      "--out", out)  # fmt: skip
+    flat = " ".join(text.split())
+    assert code == 130 and "interrupted during the update after the initial drive: wrote" in flat, text
+    assert "initial (policy version 1)" in text and "updating on this drive" in text
+    assert (
+        json.loads((out / "results.json").read_text())["interrupted"] == "the update after the initial drive"
+    )
+    assert (out / "drive_0.parquet").stat().st_size > 0
+    code, text = _run("evolve", "--policy", folder, "--track", _straight_track(tmp_path), "--out", out)
+    assert code == 2 and "holds an earlier run's results" in " ".join(text.split()), text  # nothing mixed
 
 
 def _straight_track(tmp_path):

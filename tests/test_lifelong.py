@@ -385,15 +385,24 @@ def test_an_update_that_fails_is_recorded_and_warned_about_and_the_loop_steers_o
     )
 
 
-def test_a_rollback_while_the_controller_drives_wins_over_its_next_update(rough_policy, tmp_path):
-    """The operator rolls back while an updater holds the lineage: its next candidate, trained from the
-    version rolled away from, is not committed; the updater continues from the store's incumbent."""
+def test_a_rollback_while_an_update_trains_wins_over_its_candidate(rough_policy, tmp_path):
+    """The operator rolls back while an update trains: its candidate, trained from the version rolled away
+    from, is not committed; the updater continues from the store's incumbent. (A rollback between updates
+    is followed before the next one trains: the test above.)"""
     pol, demo = rough_policy
     up, store = _updater(pol, demo, tmp_path / "ks")
     first = up.update(_arcs(1600, np.random.default_rng(1), t0=100.0))
     assert first.accepted and first.version == 2
-    store.rollback(1, "ops")
+    train = up._candidate
+
+    def rollback_meanwhile(*args, **kwargs):
+        out = train(*args, **kwargs)
+        store.rollback(1, "ops")
+        return out
+
+    up._candidate = rollback_meanwhile
     res = up.update(_arcs(1600, np.random.default_rng(2), t0=200.0))
+    up._candidate = train
     assert not res.accepted and res.version is None and res.record["rejected_by"] == "store"
     assert "trained from version 2" in res.record["gate_reasons"][0]
     vid, data, _ = store.incumbent()
@@ -890,6 +899,28 @@ def test_a_stretch_too_short_for_the_held_out_split_is_a_recorded_rejection(roug
     assert "update skipped: 120 samples, need at least two 1.5 s blocks" in rec["gate_reasons"][0]
     last = store.updates()[-1]
     assert last["decision"] == "rejected" and last["record"]["samples"] == 120
+    store.close()
+
+
+def test_an_operator_s_rollback_while_the_loop_drives_is_followed_by_a_refused_update_too(
+    rough_policy, tmp_path
+):
+    """The loop had switched to the store's incumbent only on committing an accepted update: with every
+    later update refused it steered on with the version the operator had rolled back."""
+    from llpl.learn.store import KnowledgeStore
+
+    pol, demo = rough_policy
+    up, store = _updater(pol, demo, tmp_path / "ks")
+    assert (
+        up.update(_arcs(1600, np.random.default_rng(1), t0=100.0)).accepted and up.policy.meta["version"] == 2
+    )
+    operator = KnowledgeStore(tmp_path / "ks")
+    operator.rollback(1, "ops")
+    operator.close()
+    res = up.update(_arcs(120, np.random.default_rng(2), t0=200.0))  # too short: refused before training
+    assert not res.accepted and res.record["store_incumbent"] == {"from": 2, "to": 1}
+    assert res.policy is up.policy and up.policy.meta["version"] == 1
+    assert len(up.memory) == len(store.memory(1)) and res.record["memory_size"] == len(up.memory)
     store.close()
 
 

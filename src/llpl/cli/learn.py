@@ -159,6 +159,7 @@ def train(
     ),
 ):
     """Imitation learning from demonstration logs, eq. (8): a policy file (and optionally a store)."""
+    cli.output_file(out)
     import numpy as np
     import torch
 
@@ -258,6 +259,10 @@ def evolve(
     ),
 ):
     """Drive a track again and again, learning from each drive; per-drive metrics and update statistics."""
+    cli.output_folder(out)
+    if (out / "results.json").exists():  # its drive logs would stay beside the new run's, which has others
+        _fail(f"--out {out} holds an earlier run's results (results.json, drive logs): choose another --out, "
+              "or remove them first")  # fmt: skip
     import numpy as np
     import torch
 
@@ -323,14 +328,22 @@ def evolve(
         console.print(f"[yellow]note:[/] {note}")
     done: tuple[dict, list] = ({"iterations": []}, [])  # what the drives so far gave (on_drive)
 
-    def on_drive(summary, logs):
+    def on_drive(summary, logs):  # after each drive (no "updates" yet), and after its update
         nonlocal done
         done = summary, logs
         it = summary["iterations"][-1]
-        console.print(metrics_table(it["metrics"], f"{it['label']} (policy version {it['policy_version']})"))
-        console.print(safety_line(it["safety"]))
+        if "updates" not in it:
+            console.print(
+                metrics_table(it["metrics"], f"{it['label']} (policy version {it['policy_version']})")
+            )
+            console.print(safety_line(it["safety"]))
+            if it["iteration"] < config.iterations:
+                console.print("  updating on this drive ...")
+            return
         for u in it["updates"]:
             console.print(update_line(u))
+        if not it["updates"] and it["iteration"] < config.iterations:
+            console.print(f"  no update: {_no_update(it, lifelong)}")
         if it.get("road"):  # the last drive: no update, the road's verdict on the version that drove it
             console.print(f"  {road_text(it['road'])}")
 
@@ -352,15 +365,25 @@ def evolve(
             _fail(str(exc))
         except KeyboardInterrupt:
             bar.stop()
-            n = len(done[0]["iterations"])
-            done[0]["interrupted"] = "initial drive" if n == 0 else f"revisit {n}"
+            its = done[0]["iterations"]
+            if its and "updates" not in its[-1]:  # the drive was recorded, its update was running
+                done[0]["interrupted"] = f"the update after the {its[-1]['label']} drive"
+            else:
+                done[0]["interrupted"] = "initial drive" if not its else f"revisit {len(its)}"
     summary, run_logs = done
     summary["sensor_noise"] = sensor_noise
     summary["vehicle_scale"] = dict(scale)
     summary["store"] = str(store.folder)
     summary["written"] = time.strftime("%Y-%m-%dT%H:%M:%S")
     store.close()
-    written = _evolve_outputs(out, summary, run_logs, path, {"lifelong": lifelong, "evolve": config})
+    written: list[str] = []
+    try:
+        _evolve_outputs(out, summary, run_logs, path, {"lifelong": lifelong, "evolve": config}, written)
+    except KeyboardInterrupt:  # while writing: say what is there; results.json is written first
+        what = ", ".join(written) or "nothing"
+        console.print(f"[red]interrupted[/] while writing the outputs: wrote {out}/: {what}; the store "
+                      "holds every committed update")  # fmt: skip
+        raise typer.Exit(130) from None
     if "interrupted" in summary:
         console.print(f"[red]interrupted[/] during {summary['interrupted']}: wrote {out}/: "
                       f"{', '.join(written)} of the drives before it; the store holds every committed "
@@ -373,9 +396,20 @@ def evolve(
                   f"{summary.get('incumbent_version')}; wrote {out}/: {', '.join(written)}")  # fmt: skip
 
 
-def _evolve_outputs(out: FsPath, summary: dict, run_logs: list, path, settings: dict) -> list[str]:
+def _no_update(it: dict, lifelong) -> str:
+    """Why a drive that should have been learned from gave no update: what an update needs (`min_samples`)."""
+    steps = it["safety"].get("steps", 0)
+    return (f"an update needs at least min_samples = {lifelong.min_samples} samples past the feature "
+            f"window; this drive gave {steps} control steps (a longer track or a lower --speed gives "
+            "more)")  # fmt: skip
+
+
+def _evolve_outputs(
+    out: FsPath, summary: dict, run_logs: list, path, settings: dict, written: list[str] | None = None
+) -> list[str]:
     """results.json, settings.toml, the drives' logs and the figures of `llpl evolve` in `out`; what was
-    written. The small files first: a full disk then costs the drives' logs and figures, not the results."""
+    written, also appended to `written` as it goes (what an interrupt leaves). The small files first: a
+    full disk then costs the drives' logs and figures, not the results."""
     from llpl.config import render_toml
     from llpl.data.logs import write_log
     from llpl.files import atomic_write
@@ -383,7 +417,7 @@ def _evolve_outputs(out: FsPath, summary: dict, run_logs: list, path, settings: 
 
     header = (f"The settings of `llpl {' '.join(sys.argv[1:])}`: the learning's, not the track, vehicle or\n"
               "seed; to run it again, give that command line with --config this file.")  # fmt: skip
-    written = []
+    written = written if written is not None else []
     try:
         atomic_write(out / "results.json", json.dumps(summary, indent=2, default=str))
         atomic_write(out / "settings.toml", render_toml(settings, header))
@@ -538,6 +572,7 @@ def policy_export(
     version: int = typer.Option(None, help="version id (default: the incumbent)"),
 ):
     """Write one version as a standalone policy file (safetensors)."""
+    cli.output_file(out)
     from llpl.files import atomic_write
     from llpl.policy.mlp import Policy
 

@@ -261,10 +261,25 @@ class Updater:
         an update would have given first (a version that drove its stretch worse than its parent is
         rolled back, in the store too); None when there was nothing to judge."""
         with self._lock:
+            switched = self._follow_store()
             road = self._road(drive)
         if road is not None:
             road.pop("baseline", None)
+        if switched is not None:
+            road = (road or {"rolled_back": False}) | {"store_incumbent": switched}
         return road
+
+    def _follow_store(self) -> dict | None:
+        """When the store's incumbent is no longer the version in force (an operator's `llpl policy rollback`
+        while the loop drives), the store's incumbent and its memory take over, also when no update of the
+        loop would be accepted (it had switched only on committing one). The road's verdict on the version
+        that drove is then not given: the operator has judged it. Returns {"from", "to"} or None."""
+        current = self.policy.meta.get("version")
+        if self.store is None or current is None or self.store.incumbent_version() == current:
+            return None
+        self.policy, self.memory = self._store_incumbent()
+        self._accepted = None
+        return {"from": current, "to": self.policy.meta["version"]}
 
     def _update(self, data: Samples) -> UpdateResult:
         from llpl.learn import knowledge
@@ -279,6 +294,9 @@ class Updater:
             "samples": len(data),
             "t_start": float(data.t[0]) if len(data) else 0,
         }
+        switched = self._follow_store()  # an operator's rollback while the loop drove: theirs steers on
+        if switched is not None:
+            record["store_incumbent"] = switched
         road = self._road(drive)  # may make the last version's parent incumbent again
         if road is not None:
             record["road"] = road
@@ -1104,8 +1122,8 @@ def evolve(
 
     results: per drive ("iterations"): metrics per section, completed, and the update records (screened,
     kept, memory size, seconds, gate decision and reasons); logs: the executed log of every drive.
-    `on_drive(results, logs)` is called after each drive and its update with both as far as they go (what
-    an interrupted run has to show)."""
+    `on_drive(results, logs)` is called after each drive, before its update (its entry has no "updates"
+    yet), and again after the update, with both as far as they go (what an interrupted run has to show)."""
     from llpl.sim.rollout import SimConfig, rollout
 
     sim_config = sim_config or SimConfig()
@@ -1144,28 +1162,31 @@ def evolve(
         n_before = len(ctrl.results)
         r = rollout(path, vehicle, ctrl, sim_config, seed=seed + it,
                     progress=(lambda f, it=it: progress(it, f)) if progress else None)  # fmt: skip
+        entry = {
+            "iteration": it,
+            "label": "initial" if it == 0 else f"revisit {it}",
+            "policy_version": version,
+            "completed": r.completed,
+            "metrics": r.metrics,
+            "safety": dict(ctrl.controller.safety.counts),
+        }
+        results.append(entry)
+        logs.append(r.log)
+        if on_drive is not None:  # the drive, before its update: an interrupted update loses no drive
+            on_drive(summary, logs)
         road = None
         if it < config.iterations:  # the data of the last part (or the whole drive) -> one more update
             ctrl.flush()
         else:  # no update after the last drive, but the road's verdict on the version that drove it
             road = ctrl.judge()
-        updates = [u.record for u in ctrl.results[n_before:]]
-        results.append(
-            {
-                "iteration": it,
-                "label": "initial" if it == 0 else f"revisit {it}",
-                "policy_version": version,
-                "completed": r.completed,
-                "metrics": r.metrics,
-                "safety": dict(ctrl.controller.safety.counts),
-                "updates": _jsonable(updates),
-            }
-        )
+        entry["updates"] = _jsonable([u.record for u in ctrl.results[n_before:]])
         if road is not None:
-            results[-1]["road"] = _jsonable(road)
-        logs.append(r.log)
+            entry["road"] = _jsonable(road)
         summary["memory_size"] = len(updater.memory)
-        summary["incumbent_version"] = updater.policy.meta.get("version")
+        # the store's, which an operator's rollback may have changed since the loop last looked
+        summary["incumbent_version"] = (
+            store.incumbent_version() if store is not None else updater.policy.meta.get("version")
+        )
         if on_drive is not None:
             on_drive(summary, logs)
     return summary, logs

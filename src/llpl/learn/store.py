@@ -638,7 +638,8 @@ class KnowledgeStore:
         if not rows:
             raise StoreError(f"{self.path}: no policy version {version_id}")
         weights, sha, meta = rows[0]
-        weights = self._checked(version_id, weights, sha, "roll back to another version")
+        then = "this version cannot be loaded or exported; if it is the incumbent, roll back to another one"
+        weights = self._checked(version_id, weights, sha, then)
         return weights, self._loads(meta, "versions", version_id, "meta")
 
     def _checked(self, version_id: int, weights, sha: str, then: str) -> bytes:
@@ -660,12 +661,16 @@ class KnowledgeStore:
 
     def incumbent(self) -> tuple[int, bytes, dict]:
         with self._lock:
-            rows = self._read("SELECT id FROM versions WHERE status = 'incumbent'")
-            if not rows:
-                raise StoreError(f"{self.path} has no policy yet (init_lineage first)")
-            vid = int(rows[0][0])
+            vid = self.incumbent_version()
             b, meta = self.load_version(vid)
         return vid, b, meta
+
+    def incumbent_version(self) -> int:
+        """The incumbent's version id alone (its weights are neither read nor checked)."""
+        rows = self._read("SELECT id FROM versions WHERE status = 'incumbent'")
+        if not rows:
+            raise StoreError(f"{self.path} has no policy yet (init_lineage first)")
+        return int(rows[0][0])
 
     def versions(self) -> list[dict]:
         with self._lock:

@@ -408,7 +408,7 @@ def evolve_figure(summary: dict, metric: str = "lateral_mean_abs"):
         ood.set_ylim(0, 1.15 * max(share + [1e-3]))
         ood.set_ylabel("out of distribution [% of steps]")
         ax[0].plot([], [], "d--", color="0.5", lw=1, label="out of distribution (right)")  # one legend
-    updates = [u for it in its for u in it["updates"]]
+    updates = [u for it in its for u in it.get("updates", [])]
     n = np.arange(1, len(updates) + 1)
     memory = [u["memory_size"] for u in updates]  # what the lineage holds after it (a rejection keeps M)
     ax[1].bar(n - 0.2, [u["screened"] or 0 for u in updates], 0.4, color="C0", label="screened")
