@@ -6,7 +6,7 @@ import re
 import typer
 from typer.testing import CliRunner
 
-from llpl.cli import _fail, app, console
+from llpl.cli import _fail, app, err_console
 
 
 def commands(group, prefix=()):
@@ -36,7 +36,7 @@ def test_every_bracketed_unit_of_an_option_help_is_shown():
 
 
 def test_an_error_message_keeps_its_brackets():
-    with console.capture() as cap:
+    with err_console.capture() as cap:
         try:
             _fail("key 'evolve.target' of [evolve] in [m/s]")
         except typer.Exit as e:

@@ -108,3 +108,23 @@ def test_import_refuses_a_preset_with_explicit_vehicle_values(tmp_path):
               "--vehicle", "bmw_320i", "--steer-max", "0.5"], terminal_width=200,
     )  # fmt: skip
     assert r.exit_code == 2 and "not both" in r.output and not (tmp_path / "o.parquet").exists()
+
+
+def test_an_out_that_cannot_be_written_fails_before_the_work_and_errors_go_to_stderr(tmp_path):
+    """--out a folder for a file (or a file for a folder) had failed with a traceback after the work; errors
+    printed to stdout ended up in `llpl config > my.toml`."""
+    folder = tmp_path / "a_folder"
+    folder.mkdir()
+    afile = tmp_path / "a_file"
+    afile.write_text("x")
+    runner = CliRunner()
+    for argv, message in [
+        (["train", "--logs", str(afile), "--out", str(folder)], "is a folder; give a file name"),
+        (["demo-data", "--minutes", "0.1", "--out", str(folder)], "is a folder; give a file name"),
+        (["simulate", "--track", "dlc", "--controller", "stanley", "--out", str(afile)], "is a file, not a"),
+        (["reproduce", "--quick", "--out", str(afile / "sub")], "is a file"),
+        (["config", str(tmp_path / "nothere.toml")], "no such config file"),
+    ]:
+        r = runner.invoke(app, argv)
+        assert r.exit_code == 2 and message in " ".join(r.stderr.split()), (argv, r.output)
+        assert "error" not in r.stdout and "Traceback" not in r.output

@@ -15,6 +15,8 @@ def atomic_write(fn: str | FsPath, data: bytes | str) -> FsPath:
     and a rename: a reader sees the old file or the new one. The folder is created. The file gets the mode
     a plain open() would give it (0666 less the umask; the temporary file's own is 0600)."""
     fn = FsPath(fn)
+    if fn.is_dir():  # os.replace would fail only after the work, with the temporary file's name
+        raise IsADirectoryError(f"{fn} is a folder, not a file: nothing was written")
     fn.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=fn.parent, prefix=f".{fn.name}.", suffix=".tmp")
     try:

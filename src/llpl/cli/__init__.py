@@ -23,6 +23,7 @@ app = typer.Typer(
     help="Life-long policy learning for path tracking.",
 )
 console = Console()
+err_console = Console(stderr=True, soft_wrap=True)  # errors: not into `llpl config > my.toml`; not cut
 
 
 @app.callback()
@@ -134,8 +135,32 @@ def safety_line(counts: dict) -> str:
 
 
 def _fail(message: str) -> None:
-    console.print(f"[red]error:[/red] {escape(message)}")  # a message may hold [units] or [sections]
+    err_console.print(f"[red]error:[/red] {escape(message)}")  # a message may hold [units] or [sections]
     raise typer.Exit(2)
+
+
+def output_file(path, option: str = "--out") -> None:
+    """Fail before any work when `path` cannot be the file a command writes at its end (a folder, or in a
+    'folder' that is a file): the work had been done, then lost to a traceback."""
+    from pathlib import Path as FsPath
+
+    path = FsPath(path)
+    if path.is_dir():
+        _fail(f"{option} {path} is a folder; give a file name (e.g. {path / 'out'}{path.suffix or ''})")
+    blocking = next((p for p in path.parents if p.exists() and not p.is_dir()), None)
+    if blocking is not None:
+        _fail(f"{option} {path}: {blocking} is a file, not a folder")
+
+
+def output_folder(path, option: str = "--out") -> None:
+    """Fail before any work when `path` cannot be the folder a command writes its outputs into."""
+    from pathlib import Path as FsPath
+
+    path = FsPath(path)
+    blocking = next((p for p in (path, *path.parents) if p.exists() and not p.is_dir()), None)
+    if blocking is not None:
+        what = "" if blocking == path else f": {blocking} is a file"
+        _fail(f"{option} {path}{what or ' is a file'}, not a folder; give a folder for the outputs")
 
 
 SENSOR_NOISE_HELP = (

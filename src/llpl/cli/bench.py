@@ -8,6 +8,7 @@ from pathlib import Path as FsPath
 import typer
 from rich.table import Table
 
+from llpl import cli
 from llpl.cli import _csv_list, _fail, app, console
 
 
@@ -20,6 +21,9 @@ def bench(
     full_job: bool = typer.Option(False, "--full-job", help="also time the full default `llpl reproduce`"),
 ):
     """Measure control-step, update, plant and knowledge-evaluation costs; print figures and ratios."""
+    cli.output_folder(out)
+    if json_out is not None:
+        cli.output_file(json_out, "--json")
     from llpl.bench import PARTS, BenchConfig, run_bench
     from llpl.report.figures import bench_scaling_figure, save
 

@@ -18,6 +18,7 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
+from llpl import cli
 from llpl.cli import _csv_list, _fail, app, console
 from llpl.files import atomic_write
 
@@ -326,6 +327,7 @@ def check(
 ):
     """Reliability and security figures: malformed logs, kill -9, gate faults, safety filter, checkpoints,
     soak, determinism; exit status 1 when one misses its bound."""
+    cli.output_folder(out)
     import torch
 
     torch.set_num_threads(1)

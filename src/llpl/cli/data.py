@@ -10,6 +10,7 @@ import numpy as np
 import typer
 from rich.markup import escape
 
+from llpl import cli
 from llpl.cli import ModelName, VehicleName, _fail, app, console, progress_bar
 
 
@@ -34,6 +35,7 @@ def demo_data(
     out: FsPath = typer.Option(FsPath("demo.parquet"), help="output log (Parquet)"),
 ):
     """Record a synthetic human demonstration in an open area (paper: 10 min at 5, 10, 15, 20 m/s)."""
+    cli.output_file(out)
     from llpl.data import check_log, write_log
     from llpl.sim.drivers import record_demonstration
     from llpl.sim.sensors import SensorConfig
@@ -108,6 +110,7 @@ def import_csv_cmd(
     steer_max: float = _SMAX,
 ):
     """Import a CSV log with a declared column mapping (units are converted as declared)."""
+    cli.output_file(out)
     from llpl.data.importers import import_csv
 
     meta = _vehicle_meta(vehicle, vehicle_name, wheelbase, steer_max)
@@ -136,6 +139,7 @@ def import_rosbag_cmd(
     steer_max: float = _SMAX,
 ):
     """Import a ROS 1 or ROS 2 bag (header stamps; offsets to record time reported)."""
+    cli.output_file(out)
     from llpl.data.importers import import_rosbag
 
     meta = _vehicle_meta(vehicle, vehicle_name, wheelbase, steer_max)
@@ -230,6 +234,7 @@ def drive(
     seed: int = typer.Option(0),
 ):
     """Drive the simulated vehicle yourself (steering wheel/gamepad axis 0, or arrow keys) and record it."""
+    cli.output_file(out)
     from llpl.data import check_log, write_log
     from llpl.sim.manual import ManualConfig
     from llpl.sim.manual import drive as drive_manually

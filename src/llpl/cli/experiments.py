@@ -120,6 +120,7 @@ def reproduce(
     ),
 ):
     """The main job: every experiment of the paper's section IV, measured; writes OUT/report.html and .md."""
+    cli.output_folder(out)
     from llpl.experiments import EXPERIMENTS
     from llpl.experiments import reproduce as run
 
@@ -258,6 +259,7 @@ def sweep(
     out: FsPath = typer.Option(FsPath("results-sweep"), help="output folder"),
 ):
     """A grid of methods x seeds x vehicles x tracks on Ray; results in the report format."""
+    cli.output_folder(out)
     from llpl.experiments import sweep as sw
     from llpl.experiments.common import save_json, save_result, to_jsonable, versions
     from llpl.report.html import build_report

@@ -34,6 +34,7 @@ def simulate(
     out: FsPath = typer.Option(FsPath("out/simulate"), help="output folder"),
 ):
     """Drive one controller along a track in closed loop; write log.parquet, metrics.json and a plot."""
+    cli.output_folder(out)
     from llpl.controllers import REGISTRY, make_controller
     from llpl.data.logs import write_log
     from llpl.files import atomic_write
