@@ -250,6 +250,12 @@ def _file_removed(fn):
     fn.unlink()
 
 
+def _file_a_folder(fn):
+    fn.unlink()
+    fn.mkdir()
+    (fn / "part-0.parquet").write_bytes(b"")
+
+
 def _file_bad_json(fn):
     table = _table(fn)
     _write_table(fn, table.replace_schema_metadata({META_KEY: b"{not json"}))
@@ -284,6 +290,7 @@ FILE_CASES = [
     ("empty", _file_empty, ["empty file"]),
     ("csv-not-parquet", _file_text, ["not a readable parquet"]),
     ("missing-file", _file_removed, ["no such file"]),
+    ("a-folder", _file_a_folder, ["a folder, not a log file"]),  # it had said "column 'stream' missing"
     ("bad-metadata-json", _file_bad_json, ["metadata 'llpl'", "not valid json"]),
     ("no-stream-column", _file_drop("stream"), ["Parquet column 'stream'", "column 'stream' missing"]),
     ("no-t-column", _file_drop("t"), ["column 't' missing"]),

@@ -232,3 +232,10 @@ def test_samples_concat_and_subset_keep_rows_together():
     np.testing.assert_array_equal(sub.delta, [0.0, 11.0])
     np.testing.assert_array_equal(sub.s[:, 0], [1.0, 0.0])
     assert len(Samples.concat([])) == 0
+
+
+@pytest.mark.parametrize("window", [0.0, -0.3, math.nan, 2.5, 100.0])
+def test_a_window_outside_0_to_2_s_is_refused(window):
+    """A 100 s window had trained on 2000 samples and validated on 1, without a word."""
+    with pytest.raises(ValueError, match=r"window .* s is not in \(0, 2\] s"):
+        samples_from_log(_log_with_gap(4.0, 4.5), window=window)

@@ -37,6 +37,9 @@ FEATURES = ("speed", "yaw_rate", "d_lat", "d_yaw")
 # |e_y| 0.82 m) and revisits plateaued near 0.4 m; with 0.3 s it drove with a steady offset (1.38 m, heading
 # RMSE 0.04 rad) that three revisits took to 0.105 m
 DEFAULT_WINDOW = 0.3
+# [s] the longest window: eq. (4)-(7) hold the steering constant over it, which over seconds of driving no
+# demonstration does (a 100 s window had trained on 2000 samples and validated on 1, without a word)
+MAX_WINDOW = 2.0
 DEFAULT_RATE = 100.0  # resampling clock [Hz]
 # a stream gap longer than this many nominal periods is not bridged by interpolation
 GAP_PERIODS = 3.5
@@ -139,10 +142,15 @@ def samples_from_log(log: Log, window: float = DEFAULT_WINDOW, rate: float = DEF
 
     A sample k is kept only if every stream has real support over [t_k, t_k + window] (no gap is bridged).
     """
-    r = resample(log, rate)
+    if not 0.0 < window <= MAX_WINDOW:  # (NaN too)
+        raise ValueError(
+            f"window {window} s is not in (0, {MAX_WINDOW:g}] s: the features hold the steering constant "
+            "over the window (eq. 4-7), which no drive does for seconds"
+        )
     n = int(round(window * rate))
     if n < 1:
         raise ValueError(f"window {window} s is shorter than one sample at {rate} Hz")
+    r = resample(log, rate)
     if len(r.t) <= n:
         return Samples(np.zeros((0, len(FEATURES))), np.zeros(0), np.zeros(0), {"window": window})
     x, y, psi = dead_reckon(r.t, r.speed, r.yaw_rate)

@@ -86,6 +86,8 @@ def read_log(filename: str | FsPath, repair: bool = False) -> Log:
     fn = FsPath(filename)
     if not fn.exists():
         _fail(fn, "no such file")
+    if fn.is_dir():  # pyarrow reads a folder as a dataset, which then lacked the column 'stream'
+        _fail(fn, "a folder, not a log file (give the .parquet files themselves)")
     if fn.stat().st_size == 0:
         _fail(fn, "empty file (0 bytes)")
     try:

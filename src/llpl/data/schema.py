@@ -269,11 +269,14 @@ def _check_values(name: str, stream: dict, rows, meta: dict) -> list[Issue]:
         bound(
             "yaw_rate",
             np.abs(r) > YAW_RATE_MAX,
-            f"|yaw rate| {{v:.3f}} above {YAW_RATE_MAX} rad/s (deg/s instead of rad/s?) ({{n}} rows)",
+            f"yaw rate {{v:.3f}} rad/s, |yaw rate| above {YAW_RATE_MAX} rad/s (deg/s instead of rad/s?) "
+            "({n} rows)",
         )
         for ch in ("accel_x", "accel_y"):
             bound(
-                ch, np.abs(stream[ch]) > ACCEL_MAX, f"|{{v:.3f}}| m/s^2 above {ACCEL_MAX} m/s^2 ({{n}} rows)"
+                ch,
+                np.abs(stream[ch]) > ACCEL_MAX,
+                f"{ch} {{v:.3f}} m/s^2, |{ch}| above {ACCEL_MAX} m/s^2 ({{n}} rows)",
             )
     elif name == "steering":
         a = np.abs(stream["angle"])
@@ -282,13 +285,13 @@ def _check_values(name: str, stream: dict, rows, meta: dict) -> list[Issue]:
             bound(
                 "angle",
                 a > STEER_DEGREES,
-                f"|angle| {{v:.3f}} above {STEER_DEGREES} rad (degrees?) ({{n}} rows)",
+                f"angle {{v:.3f}} rad, |angle| above {STEER_DEGREES} rad (degrees?) ({{n}} rows)",
             )
         elif isinstance(limit, int | float) and STEER_MAX_RANGE[0] <= limit <= STEER_MAX_RANGE[1]:
             bound(
                 "angle",
                 a > STEER_MARGIN * limit,
-                f"|angle| {{v:.3f}} rad exceeds the vehicle's steer_max {limit:.3f} rad ({{n}} rows)",
+                f"angle {{v:.3f}} rad, |angle| above the vehicle's steer_max {limit:.3f} rad ({{n}} rows)",
             )
     return issues
 
