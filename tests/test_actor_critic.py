@@ -55,6 +55,8 @@ def test_demonstration_is_relabelled_with_its_own_future_as_reference():
     assert len(tr) == 490
     np.testing.assert_array_equal(tr.s_next, demo.s[10:])
     np.testing.assert_array_equal(tr.s, demo.s[:490])
+    # its action: the mean demonstrated steering over those 0.1 s
+    np.testing.assert_allclose(tr.delta[:3], [demo.delta[k : k + 10].mean() for k in range(3)], atol=1e-15)
 
 
 def test_transition_pairs_skip_gaps_and_run_boundaries():
@@ -221,8 +223,11 @@ def test_transitions_are_the_inputs_the_actor_saw_and_reward_its_commands(initia
     # standardised by the fixed normaliser, s is what the network saw, and s' 10 steps (0.1 s) later
     np.testing.assert_allclose(agent.policy.normaliser(tr.s), seen[:n], atol=1e-12)
     np.testing.assert_allclose(agent.policy.normaliser(tr.s_next), seen[10 : 10 + n], atol=1e-12)
-    np.testing.assert_array_equal(tr.delta, c["command"][:n])
-    np.testing.assert_allclose(tr.r, reward(c["e_lat"], c["e_psi"], c["command"])[:n])
+    # the action: the mean of the ten commands that moved the vehicle from s to s' (each command alone had
+    # carried a tenth of what steering does to s', under nine independent noise draws)
+    held = np.array([c["command"][k : k + 10].mean() for k in range(n)])
+    np.testing.assert_allclose(tr.delta, held, atol=1e-12)
+    np.testing.assert_allclose(tr.r, reward(c["e_lat"][:n], c["e_psi"][:n], held), atol=1e-12)
     # the command is the PolicyController's (replayed on the same observations) plus exploration noise
     pc = PolicyController(agent.policy, bmw)
     noise = c["command"] - np.array([pc(o) for o in spy.obs])

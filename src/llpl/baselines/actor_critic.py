@@ -19,28 +19,33 @@ is added after the safety filter, which does not see it: its rate limit acts on 
 an update the controller drives with the new weights: it holds the agent's policy object, whose numpy weights
 `Policy.refresh` replaces after the update, and reads them through that object at every step.
 
-Transitions. A transition is (s_k, delta_k, r_k, s_k') with s_k' the input `transition_period` (0.1 s)
-later; every control step (100 Hz) starts one. Why not the next 10 ms step: the steering needs about a
+Transitions. A transition is (s_k, a_k, r_k, s_k') with s_k' the input `transition_period` (0.1 s)
+later; every control step (100 Hz) starts one. Its action a_k is the mean of the commands sent from step
+k until s_k' (ten of them), what moved the vehicle from s_k to s_k': with the command of step k alone, the
+nine independent noise draws after it drowned its own effect on s_k', the critic learned a tenth of what
+steering does, and its action gradient was mostly that of -delta^2 (towards less steering). The actor's
+output is read as the command held over a transition (its deterministic part changes little in 0.1 s). Why not the next 10 ms step: the steering needs about a
 second to show in the lateral error, and bootstrapping through a hundred 10 ms steps propagates value far
 too slowly from a few minutes of data; at 0.1 s steps gamma = 0.95 spans about 2 s of driving.
 The states of driven data are what the actor actually saw: the controller records, at every control step,
 the PolicyController's network input (standardised and brought into the training range, `last_input`), and
 `log_transitions` stores it un-standardised (z std + mean), so the fixed normaliser gives back exactly that
-z; the demonstration's are its samples. delta_k is the command sent (the log's control stream). Where the
+z; the demonstration's are its samples. The commands are those sent (the log's control stream). Where the
 PolicyController steers a request beyond the range by extrapolating along the arc (its step 2b), that
 command is not the network's own output for the recorded input (the input is the arc at the range's edge):
 such steps are kept as they are, the applied command in the state the network saw, like every command the
 safety filter or the noise changed; so the critic values the command actually sent, and the BC term pulls
 the network's output at the range's edge towards the extrapolated steering there.
 
-Reward r_k = -e_y,k^2 - e_psi,k^2 - delta_k^2 (eq. 21) [m^2, rad^2 as numbers], `llpl.sim.env.reward`
-(the Gymnasium environment's too): delta_k is the command sent (exploration noise included), not the wheel
-angle the servo reached; e_y and e_psi the path errors in the log's control stream.
+Reward r_k = -e_y,k^2 - e_psi,k^2 - a_k^2 (eq. 21's delta_k^2 with the transition's action) [m^2, rad^2
+as numbers], `llpl.sim.env.reward` (the Gymnasium environment's too): a_k of the commands sent (exploration
+noise included), not of the wheel angle the servo reached; e_y and e_psi the path errors in the log's
+control stream.
 
 The demonstration's reward (the paper leaves it open). The demonstration was driven in an open area with
 no reference path. We use the inverse-dynamics relabelling of eq. (7): the demonstration's own future
 trajectory is its reference (that is exactly what its features s_k = (x_k, dx*_k) say), so e_y = e_psi = 0
-and r_k = -delta_k^2. Bias this brings, stated plainly: (1) on demonstration states the critic learns that
+and r_k = -a_k^2. Bias this brings, stated plainly: (1) on demonstration states the critic learns that
 only steering effort costs, so Q there is higher (less negative) than for path data at similar features,
 and its action gradient points to smaller |delta| everywhere the demonstration dominates, i.e. the
 policy-gradient term pulls towards under-steering (cutting corners) and only BC holds it back; (2) the
@@ -48,9 +53,9 @@ demonstration's "reference" moves with its own actions (its s_k' is whatever it 
 transitions of the tracking MDP, and bootstrapping over them is optimistic. Both grow with lambda, which
 is one reason the paper needs lambda as small as 0.05.
 
-Losses. Critic, eq. (21): mean (y_k - Q_phi(s_k, delta_k))^2 with y_k = r_k + gamma Q_phi'(s_k',
+Losses. Critic, eq. (21): mean (y_k - Q_phi(s_k, a_k))^2 with y_k = r_k + gamma Q_phi'(s_k',
 pi_w'(s_k')) from the target networks (the paper prints the difference without the square; a regression
-loss needs it). Actor, eq. (22)-(24): L_BC + lambda L_PG, L_BC = mean (pi_w(s_k) - delta_k)^2 over
+loss needs it). Actor, eq. (22)-(24): L_BC + lambda L_PG, L_BC = mean (pi_w(s_k) - a_k)^2 over
 demonstration + collected data (squared, as in the IL of eq. 8; the paper's ||.||_2 of a scalar is |.|),
 L_PG = -mean Q_phi(s_k, pi_w(s_k)); lambda = 0.05, and lambda = 0 for the first two updates (warm-up).
 Means instead of the paper's sums keep the same lambda ratio and batch-size-independent step sizes.
@@ -148,18 +153,26 @@ def _pairs(t: np.ndarray, period: float, tolerance: float) -> tuple[np.ndarray, 
     return np.concatenate(ks).astype(np.int64), np.concatenate(js).astype(np.int64)
 
 
+def _held(delta: np.ndarray, k: np.ndarray, j: np.ndarray) -> np.ndarray:
+    """The action of each transition (k, j): the mean of the commands delta[k:j] that drove the vehicle from
+    s_k to s_j (`_pairs` never spans a gap or a run boundary)."""
+    c = np.concatenate([[0.0], np.cumsum(np.asarray(delta, dtype=float))])
+    return (c[j] - c[k]) / (j - k)
+
+
 def demo_transitions(demo: Samples, config: ACConfig = ACConfig()) -> Transitions:
     """Demonstration transitions, relabelled by eq. (7): its own future is its reference, so
-    e_y = e_psi = 0 and r_k = -delta_k^2."""
+    e_y = e_psi = 0 and r_k = -a_k^2, a_k the mean steering over the transition (`_held`)."""
     k, j = _pairs(demo.t, config.transition_period, config.gap_tolerance)
-    d = demo.delta[k]
+    d = _held(demo.delta, k, j)
     return Transitions(demo.s[k], d, reward(0.0, 0.0, d), demo.s[j])
 
 
 def log_transitions(log: Log, inputs: np.ndarray, normaliser: Normaliser, config: ACConfig) -> Transitions:
     """Transitions of a driven log: the states are `inputs` (M, 4), the standardised network input of each of
     the log's M control steps as the controller recorded it, stored un-standardised (so `normaliser` gives
-    them back); the actions are the commands, the reward eq. (21)'s on the log's control stream."""
+    them back); the actions are the mean command over each transition (`_held`), the reward eq. (21)'s on
+    the log's control stream."""
     c = log["control"]
     z = np.asarray(inputs, dtype=float).reshape(-1, 4)
     if len(z) != len(c["t"]):
@@ -169,8 +182,8 @@ def log_transitions(log: Log, inputs: np.ndarray, normaliser: Normaliser, config
         )
     s = z * normaliser.std + normaliser.mean
     k, j = _pairs(c["t"], config.transition_period, config.gap_tolerance)
-    r = reward(c["e_lat"][k], c["e_psi"][k], c["command"][k])
-    return Transitions(s[k], c["command"][k], r, s[j])
+    a = _held(c["command"], k, j)
+    return Transitions(s[k], a, reward(c["e_lat"][k], c["e_psi"][k], a), s[j])
 
 
 # ---------------------------------------------------------------------------------------------------------
