@@ -19,14 +19,15 @@ is added after the safety filter, which does not see it: its rate limit acts on 
 an update the controller drives with the new weights: it holds the agent's policy object, whose numpy weights
 `Policy.refresh` replaces after the update, and reads them through that object at every step.
 
-Transitions. A transition is (s_k, a_k, r_k, s_k') with s_k' the input `transition_period` (0.1 s)
-later; every control step (100 Hz) starts one. Its action a_k is the mean of the commands sent from step
-k until s_k' (ten of them), what moved the vehicle from s_k to s_k': with the command of step k alone, the
-nine independent noise draws after it drowned its own effect on s_k', the critic learned a tenth of what
-steering does, and its action gradient was mostly that of -delta^2 (towards less steering). The actor's
-output is read as the command held over a transition (its deterministic part changes little in 0.1 s). Why not the next 10 ms step: the steering needs about a
-second to show in the lateral error, and bootstrapping through a hundred 10 ms steps propagates value far
-too slowly from a few minutes of data; at 0.1 s steps gamma = 0.95 spans about 2 s of driving.
+Transitions. A transition is (s_k, a_k, r_k, s_k') with s_k' the input `transition_period` (0.1 s) later;
+every control step (100 Hz) starts one. Its action a_k is the mean of the commands sent from step k until s_k'
+(ten of them), what moved the vehicle from s_k to s_k': with the command of step k alone, the nine independent
+noise draws after it drowned its own effect on s_k', the critic learned a tenth of what steering does, and its
+action gradient was mostly that of -delta^2 (towards less steering). The actor's output is read as the command
+held over a transition (its deterministic part changes little in 0.1 s). Why not the next 10 ms step: the
+steering needs about a second to show in the lateral error, and bootstrapping through a hundred 10 ms steps
+propagates value far too slowly from a few minutes of data; at 0.1 s steps gamma = 0.95 spans about 2 s of
+driving.
 The states of driven data are what the actor actually saw: the controller records, at every control step,
 the PolicyController's network input (standardised and brought into the training range, `last_input`), and
 `log_transitions` stores it un-standardised (z std + mean), so the fixed normaliser gives back exactly that
