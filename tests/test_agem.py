@@ -125,6 +125,27 @@ def _two_tasks(n_b: int = 200):
     return xa, ya, xb, yb, base
 
 
+def test_agem_fit_steps_along_the_projected_gradient_hand_computed():
+    """One SGD step of a linear model: w0 = 0, the new sample x = (1, 0), y = 1 gives g = (-2, 0); the memory
+    sample x = (1, 1), y = -1 gives g_ref = (2, 2); g . g_ref = -4 < 0, so g~ = g + 4/8 g_ref = (-1, 1) and
+    w1 = w0 - 0.1 g~ = (0.1, -0.1). The plain step, (0.2, 0), would raise the memory's loss. (Writing g
+    instead of g~ into the step had been caught only by the statistical forgetting test.)"""
+    net = torch.nn.Linear(2, 1, bias=False).double()
+    with torch.no_grad():
+        net.weight.zero_()
+    x_new, y_new = np.array([[1.0, 0.0]]), np.array([1.0])
+    x_mem, y_mem = np.array([[1.0, 1.0]]), np.array([-1.0])
+    stats = agem_fit(net, x_new, y_new, x_mem, y_mem, AgemConfig(epochs=1, lr=0.1, batch_size=1))
+    assert stats["steps"] == 1 and stats["projections"] == 1
+    np.testing.assert_allclose(net.weight.detach().numpy(), [[0.1, -0.1]], atol=1e-15)
+    # with an empty memory the step is the plain gradient's
+    net2 = torch.nn.Linear(2, 1, bias=False).double()
+    with torch.no_grad():
+        net2.weight.zero_()
+    agem_fit(net2, x_new, y_new, np.zeros((0, 2)), np.zeros(0), AgemConfig(epochs=1, lr=0.1, batch_size=1))
+    np.testing.assert_allclose(net2.weight.detach().numpy(), [[0.2, 0.0]], atol=1e-15)
+
+
 def test_agem_forgets_less_than_plain_fine_tuning():
     """Task A: y = sin(3x) on x in [-2, 0]; task B: y = 1 - |x| on x in [0, 2] (a different region and shape).
     After learning A, learning B with A-GEM and a 10% memory of A keeps A's loss much lower than fine-tuning

@@ -939,6 +939,23 @@ def test_a_split_into_one_block_and_a_sliver_is_skipped_not_judged_on_one_sample
     store.close()
 
 
+def test_the_default_thresholds_are_quantiles_of_the_whole_initial_memory_standardised(
+    rough_policy, tmp_path
+):
+    """eta_D and eta_M come from the memory M_0 (all of it: it is already the memory-sized share of the
+    demonstration), standardised by the policy's normaliser, not from the drive's data or raw features."""
+    from llpl.learn.knowledge import default_thresholds
+
+    pol, demo = rough_policy
+    up, store = _updater(pol, demo, tmp_path / "ks")
+    want = default_thresholds(up.policy.normaliser(up.memory.s), fraction=1.0)
+    assert up.thresholds() == want
+    assert want != default_thresholds(up.memory.s, fraction=1.0)  # raw features would give others
+    up.update(_arcs(1600, np.random.default_rng(1), t0=100.0))
+    assert up.thresholds() == want  # fixed for the lineage, whatever the memory becomes
+    store.close()
+
+
 def test_the_thresholds_fixed_for_the_lineage_are_read_back_after_a_restart(rough_policy, tmp_path):
     """eta_D and eta_M are computed from the memory at the lineage's first update and then fixed; a new
     Updater on the store had computed them again from the memory it found (34 % apart here)."""
