@@ -165,6 +165,19 @@ def test_a_damaged_update_record_or_memory_is_named_not_a_traceback(lineage, tmp
     assert "initial drive" not in out  # refused before any drive
 
 
+def test_a_followed_rollback_is_printed_with_the_update_and_the_verdict():
+    from llpl.cli.learn import road_text, update_line
+
+    switch = {"from": 3, "to": 1}
+    assert "incumbent is version 1 (rolled back from 3" in road_text(
+        {"rolled_back": False, "store_incumbent": switch}
+    )
+    u = {"accepted": False, "gate_reasons": ["worse"], "screened": 10, "kept": 5, "memory_size": 7,
+         "seconds": 0.1, "store_incumbent": switch}  # fmt: skip
+    line = update_line(u)
+    assert "incumbent is version 1" in line and "screened 10" in line
+
+
 def test_the_road_s_verdict_that_failed_is_printed_as_such():
     from llpl.cli.learn import road_text
 

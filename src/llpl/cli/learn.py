@@ -124,8 +124,15 @@ def update_line(u: dict) -> str:
     if u.get("update") in ("agem", "rehearsal") and "best_epoch" in fit and fit.get("epochs"):
         epoch = f"{u['update']} epoch {fit['best_epoch']} of {fit['epochs']}, "
     road = road_text(u.get("road"))
+    if u.get("store_incumbent"):  # an operator's rollback, followed before this update trained
+        road = _followed(u["store_incumbent"]) + ("; " + road if road else "")
     return (f"  update: {road + '; ' if road else ''}screened {u['screened']}, kept {u['kept']}, "
             f"memory {u['memory_size']}, {epoch}{u['seconds']:.2f} s; {gate}")  # fmt: skip
+
+
+def _followed(switch: dict) -> str:
+    return (f"[yellow]the store's incumbent is version {switch['to']} (rolled back from {switch['from']} "
+            "meanwhile): it steers on[/]")  # fmt: skip
 
 
 def road_text(road: dict | None) -> str:
@@ -133,6 +140,8 @@ def road_text(road: dict | None) -> str:
     "" when there was nothing to judge."""
     if not road:
         return ""
+    if road.get("store_incumbent") and "change" not in road:  # followed the store, nothing to judge
+        return _followed(road["store_incumbent"])
     if road.get("error"):  # the verdict failed (`LifelongController.judge`): the version in force stays
         return f"[red]{road['error']}[/]"
     if road.get("rolled_back"):
