@@ -57,6 +57,9 @@ def test_running_mean_and_first_match():
     assert fixed_scenario.running_mean([4.0, 2.0, 0.0]) == [4.0, 3.0, 2.0]
     assert fixed_scenario.first_match([0.5, 0.3, 0.21, 0.2], target=0.2, tol=0.1) == 3
     assert fixed_scenario.first_match([0.5, 0.4], target=0.2, tol=0.1) is None
+    # a baseline counts from its 2nd drive: its 1st is the shared initial policy's
+    assert fixed_scenario.first_match([0.21, 0.3, 0.2], target=0.2, tol=0.1) == 1
+    assert fixed_scenario.first_match([0.21, 0.3, 0.2], target=0.2, tol=0.1, start=2) == 3
 
 
 def test_share_of_the_ceiling_is_the_updates_reduction_over_the_ceilings():
@@ -270,6 +273,11 @@ def test_verdict_matches_or_names_the_cause_from_the_numbers():
     lost = paper.verdict(c, common.spread([10.0]), {"updates": 2, "accepted": 2, "drives": 3, "completed": 1,
                                                     "initial_error": 0.5})  # fmt: skip
     assert "2 of 3 drives lost the path" in lost[1]
+    # a worsening is not "little left to learn" (the quick run's road: +25 %, 3 of 6 updates accepted)
+    worse = paper.verdict(c, common.spread([25.0]), {"updates": 6, "accepted": 3, "drives": 7, "completed": 7,
+                                                     "initial_error": 0.014})  # fmt: skip
+    assert worse[0] == "short" and "drove worse than the one it is compared with: 3 of 6" in worse[1]
+    assert "little for the updates" not in worse[1] and "falls short because" not in worse[1]
     # a ceiling short of the paper's reduction is the first cause named: no update could have reached it
     base = {"updates": 4, "accepted": 1, "drives": 3, "completed": 3, "initial_error": 0.04}
     capped = paper.verdict(
@@ -483,6 +491,9 @@ def test_six_epochs_miniature(cache, tmp_path):
         assert [x["iteration"] for x in rows] == [1, 2]
         assert rows[0]["update_seconds"] > 0 and "stored_increment" in rows[0]
         assert len(r["summary"][m]["lateral_rmse"]) == 2
+        # per seed, then the median: the table's "samples stored (sum)" and "update time"
+        assert r["summary"][m]["stored_sum"]["values"] == [rows[0]["stored_increment"]]
+        assert r["summary"][m]["mean_update_seconds"]["values"] == [rows[0]["update_seconds"]]
     il = r["per_seed"][0]["methods"]["il"][0]  # its training as the paper's timing claims name it
     assert il["epochs_run"] >= 1 and il["train_samples"] > 0
     lll = r["per_seed"][0]["methods"]["lll"][0]
@@ -538,10 +549,12 @@ def test_fixed_scenario_miniature(cache):
     s = r["per_seed"][0]["methods"]
     assert len(s["llpl"]["rmse"]) == 2 and len(s["actor-critic"]["rmse"]) == 3
     target = 1.1 * s["llpl"]["rmse"][-1]  # "matches LLPL": the first iteration within 10 % of LLPL's last
-    for m in s.values():
+    for name, m in s.items():
         at = m["matches_llpl_at"]
-        before = m["rmse"] if at is None else m["rmse"][: at - 1]
+        start = 1 if name == "llpl" else 2  # a baseline's 1st drive is the shared initial policy's
+        before = m["rmse"][start - 1 :] if at is None else m["rmse"][start - 1 : at - 1]
         assert all(x > target for x in before) and (at is None or m["rmse"][at - 1] <= target)
+        assert at is None or at >= start
     assert fixed_scenario.first_match([0.5, 0.3, 0.105, 0.09], 0.1, 0.1) == 3
     assert fixed_scenario.first_match([0.5, 0.3], 0.1, 0.1) is None
     assert s["actor-critic"]["running_mean"][0] == pytest.approx(s["actor-critic"]["rmse"][0])

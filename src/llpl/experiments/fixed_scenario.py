@@ -56,10 +56,10 @@ def running_mean(values) -> list[float]:
     return (np.cumsum(v) / np.arange(1, len(v) + 1)).tolist() if len(v) else []
 
 
-def first_match(rmse: list[float], target: float, tol: float) -> int | None:
-    """The first iteration (1-based) whose RMSE is within (1 + tol) * target, or None."""
+def first_match(rmse: list[float], target: float, tol: float, start: int = 1) -> int | None:
+    """The first iteration (1-based, from `start`) whose RMSE is within (1 + tol) * target, or None."""
     for i, r in enumerate(rmse):
-        if np.isfinite(r) and r <= (1 + tol) * target:
+        if i + 1 >= start and np.isfinite(r) and r <= (1 + tol) * target:
             return i + 1
     return None
 
@@ -155,8 +155,11 @@ def run(
                 methods[method]["greedy_rmse"] = [r["greedy_rmse"] for r in rows]
         if "llpl" in methods:
             target = methods["llpl"]["rmse"][-1]
-            for m in methods.values():
-                m["matches_llpl_at"] = first_match(m["rmse"], target, config.match_tolerance)
+            for name, m in methods.items():
+                # a baseline from its 2nd drive: its 1st is the initial policy's, before any update of its own
+                # (LLL's is LLPL's own first drive, so it "matched" at 1 whenever LLPL gained under 10 %)
+                start = 1 if name == "llpl" else 2
+                m["matches_llpl_at"] = first_match(m["rmse"], target, config.match_tolerance, start)
         per_seed.append({"seed": seed, "methods": methods})
     summary = {}
     for method in config.methods:

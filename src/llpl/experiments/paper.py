@@ -363,7 +363,25 @@ def verdict(claim: Claim, ours: dict, diag: dict) -> tuple[str, str]:
         )
     if ok:
         return "matches", f"ours: {fmt} (paper {p:g} {claim.unit}); as good as the paper's or better."
+    if claim.kind == "reduction" and med > 0:  # worse, not a smaller gain: none of `_cause`'s reasons
+        return "short", f"ours: {fmt} (paper {p:g} {claim.unit}); " + _worse(diag)
     return "short", f"ours: {fmt} (paper {p:g} {claim.unit}); falls short because " + _cause(diag, claim)
+
+
+def _worse(d: dict) -> str:
+    """The sentence for a reduction whose median is a worsening: what the run's updates did."""
+    n, a = d.get("updates", 0), d.get("accepted", 0)
+    lost = d.get("drives", 0) - d.get("completed", 0)
+    lost = f"; {lost} of {d['drives']} drives lost the path or the plant broke down" if lost > 0 else ""
+    if not n:
+        return f"the policy drove worse than the one it is compared with, and no update ran{lost}."
+    back = (f", and the road rolled back {d['rolled_back']} of them after their next drive"
+            if d.get("rolled_back") else "")  # fmt: skip
+    return (
+        f"the updated policy drove worse than the one it is compared with: {a} of {n} updates were "
+        f"accepted{back}{lost}; the gate and the road's verdict judge each update on the data and the "
+        "stretch it learned from, not on the drives this row measures."
+    )
 
 
 # the method a "... matches LLPL" claim is about

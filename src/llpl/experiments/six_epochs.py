@@ -66,7 +66,6 @@ def run(config: SixEpochConfig = SixEpochConfig(), seeds=(0,), cache=None, progr
             updater = lifelong_updater(prepared, setup, method, lifelong, seed)
             rows = []
             memory_before = len(updater.memory)
-            stored_total = 0
             for it in range(config.iterations):
                 last = it == config.iterations - 1
                 d = drive_and_update(
@@ -93,14 +92,12 @@ def run(config: SixEpochConfig = SixEpochConfig(), seeds=(0,), cache=None, progr
                     fit = u.get("fit") or {}
                     # what this update adds to what must be kept: il keeps every sample it ever drove
                     stored = u["kept"] if method == "il" else memory_after - memory_before
-                    stored_total += max(stored, 0) if u.get("accepted", True) else 0
                     row.update(
                         {
                             "update_seconds": u["train_seconds"],
                             "screened": u["screened"],
                             "kept": u["kept"],
                             "stored_increment": stored,
-                            "stored_total": stored_total,
                             "memory_size": memory_after,
                             "accepted": u["accepted"],
                             "gate_reasons": u["gate_reasons"],
@@ -135,9 +132,16 @@ def run(config: SixEpochConfig = SixEpochConfig(), seeds=(0,), cache=None, progr
                 s["methods"][method][-1]["lateral_rmse"] / s["methods"][method][0]["lateral_rmse"]
                 for s in per_seed
             ),
+            # per seed: the mean over the updates that ran (as the update-time claim has it), and the sum of
+            # what the updates added to what must be kept
             "mean_update_seconds": spread(
-                sum(r.get("update_seconds", 0.0) for r in s["methods"][method][:-1])
-                / max(config.iterations - 1, 1)
+                sum(t) / len(t)
+                if (t := [r["update_seconds"] for r in s["methods"][method] if "update_seconds" in r])
+                else float("nan")
+                for s in per_seed
+            ),
+            "stored_sum": spread(
+                sum(r["stored_increment"] for r in s["methods"][method] if "stored_increment" in r)
                 for s in per_seed
             ),
         }

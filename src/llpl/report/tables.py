@@ -242,7 +242,10 @@ def six_epochs(result: dict) -> dict:
                 m,
                 *(med(x) for x in s["lateral_rmse"]),
                 med(s["mean_update_seconds"]),
-                num(sum(x["median"] for x in s["stored_increment"] if x["n"]), 4),
+                # the median over seeds of each seed's sum (results before it: the sum of the medians)
+                med(s["stored_sum"])
+                if "stored_sum" in s
+                else num(sum(x["median"] for x in s["stored_increment"] if x["n"]), 4),
             ]
         )
     n = len(result["summary"][result["methods"][0]]["lateral_rmse"])
