@@ -67,3 +67,14 @@ def test_classify_requires_file_field_and_row():
     )
     assert classify(case, ("error", "KeyError", False, "'t'"))[0] == "crash"
     assert classify(case, ("ok", {"repairs": [], "warnings": [], "import_warnings": []}))[0] == "silent"
+
+
+def test_a_report_case_passes_only_on_a_warning_about_its_own_field():
+    """A good bag already warns about /steering: any warning had passed a 'report' case about /imu."""
+    from llpl.reliability.corpus import Case
+
+    case = Case("x", "ros2", "/d/bag", "report", "imu", None)
+    good = ["/steering: no header stamps; record time used"]
+    assert classify(case, ("ok", {"repairs": [], "warnings": [], "import_warnings": good}))[0] == "silent"
+    ours = good + ["/imu: messages recorded out of header-stamp order; sorted by stamp"]
+    assert classify(case, ("ok", {"repairs": [], "warnings": [], "import_warnings": ours}))[0] == "repaired"

@@ -71,7 +71,9 @@ def bench_table(r: dict) -> Table:
             row("  both, the gate keeping one (--update best)", f"{u['best_update_s']:.2f} s")
         reached = "" if u["il_reached_llpl_loss"] else " (never reached the LLPL loss)"
         row("IL retraining to the same loss (one run)" + reached, f"{u['il_retrain_s']:.1f} s")
-        row("IL / LLPL", f"{u['ratio_il_over_llpl']:.0f}x", ">= 100x")
+        # IL's whole training without reaching the loss: reaching it takes longer, so the ratio is a bound
+        bound = "" if u["il_reached_llpl_loss"] else ">= "
+        row("IL / LLPL", f"{bound}{u['ratio_il_over_llpl']:.0f}x", ">= 100x")
     if "plant" in r:
         p = r["plant"]
         rtf = p["real_time_factor"]
@@ -88,5 +90,6 @@ def bench_table(r: dict) -> Table:
         row("log-log slope tree / brute", f"{sl['tree']:.2f} / {sl['brute']:.2f}")
     if "whole_job" in r:
         for name, w in r["whole_job"].items():
-            row(f"llpl {name.replace('_', ' --')}", f"{w['wall_s']:.0f} s (exit {w['exit_code']})")
+            label = {"reproduce_quick": "reproduce --quick", "reproduce_default": "reproduce"}.get(name, name)
+            row(f"llpl {label}", f"{w['wall_s']:.0f} s (exit {w['exit_code']})")
     return t

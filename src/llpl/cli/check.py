@@ -86,6 +86,7 @@ def check_crash(quick: bool, work: FsPath) -> tuple[dict, list[Table], bool]:
     r["disk_and_permissions"] = faults
     ok = (
         r["stores_open"] == r["trials"]
+        and r["killed_by_sigkill"] == r["trials"]  # a child that ended on its own tested no kill
         and r["committed_samples_lost"] == 0
         and r["versions_fail_to_load"] == 0
         and r["committed_versions_missing"] == 0
@@ -184,10 +185,10 @@ def check_safety(quick: bool, work: FsPath) -> tuple[dict, list[Table], bool]:
     rows = [
         [name, v["kind"], v["examples"], v["passed"], f"{v['seconds']:.1f}"] for name, v in r["tests"].items()
     ]
-    ok = bool(r["tests"]) and all(v["passed"] for v in r["tests"].values())
-    title = "4. Safety-filter properties (tests/test_safety.py, hypothesis" + (
-        ", --quick: 1000 examples each)" if quick else ", 10,000 examples each)"
-    )
+    ok = bool(r["tests"]) and all(v["passed"] and v["examples"] > 0 for v in r["tests"].values())
+    ran = sorted({v["examples"] for v in r["tests"].values() if v["kind"] == "property"}) or [0]
+    each = f"{ran[0]:,}" if len(ran) == 1 else f"{ran[0]:,}-{ran[-1]:,}"
+    title = f"4. Safety-filter properties (tests/test_safety.py, hypothesis: {each} examples run each)"
     return r, [_table(title, ["test", "kind", "examples run", "passed", "seconds"], rows, ok)], ok
 
 
@@ -195,7 +196,8 @@ def check_checkpoints(quick: bool, work: FsPath) -> tuple[dict, list[Table], boo
     from llpl.reliability.checkpoints import run_checkpoints, run_config_checks
 
     r = run_checkpoints(work / "checkpoints")
-    ok = all(c["refused"] == c["loaders"] and not c["code_ran"] for c in r["cases"])
+    # refused by every loader, with an error that names the file ("clear"), and no code ran
+    ok = all(c["refused"] == c["loaders"] == c["clear"] and not c["code_ran"] for c in r["cases"])
     ok = (
         ok
         and all(

@@ -68,8 +68,6 @@ def _loaders(file: FsPath, folder: FsPath):
         store_dir = folder / f"store-{file.name}"
         store = new_store(store_dir, 0)
         try:  # a stranger's bytes committed as a version (e.g. an imported store): loading must refuse
-            from llpl.learn.knowledge import Memory
-
             store.commit_update(file.read_bytes(), {}, store.memory(), None, {})
         finally:
             store.close()
@@ -79,7 +77,6 @@ def _loaders(file: FsPath, folder: FsPath):
             return Policy.from_bytes(b, f"{store_dir} (version {vid})")
         finally:
             store.close()
-            del Memory
 
     return [
         ("Policy.load", lambda: Policy.load(file)),

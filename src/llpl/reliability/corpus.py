@@ -537,6 +537,10 @@ def classify(case: Case, reply) -> tuple[str, str | None, str]:
     if reply[0] == "ok":
         info = reply[1]
         listed = info["repairs"] if case.expect == "repair" else info["warnings"] + info["import_warnings"]
+        # about the case's own field: a good bag already lists one warning ("/steering: no header stamps"),
+        # which had passed every "report" case whatever the reader made of its fault
+        stream = None if case.field is None else case.field.split(".")[0]  # "imu.t": the imu stream's lines
+        listed = [w for w in listed if stream is None or stream in w]
         if case.expect in ("repair", "report") and listed:
             return "repaired", None, "; ".join(listed)[:300]
         return "silent", None, json.dumps(info)[:300]

@@ -5,9 +5,9 @@ Three runs, each done twice with one seed and once with another:
 - a rollout (Stanley on the double lane change, MB plant, field-grade sensors): Parquet file bytes and
   metrics;
 - a demonstration (the synthetic human driver in the open area): Parquet file bytes;
-- a lifelong update (Updater.update: hold-out split, screening, A-GEM, memory update, gate): the candidate's
-  safetensors bytes, the memory (sha256), the gate statistics. Wall-clock timings are the only fields left
-  out of the comparison.
+- a lifelong update (Updater.update without the gate, so without its hold-out split: screening, the
+  default update (rehearsal, cut to 5 epochs), memory update): the candidate's safetensors bytes, the memory
+  (sha256), the update's record. Wall-clock timings are the only fields left out of the comparison.
 """
 
 from __future__ import annotations
@@ -108,7 +108,7 @@ def update_case(seed: int = 0, other: int = 1) -> dict:
         rec = json.dumps(_strip_timing(res.record), sort_keys=True, default=str)
         out.append((res.policy.to_bytes(), memory_hash(up.memory), rec))
     return {
-        "what": "lifelong update (llpl: hold-out split, screening, rehearsal, memory)",
+        "what": "lifelong update (llpl, no gate: screening, rehearsal, memory)",
         "same_seed_identical": out[0] == out[1],
         "bytes": len(out[0][0]),
         "sha256": _sha(out[0][0])[:16],
