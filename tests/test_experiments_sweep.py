@@ -55,3 +55,23 @@ def test_cli_sweep_without_ray_says_what_to_install_before_it_starts():
     assert r.exit_code == 2
     text = " ".join(r.output.split())
     assert "pip install -e '.[sweep]'" in text and "--local" in text and "cells" not in text
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--speed", "-3", "--local"], "--speed must be in (0, 70) m/s, got -3.0"),
+        (["--speed", "nan", "--local"], "--speed must be in (0, 70) m/s, got nan"),
+        (
+            ["--local", "--address", "ray://x:10001"],
+            "--address names a Ray cluster; --local runs without Ray",
+        ),
+    ],
+)
+def test_cli_sweep_refuses_a_bad_speed_and_address_with_local_before_any_cell(tmp_path, argv, message):
+    from typer.testing import CliRunner
+
+    from llpl.cli import app
+
+    r = CliRunner().invoke(app, ["sweep", "--seeds", "1", "--out", str(tmp_path / "o"), *argv])
+    assert r.exit_code == 2 and message in " ".join(r.output.split()), r.output

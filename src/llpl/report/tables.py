@@ -223,7 +223,7 @@ def robustness(result: dict) -> dict:
             "drive",
             "failed",
             "mean |e_lat| [m]",
-            "max |e_lat| [m]",
+            "max |e_lat| of the completed drives [m]",  # a lost drive's is the 8 m it was lost at
             f"settling distance to {num(result['settle_band'])} m [m]",
             "overshoot [m]",
         ],
