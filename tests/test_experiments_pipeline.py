@@ -105,6 +105,10 @@ def test_caches_and_finished_experiments_are_keyed_by_their_code(monkeypatch):
     bags = field_logs.FieldConfig(setup=TINY)
     assert field_logs.bags_key(replace(bags, lifelong=LifelongConfig(road_check=False))) == bags_key
     assert field_logs.bags_key(replace(bags, mass_factor=1.3)) != bags_key  # the logged vehicle
+    # how the policies learn from the logs does not record them again: imitation settings, window, demo
+    for learning in ({"il": ILConfig(max_epochs=7)}, {"window": 0.2}, {"demo_minutes": 3.0}):
+        assert field_logs.bags_key(replace(bags, setup=replace(TINY, **learning))) == bags_key, learning
+    assert field_logs.bags_key(replace(bags, setup=replace(TINY, model="st"))) != bags_key  # what records
     monkeypatch.setattr(common, "code_fingerprint", lambda *modules: "other code")
     monkeypatch.setattr(field_logs, "code_fingerprint", lambda *modules: "other code")
     assert TINY.key() != setup_key and field_logs.bags_key(bags) != bags_key

@@ -26,6 +26,7 @@ updates learned holds on a road they did not see.
 
 from __future__ import annotations
 
+import hashlib
 import math
 import os
 import shutil
@@ -202,12 +203,23 @@ def write_bag(log: Log, folder: str | FsPath, latency: float = 0.004, seed: int 
     return folder
 
 
+# the code that records a field log (beside this module's own `record_field_log` and `write_bag`)
+RECORDING_CODE = ("llpl.sim.drivers", "llpl.sim.rollout", "llpl.sim.sensors", "llpl.vehicle")
+
+
 def bags_key(config: FieldConfig) -> str:
     """A short hash of what the field bags of a seed are recorded from (the cache key): the field vehicle,
-    terrain, sensors and lengths of `config` (not how the policies learn from them), its setup and code."""
-    learning = ("lifelong", "closed_loop", "path_smoothing")
+    terrain, sensors and lengths of `config`, the setup's vehicle, plant and speeds, the recording code and
+    this module's source; not how the policies learn from them (the setup's imitation settings, window and
+    demonstration, and the lifelong code had made every change to them record the 36 minutes again)."""
+    learning = ("lifelong", "closed_loop", "path_smoothing", "setup")
     d = {k: v for k, v in to_jsonable(config).items() if k not in learning}
-    d["setup"], d["code"] = config.setup.key(), code_fingerprint(__name__)
+    s = config.setup
+    recorded = {"vehicle": s.vehicle, "vehicle_overrides": s.vehicle_overrides, "model": s.model,
+                "demo_speeds": s.demo_speeds}  # fmt: skip
+    d["setup"] = to_jsonable(recorded)
+    d["code"] = code_fingerprint(*RECORDING_CODE)
+    d["recorder"] = hashlib.sha256(FsPath(__file__).read_bytes()).hexdigest()[:16]
     return short_hash(d)
 
 
