@@ -98,6 +98,17 @@ def test_the_code_fingerprint_covers_every_llpl_module_the_code_runs():
     assert len(common.code_fingerprint(*common.INITIAL_POLICY_CODE)) == 16
 
 
+def test_finished_experiments_are_keyed_by_the_code_that_ran_them_not_by_the_report_s():
+    """An edit to a table or a verdict sentence had made --resume run every finished experiment again,
+    though `llpl report` rebuilds both from results.json."""
+    from llpl.experiments import REPORT_CODE
+
+    sources = common._llpl_sources("llpl.experiments", exclude=REPORT_CODE)
+    assert not [m for m in sources if m.startswith("llpl.report") or m == "llpl.experiments.paper"]
+    assert {"llpl.experiments", "llpl.experiments.dlc_revisits", "llpl.learn.lifelong"} <= set(sources)
+    assert "llpl.report.tables" in common._llpl_sources("llpl.experiments")  # what it had followed
+
+
 def test_caches_and_finished_experiments_are_keyed_by_their_code(monkeypatch):
     setup_key, bags_key = TINY.key(), field_logs.bags_key(field_logs.FieldConfig(setup=TINY))
     assert TINY.key() == setup_key and replace(TINY, memory_fraction=0.2).key() == setup_key
@@ -151,7 +162,7 @@ def test_reproduce_resume_takes_only_what_an_earlier_run_finished_the_same_way(t
     assert len(runs) == 4
     (tmp_path / "robustness" / "run.json").write_text("{trunc")  # an interrupted write: not finished
     go(seeds=(0, 1), track=str(_csv_track(tmp_path)))
-    monkeypatch.setattr(experiments, "code_fingerprint", lambda *modules: "other code")
+    monkeypatch.setattr(experiments, "code_fingerprint", lambda *modules, **kw: "other code")
     go(seeds=(0, 1), track=str(_csv_track(tmp_path)))
     assert len(runs) == 6
 

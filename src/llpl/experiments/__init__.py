@@ -53,6 +53,9 @@ EXPERIMENTS = {
     "field_logs": (field_logs.FieldConfig, field_logs.run),
 }
 SCALES = ("quick", "default", "full")
+# what turns finished results into the report and its verdicts (`llpl report` rebuilds both from
+# results.json): left out of the code a finished experiment is keyed by, so `--resume` keeps it after an edit
+REPORT_CODE = ("llpl.report", "llpl.experiments.paper")
 
 
 def configs(
@@ -250,7 +253,7 @@ def reproduce(
     t0 = time.perf_counter()
     results, seconds, resumed = {}, {}, {}
     cache = out / "cache"
-    code = code_fingerprint(__name__)
+    code = code_fingerprint(__name__, exclude=REPORT_CODE)
     for name in names:
         _, fn = EXPERIMENTS[name]
         tick = progress(name) if progress else None

@@ -366,11 +366,11 @@ def short_hash(obj) -> str:
 
 
 @functools.cache
-def code_fingerprint(*modules: str) -> str:
+def code_fingerprint(*modules: str, exclude: tuple[str, ...] = ()) -> str:
     """A hash of the code `modules` run (`_llpl_sources`) and of the Python and `NUMERIC_LIBRARIES` versions:
     what a cache or a finished result is keyed by, so that another version of the code, committed or not,
-    never reads it."""
-    sources = _llpl_sources(*modules)
+    never reads it. `exclude`: modules (and their submodules) left out, and not followed."""
+    sources = _llpl_sources(*modules, exclude=exclude)
     h = hashlib.sha256()
     for name in sorted(sources):
         h.update(f"{name}\n{len(sources[name])}\n".encode() + sources[name])
@@ -385,9 +385,10 @@ def _own_source_hash() -> str:
     return hashlib.sha256(FsPath(__file__).read_bytes()).hexdigest()[:16]
 
 
-def _llpl_sources(*modules: str) -> dict[str, bytes]:
+def _llpl_sources(*modules: str, exclude: tuple[str, ...] = ()) -> dict[str, bytes]:
     """The source of `modules` and of every llpl module they import, by module name: the import graph
-    followed statically, imports inside functions included, so that it errs on the side of more."""
+    followed statically, imports inside functions included, so that it errs on the side of more; without
+    the modules of `exclude` and their submodules."""
     import ast
 
     root = FsPath(__file__).resolve().parent.parent.parent  # the folder holding the llpl package
@@ -398,7 +399,7 @@ def _llpl_sources(*modules: str) -> dict[str, bytes]:
         for name in (".".join(parts[: i + 1]) for i in range(len(parts))):  # a module's packages run too
             stem = root.joinpath(*name.split("."))
             file = next((f for f in (stem.with_suffix(".py"), stem / "__init__.py") if f.is_file()), None)
-            if name in sources or file is None:
+            if name in sources or file is None or any(name == x or name.startswith(x + ".") for x in exclude):
                 continue
             sources[name] = text = file.read_bytes()
             for node in ast.walk(ast.parse(text)):
