@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import datetime
 from enum import StrEnum
+from pathlib import Path as FsPath
 
 import typer
 from rich.console import Console
@@ -142,8 +143,6 @@ def _fail(message: str) -> None:
 def output_file(path, option: str = "--out") -> None:
     """Fail before any work when `path` cannot be the file a command writes at its end (a folder, or in a
     'folder' that is a file): the work had been done, then lost to a traceback."""
-    from pathlib import Path as FsPath
-
     path = FsPath(path)
     if path.is_dir():
         _fail(f"{option} {path} is a folder; give a file name (e.g. {path / 'out'}{path.suffix or ''})")
@@ -154,13 +153,11 @@ def output_file(path, option: str = "--out") -> None:
 
 def output_folder(path, option: str = "--out") -> None:
     """Fail before any work when `path` cannot be the folder a command writes its outputs into."""
-    from pathlib import Path as FsPath
-
     path = FsPath(path)
     blocking = next((p for p in (path, *path.parents) if p.exists() and not p.is_dir()), None)
     if blocking is not None:
-        what = "" if blocking == path else f": {blocking} is a file"
-        _fail(f"{option} {path}{what or ' is a file'}, not a folder; give a folder for the outputs")
+        what = " is a file" if blocking == path else f": {blocking} is a file"
+        _fail(f"{option} {path}{what}, not a folder; give a folder for the outputs")
 
 
 SENSOR_NOISE_HELP = (

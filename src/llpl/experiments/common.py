@@ -380,9 +380,14 @@ def code_fingerprint(*modules: str, exclude: tuple[str, ...] = ()) -> str:
 
 
 @functools.cache
+def source_hash(file: str) -> str:
+    """The sha256 of one source file, alone (not the modules it imports: `code_fingerprint` follows them)."""
+    return hashlib.sha256(FsPath(file).read_bytes()).hexdigest()[:16]
+
+
 def _own_source_hash() -> str:
     """The sha256 of this module's source (where `prepare` is)."""
-    return hashlib.sha256(FsPath(__file__).read_bytes()).hexdigest()[:16]
+    return source_hash(__file__)
 
 
 def _llpl_sources(*modules: str, exclude: tuple[str, ...] = ()) -> dict[str, bytes]:

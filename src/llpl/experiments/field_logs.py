@@ -26,7 +26,6 @@ updates learned holds on a road they did not see.
 
 from __future__ import annotations
 
-import hashlib
 import math
 import os
 import shutil
@@ -44,6 +43,7 @@ from llpl.experiments.common import (
     lifelong_updater,
     reduction,
     short_hash,
+    source_hash,
     spread,
     to_jsonable,
     trace,
@@ -219,7 +219,7 @@ def bags_key(config: FieldConfig) -> str:
                 "demo_speeds": s.demo_speeds}  # fmt: skip
     d["setup"] = to_jsonable(recorded)
     d["code"] = code_fingerprint(*RECORDING_CODE)
-    d["recorder"] = hashlib.sha256(FsPath(__file__).read_bytes()).hexdigest()[:16]
+    d["recorder"] = source_hash(__file__)
     return short_hash(d)
 
 
