@@ -320,7 +320,7 @@ def check(
     quick: bool = typer.Option(
         False,
         "--quick",
-        help="shorter runs: corpus subset, 12 kills, 5 seeds, a soak of 5 simulated minutes (2-4 min)",
+        help="shorter runs: corpus subset, 12 kills, 5 seeds, a soak of 5 simulated minutes (1.5-3.5 min)",
     ),
     out: FsPath = typer.Option(FsPath("results/check"), help="folder for the JSON figures"),
     only: list[str] = typer.Option(
