@@ -19,3 +19,16 @@ def test_the_core_properties_are_declared_with_10000_examples():
     declared = [getattr(m, n)._hypothesis_internal_use_settings.max_examples for n in dir(m)
                 if hasattr(getattr(m, n), "hypothesis")]  # fmt: skip
     assert declared and all(n >= 10_000 for n in declared)
+
+
+def test_a_missing_tests_file_is_named_not_reported_as_an_empty_pass(tmp_path):
+    r = run_safety_properties(path=tmp_path / "test_safety.py")
+    assert r["tests"] == {} and "not found" in r["error"] and "source checkout" in r["error"]
+
+
+def test_without_hypothesis_the_check_says_which_extra_it_needs(monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "hypothesis", None)  # import hypothesis -> ImportError
+    r = run_safety_properties()
+    assert r["tests"] == {} and r["error"].startswith("hypothesis is not installed") and "[dev]" in r["error"]

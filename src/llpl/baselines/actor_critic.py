@@ -74,16 +74,13 @@ demonstration plus ALL data collected so far.
 from __future__ import annotations
 
 import copy
-import json
-from dataclasses import asdict, dataclass
-from pathlib import Path as FsPath
+from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
 import torch
 
 from llpl.data.features import Samples
-from llpl.files import atomic_write
 from llpl.policy.controller import PolicyController, TargetConfig
 from llpl.policy.mlp import Normaliser, Policy, PolicyNet
 from llpl.sim.env import reward  # eq. (21), the same function as the Gymnasium environment's
@@ -274,8 +271,8 @@ class ActorCriticController:
 
 class ActorCriticAgent:
     """Offline-to-online actor-critic: `pretrain(demo)`, `controller(...)` to drive, `update(log)` after
-    each section, `noise_free_controller(...)` to measure the policy without the noise,
-    `save_curves(folder)`."""
+    each section, `noise_free_controller(...)` to measure the policy without the noise; `curves` holds
+    what each update returned."""
 
     def __init__(self, config: ACConfig = ACConfig(), generator: torch.Generator | None = None):
         self.config = config
@@ -283,7 +280,6 @@ class ActorCriticAgent:
         self.policy: Policy | None = None
         self.collected: list[Transitions] = []
         self.curves: list[dict] = []  # one dict per update
-        self.step_curves: dict[str, list[float]] = {"critic_loss": [], "actor_loss": []}
         self.n_updates = 0
         self._driver: ActorCriticController | None = None  # the last controller handed out
 
@@ -392,8 +388,6 @@ class ActorCriticAgent:
             qs.append(float(y.mean()))
         self.actor.eval()
         self.policy.refresh()  # the numpy copy the controller drives with
-        self.step_curves["critic_loss"] += closses
-        self.step_curves["actor_loss"] += alosses
         entry = {
             "update": self.n_updates,
             "lambda": lam,
@@ -410,17 +404,6 @@ class ActorCriticAgent:
         self.curves.append(entry)
         self.n_updates += 1
         return entry
-
-    def save_curves(self, folder: str | FsPath) -> list[FsPath]:
-        """curves.json (per update, per step, and the config) and curves.png, written atomically."""
-        from llpl.report.figures import actor_critic_curves_figure, save
-
-        folder = FsPath(folder)
-        folder.mkdir(parents=True, exist_ok=True)
-        doc = {"config": asdict(self.config), "updates": self.curves, "steps": self.step_curves}
-        fn = atomic_write(folder / "curves.json", json.dumps(doc, indent=2))
-        png = save(actor_critic_curves_figure(self.curves, self.step_curves), folder / "curves.png")
-        return [fn, png]
 
 
 def _section_return(log: Log) -> float:

@@ -185,6 +185,8 @@ def check_safety(quick: bool, work: FsPath) -> tuple[dict, list[Table], bool]:
     rows = [
         [name, v["kind"], v["examples"], v["passed"], f"{v['seconds']:.1f}"] for name, v in r["tests"].items()
     ]
+    if r.get("error"):  # not run at all: say why
+        rows = [[r["error"], "-", 0, False, "-"]]
     ok = bool(r["tests"]) and all(v["passed"] and v["examples"] > 0 for v in r["tests"].values())
     ran = sorted({v["examples"] for v in r["tests"].values() if v["kind"] == "property"}) or [0]
     each = f"{ran[0]:,}" if len(ran) == 1 else f"{ran[0]:,}-{ran[-1]:,}"

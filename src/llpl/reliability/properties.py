@@ -26,11 +26,15 @@ def _load(path: FsPath):
 def run_safety_properties(max_examples: int | None = None, path: FsPath = SAFETY_TESTS) -> dict:
     """Run every test of tests/test_safety.py; hypothesis properties with a counter (and, if given,
     `max_examples` instead of their own setting, for a quick check). Returns per test: examples, passed."""
-    from hypothesis import settings
-
     if not path.is_file():
-        return {"source": str(path), "error": "tests/test_safety.py not found (installed without tests?)",
-                "tests": {}}  # fmt: skip
+        error = f"{path} not found: the properties run from a source checkout (git clone)"
+        return {"source": str(path), "error": error, "tests": {}}
+    try:
+        import pytest  # noqa: F401 (the tests use it)
+        from hypothesis import settings
+    except ImportError as e:
+        error = f"{e.name} is not installed: the properties need the dev extra (pip install -e '.[dev]')"
+        return {"source": str(path), "error": error, "tests": {}}
     module = _load(path)
     rows = {}
     for name in sorted(n for n in dir(module) if n.startswith("test_")):

@@ -98,26 +98,6 @@ def coverage_figure(cov, title: str = ""):
     return fig
 
 
-def actor_critic_curves_figure(updates: list[dict], steps: dict[str, list[float]] | None = None):
-    """Training curves of the actor-critic baseline: critic loss (eq. 21), actor loss (eq. 22, with its BC
-    and PG parts) and the return of each driven section, per update; per-step losses underneath."""
-    fig, ax = plt.subplots(1, 3, figsize=(14, 3.8))
-    k = [u["update"] for u in updates]
-    ax[0].semilogy(k, [u["critic_loss"] for u in updates], "o-", label="critic (mean over update)")
-    ax[1].plot(k, [u["actor_loss"] for u in updates], "o-", label="actor L_BC + lambda L_PG")
-    ax[1].plot(k, [u["bc_loss"] for u in updates], "s--", label="L_BC")
-    ax[2].plot(k, [u["section_return"] for u in updates], "o-", label="section return")
-    if steps:
-        n = len(steps.get("critic_loss", []))
-        if n and updates:
-            x = np.linspace(-0.5, len(updates) - 0.5, n)
-            ax[0].semilogy(x, steps["critic_loss"], lw=0.5, alpha=0.5, color="grey", label="per step")
-    ax[0].set(xlabel="update", ylabel="critic loss", title="critic, eq. (21)")
-    ax[1].set(xlabel="update", ylabel="actor loss", title="actor, eq. (22)-(24)")
-    ax[2].set(xlabel="update (after section)", ylabel="sum of r over the section", title="return")
-    return _finish(fig, ax)
-
-
 def bench_scaling_figure(scaling: dict):
     """Knowledge-evaluation time against data size, tree against brute force, log-log."""
     rows = scaling["rows"]
