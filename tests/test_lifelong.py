@@ -357,6 +357,32 @@ def test_a_nan_from_a_sensor_costs_its_samples_not_the_update(rough_policy, bmw,
     store.close()
 
 
+def test_a_stretch_the_sensor_gaps_leave_too_short_is_recorded_as_skipped_not_dropped(
+    rough_policy, bmw, tmp_path
+):
+    """A dropout of 0.1 s every 0.4 s: the span promised min_samples, but few windows lie between the gaps.
+    The stretch is refused as "skipped" with its reason, in the results and the store's history (it used
+    to vanish without a record)."""
+    pol, demo = rough_policy
+    up, store = _updater(pol, demo, tmp_path / "ks", epochs=2, min_samples=300, t_update=5.0)
+    lc = LifelongController(PolicyController(up.policy, bmw), up)
+    from llpl.track import double_lane_change
+
+    path = double_lane_change(10.0, 1.8)
+    for k in range(600):
+        t = k * 0.01
+        obs = _obs(t, 0.02 * np.sin(t))._replace(x=10.0 * t, s=10.0 * t, path=path)
+        lc(obs._replace(yaw_rate=np.nan) if k % 40 >= 30 else obs)
+    assert len(lc.results) == 1
+    rec = lc.results[0].record
+    assert not lc.results[0].accepted and rec["rejected_by"] == "skipped" and rec["nonfinite"] >= 100
+    assert rec["samples"] < 300
+    assert "fewer than min_samples 300" in rec["gate_reasons"][0]
+    row = store.updates()[-1]
+    assert row["decision"] == "rejected" and "min_samples 300" in row["reasons"][0]
+    store.close()
+
+
 def test_an_update_that_fails_is_recorded_and_warned_about_and_the_loop_steers_on(rough_policy, bmw):
     pol, demo = rough_policy
     from llpl.learn.knowledge import initial_memory

@@ -135,6 +135,17 @@ def safety_line(counts: dict) -> str:
     return f"safety layer, of {counts['steps']} steps: {flags}{handovers}"
 
 
+def user_errors() -> tuple[type[BaseException], ...]:
+    """What a command reports as a one-line error: bad input (ValueError, which the project's log, track,
+    config and policy-file errors derive from), the file system, and the knowledge store. Anything else is a
+    bug and keeps its traceback."""
+    import sqlite3
+
+    from llpl.learn.store import StoreError
+
+    return (ValueError, OSError, StoreError, sqlite3.Error)
+
+
 def _fail(message: str) -> None:
     err_console.print(f"[red]error:[/red] {escape(message)}")  # a message may hold [units] or [sections]
     raise typer.Exit(2)

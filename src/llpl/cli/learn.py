@@ -182,7 +182,7 @@ def train(
     try:
         if store is not None:
             _fresh_store(store, "choose another --store, or evolve it")
-    except Exception as exc:  # StoreError included
+    except cli.user_errors() as exc:
         _fail(str(exc))
     try:
         samples, vehicles = _demo_samples(logs, window, repair)
@@ -213,7 +213,7 @@ def train(
 
         try:
             st = new_lineage(policy, samples, store, memory_fraction, np.random.default_rng(seed))
-        except Exception as exc:  # StoreError and friends: a clear message, no traceback
+        except cli.user_errors() as exc:
             _fail(str(exc))
         console.print(f"started knowledge store {store} (memory {len(st.memory())} samples)")
         st.close()
@@ -331,7 +331,7 @@ def evolve(
         # the loaded version's memory (not whatever is incumbent by now); its blobs checked: a damaged store
         # fails here, before any drive
         memory = store.memory(pol.meta["version"])
-    except Exception as exc:
+    except cli.user_errors() as exc:
         _fail(str(exc))
     if note:
         console.print(f"[yellow]note:[/] {note}")
@@ -452,7 +452,7 @@ def _open(store: FsPath, readonly: bool = False):
 
     try:
         return KnowledgeStore(store, readonly=readonly)
-    except Exception as exc:
+    except cli.user_errors() as exc:
         _fail(str(exc))
 
 
@@ -479,7 +479,7 @@ def policy_list(store: FsPath = typer.Argument(..., help="knowledge store folder
     st = _open(store, readonly=True)
     try:
         versions, updates = st.versions(), st.updates()
-    except Exception as exc:
+    except cli.user_errors() as exc:
         _fail(str(exc))
     table = Table(title=f"versions in {store}")
     for col in ("id", "parent", "status", "created", "trained by", "sha256"):
@@ -521,7 +521,7 @@ def policy_show(
     if update is not None:
         try:
             rows = [u for u in st.updates() if u["id"] == update]
-        except Exception as exc:  # StoreError: a damaged record, named
+        except cli.user_errors() as exc:  # StoreError: a damaged record, named
             _fail(str(exc))
         finally:
             st.close()
@@ -539,7 +539,7 @@ def policy_show(
         pol = Policy.from_bytes(data, f"{store} version {version}")
         mem = st.memory(version)
         row = next(v for v in st.versions() if v["id"] == version)
-    except Exception as exc:
+    except cli.user_errors() as exc:
         _fail(str(exc))
     n = pol.normaliser
     info = {
@@ -568,7 +568,7 @@ def policy_rollback(
     st = _open(store)
     try:
         st.rollback(version, reason)
-    except Exception as exc:
+    except cli.user_errors() as exc:
         _fail(str(exc))
     console.print(f"version {version} is the incumbent of {store}")
     st.close()
@@ -595,7 +595,7 @@ def policy_export(
         pol = Policy.from_bytes(data, f"{st.path} (version {version})")
         pol.meta["version"] = version  # the file says which version of the lineage it is
         atomic_write(out, pol.to_bytes())
-    except Exception as exc:
+    except cli.user_errors() as exc:
         _fail(str(exc))
     console.print(f"wrote version {version} to {out}")
     st.close()

@@ -38,7 +38,6 @@ def simulate(
     from llpl.controllers import REGISTRY, make_controller
     from llpl.data.logs import write_log
     from llpl.files import atomic_write
-    from llpl.learn.store import StoreError
     from llpl.report.figures import rollout_figure, save
     from llpl.sim.metrics import UNITS as METRIC_UNITS
     from llpl.sim.rollout import rollout
@@ -54,7 +53,7 @@ def simulate(
         veh, note = cli.driven_vehicle(vehicle and vehicle.value, learned_on, scale)
         path = load_track(track, speed, veh.width)
         ctrl = make_controller(controller, veh, fallback, fallback_hold)
-    except (ValueError, OSError, StoreError) as exc:  # a bad policy file: PolicyFileError, a ValueError
+    except cli.user_errors() as exc:  # a bad policy file: PolicyFileError, a ValueError
         _fail(str(exc))
     if note:
         console.print(f"[yellow]note:[/] {note}")

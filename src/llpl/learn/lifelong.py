@@ -415,6 +415,16 @@ class Updater:
         record["version"] = version
         return UpdateResult(accepted, version, self.policy, record)
 
+    def skip(self, data: Samples, reason: str) -> UpdateResult:
+        """A stretch too short to update on, refused as "skipped" with `reason` (in the store's history
+        too), so that no driven stretch leaves without a record."""
+        t_start = float(data.t[0]) if len(data) else 0
+        record = {"method": self.config.method, "samples": len(data), "t_start": t_start,
+                  "screened": 0, "kept": 0, "heldout": 0}  # fmt: skip
+        if "nonfinite" in data.meta:
+            record["nonfinite"] = int(data.meta["nonfinite"])
+        return self._refused(record, self.memory, time.perf_counter(), reason, "skipped")
+
     def _refused(self, record: dict, memory, t0: float, reason: str, rejected_by: str) -> UpdateResult:
         """An update refused before any candidate was trained (nothing kept, or too short to judge): a
         rejection like the gate's, with the record's fields every update has, in the store's history too."""
@@ -928,12 +938,15 @@ class LifelongController:
         try:
             nonfinite, drive = recorded.nonfinite, recorded.drive()
             data = samples_from_log(recorded.log(), window=window)
-            if len(data) < self.config.min_samples:  # gaps removed more than expected
-                return None
             data.meta["nonfinite"] = nonfinite  # into the update's record, and so the store's history
-            if drive is not None:  # the stretch and its tracking, for the road's verdict (`Updater._road`)
-                data.meta["drive"] = drive
-            result = self.updater.update(data)
+            if len(data) < self.config.min_samples:  # sensor gaps removed more than the span promised
+                reason = (f"update skipped: {len(data)} samples once the sensor gaps were left out, fewer "
+                          f"than min_samples {self.config.min_samples}")  # fmt: skip
+                result = self.updater.skip(data, reason)
+            else:
+                if drive is not None:  # the stretch and its tracking, for the road's verdict (`_road`)
+                    data.meta["drive"] = drive
+                result = self.updater.update(data)
         except Exception as e:
             policy = self.updater.policy
             record = {"method": self.config.method, "samples": len(recorded), "t_start": t_start,
