@@ -20,6 +20,7 @@ from llpl.experiments import (
     robustness,
     six_epochs,
 )
+from llpl.files import to_jsonable
 from llpl.learn.imitation import ILConfig
 from llpl.learn.lifelong import LifelongConfig
 from llpl.sim.rollout import rollout
@@ -35,7 +36,7 @@ def cache(tmp_path_factory):
 
 
 def _json_round_trip(result):
-    text = json.dumps(common.to_jsonable(result))
+    text = json.dumps(to_jsonable(result))
     return json.loads(text)
 
 
@@ -830,7 +831,7 @@ def test_the_sweep_runs_the_paper_s_baselines_ungated_as_the_experiments_do(monk
 
     monkeypatch.setattr(sweep, "prepare", lambda setup, seed, cache: None)
     monkeypatch.setattr(sweep, "lifelong_updater", updater)
-    plain = common.to_jsonable(sweep.SweepConfig(setup=TINY))
+    plain = to_jsonable(sweep.SweepConfig(setup=TINY))
     for method in ("llpl", "lll", "il"):
         with pytest.raises(Stop):
             sweep.cell(plain, method, 0, "bmw_320i", "dlc", None)

@@ -19,7 +19,6 @@ loss) and the whole job. Nothing here asserts a time: the numbers are printed, w
 
 from __future__ import annotations
 
-import json
 import subprocess
 import sys
 import tempfile
@@ -30,6 +29,7 @@ from pathlib import Path as FsPath
 
 import numpy as np
 
+from llpl.files import save_json
 from llpl.vehicle import get_model, load_vehicle
 
 UPDATE_REPEATS = 3  # timed repeats of each whole update (after a warm-up), at most `BenchConfig.repeats`
@@ -351,6 +351,5 @@ def run_bench(config: BenchConfig, out: FsPath, parts=None, progress=None) -> di
             results[name] = bench_whole_job(config, out)
         else:
             results[name] = PARTS[name](config)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "bench.json").write_text(json.dumps(results, indent=2))
+    save_json(results, out / "bench.json")
     return results

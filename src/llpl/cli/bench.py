@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path as FsPath
 
 import typer
@@ -25,6 +24,7 @@ def bench(
     if json_out is not None:
         cli.output_file(json_out, "--json")
     from llpl.bench import PARTS, BenchConfig, run_bench
+    from llpl.files import save_json
     from llpl.report.figures import bench_scaling_figure, save
 
     part = list(_csv_list(part, "part")) if part else None
@@ -35,8 +35,7 @@ def bench(
     with console.status("benchmarking") as status:
         results = run_bench(config, out, part, lambda n, k, total: status.update(f"[{k + 1}/{total}] {n}"))
     if json_out:
-        json_out.parent.mkdir(parents=True, exist_ok=True)
-        json_out.write_text(json.dumps(results, indent=2))
+        save_json(results, json_out)
     if "knowledge_scaling" in results:
         save(bench_scaling_figure(results["knowledge_scaling"]), out / "knowledge_scaling.png")
     console.print(bench_table(results))

@@ -212,7 +212,7 @@ def report(folder: FsPath = typer.Argument(..., help="a results folder written b
     """Rebuild report.html and report.md from FOLDER/results.json (the paper-versus-us verdicts are
     recomputed from the results by the current code)."""
     from llpl.experiments import paper
-    from llpl.experiments.common import load_json
+    from llpl.files import load_json
     from llpl.report.html import build_report
 
     try:
@@ -261,7 +261,8 @@ def sweep(
     """A grid of methods x seeds x vehicles x tracks on Ray; results in the report format."""
     cli.output_folder(out)
     from llpl.experiments import sweep as sw
-    from llpl.experiments.common import save_json, save_result, to_jsonable, versions
+    from llpl.experiments.common import save_result, versions
+    from llpl.files import save_json, to_jsonable
     from llpl.report.html import build_report
     from llpl.vehicle.params import VEHICLES
 

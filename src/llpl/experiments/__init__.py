@@ -27,15 +27,8 @@ from llpl.experiments import (
     robustness,
     six_epochs,
 )
-from llpl.experiments.common import (
-    Setup,
-    code_fingerprint,
-    load_json,
-    save_json,
-    save_result,
-    to_jsonable,
-    versions,
-)
+from llpl.experiments.common import Setup, code_fingerprint, save_result, versions
+from llpl.files import load_json, save_json, to_jsonable
 from llpl.learn.imitation import ILConfig
 from llpl.learn.lifelong import as_in_the_paper
 

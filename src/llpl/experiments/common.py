@@ -18,14 +18,14 @@ import os
 import platform
 import zipfile
 from collections.abc import Callable
-from dataclasses import dataclass, field, fields, is_dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path as FsPath
 
 import numpy as np
 import torch
 
 from llpl.data.features import DEFAULT_WINDOW, Samples, samples_from_log
-from llpl.files import atomic_write
+from llpl.files import atomic_write, load_json, save_json, to_jsonable
 from llpl.learn.imitation import ILConfig, train_il
 from llpl.policy.mlp import Policy
 from llpl.sim.rollout import rollout
@@ -293,39 +293,6 @@ def spread(values) -> dict:
 
 # ---------------------------------------------------------------------------------------------------------
 # results on disk
-def to_jsonable(obj):
-    """Dataclasses, numpy scalars/arrays, tuples and paths as JSON types; non-finite floats stay floats
-    (json writes NaN, which Python and JavaScript read back)."""
-    if is_dataclass(obj) and not isinstance(obj, type):
-        return {f.name: to_jsonable(getattr(obj, f.name)) for f in fields(obj)}
-    if isinstance(obj, dict):
-        return {str(k): to_jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [to_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, FsPath):
-        return str(obj)
-    return obj
-
-
-def save_json(obj, filename: str | FsPath) -> FsPath:
-    """Write JSON atomically (a temp file in the same folder, then rename): never half a file."""
-    return atomic_write(filename, json.dumps(to_jsonable(obj), indent=1))
-
-
-def load_json(filename: str | FsPath):
-    fn = FsPath(filename)
-    try:
-        return json.loads(fn.read_text())
-    except FileNotFoundError:
-        raise
-    except ValueError as exc:
-        raise ValueError(f"{fn}: not valid JSON: {exc}") from exc
-
-
 def save_result(name: str, config, result: dict, out: FsPath, run: dict | None = None) -> FsPath:
     """`out/<name>/config.json` (the frozen config), `out/<name>/result.json` and, last, `run.json` (the run's
     seeds, code and time: an experiment is finished once it is there). Returns result.json's path."""
@@ -455,13 +422,10 @@ __all__ = [
     "Setup",
     "drive_and_update",
     "lifelong_updater",
-    "load_json",
     "prepare",
     "reduction",
-    "save_json",
     "save_result",
     "spread",
-    "to_jsonable",
     "trace",
     "versions",
 ]

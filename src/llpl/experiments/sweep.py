@@ -13,7 +13,8 @@ import itertools
 import time
 from dataclasses import dataclass, field
 
-from llpl.experiments.common import Progress, Setup, drive_and_update, lifelong_updater, prepare, to_jsonable
+from llpl.experiments.common import Progress, Setup, drive_and_update, lifelong_updater, prepare
+from llpl.files import to_jsonable
 
 NAME = "sweep"
 KEYS = ("lateral_mean_abs", "lateral_rmse", "heading_mean_abs", "steer_rate_rms")

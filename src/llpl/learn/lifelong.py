@@ -43,12 +43,13 @@ import sys
 import threading
 import time
 import warnings
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
 
 from llpl.data.features import DEFAULT_RATE, Samples, samples_from_log
+from llpl.files import to_jsonable
 from llpl.learn.agem import AgemConfig, agem_fit
 from llpl.learn.gate import GateConfig, GateDecision, evaluate_gate
 from llpl.learn.imitation import ILConfig, TooFewBlocks, block_split, train_il
@@ -330,7 +331,7 @@ class Updater:
             new_memory, mem_stats = knowledge.update_memory(
                 memory, kept.s, kept.delta, norm.mean, norm.std, eta_m, evaluate
             )
-            record.update({"eta_D": eta_d, "eta_M": eta_m, "memory_update": _jsonable(mem_stats)})
+            record.update({"eta_D": eta_d, "eta_M": eta_m, "memory_update": _record(mem_stats)})
         elif c.method == "lll":
             kept = train
             extra = knowledge.initial_memory(
@@ -375,19 +376,17 @@ class Updater:
         record.update(
             {
                 "update": chosen["update"],
-                "fit": _jsonable(
-                    {k: v for k, v in fit.items() if k not in ("loss_new", "loss_mem", "config")}
-                ),
+                "fit": _record({k: v for k, v in fit.items() if k not in ("loss_new", "loss_mem", "config")}),
                 "train_seconds": screening + sum(t["train_seconds"] for t in tried),
                 "accepted": accepted,
                 "memory_size": len((new_memory if accepted else memory).delta),  # what the lineage holds now
                 "gate_reasons": reasons,
                 "rejected_by": rejected_by,
-                "gate": _jsonable(chosen["gate"]),
+                "gate": _record(chosen["gate"]),
             }
         )
         if len(tried) > 1:
-            record["candidates"] = [_jsonable(_summary(t)) for t in tried]
+            record["candidates"] = [_record(_summary(t)) for t in tried]
         version = None
         if accepted and self.store is not None:
             try:
@@ -723,19 +722,9 @@ def _rms(x: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.square(x))))
 
 
-def _jsonable(obj):
-    """Stats for JSON: numpy scalars and arrays to Python, dataclasses to dicts."""
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return obj.tolist() if obj.size <= 64 else f"array{obj.shape}"
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if hasattr(obj, "__dataclass_fields__"):
-        return _jsonable(asdict(obj))
-    return obj
+def _record(obj):
+    """An update's statistics as JSON types, arrays of more than 64 values as their shape only."""
+    return to_jsonable(obj, max_array=64)
 
 
 class ObservationRecorder:
@@ -1165,8 +1154,8 @@ def evolve(
         "track": path.name,
         "vehicle": vehicle.name,
         "seed": seed,
-        "lifelong": _jsonable(lifelong),
-        "evolve": _jsonable(config),
+        "lifelong": _record(lifelong),
+        "evolve": _record(config),
         "memory_size": len(updater.memory),
         "iterations": results,
     }
@@ -1192,9 +1181,9 @@ def evolve(
             ctrl.flush()
         else:  # no update after the last drive, but the road's verdict on the version that drove it
             road = ctrl.judge()
-        entry["updates"] = _jsonable([u.record for u in ctrl.results[n_before:]])
+        entry["updates"] = _record([u.record for u in ctrl.results[n_before:]])
         if road is not None:
-            entry["road"] = _jsonable(road)
+            entry["road"] = _record(road)
         summary["memory_size"] = len(updater.memory)
         # the store's, which an operator's rollback may have changed since the loop last looked
         summary["incumbent_version"] = (

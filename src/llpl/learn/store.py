@@ -48,6 +48,7 @@ from pathlib import Path as FsPath
 import numpy as np
 
 from llpl.data.features import FEATURES, Samples
+from llpl.files import to_jsonable
 from llpl.learn.knowledge import Memory
 
 FORMAT = "llpl-knowledge-store"
@@ -117,16 +118,8 @@ class IncumbentChanged(StoreError):
 
 
 def _json(obj) -> str:
-    def default(o):
-        if isinstance(o, np.ndarray):
-            return o.tolist()
-        if isinstance(o, np.generic):
-            return o.item()
-        if isinstance(o, FsPath):
-            return str(o)
-        raise TypeError(f"{type(o).__name__} is not JSON-serialisable")
-
-    return json.dumps(obj, default=default, allow_nan=True)
+    """A record, metadata or metrics as the store's JSON text."""
+    return json.dumps(to_jsonable(obj), allow_nan=True)
 
 
 def _member(sorted_ref: np.ndarray, x: np.ndarray) -> np.ndarray:
