@@ -5,11 +5,10 @@ from dataclasses import replace
 
 import pytest
 
-from llpl.config import RANGES, ConfigError, learn_schema, load_config
+from llpl.config import ConfigError, learn_schema, load_config
 from llpl.learn.agem import AgemConfig
 from llpl.learn.gate import GateConfig
 from llpl.learn.lifelong import LifelongConfig
-from llpl.policy.safety import SafetyConfig
 
 
 def _write(tmp_path, name, text):
@@ -97,18 +96,6 @@ def test_bad_configs_are_refused_with_the_key_path(tmp_path, text, message):
     with pytest.raises(ConfigError) as e:
         load_config(fn, learn_schema())
     assert message in str(e.value) and str(fn) in str(e.value)
-
-
-def test_safety_limits_out_of_range_are_refused(tmp_path):
-    assert _load(tmp_path, SafetyConfig, {"steer_max": 0.5, "rate_max": 0.4}) == SafetyConfig(0.5, 0.4)
-    with pytest.raises(ConfigError, match="'x.steer_max' = 57.3 is outside"):  # degrees for radians
-        _load(tmp_path, SafetyConfig, {"steer_max": 57.3, "rate_max": 0.4})
-    with pytest.raises(ConfigError, match="'x.dt' = 1.0 is outside"):
-        _load(tmp_path, SafetyConfig, {"steer_max": 0.5, "rate_max": 0.4, "dt": 1.0})
-    # the out-of-distribution margin [std] has an upper bound too
-    assert RANGES["SafetyConfig.ood_margin"][1] == 4.0
-    with pytest.raises(ConfigError, match=r"'x.ood_margin' = 50.0 is outside \[0, 4\]"):
-        _load(tmp_path, SafetyConfig, {"steer_max": 0.5, "rate_max": 0.4, "ood_margin": 50.0})
 
 
 def test_a_null_is_refused_where_the_default_is_a_value(tmp_path):

@@ -8,7 +8,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from llpl.data import LogValidationError, read_log, read_log_unvalidated, write_log
+from llpl.data import LogValidationError, read_log, write_log
 from llpl.data.logs import META_KEY
 from llpl.types import Log
 
@@ -353,7 +353,9 @@ def test_exact_duplicate_is_dropped_only_with_repair_and_reported(tmp_path):
     (repair,) = fixed.meta["validation"]["repairs"]
     assert "speed: dropped 1 exactly duplicated row" in repair
     # the file itself is untouched: the repair lives in the returned log only
-    assert len(read_log_unvalidated(fn)["speed"]["t"]) == len(spd["t"])
+    import pyarrow.parquet as pq
+
+    assert pq.read_metadata(fn).num_rows == sum(len(s["t"]) for s in log.streams.values())
 
 
 def test_gaps_are_allowed_but_listed(tmp_path):

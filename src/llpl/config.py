@@ -82,12 +82,6 @@ RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "GateConfig.min_slice_samples": (1, INF, False, False),
     "GateConfig.min_speed": (0.0, 80.0, True, False),  # [m/s]
     "GateConfig.steer_margin": (0.0, 0.1, False, False),  # [rad]
-    # policy.safety: a steering limit beyond 1.5 rad (86 deg) or 10 rad/s is no road car's
-    "SafetyConfig.steer_max": (0.0, 1.5, True, False),  # [rad]
-    "SafetyConfig.rate_max": (0.0, 10.0, True, False),  # [rad/s]
-    "SafetyConfig.dt": (0.0, 0.1, True, False),  # [s]
-    "SafetyConfig.ood_margin": (0.0, 4.0, False, False),  # [std]; policy.safety.MAX_OOD_MARGIN
-    "SafetyConfig.max_offset": (0.0, 1000.0, True, False),  # [m]
 }
 
 

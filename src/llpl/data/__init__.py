@@ -1,6 +1,6 @@
 """Driving logs: schema and validation, Parquet IO, importers, features (eq. 4-6) and datasets."""
 
-from llpl.data.logs import read_log, read_log_unvalidated, write_log
+from llpl.data.logs import read_log, write_log
 from llpl.data.schema import LogValidationError, ValidationReport, check_log, validate_log
 
 __all__ = [
@@ -8,7 +8,6 @@ __all__ = [
     "ValidationReport",
     "check_log",
     "read_log",
-    "read_log_unvalidated",
     "validate_log",
     "write_log",
 ]

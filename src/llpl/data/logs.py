@@ -58,23 +58,6 @@ def write_log(log: Log, filename: str | FsPath) -> None:
     atomic_write(fn, sink.getvalue().to_pybytes())
 
 
-def read_log_unvalidated(filename: str | FsPath) -> Log:
-    """Read a log without validation (use `llpl.data.read_log` for validated reading)."""
-    table = pq.read_table(filename)
-    meta = json.loads((table.schema.metadata or {}).get(META_KEY, b"{}"))
-    stream = table.column("stream").to_numpy(zero_copy_only=False).astype(str)
-    t = table.column("t").to_numpy()
-    streams: dict[str, dict[str, np.ndarray]] = {}
-    for name in dict.fromkeys(stream.tolist()):
-        mask = stream == name
-        cols = {"t": t[mask]}
-        for key in table.column_names:
-            if key.startswith(name + "."):
-                cols[key[len(name) + 1 :]] = table.column(key).to_numpy(zero_copy_only=False)[mask]
-        streams[name] = cols
-    return Log(streams, meta)
-
-
 def _fail(fn, message, fld=None, scope="metadata", file_row=None):
     raise LogValidationError(str(fn), [Issue(None, fld, None, message, file_row, scope)])
 

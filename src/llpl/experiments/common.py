@@ -38,7 +38,7 @@ Progress = Callable[[float], None] | None
 # followed by `code_fingerprint`); `Setup.key` adds this module's own source, where `prepare` is
 INITIAL_POLICY_CODE = ("llpl.sim.drivers", "llpl.data.features", "llpl.learn.imitation")
 # the libraries whose versions can change a result (`versions`)
-NUMERIC_LIBRARIES = ("numpy", "scipy", "torch", "numba", "osqp", "commonroad-vehicle-models")
+NUMERIC_LIBRARIES = ("numpy", "scipy", "torch", "numba", "llvmlite", "osqp", "commonroad-vehicle-models")
 
 
 @dataclass(frozen=True)

@@ -333,9 +333,8 @@ class KnowledgeStore:
                 pass
             c.close()
 
-    def _translate(self, e: BaseException) -> BaseException:
-        if not isinstance(e, sqlite3.Error):
-            return e
+    def _translate(self, e: sqlite3.Error) -> StoreError:
+        """An SQLite error as the StoreError that says what it means for the store."""
         msg = str(e)
         keep = "nothing of this write was committed; the store keeps its last committed state"
         if "full" in msg:

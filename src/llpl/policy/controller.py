@@ -440,8 +440,6 @@ def load_policy(path: str | FsPath) -> Policy:
         try:
             _, data, _ = store.incumbent()
         finally:
-            close = getattr(store, "close", None)
-            if close is not None:
-                close()
+            store.close()
         return Policy.from_bytes(data, f"{p} (incumbent)")
     return Policy.load(p)

@@ -238,10 +238,7 @@ class Policy:
 
     def save(self, filename: str | FsPath) -> FsPath:
         """Atomic write: a temp file in the same folder, fsync, rename."""
-        fn = FsPath(filename)
-        fn.parent.mkdir(parents=True, exist_ok=True)
-        atomic_write(fn, self.to_bytes())
-        return fn
+        return atomic_write(filename, self.to_bytes())
 
     @staticmethod
     def load(filename: str | FsPath) -> Policy:

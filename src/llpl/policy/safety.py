@@ -16,8 +16,9 @@ plus an out-of-distribution flag for the *input*, the standardised features z, r
 The controller decides what a flag means (hand over to a fallback).
 
 The math is pure functions (`limit_command`, `out_of_distribution`); `SafetyFilter` only keeps the previous
-output. Cost: a few comparisons and one table lookup, no allocation on the hot path; the coverage's table
-is built once per policy (`Coverage.of`, milliseconds), not per step.
+output. Cost: a few comparisons and one table lookup, about a microsecond a step (one small result object
+and the standardised input's few temporaries); the coverage's table is built once per policy
+(`Coverage.of`, milliseconds), not per step.
 """
 
 from __future__ import annotations

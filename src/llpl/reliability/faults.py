@@ -20,7 +20,6 @@ e_i is the incumbent's error and e_c the candidate's.
 
 from __future__ import annotations
 
-import hashlib
 import shutil
 import tempfile
 import time
@@ -31,7 +30,8 @@ from pathlib import Path as FsPath
 import numpy as np
 import torch
 
-from llpl.reliability.crash import L, arcs, memory_hash, new_store
+from llpl.reliability.crash import L, arcs, new_store
+from llpl.reliability.crash import _state as _store_state
 
 CASES = ("worse-1%", "worse-5%", "worse-50%", "nan-weights", "slice-trade", "better", "agem")
 EXPECT = {c: ("accept" if c in ("better", "agem") else "reject") for c in CASES}
@@ -102,11 +102,6 @@ def _faulty_training(case: str, mean, std, seed: int):
         yield
     finally:
         lifelong.agem_fit = real
-
-
-def _store_state(store) -> tuple:
-    vid, b, _ = store.incumbent()
-    return vid, hashlib.sha256(b).hexdigest(), memory_hash(store.memory())
 
 
 def fault_trial(folder: FsPath, case: str, seed: int, config: FaultConfig = FaultConfig()) -> dict:

@@ -21,11 +21,6 @@ from llpl.types import Observation
 DS = 0.1  # arc-length resolution of the sampled path [m]
 
 
-def wrap(angle):
-    """Wrap an angle (or array) to [-pi, pi)."""
-    return (np.asarray(angle) + np.pi) % (2.0 * np.pi) - np.pi
-
-
 @numba.njit(cache=True)
 def _segment(xs, ys, px, py, i):
     """(t, squared distance) of the point on segment i nearest to (px, py)."""
