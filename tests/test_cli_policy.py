@@ -143,6 +143,44 @@ def test_damaged_json_in_a_store_is_named_not_a_traceback(lineage):
         assert code == 2 and "versions row 1, column meta: not valid JSON" in " ".join(out.split()), out
 
 
+def test_weights_damaged_into_text_are_named_as_a_hash_mismatch_not_a_decoding_error(lineage, tmp_path):
+    """A blob turned into TEXT that is no UTF-8 had given SQLite's "Could not decode to UTF-8 column
+    'weights'", and "nothing of this write was committed" for a read."""
+    import sqlite3
+
+    folder, _ = lineage
+    with sqlite3.connect(folder / "store.db") as c:
+        c.execute("UPDATE versions SET weights = CAST(X'80FF0041' AS TEXT) WHERE id = 2")
+    for argv in (
+        ("policy", "show", folder),
+        ("policy", "export", folder, "--out", tmp_path / "v.safetensors"),
+    ):
+        code, out = _run(*argv)
+        flat = " ".join(out.split())
+        assert code == 2 and "the weights of version 2 do not match their sha256" in flat, out
+        assert "decode" not in flat and "roll back to another one" in flat
+
+
+def test_an_output_inside_a_store_folder_is_refused_before_it_overwrites_the_database(lineage, tmp_path):
+    folder, _ = lineage
+    before = (folder / "store.db").read_bytes()
+    code, out = _run("policy", "export", folder, "--out", folder / "store.db")
+    assert code == 2 and "is inside the knowledge store" in " ".join(out.split()), out
+    assert (folder / "store.db").read_bytes() == before
+    code, out = _run("policy", "list", folder)
+    assert code == 0, out
+
+
+def test_a_policy_file_given_as_a_store_is_named_a_file(lineage, tmp_path):
+    folder, _ = lineage
+    code, _ = _run("policy", "export", folder, "--out", tmp_path / "p.safetensors")
+    for argv in (("policy", "list", tmp_path / "p.safetensors"),
+                 ("train", "--logs", tmp_path / "none.parquet", "--out", tmp_path / "q.safetensors",
+                  "--store", tmp_path / "p.safetensors")):  # fmt: skip
+        code, out = _run(*argv)
+        assert code == 2 and "is a file, not a knowledge store folder" in " ".join(out.split()), out
+
+
 def test_a_damaged_update_record_or_memory_is_named_not_a_traceback(lineage, tmp_path):
     """`llpl policy show --update N` on a record that is not JSON, and `llpl evolve --policy STORE` on a
     memory blob cut short, had printed tracebacks."""

@@ -627,10 +627,11 @@ def test_simulate_with_a_fallback_logs_and_counts_where_it_drove(tmp_path):
     r = CliRunner().invoke(app, ["simulate", "--track", str(tmp_path / "straight.csv"), "--fallback-hold",
                                  "0.5", "--out", str(tmp_path / "x")])  # fmt: skip
     assert r.exit_code == 2 and "needs a fallback controller" in r.output
-    for speed in ("0", "-5"):  # 0 drove nowhere forever; a negative speed ended in a ZeroDivisionError
+    # 0 drove nowhere forever, a negative speed ended in a ZeroDivisionError, 1e6 "completed" with a lost path
+    for speed in ("0", "-5", "1e6"):
         args = ["simulate", "--track", "dlc", "--speed", speed, "--out", str(tmp_path / "x")]
         r = CliRunner().invoke(app, args)
-        assert r.exit_code == 2 and "speed must be a finite number > 0" in r.output, r.output
+        assert r.exit_code == 2 and "speed must be in (0, 70) m/s" in r.output, r.output
     r = CliRunner().invoke(app, ["simulate", "--controller", str(tmp_path), "--out", str(tmp_path / "x")])
     assert r.exit_code == 2 and "no knowledge store" in r.output, r.output  # a folder without store.db
 

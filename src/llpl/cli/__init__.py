@@ -160,6 +160,8 @@ def output_file(path, option: str = "--out") -> None:
     blocking = next((p for p in path.parents if p.exists() and not p.is_dir()), None)
     if blocking is not None:
         _fail(f"{option} {path}: {blocking} is a file, not a folder")
+    if (path.parent / "store.db").is_file():  # would overwrite the store's database or sit among its files
+        _fail(f"{option} {path} is inside the knowledge store {path.parent}; write it outside that folder")
 
 
 def output_folder(path, option: str = "--out") -> None:

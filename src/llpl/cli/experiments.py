@@ -276,8 +276,10 @@ def sweep(
         _fail(f"unknown method, vehicle or track file: {', '.join(bad)}")
     if seeds < 1 or iterations < 0:
         _fail(f"--seeds must be >= 1 and --iterations >= 0, got {seeds} and {iterations}")
-    if speed is not None and not 0.0 < speed < 70.0:  # (NaN too) checked here, not in every cell on Ray
-        _fail(f"--speed must be in (0, 70) m/s, got {speed}")
+    from llpl.track.path import MAX_SPEED
+
+    if speed is not None and not 0.0 < speed < MAX_SPEED:  # (NaN too) checked here, not in every cell on Ray
+        _fail(f"--speed must be in (0, {MAX_SPEED:g}) m/s, got {speed}")
     if local and address is not None:
         _fail("--address names a Ray cluster; --local runs without Ray: give one of them")
     try:

@@ -54,6 +54,8 @@ from llpl.learn.knowledge import Memory
 FORMAT = "llpl-knowledge-store"
 SCHEMA_VERSION = "1"
 DB_NAME = "store.db"
+# what a store without a version (a start cut short) needs
+NO_POLICY = "its start was cut short; `llpl train --store` starts it again (`init_lineage` in code)"
 STATUSES = ("incumbent", "accepted", "rejected", "rolled-back")
 
 SCHEMA = f"""
@@ -117,6 +119,11 @@ class IncumbentChanged(StoreError):
     `rollback`, or a second writer): nothing of it was written."""
 
 
+def _lenient_text(raw: bytes) -> str:
+    """SQLite TEXT as str; bytes that are no UTF-8 kept as surrogate escapes rather than raising."""
+    return raw.decode("utf-8", "surrogateescape")
+
+
 def _json(obj) -> str:
     """A record, metadata or metrics as the store's JSON text."""
     return json.dumps(to_jsonable(obj), allow_nan=True)
@@ -162,6 +169,8 @@ class KnowledgeStore:
         self._copy: FsPath | None = None
         if create and readonly:
             raise ValueError("a store cannot be created read-only")
+        if self.folder.exists() and not self.folder.is_dir():  # a policy file given where a store goes
+            raise StoreError(f"{self.folder} is a file, not a knowledge store folder")
         if create:
             try:
                 self.folder.mkdir(parents=True, exist_ok=True)
@@ -199,6 +208,9 @@ class KnowledgeStore:
         try:
             self._conn = sqlite3.connect(target if readonly else self.path, uri=readonly, timeout=30.0,
                                          isolation_level=None, check_same_thread=False)  # fmt: skip
+            # a damaged value of the wrong type (text where bytes belong, bytes that are no UTF-8) reaches the
+            # sha256 and JSON checks, which name the row, instead of failing in SQLite's decoding
+            self._conn.text_factory = _lenient_text
             if not readonly:
                 mode = self._conn.execute("PRAGMA journal_mode=WAL").fetchone()[0]
                 self._conn.execute("PRAGMA synchronous=FULL")
@@ -311,7 +323,9 @@ class KnowledgeStore:
                 self._conn.execute("ROLLBACK")
             except sqlite3.Error:
                 pass
-            raise self._translate(e) from e
+            if isinstance(e, sqlite3.Error):
+                raise self._translate(e) from e
+            raise
         finally:
             c.close()
 
@@ -356,7 +370,7 @@ class KnowledgeStore:
     def _incumbent_id(self, c) -> int:
         row = c.execute("SELECT id FROM versions WHERE status = 'incumbent'").fetchone()
         if row is None:
-            raise StoreError(f"{self.path} has no policy yet (init_lineage first)")
+            raise StoreError(f"{self.path} has no policy yet: {NO_POLICY}")
         return int(row[0])
 
     def _insert_version(
@@ -569,7 +583,8 @@ class KnowledgeStore:
             if parent is not None and int(parent) != incumbent:
                 raise IncumbentChanged(
                     f"{self.path}: the update was trained from version {parent}, but the incumbent is now "
-                    f"version {incumbent} (rolled back meanwhile?); nothing of it was written"
+                    f"version {incumbent} (a rollback, or another writer's update, meanwhile); nothing of it "
+                    "was written"
                 )
             parent = incumbent
             c.execute("UPDATE versions SET status = 'accepted' WHERE id = ?", (parent,))
@@ -661,7 +676,7 @@ class KnowledgeStore:
         """The incumbent's version id alone (its weights are neither read nor checked)."""
         rows = self._read("SELECT id FROM versions WHERE status = 'incumbent'")
         if not rows:
-            raise StoreError(f"{self.path} has no policy yet (init_lineage first)")
+            raise StoreError(f"{self.path} has no policy yet: {NO_POLICY}")
         return int(rows[0][0])
 
     def versions(self) -> list[dict]:
@@ -682,7 +697,7 @@ class KnowledgeStore:
             if version_id is None:
                 rows = self._read("SELECT id FROM versions WHERE status = 'incumbent'")
                 if not rows:
-                    raise StoreError(f"{self.path} has no policy yet (init_lineage first)")
+                    raise StoreError(f"{self.path} has no policy yet: {NO_POLICY}")
                 version_id = rows[0][0]
             with self._snapshot() as c:  # one read transaction: a consistent view against other writers
                 if c.execute("SELECT 1 FROM versions WHERE id = ?", (int(version_id),)).fetchone() is None:
@@ -739,6 +754,8 @@ def holds_lineage(folder) -> bool:
     minutes of training rather than after. A store whose start was cut short (no schema yet, or no version)
     holds none: it is opened as `create=True` opens it, and `init_lineage` starts it. StoreError: a file
     that is not a knowledge store, or a folder that cannot be written."""
+    if FsPath(folder).exists() and not FsPath(folder).is_dir():
+        raise StoreError(f"{folder} is a file, not a knowledge store folder")
     path = FsPath(folder) / DB_NAME
     if not path.exists() or path.stat().st_size == 0:
         return False

@@ -8,7 +8,7 @@ from pathlib import Path as FsPath
 
 import numpy as np
 
-from llpl.track.path import Path
+from llpl.track.path import MAX_SPEED, Path
 
 TURN_BACK = 170.0  # [deg] a turn this sharp between consecutive segments: waypoints out of order
 # [1/m] a path curvature beyond this (a radius under 1 m; a car's tightest is about 0.2-0.3 1/m) is not a
@@ -62,8 +62,10 @@ def read_track_csv(filename: str | FsPath) -> Path:
                 ) from None
             if not np.isfinite(value):
                 raise TrackFileError(f"{fn}: row {row_no}, column {col!r}: value {text!r} is not finite")
-            if col == "speed" and not 0.0 < value < 70.0:
-                raise TrackFileError(f"{fn}: row {row_no}, column 'speed': {value} m/s is outside (0, 70)")
+            if col == "speed" and not 0.0 < value < MAX_SPEED:
+                raise TrackFileError(
+                    f"{fn}: row {row_no}, column 'speed': {value} m/s is outside (0, {MAX_SPEED:g})"
+                )
             if col == "half_width" and value <= 0.0:
                 raise TrackFileError(f"{fn}: row {row_no}, column 'half_width': {value} m must be positive")
             data[col].append(value)

@@ -8,7 +8,6 @@ searches a small window around the last match instead of the whole path.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field, replace
 from functools import cached_property
 from typing import NamedTuple
@@ -19,6 +18,7 @@ import numpy as np
 from llpl.types import Observation
 
 DS = 0.1  # arc-length resolution of the sampled path [m]
+MAX_SPEED = 70.0  # [m/s] (252 km/h): a speed profile beyond it is a unit error, not a road
 
 
 @numba.njit(cache=True)
@@ -201,8 +201,8 @@ class Path:
 
     def with_speed(self, speed: float) -> Path:
         """The same path driven at one constant speed [m/s] (> 0: the simulation advances along it)."""
-        if not (math.isfinite(speed) and speed > 0):
-            raise ValueError(f"speed must be a finite number > 0 m/s, got {speed}")
+        if not 0 < speed < MAX_SPEED:  # (NaN too)
+            raise ValueError(f"speed must be in (0, {MAX_SPEED:g}) m/s, got {speed}")
         return replace(self, speed=np.full_like(self.speed, float(speed)))
 
     # ---------------------------------------------------------------- queries
