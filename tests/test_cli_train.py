@@ -128,3 +128,24 @@ def test_an_out_that_cannot_be_written_fails_before_the_work_and_errors_go_to_st
         r = runner.invoke(app, argv)
         assert r.exit_code == 2 and message in " ".join(r.stderr.split()), (argv, r.output)
         assert "error" not in r.stdout and "Traceback" not in r.output
+
+
+def test_train_refuses_logs_without_driving_and_says_why_a_short_log_gives_no_samples(tmp_path):
+    """A log standing still had trained to "val RMSE 0.000 deg"; a log shorter than the feature window was
+    said not to overlap."""
+    import numpy as np
+
+    log = record_demonstration(0.5, load_vehicle("bmw_320i"), seed=0)
+    log.streams["speed"]["speed"] = np.zeros_like(log.streams["speed"]["speed"])
+    write_log(log, tmp_path / "still.parquet")
+    r, out = _train(tmp_path, "--logs", str(tmp_path / "still.parquet"))
+    assert r.exit_code == 2 and "no driving to learn from" in " ".join(r.output.split()) and not out.exists()
+    short = record_demonstration(0.5, load_vehicle("bmw_320i"), seed=0)
+    for stream in short.streams.values():  # 0.2 s of every stream: less than the 0.3 s window
+        keep = stream["t"] < stream["t"][0] + 0.2
+        for k in stream:
+            stream[k] = stream[k][keep]
+    write_log(short, tmp_path / "short.parquet")
+    r, out = _train(tmp_path, "--logs", str(tmp_path / "short.parquet"))
+    flat = " ".join(r.output.split())
+    assert r.exit_code == 2 and "for a whole feature window of 0.3 s (imu 0.19 s" in flat, flat

@@ -19,11 +19,14 @@ app.add_typer(policy_app, name="policy")
 
 
 REPAIR_HELP = "drop the logs' exactly duplicated rows (each repair is printed)"
+MOVING = 1.0  # [m/s]: a demonstration must hold some driving faster than this
 
 
 def _demo_samples(logs: list[FsPath], window: float, repair: bool = False):
     """(the logs' samples, {log: (vehicle, steer_max [rad])} from each log's metadata); with `repair`,
     exactly duplicated rows are dropped and each repair printed."""
+    import numpy as np
+
     from llpl.data.features import Samples, samples_from_log
     from llpl.data.logs import read_log
 
@@ -34,10 +37,18 @@ def _demo_samples(logs: list[FsPath], window: float, repair: bool = False):
             console.print(f"[yellow]note:[/yellow] {fn}: {r}")
         s = samples_from_log(log, window=window)
         if len(s) == 0:
-            raise ValueError(f"{fn}: no usable samples (the IMU, speed and steering streams do not overlap)")
+            spans = ", ".join(
+                f"{k} {np.ptp(log.streams[k]['t']):.2f} s" for k in ("imu", "speed", "steering")
+            )
+            raise ValueError(f"{fn}: no usable samples: the IMU, speed and steering streams do not overlap "
+                             f"for a whole feature window of {window:g} s ({spans})")  # fmt: skip
         parts.append(s)
         vehicles[fn] = (str(log.meta["vehicle"]), float(log.meta["steer_max"]))
-    return Samples.concat(parts), vehicles
+    samples = Samples.concat(parts)
+    if not (samples.s[:, 0] > MOVING).any():  # standing still: the steering moves nothing
+        raise ValueError(f"{', '.join(map(str, logs))}: no driving to learn from (the speed never exceeds "
+                         f"{MOVING:g} m/s)")  # fmt: skip
+    return samples, vehicles
 
 
 def _steering_limit(preset: str | None, vehicles: dict) -> tuple[str, float]:
