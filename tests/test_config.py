@@ -271,3 +271,15 @@ def test_a_layer_width_that_is_not_a_positive_int_is_refused_before_any_training
         assert r.exit_code == 2 and "hidden must list one or more layer widths" in r.output, r.output
     good = _write(tmp_path, "h.toml", "[il]\nhidden = [32, 32]\n")
     assert CliRunner().invoke(app, ["config", str(good)]).exit_code == 0
+
+
+def test_rehearsal_layers_are_refused_rather_than_recorded_and_ignored(tmp_path):
+    """Rehearsal continues from the incumbent's weights: `[lifelong.rehearsal] hidden` had been written to
+    settings.toml and had changed nothing."""
+    from typer.testing import CliRunner
+
+    from llpl.cli import app
+
+    bad = _write(tmp_path, "r.toml", "[lifelong.rehearsal]\nhidden = [32]\n")
+    r = CliRunner().invoke(app, ["config", str(bad)], terminal_width=200)
+    assert r.exit_code == 2 and "rehearsal continues from the incumbent's weights" in r.output, r.output

@@ -236,12 +236,25 @@ def _nan_weight(t):
     [
         (
             {"settings": {"steer_max": None}},
-            "field 'settings.steer_max' is None, expected a finite number > 0",
+            "field 'settings.steer_max' is None, expected a number in (0, 1.5] rad",
         ),
         ({"settings": {"steer_max": -0.5}}, "field 'settings.steer_max' is -0.5"),
         ({"settings": {"steer_max": float("nan")}}, "field 'settings.steer_max' is nan"),
         ({"settings": {"window": 0.0}}, "field 'settings.window' is 0.0"),
         ({"settings": {"window": "0.3"}}, "field 'settings.window' is '0.3'"),
+        # resealed files that had loaded and driven 100 % out of distribution or lost the path
+        (
+            {"settings": {"window": 1e6}},
+            "field 'settings.window' is 1000000.0, expected a number in (0, 2] s",
+        ),
+        (
+            {"settings": {"steer_max": 57.3}},
+            "field 'settings.steer_max' is 57.3, expected a number in (0, 1.5]",
+        ),
+        (
+            {"tensors": lambda t: t.update({"norm.lo": t["norm.hi"] + 1.0})},
+            "tensors 'norm.lo' and 'norm.hi' are no range (lo above hi",
+        ),
         ({"settings": {"hidden": 5}}, "field 'settings.hidden' is 5, expected a list of layer widths"),
         ({"settings": {"hidden": [64, 32]}}, "tensor 'net.body.2.weight' is float32 (64, 64), expected"),
         (

@@ -395,6 +395,10 @@ def evolve(
     summary["vehicle_scale"] = dict(scale)
     summary["store"] = str(store.folder)
     summary["written"] = time.strftime("%Y-%m-%dT%H:%M:%S")
+    try:  # read once more: an operator's rollback may have landed after the last drive
+        summary["incumbent_version"] = store.incumbent_version()
+    except cli.user_errors():
+        pass  # what the loop last read stays
     store.close()
     written: list[str] = []
     try:

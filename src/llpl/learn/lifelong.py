@@ -143,6 +143,12 @@ class LifelongConfig:
                 f"on (min_samples {self.min_samples} at {DEFAULT_RATE:g} Hz: {shortest:g} s), which then "
                 "holds no two blocks for the gate's held-out split: lower holdout_block or raise min_samples"
             )
+        if self.rehearsal.hidden != ILConfig().hidden:  # would be recorded in settings.toml, and ignored
+            raise ValueError(
+                f"rehearsal.hidden {list(self.rehearsal.hidden)}: rehearsal continues from the incumbent's "
+                "weights, so its layers are the incumbent's; remove the key (il.hidden sets the layers of "
+                "imitation and of IL retraining)"
+            )
         from llpl.learn.knowledge import EVALUATORS
 
         if self.evaluate not in EVALUATORS:

@@ -15,15 +15,15 @@ Files are safetensors (never pickle): the tensors, and in the header metadata th
 meta and a sha256, checked on load. Format 2 (written now): the sha256 covers the tensors and every other
 header field (settings, meta, format), so a damaged steer_max or window is refused like a damaged weight;
 format 1 files (the sha256 of the tensors only) still load. Either way the header's structure and types
-and the values are checked (steer_max and window finite > 0, std finite > 0, every tensor finite): a bad
-file raises `PolicyFileError` naming the field. `save` writes a temp file and renames it (atomic).
+and the values are checked (steer_max and window within their ranges, std finite > 0, lo <= hi, every
+tensor finite): a bad file raises `PolicyFileError` naming the field. `save` writes a temp file and
+renames it (atomic).
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-import math
 import struct
 from dataclasses import dataclass, replace
 from pathlib import Path as FsPath
@@ -34,7 +34,8 @@ import torch
 from safetensors.numpy import load as st_load
 from safetensors.numpy import save as st_save
 
-from llpl.data.features import DEFAULT_WINDOW, FEATURES
+from llpl.data.features import DEFAULT_WINDOW, FEATURES, MAX_WINDOW
+from llpl.data.schema import STEER_MAX_RANGE
 from llpl.files import atomic_write
 
 FORMAT = "llpl-policy"
@@ -368,10 +369,12 @@ def _checked_settings(metadata: dict, source: str) -> dict:
     if not (isinstance(hidden, list) and hidden and all(type(h) is int and h >= 1 for h in hidden)):
         raise PolicyFileError(f"{source}: field 'settings.hidden' is {repr(hidden)[:40]}, "
                               "expected a list of layer widths >= 1")  # fmt: skip
-    for key in ("steer_max", "window"):
+    # the ranges a log's steer_max and a feature window may take (a steering limit in degrees: not a policy)
+    for key, top, unit in (("steer_max", STEER_MAX_RANGE[1], "rad"), ("window", MAX_WINDOW, "s")):
         v = settings.get(key)
-        if not (type(v) in (int, float) and math.isfinite(v) and v > 0):
-            raise PolicyFileError(f"{source}: field 'settings.{key}' is {v!r}, expected a finite number > 0")
+        if not (type(v) in (int, float) and 0 < v <= top):  # (NaN too)
+            raise PolicyFileError(f"{source}: field 'settings.{key}' is {v!r}, expected a number in "
+                                  f"(0, {top:g}] {unit}")  # fmt: skip
     return settings
 
 
@@ -403,3 +406,8 @@ def _check_tensors(tensors: dict[str, np.ndarray], hidden: tuple[int, ...], sour
         raise PolicyFileError(
             f"{source}: tensor 'norm.std' holds a value <= 0 ({tensors['norm.std'].tolist()})"
         )
+    if not (
+        tensors["norm.lo"] <= tensors["norm.hi"]
+    ).all():  # the training range, which the targets are held to
+        raise PolicyFileError(f"{source}: tensors 'norm.lo' and 'norm.hi' are no range (lo above hi: "
+                              f"{tensors['norm.lo'].tolist()}, {tensors['norm.hi'].tolist()})")  # fmt: skip
