@@ -156,3 +156,10 @@ def test_the_progress_bar_prints_lines_where_there_is_no_terminal_and_only_draws
     ]  # fmt: skip
     assert all(ln.endswith(" after 0:00:00") for ln in lines if "started" not in ln)
     assert not any("started" in ln or " % after " in ln for ln in run(terminal=True))
+
+
+def test_the_cli_s_vehicle_and_model_names_are_the_registries():
+    from llpl.cli import ModelName, VehicleName
+    from llpl.vehicle import MODELS, VEHICLES
+
+    assert list(VehicleName) == list(VEHICLES) and sorted(ModelName) == sorted(MODELS)

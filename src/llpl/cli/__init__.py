@@ -44,6 +44,8 @@ def _one_blas_thread() -> None:
 TRACK_HELP = "dlc, curved-road, or a CSV file (columns x, y[, speed, section, half_width])"
 
 
+# the vehicle presets and models by name, as `llpl.vehicle` registers them (which the CLI does not import
+# before a command runs: it compiles the models); tests/test_cli_help.py checks that they agree
 class VehicleName(StrEnum):
     ford_escort = "ford_escort"
     bmw_320i = "bmw_320i"

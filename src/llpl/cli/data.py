@@ -75,10 +75,8 @@ def _vehicle_meta(vehicle: str | None, name: str | None, wheelbase: float | None
             _fail("give --vehicle PRESET or your own --wheelbase, --steer-max (and --vehicle-name), not both")
         return {"preset": vehicle}
     if wheelbase is None or steer_max is None:
-        _fail(
-            "give --vehicle PRESET (ford_escort, bmw_320i, vw_vanagon) or --wheelbase [m] and "
-            "--steer-max [rad]"
-        )
+        presets = ", ".join(cli.VehicleName)
+        _fail(f"give --vehicle PRESET ({presets}) or --wheelbase [m] and --steer-max [rad]")
     return {"vehicle": name or "unknown", "wheelbase": wheelbase, "steer_max": steer_max}
 
 
