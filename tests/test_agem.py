@@ -260,3 +260,26 @@ def test_the_epoch_kept_is_the_lowest_validation_mse_within_the_memory_bound_che
 
     assert _select_epoch(Counting(1, 1, bias=False), weights, val, x_mem, y_mem, 4.0) == 3
     assert Counting.passes == 2  # epoch 1, then epoch 3; not the other three
+
+
+def test_the_memory_bound_is_epoch_0_s_memory_mse_times_one_plus_rel_plus_abs(monkeypatch):
+    """memory_tolerance = (rel, abs): the bound handed to the epoch selection is mse_0 (1 + rel) + abs, here
+    4 x 1.1 + 1e-4 (the two read the other way round, 4 x 1.0001 + 0.1, would allow less)."""
+    from llpl.learn import agem
+
+    seen = []
+    real = agem._select_epoch
+
+    def spy(net, states, val_curve, x_mem, y_mem, limit):
+        seen.append(limit)
+        return real(net, states, val_curve, x_mem, y_mem, limit)
+
+    monkeypatch.setattr(agem, "_select_epoch", spy)
+    net = torch.nn.Linear(1, 1, bias=False).double()
+    with torch.no_grad():
+        net.weight.zero_()
+    x = np.ones((4, 1))
+    x_mem, y_mem = np.ones((2, 1)), np.full(2, 2.0)  # the memory's MSE at epoch 0: (0 - 2)^2 = 4
+    agem_fit(net, x, np.ones(4), x_mem, y_mem, AgemConfig(epochs=1, lr=0.1), validation=(x, np.ones(4)),
+             memory_tolerance=(0.1, 1e-4))  # fmt: skip
+    assert seen == [pytest.approx(4.0 * 1.1 + 1e-4, rel=1e-12)]

@@ -173,8 +173,16 @@ LOG_CASES = [
     ("speed-kmh", _speed_kmh_consistent, ["imu.accel_y", "km/h"]),
     ("accel-y-flipped", _scale("imu", "accel_y", -1.0), ["imu.accel_y", "flipped"]),
     ("yaw-rate-huge", _set("imu", "yaw_rate", 9, 4.0), ["imu.yaw_rate", "row 9", "above 3.0 rad/s"]),
+    # the bounds hold on both sides: a negative yaw rate or acceleration is as implausible as a positive one
+    (
+        "yaw-rate-huge-negative",
+        _set("imu", "yaw_rate", 9, -4.0),
+        ["imu.yaw_rate", "row 9", "above 3.0 rad/s"],
+    ),
     ("yaw-rate-degrees", _yaw_rate_deg_small, ["imu.yaw_rate", "deg/s"]),
     ("accel-huge", _set("imu", "accel_y", 11, 45.0), ["imu.accel_y", "row 11", "above 30"]),
+    ("accel-x-huge", _set("imu", "accel_x", 12, 45.0), ["imu.accel_x", "row 12", "above 30"]),
+    ("accel-x-huge-negative", _set("imu", "accel_x", 13, -45.0), ["imu.accel_x", "row 13", "above 30"]),
     ("accel-in-g", _scale("imu", "accel_y", 1.0 / 9.81), ["imu.accel_y", "in g instead of m/s^2"]),
     ("steering-degrees", _scale("steering", "angle", 180.0 / np.pi), ["steering.angle", "degrees"]),
     ("steering-over-limit", _set("steering", "angle", 33, 1.15), ["steering.angle", "row 33", "steer_max"]),
@@ -473,4 +481,10 @@ def test_format_version_1_is_read():
 
     log = good_log()
     log.meta["format_version"] = 1
-    validate_log(log)
+    back, report = validate_log(log)
+    assert report.repairs == [] and back.meta["format_version"] == 1
+    assert set(back.streams) == set(log.streams)
+    for name, stream in log.streams.items():
+        assert set(back[name]) == set(stream)
+        for ch, v in stream.items():
+            np.testing.assert_array_equal(back[name][ch], v)

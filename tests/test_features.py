@@ -177,6 +177,30 @@ def test_gaps_are_not_bridged_no_window_crosses_a_dropped_half_second():
     assert s.t[s.t > 4.0][0] == pytest.approx(4.5)
 
 
+def test_no_kept_window_holds_a_point_of_a_gap_its_last_point_included():
+    log = _log_with_gap(4.0, 4.5)
+    r = resample(log)
+    n = round(W / 0.01)
+    s = samples_from_log(log)
+    k = np.rint((s.t - r.t[0]) / 0.01).astype(int)  # each sample's index on the common clock
+    assert all(r.valid[i : i + n + 1].all() for i in k)  # the points k ... k + n, both ends included
+    # and every such window is kept: the count is exact
+    whole = [i for i in range(len(r.t) - n) if r.valid[i : i + n + 1].all()]
+    assert k.tolist() == whole
+    # the resampled points 3.99 ... 4.49 s are in the gap: starts 0 ... 3.68 s and 4.50 ... 9.60 s are kept
+    assert np.flatnonzero(~r.valid)[[0, -1]].tolist() == [399, 449] and len(s) == 369 + 511
+
+
+def test_the_label_is_the_steering_at_the_sample_s_own_time():
+    """A steering ramp (0.01 rad/s): each sample's delta is the ramp at its own time t_k, not 10 ms later."""
+    log = _log_with_gap(4.0, 4.5)
+    ts = log["steering"]["t"]
+    log.streams["steering"]["angle"] = 0.01 * ts
+    s = samples_from_log(log)
+    assert len(s) > 500
+    np.testing.assert_allclose(s.delta, 0.01 * s.t, rtol=0, atol=1e-9)
+
+
 def test_constant_turn_gives_the_closed_form_displacement():
     # v = 10 m/s, r = 0.1 rad/s: radius 100 m, heading change r W, lateral offset R (1 - cos(r W))
     t = np.arange(0.0, 5.0, 0.01)

@@ -149,6 +149,35 @@ def test_gate_rejects_outputs_beyond_the_steering_limit(data):
     assert not d.accepted and any("beyond +-0.5 rad" in r for r in d.reasons) and d.rejected_by == "outputs"
 
 
+def test_gate_rejects_outputs_beyond_the_steering_limit_to_the_right_too(data):
+    heldout, memory = data
+
+    def too_far_right(s):
+        out = _candidate(0.5)(s)
+        out[:3] = -0.6
+        return out
+
+    d = evaluate_gate(too_far_right, _incumbent, heldout, memory, STEER_MAX)
+    assert not d.accepted and d.rejected_by == "outputs"
+    assert "held-out: 3 candidate outputs beyond +-0.5 rad (largest 0.6 rad)" in d.reasons
+
+
+def test_an_incumbent_with_non_finite_outputs_is_replaced_by_a_finite_candidate(data):
+    """An incumbent whose MSE is NaN (one broken output) has no error to be no worse than: any candidate
+    with finite outputs within the limits beats it, overall and in the slice holding that row."""
+    heldout, memory = data
+
+    def broken(s):
+        out = _incumbent(s)
+        out[5] = np.nan
+        return out
+
+    d = evaluate_gate(_candidate(0.8), broken, heldout, memory, STEER_MAX)
+    assert d.accepted and d.reasons == () and d.rejected_by == ""
+    assert math.isnan(d.stats["held-out"]["mse_incumbent"]) and math.isnan(d.stats["memory"]["mse_incumbent"])
+    assert math.isfinite(d.stats["held-out"]["mse_candidate"])
+
+
 def test_gate_rejects_better_on_average_but_much_worse_on_one_slice(data):
     heldout, memory = data
 
@@ -163,6 +192,30 @@ def test_gate_rejects_better_on_average_but_much_worse_on_one_slice(data):
     name = "speed [12.5, 17.5) m/s x curvature [0.02, inf) 1/m"
     assert any(name in r for r in d.reasons)
     assert all("MSE" not in r or name in r for r in d.reasons)
+
+
+def test_a_sparse_slice_is_skipped_and_the_later_slices_are_still_checked(data):
+    """The first slice (the lowest speed bin, sharpest right curve) holds 10 held-out samples, fewer than
+    min_slice_samples: skipped; a later slice, markedly worse, still rejects the candidate."""
+    heldout, memory = data
+    cfg = GateConfig()
+    ids = slice_ids(heldout.s, cfg)
+    first = ids == ids.min()
+    assert ids.min() == 0 and first.sum() > cfg.min_slice_samples
+    keep = ~first
+    keep[np.flatnonzero(first)[:10]] = True  # only 10 samples of the first slice left
+    sparse = heldout.subset(np.flatnonzero(keep))
+
+    def fast_left(s):
+        kappa = s[:, 1] / s[:, 0]
+        return (s[:, 0] >= 12.5) & (s[:, 0] < 17.5) & (kappa >= 0.02)
+
+    d = evaluate_gate(_candidate(0.7, fast_left, 2.0), _incumbent, sparse, Memory.empty(), STEER_MAX)
+    st = d.stats["held-out"]
+    assert not d.accepted and d.rejected_by == "offline"
+    assert slice_name(0, cfg) not in st["slices"] and len(st["slices"]) == 19  # every other slice judged
+    name = "speed [12.5, 17.5) m/s x curvature [0.02, inf) 1/m"
+    assert [r.split(" (")[0] for r in d.reasons] == [f"held-out, slice {name}"]
 
 
 def test_gate_skips_slices_with_too_few_samples(data):

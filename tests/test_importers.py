@@ -359,11 +359,41 @@ def test_csv_import_converts_declared_units_to_si(tmp_path):
 
 
 def test_csv_mapping_from_a_json_file_and_round_trip(tmp_path):
-    _write_csv(tmp_path / "drive.csv")
+    sig = _write_csv(tmp_path / "drive.csv")
     (tmp_path / "map.json").write_text(json.dumps(MAPPING))
     log = import_csv(tmp_path / "drive.csv", tmp_path / "map.json", {"preset": "bmw_320i"})
+    same = import_csv(tmp_path / "drive.csv", MAPPING, {"preset": "bmw_320i"})  # the mapping as a dict
+    for stream in ("imu", "speed", "steering"):
+        assert set(log[stream]) == set(same[stream])
+        for ch, v in same[stream].items():
+            np.testing.assert_array_equal(log[stream][ch], v)
+    (ti, r, ax, ay), (tv, v), (ts, a) = sig["imu"], sig["speed"], sig["steering"]
+    np.testing.assert_allclose(log["imu"]["t"], ti, atol=1e-9)
+    np.testing.assert_allclose(log["imu"]["yaw_rate"], r, atol=1e-9)
+    np.testing.assert_allclose(log["imu"]["accel_x"], ax, atol=1e-9)
+    np.testing.assert_allclose(log["imu"]["accel_y"], ay, atol=1e-9)
+    np.testing.assert_allclose(log["speed"]["t"], tv, atol=1e-9)
+    np.testing.assert_allclose(log["speed"]["speed"], v, atol=1e-9)
+    np.testing.assert_allclose(log["steering"]["t"], ts, atol=1e-9)
+    np.testing.assert_allclose(log["steering"]["angle"], a, atol=1e-9)
     write_log(log, tmp_path / "drive.parquet")
-    assert len(samples_from_log(read_log(tmp_path / "drive.parquet"))) > 400
+    back = read_log(tmp_path / "drive.parquet")
+    for stream in ("imu", "speed", "steering"):  # the Parquet file holds exactly what was imported
+        for ch, values in log[stream].items():
+            np.testing.assert_array_equal(back[stream][ch], values)
+    assert len(samples_from_log(back)) > 400
+
+
+def test_a_mapping_s_offset_is_added_after_the_unit_conversion(tmp_path):
+    _write_csv(tmp_path / "drive.csv")
+    plain = import_csv(tmp_path / "drive.csv", MAPPING, VEH)
+    m = _mapping_with("steering.angle", {**MAPPING["channels"]["steering.angle"], "offset": 0.01})  # [rad]
+    m["time"] = {**MAPPING["time"], "offset": 100.0}  # [s]
+    log = import_csv(tmp_path / "drive.csv", m, VEH)
+    np.testing.assert_array_equal(log["steering"]["angle"], plain["steering"]["angle"] + 0.01)
+    for stream in ("imu", "speed", "steering"):  # the time offset moves every stream's clock
+        np.testing.assert_array_equal(log[stream]["t"], plain[stream]["t"] + 100.0)
+    np.testing.assert_array_equal(log["imu"]["yaw_rate"], plain["imu"]["yaw_rate"])  # no offset: unchanged
 
 
 def _mapping_with(key, spec):

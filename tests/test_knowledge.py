@@ -228,6 +228,28 @@ def test_default_thresholds_is_the_median_memory_spacing():
     assert eta_sub > 0.01
 
 
+def test_default_thresholds_leave_exact_duplicates_out_of_the_quantile():
+    """Exact copies of 60 % of a grid's rows: their zero nearest-neighbour distances would make the median
+    0 (every new sample novel); without them the thresholds are the grid's own spacing, 0.1^2."""
+    g = np.arange(0, 2, 0.1)
+    z = np.array(np.meshgrid(g, g)).reshape(2, -1).T  # 400 points, spacing 0.1
+    copies = z[np.random.default_rng(0).choice(len(z), size=240, replace=False)]
+    eta_D, eta_M = default_thresholds(np.concatenate([z, copies]), fraction=1.0)
+    assert eta_D == pytest.approx(0.01) and eta_M == pytest.approx(0.01)
+    assert (eta_D, eta_M) == pytest.approx(default_thresholds(z, fraction=1.0))
+
+
+@pytest.mark.parametrize("order", [[0, 1], [1, 0]])
+def test_update_memory_breaks_a_tie_in_evaluation_by_position(order):
+    """Two new samples 0.1 apart (sim 0.01 < eta_M 0.5), delta +0.1 and -0.1: the same control effort. The
+    earlier in the data enters, the other is thinned; reversed, the other one enters."""
+    pts, deltas = np.array([(0.0, 0.0), (0.1, 0.0)])[order], np.array([0.1, -0.1])[order]
+    new, stats = update_memory(Memory.empty(2), pts, deltas, ZERO, ONE, eta_M=0.5)
+    assert (stats["added"], stats["thinned"], stats["size"]) == (1, 1, 1)
+    np.testing.assert_array_equal(new.s, pts[:1])
+    np.testing.assert_array_equal(new.delta, deltas[:1])
+
+
 def test_screen_names_the_bad_row():
     with pytest.raises(ValueError, match="row 1"):
         screen(np.array([[0.0, 0.0], [np.nan, 0.0]]), np.zeros(2), _mem(MEM, MEM_DELTA), ZERO, ONE, 0.5)

@@ -186,6 +186,18 @@ def test_update_best_trains_both_candidates_and_keeps_the_gate_s_best(rough_poli
     store.close()
 
 
+def test_the_gate_holds_out_a_holdout_fraction_of_the_drive_and_the_candidate_trains_on_the_rest(
+    rough_policy, tmp_path
+):
+    pol, demo = rough_policy
+    up, store = _updater(pol, demo, tmp_path / "ks", epochs=2, holdout_fraction=0.2, holdout_block=2.0)
+    rec = up.update(_arcs(2000, np.random.default_rng(1), t0=100.0)).record  # 20 s: ten 2 s blocks
+    # two of the ten blocks held out (+-2 samples: where the float clock puts a block's edge), eight screened
+    assert rec["heldout"] == pytest.approx(400, abs=2) and rec["screened"] == 2000 - rec["heldout"]
+    assert rec["gate"]["held-out"]["n"] == rec["heldout"]
+    store.close()
+
+
 def test_lll_adds_a_random_tenth_of_each_execution_to_the_memory(rough_policy, tmp_path):
     pol, demo = rough_policy
     cfg = LifelongConfig(method="lll", use_gate=False, agem=AgemConfig(epochs=1))
@@ -265,9 +277,11 @@ class _CountingUpdater:
 
     def __init__(self):
         self.calls = []
+        self.starts = []  # the first sample's time of each update [s]
 
     def update(self, data):
         self.calls.append(len(data))
+        self.starts.append(float(data.t[0]))
         return UpdateResult(False, None, self.policy, {})
 
 
@@ -280,6 +294,21 @@ def test_updates_fire_when_t_update_has_elapsed_and_at_section_boundaries():
     # boundary at 1.5 s, then t_update at 3.5 s: two updates. The data runs from the first to the last
     # 10 Hz steering sample (0 ... 1.4 s, then 1.5 ... 3.4 s), minus one window (0.3 s), at 100 Hz
     assert up.calls == pytest.approx([111, 161], abs=1)  # +-1: where the float clock falls
+
+
+def test_with_update_at_sections_off_a_section_boundary_starts_no_update():
+    from dataclasses import replace
+
+    up = _CountingUpdater()
+    up.config = replace(up.config, update_at_sections=False)
+    lc = LifelongController(_Ctrl(), up)
+    for k in range(500):  # the same 5 s and boundary at 1.5 s as above
+        t = k * 0.01
+        lc(_obs(t, 0.0, section=0 if t < 1.5 else 1))
+    # t_update alone: at 2 s and 4 s, each 0 ... 1.9 s (2.0 ... 3.9 s) of steering minus one window, not
+    # the boundary's 111 samples first
+    assert up.calls == pytest.approx([161, 161], abs=1)
+    assert up.starts == pytest.approx([0.0, 2.0])
 
 
 def test_a_50hz_control_loop_collects_as_much_driving_before_an_update():
@@ -588,7 +617,10 @@ def test_a_nan_time_stamp_does_not_stop_the_time_triggered_updates():
     for k in range(500):  # 5 s, one section: t_update 2 s
         t = float("nan") if k == 0 else k * 0.01
         lc(_obs(t, 0.0))
-    assert len(up.calls) == 2
+    # the interval starts at the first finite stamp, 0.01 s: updates at 2.01 s (0.01 ... 1.91 s of steering
+    # minus one window) and at 4.02 s (4.01 - 2.01 is just short of 2 s on the float clock: 2.01 ... 4.01 s)
+    assert up.starts == pytest.approx([0.01, 2.01])
+    assert up.calls == pytest.approx([161, 171], abs=1)
 
 
 def test_close_waits_for_the_update_in_flight_and_learns_the_rest_of_the_drive():

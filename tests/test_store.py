@@ -113,6 +113,26 @@ def test_callers_memory_gets_the_store_ids_after_a_commit(tmp_path, rng):
         assert (mem.version == v).sum() == st["added"] + st["replaced"]
 
 
+def test_a_stored_row_held_twice_is_committed_as_that_row_plus_one_new_sample(tmp_path, rng):
+    """A row id survives once: its second copy in the committed memory is written as a new sample."""
+    store, v1, _ = _new_store(tmp_path, rng)
+    mem = store.memory()
+    twice = Memory.concat([mem, mem.subset([0])])
+    rows_before = store._conn.execute("SELECT SUM(n) FROM memory_added").fetchone()[0]
+    v2 = store.commit_update(b"policy-1", {}, twice, _samples(rng, 10), {"screened": 10})
+    assert store._conn.execute("SELECT SUM(n) FROM memory_added").fetchone()[0] == rows_before + 1
+    back = store.memory()
+    assert len(back) == len(mem) + 1 == 501 and len(np.unique(back.ids)) == 501
+    np.testing.assert_array_equal(back.ids[:500], mem.ids)  # every stored row kept, none removed
+    new = back.version == v2
+    assert new.sum() == 1 and back.ids[new][0] not in mem.ids
+    np.testing.assert_array_equal(back.s[new][0], mem.s[0])
+    assert back.delta[new][0] == mem.delta[0]
+    # the caller's memory got the new row's id: its two copies are two rows now
+    assert twice.ids[-1] == back.ids[new][0] and twice.ids[0] == mem.ids[0]
+    store.close()
+
+
 def test_history_reads_the_lifelong_loops_record_names(tmp_path, rng):
     store, _, _ = _new_store(tmp_path, rng)
     store.record_rejection({"gate_reasons": ["memory: MSE worse"], "train_seconds": 0.4, "screened": 10})
