@@ -39,8 +39,8 @@ def atomic_write(fn: str | FsPath, data: bytes | str) -> FsPath:
 
 def to_jsonable(obj, max_array: int | None = None):
     """Dataclasses, numpy scalars/arrays, tuples and paths as JSON types; non-finite floats stay floats
-    (json writes NaN, which Python and JavaScript read back). `max_array`: a longer array is written as
-    its shape only ("array(n,)"), for records that should stay small."""
+    (json writes NaN, which Python reads back; strict parsers do not). `max_array`: a longer array is
+    written as its shape only ("array(n,)"), for records that should stay small."""
     if is_dataclass(obj) and not isinstance(obj, type):
         return {f.name: to_jsonable(getattr(obj, f.name), max_array) for f in fields(obj)}
     if isinstance(obj, dict):
