@@ -597,7 +597,7 @@ def test_fixed_scenario_miniature(cache):
 
 
 def test_field_logs_miniature(tmp_path, monkeypatch):
-    import llpl.learn.lifelong as lifelong
+    import llpl.learn.gate as gate
 
     stretches = []  # the gate's closed-loop check re-drives the logged stretch of each update
 
@@ -605,8 +605,8 @@ def test_field_logs_miniature(tmp_path, monkeypatch):
         stretches.append(path)
         return real(path, *args, **kwargs)
 
-    real = lifelong.closed_loop_check
-    monkeypatch.setattr(lifelong, "closed_loop_check", spy)
+    real = gate.closed_loop_check
+    monkeypatch.setattr(gate, "closed_loop_check", spy)
     cfg = field_logs.FieldConfig(
         setup=TINY, initial_minutes=0.5, updates=1, update_seconds=15.0, eval_seconds=10.0,
         heldout_seconds=10.0,

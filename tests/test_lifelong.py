@@ -478,7 +478,8 @@ def test_the_closed_loop_check_simulates_a_model_of_the_vehicle_not_the_plant(mo
     evaluation drive. It simulates GATE_MODEL (or the one asked for) with the plant's actuator and sensors."""
     import importlib
 
-    from llpl.learn.lifelong import GATE_MODEL, EvolveConfig, closed_loop_check
+    from llpl.learn.gate import GATE_MODEL, closed_loop_check
+    from llpl.learn.lifelong import EvolveConfig
     from llpl.sim.rollout import SimConfig
     from llpl.sim.sensors import SensorConfig
 
@@ -509,7 +510,7 @@ def test_closed_loop_check_rule_and_one_drive_per_policy(monkeypatch, rough_poli
     incumbent's + abs_tol. The stretch's bounds reach the rollout; each policy drives once."""
     import importlib
 
-    from llpl.learn.lifelong import closed_loop_check
+    from llpl.learn.gate import closed_loop_check
 
     sim_rollout = importlib.import_module("llpl.sim.rollout")  # the module (llpl.sim.rollout is the function)
 
@@ -1055,8 +1056,8 @@ def test_each_update_s_closed_loop_check_is_built_for_the_stretch_it_was_driven_
     candidate of the update; the re-drive's bounds snap to the path's ends within STRETCH_TOL."""
     from dataclasses import replace
 
+    from llpl.learn.gate import redrive_stretch
     from llpl.learn.knowledge import initial_memory
-    from llpl.learn.lifelong import redrive_stretch
 
     path = type("Path", (), {"length": 300.0})()
     assert redrive_stretch(path, None) == (0.0, None)

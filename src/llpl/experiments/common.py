@@ -169,7 +169,8 @@ def drive_and_update(
 ) -> Drive:
     """Drive [s0, s1] with the updater's incumbent (collecting what the sensors saw, Alg. 1 lines 5-7),
     then update on that data (lines 8-13). The closed-loop check re-drives the same stretch."""
-    from llpl.learn.lifelong import LifelongController, closed_loop_check
+    from llpl.learn.gate import closed_loop_check
+    from llpl.learn.lifelong import LifelongController
     from llpl.policy.controller import PolicyController
 
     policy = updater.policy

@@ -277,8 +277,8 @@ def extract_path(log: Log, seconds: float, smoothing: float, start: float = 5.0)
 
 def run(config: FieldConfig = FieldConfig(), seeds=(0,), cache=None, progress: Progress = None) -> dict:
     from llpl.data.features import samples_from_log
+    from llpl.learn.gate import closed_loop_check
     from llpl.learn.imitation import train_il
-    from llpl.learn.lifelong import closed_loop_check
     from llpl.sim.rollout import SimConfig
 
     setup = config.setup

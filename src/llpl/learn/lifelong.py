@@ -51,7 +51,17 @@ import torch
 from llpl.data.features import DEFAULT_RATE, Samples, samples_from_log
 from llpl.files import to_jsonable
 from llpl.learn.agem import AgemConfig, agem_fit
-from llpl.learn.gate import GateConfig, GateDecision, evaluate_gate
+from llpl.learn.gate import (
+    CLOSED_LOOP_ABS,
+    CLOSED_LOOP_TOL,
+    GATE_MODEL,
+    STRETCH_TOL,
+    GateConfig,
+    GateDecision,
+    closed_loop_check,
+    evaluate_gate,
+    redrive_stretch,
+)
 from llpl.learn.imitation import ILConfig, TooFewBlocks, block_split, train_il
 from llpl.policy.controller import PolicyController, TargetConfig
 from llpl.policy.mlp import Policy
@@ -643,10 +653,6 @@ class Updater:
         )  # fmt: skip
 
 
-# two drives are of the same stretch when they start and end within this of each other on the same path [m]
-STRETCH_TOL = 5.0
-
-
 def _same_stretch(a: dict, b: dict) -> bool:
     near = all(abs(x - y) <= STRETCH_TOL for x, y in zip(a["s"], b["s"], strict=True))
     return a["path"] == b["path"] and near
@@ -1006,14 +1012,6 @@ def open_lineage(folder) -> tuple[object, Policy]:
     return store, policy
 
 
-# the closed-loop gate check's bound (`closed_loop_check`): a negative tolerance, so the candidate must drive
-# the stretch at least this share better than the incumbent, in mean |e_lat|; a tie is no evidence of a gain
-CLOSED_LOOP_TOL, CLOSED_LOOP_ABS = -0.0025, 0.0
-# the vehicle model the closed-loop gate check simulates (`closed_loop_check`): a model of the vehicle, not
-# the plant being driven, as on a real vehicle (CommonRoad's single-track model, linear tyres, no roll)
-GATE_MODEL = "st"
-
-
 @dataclass(frozen=True)
 class EvolveConfig:
     iterations: int = 2  # revisits after the initial drive (the paper's DLC: 1st and 2nd revisit)
@@ -1034,81 +1032,6 @@ class EvolveConfig:
         from llpl.vehicle.models import get_model
 
         get_model(self.gate_model)  # a clear error for an unknown model
-
-
-def closed_loop_check(
-    path, vehicle, sim_config, seed: int, tol: float = CLOSED_LOOP_TOL, abs_tol: float = CLOSED_LOOP_ABS,
-    s_start=0.0, s_end=None, target: TargetConfig = TargetConfig(), model: str = GATE_MODEL,
-):  # fmt: skip
-    """A gate check: candidate and incumbent drive `path` from s_start to s_end (short: the stretch just
-    driven; `evolve` builds one per stretch, `redrive_stretch`); the candidate passes if it does not lose the
-    path or leave the lane where the incumbent did not, and its mean |e_lat| is at most (1 + tol) *
-    incumbent's + abs_tol [m]. A policy's drive is computed once (the simulation is deterministic).
-
-    The drives simulate `model` (default GATE_MODEL, the single-track model), with `sim_config`'s actuator,
-    sensors and step otherwise: a model of the vehicle, as a real vehicle's gate has, not the plant. With
-    the plant's own model and the same seed, the check's drive of the incumbent would be, bit for bit, the
-    next drive of the stretch (the simulation is deterministic and noise-free by default): the gate would
-    select each update on the very drive that then measures it.
-
-    The default bound has no slack, and more: the candidate must drive the stretch 0.25 % better
-    (`CLOSED_LOOP_TOL`). Both drives are the same deterministic simulation (same seed, same sensor noise), so
-    a candidate that drives the stretch worse is worse there, not unlucky; but the model is not the plant, and
-    a candidate the model finds no better is no evidence of a gain. Of 33 accepted updates whose re-drive was
-    kept (six 5-seed experiments at e4d7710 and a2674cf, docs/results.md), the two the model found 0.06 and
-    0.08 % better drove the plant 1.6 and 4.6 % worse; every update that drove the plant better was at least
-    0.41 % better on the model. 0.5 % would also refuse two of those (0.12 and 0.86 % gains). The five other
-    losses (0.1-1.5 %) the model saw 1.5-3.7 % better: no margin tells them apart. Ties are not all losses:
-    two seen after it was set (A-GEM, 0.17 and 0.18 % better on the model) drove the plant 2.0 and 11.4 %
-    better, and the margin refuses them too. Of the four ties in 64 accepted updates two were losses: a tie
-    says nothing either way, and the gate errs on the incumbent's side. A bound of +5 % and 1 mm let updates
-    through that made the next drive of the DLC up to 1.7 % worse (paper's demonstration), and 2-3 % worse
-    twice in a row on a vehicle with 30 % less cornering stiffness than the demonstration's; an earlier +10 %
-    and 1 cm let a candidate through that was up to three times worse (the incumbents drive the scenarios at
-    5-25 mm mean |e_lat|). `EvolveConfig` can set it."""
-    from llpl.sim.rollout import SimConfig, rollout
-
-    sim_config = replace(sim_config or SimConfig(), model=model)
-    cache: dict[int, tuple[Policy, dict]] = {}  # id -> (the policy itself, so the id is not reused, result)
-
-    def drive(policy: Policy) -> dict:
-        hit = cache.get(id(policy))
-        if hit is None or hit[0] is not policy:
-            ctrl = PolicyController(policy, vehicle, target=target)
-            r = rollout(path, vehicle, ctrl, sim_config, seed=seed, s_start=s_start, s_end=s_end)
-            m = r.metrics["all"]
-            hit = policy, {"completed": r.completed, "lateral_mean_abs": m["lateral_mean_abs"],
-                           "left_lane": m["left_lane"]}  # fmt: skip
-            cache[id(policy)] = hit
-        return hit[1]
-
-    def check(candidate: Policy, incumbent: Policy) -> tuple[bool, dict]:
-        c, i = drive(candidate), drive(incumbent)
-        # a failure the incumbent also has is no reason to keep the incumbent; the bound: `closed_loop_check`
-        bound = (1 + tol) * i["lateral_mean_abs"] + abs_tol
-        if not c["completed"] and i["completed"]:
-            reason = "the candidate lost the path, the incumbent did not"
-        elif c["left_lane"] and not i["left_lane"]:
-            reason = "the candidate left the lane, the incumbent did not"
-        elif not c["lateral_mean_abs"] <= bound:
-            reason = (f"mean |e_lat| {c['lateral_mean_abs']:.4g} m against the incumbent's "
-                      f"{i['lateral_mean_abs']:.4g} m (bound {bound:.4g} m)")  # fmt: skip
-        else:
-            reason = ""
-        return not reason, {"candidate": c, "incumbent": i, "bound": bound, "reason": reason}
-
-    return check
-
-
-def redrive_stretch(path, drive: dict | None) -> tuple[float, float | None]:
-    """(s_start, s_end) [m] of the closed-loop re-drive of an update's data: the stretch they were driven on
-    (`ObservationRecorder.drive`), from the path's start when it began within STRETCH_TOL of it and to its
-    end when it ended within STRETCH_TOL of that (so a whole drive is re-driven as the drive itself was:
-    the recorder's first and last positions lie a step inside it); the whole path without a drive."""
-    if not drive:
-        return 0.0, None
-    s0, s1 = drive["s"]
-    return (0.0 if s0 <= STRETCH_TOL else s0), (None if s1 >= path.length - STRETCH_TOL else s1)
 
 
 def evolve(
