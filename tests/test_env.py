@@ -67,3 +67,24 @@ def test_env_takes_a_sim_config_and_noise_in_it_makes_episodes_differ():
     assert quiet.config == SimConfig(model="st")
     np.testing.assert_array_equal(quiet.reset(seed=1)[0], quiet.reset(seed=2)[0])
     assert PathTrackingEnv(track="dlc", model="ks", config=noisy).config == replace(noisy, model="ks")
+
+
+def test_bad_starts_actions_and_render_modes_are_refused_where_they_are_given():
+    """A start beyond the 8 m of "lost" had reset normally and failed at the first step (and reset looped);
+    a (2,) action used its first value; render_mode was a TypeError from gym.make."""
+    import pytest
+
+    env = gym.make("llpl/PathTracking-v0").unwrapped
+    for offset in (9.0, -8.0, float("nan")):
+        with pytest.raises(ValueError, match="lateral_offset must be finite and within \\+-8 m"):
+            env.reset(seed=0, options={"lateral_offset": offset})
+    obs, info = env.reset(seed=0, options={"lateral_offset": 1.0})
+    assert info == {"s": info["s"], "lost": False, "diverged": False} and abs(obs[0] - 1.0) < 0.05
+    for bad in (np.zeros(2, np.float32), np.zeros(0, np.float32)):
+        with pytest.raises(ValueError, match="action must hold one value"):
+            env.step(bad)
+    *_, info = env.step(np.zeros(1, np.float32))
+    assert set(info) == {"s", "lost", "diverged"} and not info["diverged"]
+    with pytest.warns(UserWarning, match="not in the possible render_modes"):  # gymnasium's, then ours
+        with pytest.raises(ValueError, match="renders nothing"):
+            gym.make("llpl/PathTracking-v0", render_mode="rgb_array")

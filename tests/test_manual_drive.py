@@ -76,6 +76,21 @@ def test_scripted_wheel_drive_and_quit_keep_the_log_so_far(bmw):
     assert log["truth"]["delta"][-1] == pytest.approx(0.2 * bmw.steer_max, abs=0.01)
 
 
+def test_ctrl_c_ends_the_drive_and_keeps_the_log_so_far(bmw):
+    """Ctrl-C in the terminal had thrown the whole drive away (Esc and closing the window kept it)."""
+
+    class CtrlC(Scripted):
+        def poll(self, t):
+            if t >= 3.0:
+                raise KeyboardInterrupt
+            return super().poll(t)
+
+    log = drive(bmw, CtrlC([(0.0, 5.0, DriverInput(axis=0.1))]), duration=60.0, model="ks", realtime=False,
+                display=False)  # fmt: skip
+    assert log.meta["interrupted"] and not log.meta["quit_early"] and not log.meta["plant_failure"]
+    assert check_log(log).duration == pytest.approx(3.0, abs=0.05)
+
+
 def test_manual_driver_self_centres_without_input(bmw):
     class Idle:
         name = "idle"

@@ -41,8 +41,8 @@ def demo_data(
     from llpl.sim.sensors import SensorConfig
     from llpl.vehicle import load_vehicle
 
-    if not minutes > 0:
-        _fail(f"--minutes must be positive, got {minutes}")
+    if not 0.0 < minutes <= 24 * 60:  # (NaN too; inf would record forever)
+        _fail(f"--minutes must be in (0, 1440], got {minutes}")
     cruise = _parse_speeds(speeds)
     veh = load_vehicle(vehicle.value)
     sensors = SensorConfig.field_grade() if noise else SensorConfig()
@@ -242,12 +242,20 @@ def drive(
     top = ManualConfig().max_speed  # the up arrow stops there too
     if not 0.0 <= speed <= top:  # NaN fails this too
         _fail(f"--speed must be in [0, {top:g}] m/s (the manual driver's max_speed), got {speed}")
+    if not 0.0 < minutes <= 24 * 60:  # (NaN too)
+        _fail(f"--minutes must be in (0, 1440], got {minutes}")
     veh = load_vehicle(vehicle.value)
     sensors = SensorConfig.field_grade() if noise else SensorConfig()
-    console.print("driving: arrows steer and change the cruise speed, a wheel/gamepad uses axis 0; Esc stops")
+    console.print("driving: arrows steer and change the cruise speed, a wheel/gamepad uses axis 0; Esc or "
+                  "Ctrl-C stops and saves")  # fmt: skip
     log = drive_manually(
         veh, None, 60.0 * minutes, model.value, sensors, ManualConfig(initial_speed=speed), seed=seed
     )
+    if log.meta["interrupted"]:
+        console.print("[yellow]interrupted[/]: the drive so far is saved")
+    if log.meta["plant_failure"]:
+        console.print("[yellow]note:[/] the drive ended where the vehicle left its model's range (a spin or "
+                      "a roll-over, over 2 g); the log so far is kept")  # fmt: skip
     if log.duration < 1.0:
         _fail("drove less than a second; nothing saved")
     try:

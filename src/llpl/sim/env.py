@@ -12,8 +12,10 @@ command was chosen in; its next state is 0.1 s later). Terminates when the path 
 ValueError and does not advance the simulation (an agent's NaN is a bug to see, not a crash to learn from: no
 safety filter stands between an agent and the plant here). The plant, sensors and actuator are `config`
 (`model` overrides its model; by default the MB model with noise-free sensors); the start is on the path
-unless `options={"lateral_offset": ...}`. `reset(seed=...)` seeds the simulation, so episodes differ only
-where `config.sensors` has noise or jitter.
+unless `options={"lateral_offset": ...}` (within the 8 m of "lost"). `info`: the arc length `s` and
+whether the run is `lost` or the plant `diverged`. Observations are clipped to the space's bounds (a spin
+can reach the yaw-rate bound). It renders nothing. `reset(seed=...)` seeds the simulation, so episodes
+differ only where `config.sensors` has noise or jitter.
 """
 
 from __future__ import annotations
@@ -36,7 +38,7 @@ def reward(e_lat, e_psi, delta):
 
 
 class PathTrackingEnv(gym.Env):
-    metadata = {"render_modes": []}
+    metadata = {"render_modes": []}  # no rendering: `llpl simulate` and `report.figures` draw drives
 
     def __init__(
         self,
@@ -46,7 +48,13 @@ class PathTrackingEnv(gym.Env):
         model: str | None = None,
         max_steps: int = 20_000,
         config: SimConfig | None = None,
+        render_mode: str | None = None,
     ):
+        if render_mode is not None:
+            raise ValueError(
+                f"render_mode {render_mode!r}: this environment renders nothing (render_modes [])"
+            )
+        self.render_mode = None
         self.vehicle = load_vehicle(vehicle)
         self.path = load_track(track, speed, self.vehicle.width)
         config = config if config is not None else SimConfig()
@@ -78,12 +86,17 @@ class PathTrackingEnv(gym.Env):
         )
         self._steps = 0
         obs = self._sim.reset()
-        return self._vector(obs), {"s": obs.s}
+        return self._vector(obs), {"s": obs.s, "lost": False, "diverged": False}
 
     def step(self, action):
         if self._sim is None:
             raise RuntimeError("call reset() before step()")
-        a = float(np.asarray(action, dtype=np.float64).reshape(-1)[0])
+        action = np.asarray(action, dtype=np.float64)
+        if action.size != 1:
+            raise ValueError(
+                f"action must hold one value (the action space's shape (1,)), got {action.shape}"
+            )
+        a = float(action.reshape(-1)[0])
         if not np.isfinite(a):
             raise ValueError(f"action must be finite, got {a} (the simulation did not advance)")
         command = min(max(a, -1.0), 1.0) * self.limit
@@ -92,7 +105,7 @@ class PathTrackingEnv(gym.Env):
         r = reward(obs.e_lat, obs.e_psi, command)
         terminated = bool(self._sim.done)
         truncated = (not terminated) and self._steps >= self.max_steps
-        info = {"s": obs.s, "lost": self._sim.lost}
+        info = {"s": obs.s, "lost": self._sim.lost, "diverged": self._sim.diverged}
         return self._vector(obs), float(r), terminated, truncated, info
 
 

@@ -198,7 +198,9 @@ def drive(
     """Let a person drive (or a scripted `device`) for up to `duration` seconds; returns the log.
 
     The loop only calls `Simulation.step`; with `realtime` it sleeps so simulated time keeps pace with
-    the wall clock. Ends early when the device asks to quit (the log so far is kept)."""
+    the wall clock. Ends early when the device asks to quit or on Ctrl-C (the log so far is kept either
+    way: `meta["quit_early"]`, `meta["interrupted"]`), or when the plant leaves its model's domain (a
+    spinning or rolling car: `meta["plant_failure"]`, as `rollout` records it)."""
     import pygame
 
     pygame.init()
@@ -218,21 +220,25 @@ def drive(
         obs = sim.reset()
         frame_every = max(1, int(round(1.0 / (fps * sim.config.dt))))
         start = time.perf_counter()
-        steps = 0
-        while not sim.done and not driver.quit:
-            obs = sim.step(driver(obs))
-            steps += 1
-            if steps % frame_every == 0:
-                if view is not None:
-                    view.draw(obs, driver)
-                if on_frame is not None:
-                    on_frame(obs)
-                if realtime:
-                    ahead = obs.t - (time.perf_counter() - start)
-                    if ahead > 0:
-                        time.sleep(ahead)
+        steps, interrupted = 0, False
+        try:
+            while not sim.done and not driver.quit:
+                obs = sim.step(driver(obs))
+                steps += 1
+                if steps % frame_every == 0:
+                    if view is not None:
+                        view.draw(obs, driver)
+                    if on_frame is not None:
+                        on_frame(obs)
+                    if realtime:
+                        ahead = obs.t - (time.perf_counter() - start)
+                        if ahead > 0:
+                            time.sleep(ahead)
+        except KeyboardInterrupt:  # Ctrl-C in the terminal: the drive so far is the person's work, kept
+            interrupted = True
         log = sim.log()
     finally:
         pygame.quit()
-    log.meta.update({"source": "manual", "input": device.name, "quit_early": bool(driver.quit)})
+    log.meta.update({"source": "manual", "input": device.name, "quit_early": bool(driver.quit),
+                     "interrupted": interrupted, "plant_failure": sim.diverged})  # fmt: skip
     return log

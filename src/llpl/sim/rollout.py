@@ -97,6 +97,10 @@ class Simulation:
         self.s_start = s_start
         length = path.length if path is not None else np.inf
         self.s_end = min(s_end if s_end is not None else length, length) - 0.5
+        top = lost if lost is not None else np.inf
+        if not abs(lateral_offset) < top:  # (NaN too): a start beyond it is lost before the first step
+            raise ValueError(f"lateral_offset must be finite and within +-{top:g} m (the lost limit), "
+                             f"got {lateral_offset}")  # fmt: skip
         self.lateral_offset = lateral_offset
         self.disturbance = disturbance
         self.duration = duration
