@@ -49,6 +49,7 @@ def test_list_options_take_commas_and_repeats_alike():
 
     assert _csv_list("a, b", "only") == ("a", "b")
     assert _csv_list(["a,b", "c"], "only") == ("a", "b", "c")
+    assert _csv_list(["llpl,llpl", "lll, llpl"], "methods") == ("llpl", "lll")  # a sweep ran a cell twice
     try:
         _csv_list([" , "], "only")
         raise AssertionError("an empty list was accepted")

@@ -237,9 +237,10 @@ def sim_config(model: str, sensor_noise: float = 0.0):
 
 
 def _csv_list(values: str | list[str], what: str) -> tuple[str, ...]:
-    """The items of a list option, given comma-separated, repeated (`--only a --only b`) or both."""
+    """The items of a list option, given comma-separated, repeated (`--only a --only b`) or both; an item
+    given twice counts once."""
     texts = [values] if isinstance(values, str) else list(values)
-    items = tuple(s.strip() for text in texts for s in text.split(",") if s.strip())
+    items = tuple(dict.fromkeys(s.strip() for text in texts for s in text.split(",") if s.strip()))
     if not items:
         _fail(f"--{what} needs at least one value (comma-separated or repeated)")
     return items

@@ -299,6 +299,8 @@ def sweep(
             sw.ray_module()
         except RuntimeError as exc:
             _fail(f"{exc}; or run it in this process with --local")
+    if (out / "results.json").exists():
+        console.print(f"[yellow]note:[/] {out}/ holds an earlier run's results; this sweep replaces them")
     t0 = time.perf_counter()
     started = time.strftime("%Y-%m-%dT%H:%M:%S")
     with progress_bar() as bar:
