@@ -161,11 +161,22 @@ def test_weights_damaged_into_text_are_named_as_a_hash_mismatch_not_a_decoding_e
         assert "decode" not in flat and "roll back to another one" in flat
 
 
+def test_text_damaged_into_bytes_that_are_no_utf8_is_named_as_corruption(lineage):
+    import sqlite3
+
+    folder, _ = lineage
+    with sqlite3.connect(folder / "store.db") as c:
+        c.execute("UPDATE versions SET sha256 = CAST(X'FF6162' AS TEXT) WHERE id = 1")
+    code, out = _run("policy", "list", folder)
+    flat = " ".join(out.split())
+    assert code == 2 and "is corrupt: Could not decode to UTF-8" in flat and "restore the store" in flat, out
+
+
 def test_an_output_inside_a_store_folder_is_refused_before_it_overwrites_the_database(lineage, tmp_path):
     folder, _ = lineage
     before = (folder / "store.db").read_bytes()
     code, out = _run("policy", "export", folder, "--out", folder / "store.db")
-    assert code == 2 and "is inside the knowledge store" in " ".join(out.split()), out
+    assert code == 2 and "is a file of the knowledge store" in " ".join(out.split()), out
     assert (folder / "store.db").read_bytes() == before
     code, out = _run("policy", "list", folder)
     assert code == 0, out

@@ -283,3 +283,9 @@ def test_rehearsal_layers_are_refused_rather_than_recorded_and_ignored(tmp_path)
     bad = _write(tmp_path, "r.toml", "[lifelong.rehearsal]\nhidden = [32]\n")
     r = CliRunner().invoke(app, ["config", str(bad)], terminal_width=200)
     assert r.exit_code == 2 and "rehearsal continues from the incumbent's weights" in r.output, r.output
+
+
+def test_a_config_nested_past_python_s_recursion_limit_is_named_not_a_traceback(tmp_path):
+    fn = _write(tmp_path, "deep.json", "[" * 100_000 + "]" * 100_000)
+    with pytest.raises(ConfigError, match="deep.json: not valid JSON"):
+        load_config(fn, learn_schema())

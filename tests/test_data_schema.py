@@ -293,6 +293,13 @@ def _file_no_rows(fn):
     _write_table(fn, table.slice(0, 0))
 
 
+def _file_stream_of_lists(fn):
+    """A foreign file whose 'stream' column holds lists (pyarrow cannot cast them to strings)."""
+    table = _table(fn)
+    i = table.column_names.index("stream")
+    _write_table(fn, table.set_column(i, "stream", pa.array([[k] for k in range(table.num_rows)])))
+
+
 FILE_CASES = [
     ("truncated", _file_truncated, ["not a readable parquet"]),
     ("empty", _file_empty, ["empty file"]),
@@ -303,6 +310,8 @@ FILE_CASES = [
     ("no-stream-column", _file_drop("stream"), ["Parquet column 'stream'", "column 'stream' missing"]),
     ("no-t-column", _file_drop("t"), ["column 't' missing"]),
     ("no-rows", _file_no_rows, ["no rows"]),
+    # had escaped as pyarrow's ArrowNotImplementedError, a traceback in the CLI
+    ("stream-of-lists", _file_stream_of_lists, ["not a log of llpl's format", "unsupported cast"]),
     ("null-value", _file_null("imu.accel_y", 10), ["imu.accel_y", "row 10 (file row 10)", "null"]),
     ("null-stamp", _file_null("t", 2005), ["speed.t", "row 5 (file row 2005)", "null"]),
     (

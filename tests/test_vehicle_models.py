@@ -126,6 +126,8 @@ def test_parameter_scale_multiplies_the_set_s_own_values_after_the_overrides():
     assert v.p.I_z == base.p.I_z and v.name == "vw_vanagon"
     with pytest.raises(ValueError, match="unknown vehicle parameter"):
         load_vehicle("bmw_320i", scale={"tire.grip": 0.7})
+    with pytest.raises(ValueError, match=r"tire is a group of parameters, not one: .*tire\.p_ky1"):
+        load_vehicle("bmw_320i", scale={"tire": 0.7})  # had been a TypeError from multiplying a namedtuple
 
 
 def test_unknown_vehicle_or_parameter_is_a_clear_error():

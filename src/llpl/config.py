@@ -214,7 +214,7 @@ def read_config_file(file: str | os.PathLike) -> dict:
             data = json.loads(fn.read_text(encoding="utf-8"))
         else:
             raise ConfigError(f"{fn}: a config is .toml or .json, not {suffix or 'a file without suffix'}")
-    except (tomllib.TOMLDecodeError, json.JSONDecodeError, UnicodeDecodeError) as e:
+    except (tomllib.TOMLDecodeError, json.JSONDecodeError, UnicodeDecodeError, RecursionError) as e:
         raise ConfigError(f"{fn}: not valid {suffix[1:].upper()}: {e}") from e
     if not isinstance(data, dict):
         raise ConfigError(f"{fn}: the top level must be a table")

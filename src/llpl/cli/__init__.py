@@ -162,8 +162,9 @@ def output_file(path, option: str = "--out") -> None:
     blocking = next((p for p in path.parents if p.exists() and not p.is_dir()), None)
     if blocking is not None:
         _fail(f"{option} {path}: {blocking} is a file, not a folder")
-    if (path.parent / "store.db").is_file():  # would overwrite the store's database or sit among its files
-        _fail(f"{option} {path} is inside the knowledge store {path.parent}; write it outside that folder")
+    # a knowledge store's own files: writing one over would lose every version and the memory
+    if path.name in ("store.db", "store.db-wal", "store.db-shm") and (path.parent / "store.db").is_file():
+        _fail(f"{option} {path} is a file of the knowledge store {path.parent}; write it elsewhere")
 
 
 def output_folder(path, option: str = "--out") -> None:
@@ -214,6 +215,7 @@ def driven_vehicle(given: str | None, learned_on: str | None, scale: tuple[tuple
     that differs from the demonstration's")."""
     from llpl.vehicle import VEHICLES, load_vehicle
 
+    learned_on = learned_on if isinstance(learned_on, str) else None  # a policy file's free-form meta
     name = given or (learned_on if learned_on in VEHICLES else DEFAULT_VEHICLE)
     factors = f" ({', '.join(f'{k} x {v:g}' for k, v in scale)})" if scale else ""
     note = None

@@ -20,6 +20,7 @@ app.add_typer(policy_app, name="policy")
 
 REPAIR_HELP = "drop the logs' exactly duplicated rows (each repair is printed)"
 MOVING = 1.0  # [m/s]: a demonstration must hold some driving faster than this
+ID_MAX = 2**63 - 1  # the largest id SQLite stores (a larger one was an OverflowError)
 
 
 def _demo_samples(logs: list[FsPath], window: float, repair: bool = False):
@@ -523,8 +524,10 @@ def policy_list(store: FsPath = typer.Argument(..., help="knowledge store folder
 @policy_app.command("show")
 def policy_show(
     store: FsPath = typer.Argument(..., help="knowledge store folder"),
-    version: int = typer.Option(None, help="version id (default: the incumbent)"),
-    update: int = typer.Option(None, help="an update id of `llpl policy list`: its whole record instead"),
+    version: int = typer.Option(None, min=1, max=ID_MAX, help="version id (default: the incumbent)"),
+    update: int = typer.Option(
+        None, min=1, max=ID_MAX, help="an update id of `llpl policy list`: its whole record instead"
+    ),
 ):
     """Settings, normaliser, metadata, metrics (what its gate or training measured, and the road's verdict)
     and memory size of one version, or one update's whole record."""
@@ -576,7 +579,7 @@ def policy_show(
 @policy_app.command("rollback")
 def policy_rollback(
     store: FsPath = typer.Argument(..., help="knowledge store folder"),
-    version: int = typer.Option(..., help="the version to make incumbent again"),
+    version: int = typer.Option(..., min=1, max=ID_MAX, help="the version to make incumbent again"),
     reason: str = typer.Option("", help="recorded in the history"),
 ):
     """Make an earlier version (and the memory it had) the incumbent again."""
@@ -593,7 +596,7 @@ def policy_rollback(
 def policy_export(
     store: FsPath = typer.Argument(..., help="knowledge store folder"),
     out: FsPath = typer.Option(..., help="policy file to write"),
-    version: int = typer.Option(None, help="version id (default: the incumbent)"),
+    version: int = typer.Option(None, min=1, max=ID_MAX, help="version id (default: the incumbent)"),
 ):
     """Write one version as a standalone policy file (safetensors)."""
     cli.output_file(out)

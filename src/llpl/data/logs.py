@@ -79,7 +79,7 @@ def read_log(filename: str | FsPath, repair: bool = False) -> Log:
         _fail(fn, f"not a readable Parquet log (truncated or another format?): {exc}")
     try:
         meta = json.loads((table.schema.metadata or {}).get(META_KEY, b"{}"))
-    except (ValueError, UnicodeDecodeError) as exc:
+    except (ValueError, UnicodeDecodeError, RecursionError) as exc:
         _fail(fn, f"metadata under key 'llpl' is not valid JSON: {exc}", fld="llpl")
     if not isinstance(meta, dict):
         _fail(fn, "metadata under key 'llpl' must be a JSON object", fld="llpl")
@@ -93,25 +93,30 @@ def read_log(filename: str | FsPath, repair: bool = False) -> Log:
     if stream_col.null_count:
         row = int(np.flatnonzero(stream_col.is_null().to_numpy(zero_copy_only=False))[0])
         _fail(fn, "stream name is null", fld="stream", scope="Parquet column", file_row=row)
-    names = stream_col.cast(pa.string()).to_numpy(zero_copy_only=False).astype(str)
-    issues = []
-    t_col = table.column("t")
-    streams, rows = {}, {}
-    for name in dict.fromkeys(names.tolist()):
-        mask = names == name
-        idx = np.flatnonzero(mask)
-        rows[name] = idx
-        cols = {}
-        for key in ["t"] + [k for k in table.column_names if k.startswith(name + ".")]:
-            ch = "t" if key == "t" else key[len(name) + 1 :]
-            col = (t_col if key == "t" else table.column(key)).take(pa.array(idx))
-            if col.null_count:
-                null = col.is_null().to_numpy(zero_copy_only=False)
-                i = int(np.flatnonzero(null)[0])
-                issues.append(Issue(name, ch, i, f"null value ({int(null.sum())} such rows)", int(idx[i])))
-                continue
-            cols[ch] = col.to_numpy(zero_copy_only=False)
-        streams[name] = cols
+    try:  # a foreign file's column types (lists, structs) stop pyarrow here: named, not a traceback
+        names = stream_col.cast(pa.string()).to_numpy(zero_copy_only=False).astype(str)
+        issues = []
+        t_col = table.column("t")
+        streams, rows = {}, {}
+        for name in dict.fromkeys(names.tolist()):
+            mask = names == name
+            idx = np.flatnonzero(mask)
+            rows[name] = idx
+            cols = {}
+            for key in ["t"] + [k for k in table.column_names if k.startswith(name + ".")]:
+                ch = "t" if key == "t" else key[len(name) + 1 :]
+                col = (t_col if key == "t" else table.column(key)).take(pa.array(idx))
+                if col.null_count:
+                    null = col.is_null().to_numpy(zero_copy_only=False)
+                    i = int(np.flatnonzero(null)[0])
+                    issues.append(
+                        Issue(name, ch, i, f"null value ({int(null.sum())} such rows)", int(idx[i]))
+                    )
+                    continue
+                cols[ch] = col.to_numpy(zero_copy_only=False)
+            streams[name] = cols
+    except pa.ArrowException as exc:
+        _fail(fn, f"not a log of llpl's format (a column of another type): {exc}", scope="Parquet column")
     if issues:
         raise LogValidationError(str(fn), issues)
     log, report = validate_log(Log(streams, meta), str(fn), repair, rows)

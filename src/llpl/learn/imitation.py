@@ -31,6 +31,7 @@ import numpy as np
 import torch
 
 from llpl.data.features import DEFAULT_WINDOW, FEATURES, Samples, arc_features_batch
+from llpl.data.schema import STEER_MAX_RANGE
 from llpl.policy.mlp import HIDDEN, Normaliser, Policy, PolicyNet
 
 
@@ -165,8 +166,8 @@ def train_il(
         col = FEATURES[int(np.flatnonzero(~np.isfinite(samples.s[row]))[0])]
         raise ValueError(f"non-finite feature '{col}' in row {row}")
     window = float(window if window is not None else samples.meta.get("window", DEFAULT_WINDOW))
-    if steer_max is None:
-        steer_max = float(np.max(np.abs(samples.delta))) * 1.05
+    if steer_max is None:  # the labels' range, within what a policy file may hold (`policy.mlp`)
+        steer_max = min(float(np.max(np.abs(samples.delta))) * 1.05, STEER_MAX_RANGE[1])
     t0 = time.perf_counter()
     tr, va = block_split(samples.t, config, g)
     tr = tr[:: config.stride]

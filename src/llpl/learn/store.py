@@ -119,11 +119,6 @@ class IncumbentChanged(StoreError):
     `rollback`, or a second writer): nothing of it was written."""
 
 
-def _lenient_text(raw: bytes) -> str:
-    """SQLite TEXT as str; bytes that are no UTF-8 kept as surrogate escapes rather than raising."""
-    return raw.decode("utf-8", "surrogateescape")
-
-
 def _json(obj) -> str:
     """A record, metadata or metrics as the store's JSON text."""
     return json.dumps(to_jsonable(obj), allow_nan=True)
@@ -208,9 +203,6 @@ class KnowledgeStore:
         try:
             self._conn = sqlite3.connect(target if readonly else self.path, uri=readonly, timeout=30.0,
                                          isolation_level=None, check_same_thread=False)  # fmt: skip
-            # a damaged value of the wrong type (text where bytes belong, bytes that are no UTF-8) reaches the
-            # sha256 and JSON checks, which name the row, instead of failing in SQLite's decoding
-            self._conn.text_factory = _lenient_text
             if not readonly:
                 mode = self._conn.execute("PRAGMA journal_mode=WAL").fetchone()[0]
                 self._conn.execute("PRAGMA synchronous=FULL")
@@ -355,6 +347,9 @@ class KnowledgeStore:
             return StoreError(f"{self.path}: database or disk is full; {keep}")
         if "readonly" in msg or "read-only" in msg:
             return StoreError(f"{self.path} is read-only ({msg}); {keep}")
+        if "Could not decode" in msg:  # a TEXT value damaged into bytes that are no UTF-8: a read fails too
+            return StoreError(f"{self.path} is corrupt: {msg}; roll back past the version it names, or "
+                              "restore the store from a copy")  # fmt: skip
         if isinstance(e, sqlite3.DatabaseError) and ("malformed" in msg or "not a database" in msg):
             return StoreError(f"{self.path} is corrupt ({msg}); {keep}")
         return StoreError(f"{self.path}: {msg}; {keep}")
@@ -620,7 +615,7 @@ class KnowledgeStore:
                     f"version {current}; nothing was changed"
                 )
             row = c.execute(
-                "SELECT status, weights, sha256 FROM versions WHERE id = ?", (int(version_id),)
+                "SELECT status, CAST(weights AS BLOB), sha256 FROM versions WHERE id = ?", (int(version_id),)
             ).fetchone()
             if row is None:
                 raise StoreError(f"{self.path}: no policy version {version_id}")
@@ -641,7 +636,9 @@ class KnowledgeStore:
     def load_version(self, version_id: int) -> tuple[bytes, dict]:
         """(policy bytes, meta) of a version; the bytes are checked against their sha256."""
         with self._lock:
-            rows = self._read("SELECT weights, sha256, meta FROM versions WHERE id = ?", (int(version_id),))
+            rows = self._read(
+                "SELECT CAST(weights AS BLOB), sha256, meta FROM versions WHERE id = ?", (int(version_id),)
+            )
         if not rows:
             raise StoreError(f"{self.path}: no policy version {version_id}")
         weights, sha, meta = rows[0]
@@ -663,7 +660,7 @@ class KnowledgeStore:
         """A JSON column, or a StoreError that says where it is damaged."""
         try:
             return json.loads(text)
-        except (TypeError, ValueError) as e:
+        except (TypeError, ValueError, RecursionError) as e:
             raise StoreError(f"{self.path}: {table} row {row}, column {column}: not valid JSON ({e})") from e
 
     def incumbent(self) -> tuple[int, bytes, dict]:

@@ -302,7 +302,7 @@ def _checked_metadata(data: bytes, source: str) -> dict:
         raise PolicyFileError(f"{source}: header says {n} bytes but the file ends first (truncated)")
     try:
         header = json.loads(data[8 : 8 + n])
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+    except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as exc:
         raise PolicyFileError(f"{source}: header is not valid JSON ({exc})") from exc
     if not isinstance(header, dict):
         raise PolicyFileError(f"{source}: header is a JSON {type(header).__name__}, expected an object")
@@ -350,7 +350,7 @@ def _json_object(metadata: dict, key: str, source: str, default: str | None = No
         raise PolicyFileError(f"{source}: field '{key}' is missing")
     try:
         value = json.loads(text)
-    except json.JSONDecodeError as exc:
+    except (json.JSONDecodeError, RecursionError) as exc:
         raise PolicyFileError(f"{source}: field '{key}' is not valid JSON ({exc})") from exc
     if not isinstance(value, dict):
         raise PolicyFileError(f"{source}: field '{key}' is a JSON {type(value).__name__}, expected an object")

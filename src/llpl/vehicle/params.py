@@ -125,6 +125,9 @@ def load_vehicle(
             value = nt
             for part in key.split("."):
                 value = getattr(value, part)
+            if isinstance(value, tuple):  # a group of parameters (tire, steering), not one
+                fields = ", ".join(f"{key}.{f}" for f in value._fields)
+                raise ValueError(f"{key} is a group of parameters, not one: scale one of them ({fields})")
             scaled[key] = factor * value
         nt = to_namedtuple(p, {**(overrides or {}), **scaled})
     return Vehicle(name=name, p=nt)
