@@ -140,7 +140,7 @@ def test_time_blocks_hand_computed_and_restart_with_a_new_log():
 
 def test_validation_holds_out_whole_time_blocks():
     t = np.arange(10_000) * 0.01  # 100 s: ten 10 s blocks
-    tr, va = block_split(t, ILConfig(val_fraction=0.2, block=10.0), torch.Generator().manual_seed(0))
+    tr, va = block_split(t, 0.2, 10.0, torch.Generator().manual_seed(0))
     assert len(va) == 2000 and len(tr) == 8000
     assert set(np.unique(t[va] // 10)).isdisjoint(np.unique(t[tr] // 10))
 
@@ -180,11 +180,11 @@ def test_features_too_large_to_standardise_are_refused():
 
 def test_validation_never_holds_out_every_block_and_other_splits_are_unchanged():
     t = np.arange(2000) * 0.01  # two 10 s blocks: 0.75 of them rounded was both, and nothing left to train
-    tr, va = block_split(t, ILConfig(val_fraction=0.75, block=10.0), torch.Generator().manual_seed(0))
+    tr, va = block_split(t, 0.75, 10.0, torch.Generator().manual_seed(0))
     assert len(tr) == len(va) == 1000
     for blocks in range(2, 60):  # the split in use (0.2): round(0.2 n) blocks, at least one, as before
         t = np.arange(blocks * 100) * 0.1
-        _, va = block_split(t, ILConfig(block=10.0), torch.Generator().manual_seed(blocks))
+        _, va = block_split(t, ILConfig().val_fraction, 10.0, torch.Generator().manual_seed(blocks))
         assert len(np.unique(t[va] // 10)) == max(1, round(0.2 * blocks))
 
 

@@ -281,7 +281,9 @@ def bench_update(config: BenchConfig) -> dict:
     # very same validation blocks (the split is reproduced from the same generator seed): one training run,
     # its mean epoch time times the epochs it took (not a median over repeats)
     everything = Samples.concat([demo, Samples(data.s, data.delta, data.t + demo.t[-1] + 1.0, data.meta)])
-    _, va = block_split(everything.t, il_config, torch.Generator().manual_seed(7))
+    _, va = block_split(
+        everything.t, il_config.val_fraction, il_config.block, torch.Generator().manual_seed(7)
+    )
     z_va = torch.as_tensor(candidate.normaliser(everything.s[va]), dtype=torch.float32)
     target = mse(candidate.net, z_va, torch.as_tensor(everything.delta[va], dtype=torch.float32))
     retrained, stats = train_il(everything, il_config, torch.Generator().manual_seed(7))

@@ -82,17 +82,17 @@ class TooFewBlocks(ValueError):
     """Data too short to split into whole time blocks (`block_split`)."""
 
 
-def block_split(t: np.ndarray, config: ILConfig, generator: torch.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """(train_idx, val_idx): whole time blocks, a random val_fraction of them held out (rounded, at least
-    one, and at most all blocks but one: something is left to train on). `TooFewBlocks` for fewer than two
-    blocks."""
-    ids = time_blocks(t, config.block)
+def block_split(
+    t: np.ndarray, fraction: float, block: float, generator: torch.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """(train_idx, val_idx): whole time blocks of `block` seconds, a random `fraction` of them held out
+    (rounded, at least one, and at most all blocks but one: something is left to train on). `TooFewBlocks`
+    for fewer than two blocks."""
+    ids = time_blocks(t, block)
     uniq = np.unique(ids)
     if len(uniq) < 2:
-        raise TooFewBlocks(
-            f"need at least two {config.block} s blocks of data for validation, got {len(uniq)}"
-        )
-    n_val = min(max(1, int(round(config.val_fraction * len(uniq)))), len(uniq) - 1)
+        raise TooFewBlocks(f"need at least two {block} s blocks of data for validation, got {len(uniq)}")
+    n_val = min(max(1, int(round(fraction * len(uniq)))), len(uniq) - 1)
     perm = torch.randperm(len(uniq), generator=generator).numpy()
     val_blocks = uniq[perm[:n_val]]
     is_val = np.isin(ids, val_blocks)
@@ -169,7 +169,7 @@ def train_il(
     if steer_max is None:  # the labels' range, within what a policy file may hold (`policy.mlp`)
         steer_max = min(float(np.max(np.abs(samples.delta))) * 1.05, STEER_MAX_RANGE[1])
     t0 = time.perf_counter()
-    tr, va = block_split(samples.t, config, g)
+    tr, va = block_split(samples.t, config.val_fraction, config.block, g)
     tr = tr[:: config.stride]
     if (net is None) != (normaliser is None):
         raise ValueError("continuing from weights needs both net and the normaliser they were trained with")

@@ -619,10 +619,7 @@ class Updater:
 
     def _blocks(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(rest, held out): a `holdout_fraction` of whole `holdout_block` time blocks held out."""
-        c = self.config
-        return block_split(
-            t, ILConfig(val_fraction=c.holdout_fraction, block=c.holdout_block), self.generator
-        )
+        return block_split(t, self.config.holdout_fraction, self.config.holdout_block, self.generator)
 
     def _heldout_split(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """`_blocks` of a drive for the gate, each side at least half a block long: a stretch of one block and
