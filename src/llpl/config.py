@@ -39,7 +39,7 @@ class ConfigError(ValueError):
 RANGES: dict[str, tuple[float, float, bool, bool]] = {
     # learn.lifelong
     "LifelongConfig.t_update": (0.0, INF, True, False),  # [s]
-    "LifelongConfig.min_samples": (1, INF, False, False),
+    "LifelongConfig.min_samples": (1, INF, False, True),
     "LifelongConfig.holdout_fraction": (0.0, 1.0, False, True),
     "LifelongConfig.holdout_block": (0.0, INF, True, True),  # [s]
     "LifelongConfig.memory_fraction": (0.0, 1.0, False, False),
@@ -79,7 +79,7 @@ RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "GateConfig.memory_rel_tol": (0.0, 1.0, False, False),
     "GateConfig.slice_rel_tol": (0.0, 10.0, False, False),
     "GateConfig.slice_abs_tol": (0.0, 1.0, False, False),  # [rad^2]
-    "GateConfig.min_slice_samples": (1, INF, False, False),
+    "GateConfig.min_slice_samples": (1, INF, False, True),
     "GateConfig.min_speed": (0.0, 80.0, True, False),  # [m/s]
     "GateConfig.steer_margin": (0.0, 0.1, False, False),  # [rad]
 }
