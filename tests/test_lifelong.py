@@ -296,6 +296,32 @@ def test_updates_fire_when_t_update_has_elapsed_and_at_section_boundaries():
     assert up.calls == pytest.approx([111, 161], abs=1)  # +-1: where the float clock falls
 
 
+def test_judge_and_close_wait_for_an_update_in_flight_up_to_a_timeout():
+    """judge() had waited for a running update without a bound (close() had the timeout)."""
+    import threading
+
+    release = threading.Event()
+
+    class Slow(_CountingUpdater):
+        def update(self, data):
+            release.wait(10.0)
+            return super().update(data)
+
+        def judge(self, drive):
+            return {"rolled_back": False}
+
+    up = Slow()
+    lc = LifelongController(_Ctrl(), up, background=True)
+    for k in range(250):  # 2.5 s: the update at 2 s starts in the background and blocks
+        lc(_obs(k * 0.01, 0.0))
+    assert lc._busy()
+    for call in (lc.judge, lc.close):
+        with pytest.raises(TimeoutError, match="still runs after 0.05 s"):
+            call(timeout=0.05)
+    release.set()
+    assert lc.judge(timeout=10.0) == {"rolled_back": False} and up.calls and not lc._busy()
+
+
 def test_with_update_at_sections_off_a_section_boundary_starts_no_update():
     from dataclasses import replace
 

@@ -883,13 +883,16 @@ class LifelongController:
     def _busy(self) -> bool:
         return self._thread is not None and self._thread.is_alive()
 
-    def judge(self) -> dict | None:
+    def judge(self, timeout: float | None = None) -> dict | None:
         """The road's verdict (`Updater.judge`) on the drive collected since the last update, instead of an
-        update on it: how a run ends. The buffer is dropped; after a rollback the parent steers. A verdict
-        that fails (the store's rollback on a full disk) is handled as `_run` handles a failed update: it
-        is warned about and returned with its error ({"rolled_back": False, "error": ...}), the version in
-        force steering on."""
-        self.join()
+        update on it: how a run ends. It waits for an update in flight first (up to `timeout` [s]:
+        TimeoutError, with nothing judged and the buffer kept, as `close`). The buffer is dropped; after a
+        rollback the parent steers. A verdict that fails (the store's rollback on a full disk) is handled as
+        `_run` handles a failed update: it is warned about and returned with its error ({"rolled_back":
+        False, "error": ...}), the version in force steering on."""
+        self.join(timeout)
+        if self._busy():
+            raise TimeoutError(f"the lifelong update still runs after {timeout} s; call judge() again")
         drive = self.recorder.drive()
         self.recorder.clear()
         try:
