@@ -403,3 +403,25 @@ def test_evolve_drives_the_vehicle_the_lineage_learned_on(tmp_path, rng, monkeyp
     code, text = _run(*argv, "--vehicle-scale", "m=1.5", "--out", tmp_path / "c")
     assert code == 130 and driven[-1] == "ford_escort" and masses[-1] == pytest.approx(1.5 * masses[0])
     assert "this drives ford_escort (m x 1.5)" in " ".join(text.split()), text
+
+
+def test_evolve_reports_the_store_s_incumbent_as_it_is_when_the_run_ends(lineage, tmp_path, monkeypatch):
+    """A rollback landing after the loop's last look at the store had been reported as the old incumbent."""
+    import llpl.learn.lifelong as lifelong
+    from llpl.learn.store import KnowledgeStore
+
+    folder, _ = lineage
+    real = lifelong.evolve
+
+    def then_an_operator_rolls_back(*args, **kwargs):
+        summary, logs = real(*args, **kwargs)
+        with KnowledgeStore(folder) as st:
+            st.rollback(1, "by hand, while the run ended")
+        return summary, logs
+
+    monkeypatch.setattr(lifelong, "evolve", then_an_operator_rolls_back)
+    argv = ("evolve", "--policy", folder, "--track", _straight_track(tmp_path), "--speed", "8",
+            "--iterations", "0", "--out", tmp_path / "ev")  # fmt: skip
+    code, out = _run(*argv)
+    assert code == 0 and "the store's incumbent is version 1" in " ".join(out.split()), out
+    assert json.loads((tmp_path / "ev" / "results.json").read_text())["incumbent_version"] == 1
