@@ -41,8 +41,7 @@ def demo_data(
     from llpl.sim.sensors import SensorConfig
     from llpl.vehicle import load_vehicle
 
-    if not 0.0 < minutes <= 24 * 60:  # (NaN too; inf would record forever)
-        _fail(f"--minutes must be in (0, 1440], got {minutes}")
+    _check_minutes(minutes)
     cruise = _parse_speeds(speeds)
     veh = load_vehicle(vehicle.value)
     sensors = SensorConfig.field_grade() if noise else SensorConfig()
@@ -63,6 +62,12 @@ def demo_data(
     wall = time.perf_counter() - t0
     n = len(log["imu"]["t"])
     console.print(f"wrote {out}: {log.duration:.0f} s of driving, {n} IMU samples, in {wall:.1f} s wall time")
+
+
+def _check_minutes(minutes: float) -> None:
+    """A drive's length [min], before anything runs: NaN had been a traceback, inf would never end."""
+    if not 0.0 < minutes <= 24 * 60:  # (NaN too)
+        _fail(f"--minutes must be in (0, 1440], got {minutes}")
 
 
 import_app = typer.Typer(no_args_is_help=True, help="Import CSV files or ROS bags into the llpl log format.")
@@ -242,8 +247,7 @@ def drive(
     top = ManualConfig().max_speed  # the up arrow stops there too
     if not 0.0 <= speed <= top:  # NaN fails this too
         _fail(f"--speed must be in [0, {top:g}] m/s (the manual driver's max_speed), got {speed}")
-    if not 0.0 < minutes <= 24 * 60:  # (NaN too)
-        _fail(f"--minutes must be in (0, 1440], got {minutes}")
+    _check_minutes(minutes)
     veh = load_vehicle(vehicle.value)
     sensors = SensorConfig.field_grade() if noise else SensorConfig()
     console.print("driving: arrows steer and change the cruise speed, a wheel/gamepad uses axis 0; Esc or "

@@ -306,11 +306,7 @@ class Updater:
         c = self.config
         t0 = time.perf_counter()
         drive = data.meta.get("drive")
-        record: dict = {
-            "method": c.method,
-            "samples": len(data),
-            "t_start": float(data.t[0]) if len(data) else 0,
-        }
+        record = self._record_of(data)
         switched = self._follow_store()  # an operator's rollback while the loop drove: theirs steers on
         if switched is not None:
             record["store_incumbent"] = switched
@@ -324,8 +320,6 @@ class Updater:
             record.update({"drive": drive, "baseline": baseline})
         incumbent = self.policy
         norm = incumbent.normaliser
-        if "nonfinite" in data.meta:  # steps the lifelong loop left out for a non-finite sensor value
-            record["nonfinite"] = int(data.meta["nonfinite"])
         memory = self.memory
         # held-out blocks for the gate; the candidate trains on the rest
         if c.holdout_fraction > 0 and c.use_gate:
@@ -433,12 +427,17 @@ class Updater:
     def skip(self, data: Samples, reason: str) -> UpdateResult:
         """A stretch too short to update on, refused as "skipped" with `reason` (in the store's history
         too), so that no driven stretch leaves without a record."""
-        t_start = float(data.t[0]) if len(data) else 0
-        record = {"method": self.config.method, "samples": len(data), "t_start": t_start,
-                  "screened": 0, "kept": 0, "heldout": 0}  # fmt: skip
+        record = self._record_of(data) | {"screened": 0, "kept": 0, "heldout": 0}
+        return self._refused(record, self.memory, time.perf_counter(), reason, "skipped")
+
+    def _record_of(self, data: Samples) -> dict:
+        """What every update's record starts with: the method and the data it was given, with the steps the
+        lifelong loop left out for a non-finite sensor value (`nonfinite`)."""
+        record = {"method": self.config.method, "samples": len(data),
+                  "t_start": float(data.t[0]) if len(data) else 0}  # fmt: skip
         if "nonfinite" in data.meta:
             record["nonfinite"] = int(data.meta["nonfinite"])
-        return self._refused(record, self.memory, time.perf_counter(), reason, "skipped")
+        return record
 
     def _refused(self, record: dict, memory, t0: float, reason: str, rejected_by: str) -> UpdateResult:
         """An update refused before any candidate was trained (nothing kept, or too short to judge): a

@@ -692,10 +692,7 @@ class KnowledgeStore:
         """The episodic memory of the incumbent (or of `version_id`), with store ids and adding version."""
         with self._lock:
             if version_id is None:
-                rows = self._read("SELECT id FROM versions WHERE status = 'incumbent'")
-                if not rows:
-                    raise StoreError(f"{self.path} has no policy yet: {NO_POLICY}")
-                version_id = rows[0][0]
+                version_id = self.incumbent_version()
             with self._snapshot() as c:  # one read transaction: a consistent view against other writers
                 if c.execute("SELECT 1 FROM versions WHERE id = ?", (int(version_id),)).fetchone() is None:
                     raise StoreError(f"{self.path}: no policy version {version_id}")
